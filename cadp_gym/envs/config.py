@@ -1,0 +1,113 @@
+"""Frozen, validated configurations of the FR3 environments (one default, written once)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, Literal
+
+__all__ = ["FR3EnvConfig", "ActionMode"]
+
+ActionMode = Literal["joint_delta", "chunk"]
+
+
+@dataclass(frozen=True)
+class FR3EnvConfig:
+    """Rates, task, action scaling, controller gains, constraint limits and reward weights.
+
+    Rates: physics at ``sim_freq``, the nominal controller at ``control_freq`` (zero-order hold of
+    the torque in between), one agent decision per ``1 / policy_freq`` s (the paper's waypoint
+    period, 0.1 s). Constraint margins default to the paper's Table I.
+    """
+
+    sim_freq: int = 1000  # Hz
+    control_freq: int = 250  # Hz, >= 100
+    policy_freq: int = 10  # Hz
+    max_episode_steps: int = 100  # decisions (10 s at 10 Hz); registered as the TimeLimit
+
+    # Action: "joint_delta" = one waypoint, a in [-1, 1]^7 -> q_target = q_prev_target + a *
+    # max_joint_speed / policy_freq; "chunk" = a whole plan, (chunk_size, 7) joint positions
+    # normalised to the joint limits ([-1, 1] -> [q_min, q_max]), of which each step executes one
+    # waypoint period (the rest shapes the reference's velocity).
+    action_mode: ActionMode = "joint_delta"
+    chunk_size: int = 50
+    max_joint_speed: float = 1.0  # rad/s per joint for a = +-1 (Table I's v_max)
+
+    # Task: the TCP within goal_tolerance of the goal and |qdot| <= rest_speed.
+    goal_tolerance: float = 0.03  # m
+    rest_speed: float = 0.05  # rad/s (norm of qdot)
+    success_requires_no_collision: bool = False
+    terminate_on_success: bool = True
+
+    # Nominal computed-torque controller: qdd* = qdd_ref + kp (q_ref - q) + kd (qd_ref - qd).
+    kp: float = 400.0  # 1/s^2
+    kd: float = 40.0  # 1/s
+
+    # Constraints (Table I): the barriers and the costs use these.
+    delta_safe: float = 0.05  # m
+    v_max: float = 1.0  # rad/s, on the norm of qdot
+    a_max: float = 2.0  # rad/s^2
+
+    # Reward = sum of these terms (see FR3Env.step).
+    reward_progress: float = 10.0  # per metre of TCP-goal distance closed
+    reward_success: float = 5.0  # once, on the step the task succeeds
+    reward_collision: float = -1.0  # times cost_collision
+    reward_action: float = -0.01  # times the mean squared normalised joint step
+
+    max_obstacles: int = 12
+    sphere_eps: float = 0.01  # m, the sphere cover's margin over the capsules
+    render_width: int = 640
+    render_height: int = 480
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(f"{type(self).__name__}.{name}: {why}, got {getattr(self, name)!r}")
+
+        for name in ("sim_freq", "control_freq", "policy_freq", "max_episode_steps", "chunk_size",
+                     "max_obstacles", "render_width", "render_height"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise bad(name, "must be a positive int")
+        if self.control_freq < 100:
+            raise bad("control_freq", "must be >= 100 Hz")
+        if self.sim_freq % self.control_freq:
+            raise bad("control_freq", f"must divide sim_freq={self.sim_freq}")
+        if self.control_freq % self.policy_freq:
+            raise bad("policy_freq", f"must divide control_freq={self.control_freq}")
+        if self.action_mode not in ("joint_delta", "chunk"):
+            raise bad("action_mode", "must be 'joint_delta' or 'chunk'")
+        for name in ("max_joint_speed", "goal_tolerance", "rest_speed", "kp", "kd", "v_max",
+                     "a_max", "sphere_eps"):
+            if not float(getattr(self, name)) > 0:
+                raise bad(name, "must be > 0")
+        if not float(self.delta_safe) >= 0:
+            raise bad("delta_safe", "must be >= 0")
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control tick."""
+        return self.sim_freq // self.control_freq
+
+    @property
+    def ticks(self) -> int:
+        """Control ticks per decision."""
+        return self.control_freq // self.policy_freq
+
+    @property
+    def dt(self) -> float:
+        """Decision period (s)."""
+        return 1.0 / self.policy_freq
+
+    @classmethod
+    def field_names(cls) -> set[str]:
+        return {f.name for f in fields(cls)}
+
+    def replace(self, **changes: Any) -> FR3EnvConfig:
+        """A copy with ``changes``; unknown names raise ``TypeError`` naming the valid ones."""
+        unknown = set(changes) - self.field_names()
+        if unknown:
+            raise TypeError(
+                f"unknown {type(self).__name__} field(s) {sorted(unknown)}; valid: {sorted(self.field_names())}"
+            )
+        import dataclasses
+
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,530 @@
+"""The base FR3 environment: torque-controlled arm, 1 kHz physics, 10 Hz decisions.
+
+One decision (``step``) lasts ``1 / policy_freq`` s. The action becomes a reference segment
+(cubic Hermite from the previous target ``q0`` with velocity ``v0`` to the new target ``q1`` with
+velocity ``v1``), which a computed-torque controller tracks at ``control_freq``:
+
+    tau = M(q) (qdd_ref + kp (q_ref - q) + kd (qd_ref - qd)) + C(q, qd) qd + g(q) + D qd,
+
+clipped by the motors to the FR3 torque limits. ``M`` and ``C qd + g`` are MuJoCo's own
+(``mj_mulM`` and ``qfrc_bias``), ``D`` the joint damping. Constraints are judged at every physics
+step: MuJoCo contacts of the robot with anything not the robot, the joint limits, the velocity
+limits (per joint, and the norm limit ``v_max``, lowered inside speed zones), and the commanded
+torque against the torque limits at every control tick.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from cadp_gym.envs.config import FR3EnvConfig
+from cadp_gym.envs.layout import (
+    Layout,
+    clearance,
+    reach_configurations,
+    sample_free_configurations,
+)
+from cadp_gym.envs.world import World
+from cadp_gym.exceptions import (
+    GoalUnreachableError,
+    InvalidActionError,
+    InvalidResetOptionsError,
+    InvalidSceneError,
+    StartInCollisionError,
+)
+from cadp_gym.robot import fr3
+from cadp_gym.robot.collision import BASE_LINKS, CAPSULES, sphere_cover
+from cadp_gym.robot.mjcf import MECHANICAL_STOP_MARGIN
+from cadp_gym.scene import Scene
+
+__all__ = ["FR3Env", "OBSTACLE_FEATURES", "OBSTACLE_TYPES"]
+
+FloatArray = NDArray[np.float64]
+OBSTACLE_TYPES = ("box", "sphere", "cylinder", "capsule")
+# Per obstacle row: one-hot type (4), position (3), quaternion wxyz (4), size (3), velocity (3).
+OBSTACLE_FEATURES = 17
+_RESET_KEYS = {"scene", "qpos", "goal"}
+_Q_LO = fr3.Q_MIN - MECHANICAL_STOP_MARGIN
+_Q_HI = fr3.Q_MAX + MECHANICAL_STOP_MARGIN
+# Where sampled TCP positions may lie (m, base frame): in front of the robot, above the table.
+WORKSPACE_LO = np.array([0.25, -0.55, 0.08])
+WORKSPACE_HI = np.array([0.75, 0.55, 0.70])
+MAX_REACH = 0.95  # m: |shoulder->elbow| + |elbow->wrist| + |wrist->TCP| from the DH table, rounded up
+SHOULDER = np.array([0.0, 0.0, fr3.DH_D[0]])
+
+
+class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
+    """Reach a goal with the FR3's tool centre point, without violating a constraint.
+
+    Subclasses provide the scenario through :meth:`sample_layout`; the base class samples a free
+    start and goal in an empty scene.
+
+    Observation (``Dict``): ``qpos`` (7,), ``qvel`` (7,), ``ee_pos`` (3,), ``goal`` (3,),
+    ``obstacles`` (max_obstacles, 17) rows of [one-hot type, pos, quat, size, velocity] for the
+    obstacles present now (zeros elsewhere), ``obstacle_mask`` (max_obstacles,) MultiBinary.
+
+    Action: see :class:`~cadp_gym.envs.config.FR3EnvConfig` (``action_mode``). Values outside
+    [-1, 1] are clipped to the Box (the Box semantics); a wrong shape or NaN/inf raises
+    :class:`~cadp_gym.exceptions.InvalidActionError` (a ``ValueError``).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 10}
+    config_class: ClassVar[type[FR3EnvConfig]] = FR3EnvConfig
+
+    def __init__(
+        self, render_mode: str | None = None, config: FR3EnvConfig | None = None, **overrides: Any
+    ) -> None:
+        cfg = config if config is not None else self.config_class()
+        if not isinstance(cfg, FR3EnvConfig):
+            raise TypeError(f"config must be a FR3EnvConfig, got {type(cfg).__name__}")
+        self.config = cfg.replace(**overrides) if overrides else cfg
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": self.config.policy_freq}
+        c = self.config
+        self.world = World(c.max_obstacles, 1.0 / c.sim_freq, c.render_width, c.render_height)
+        self.cover = sphere_cover(c.sphere_eps)
+        self._capsule_geom = np.array(
+            [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, cap.name) for cap in CAPSULES]
+        )
+        self._capsule_of_sphere = self.cover.capsule
+        self._nonbase_capsules = np.array([k for k, cap in enumerate(CAPSULES) if cap.link not in BASE_LINKS])
+
+        n = c.max_obstacles
+        big = 10.0
+        self.observation_space = spaces.Dict(
+            {
+                "qpos": spaces.Box(_Q_LO - 0.5, _Q_HI + 0.5, dtype=np.float64),
+                "qvel": spaces.Box(-big * 5, big * 5, shape=(7,), dtype=np.float64),
+                "ee_pos": spaces.Box(-big, big, shape=(3,), dtype=np.float64),
+                "goal": spaces.Box(-big, big, shape=(3,), dtype=np.float64),
+                "obstacles": spaces.Box(-big * 10, big * 10, shape=(n, OBSTACLE_FEATURES), dtype=np.float64),
+                "obstacle_mask": spaces.MultiBinary(n),
+            }
+        )
+        shape = (7,) if c.action_mode == "joint_delta" else (c.chunk_size, 7)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=shape, dtype=np.float32)
+
+        # Reference-segment basis at the start of each control tick, tau = k / ticks.
+        tau = np.arange(c.ticks) / c.ticks
+        T = c.dt
+        self._h = np.stack([2 * tau**3 - 3 * tau**2 + 1, (tau**3 - 2 * tau**2 + tau) * T,
+                            -2 * tau**3 + 3 * tau**2, (tau**3 - tau**2) * T], axis=1)
+        self._dh = np.stack([(6 * tau**2 - 6 * tau) / T, 3 * tau**2 - 4 * tau + 1,
+                             (-6 * tau**2 + 6 * tau) / T, 3 * tau**2 - 2 * tau], axis=1)
+        self._ddh = np.stack([(12 * tau - 6) / T**2, (6 * tau - 4) / T,
+                              (-12 * tau + 6) / T**2, (6 * tau - 2) / T], axis=1)
+        self._step_max = c.max_joint_speed * c.dt
+        self._renderer: mujoco.Renderer | None = None
+        self._camera = mujoco.MjvCamera()
+        self._camera.lookat[:] = (0.45, 0.0, 0.3)
+        self._camera.distance, self._camera.azimuth, self._camera.elevation = 2.1, 140.0, -28.0
+        self._tau = np.zeros(7)
+        self._buf_q = np.zeros((c.ticks * c.substeps, 7))
+        self._buf_qd = np.zeros_like(self._buf_q)
+        self._buf_ee = np.zeros((c.ticks * c.substeps, 3))
+        self.layout: Layout | None = None
+
+    # ------------------------------------------------------------------ public attributes
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The MuJoCo model (as gymnasium's MuJoCo envs expose it)."""
+        return self.world.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The MuJoCo data."""
+        return self.world.data
+
+    @property
+    def time(self) -> float:
+        """Episode time (s)."""
+        return float(self.data.time)
+
+    @property
+    def scene(self) -> Scene:
+        if self.layout is None:
+            raise RuntimeError("call reset() first")
+        return self.layout.scene
+
+    # ------------------------------------------------------------------ scenario
+    def sample_layout(self, rng: np.random.Generator) -> Layout:
+        """Draw a layout from ``rng`` (the env's seeded generator). Base: an empty scene."""
+        scene = Scene(obstacles=())
+        return Layout(scene, self.sample_start(rng, scene), self.sample_goal(rng, scene))
+
+    def sample_start(self, rng: np.random.Generator, scene: Scene) -> FloatArray:
+        q = sample_free_configurations(rng, scene, self.cover, 1, self.config.delta_safe, WORKSPACE_LO, WORKSPACE_HI)
+        if not len(q):
+            raise InvalidSceneError("no collision-free start configuration found in this scene")
+        return q[0]
+
+    def sample_goal(self, rng: np.random.Generator, scene: Scene) -> FloatArray:
+        q = sample_free_configurations(rng, scene, self.cover, 1, self.config.delta_safe, WORKSPACE_LO, WORKSPACE_HI)
+        if not len(q):
+            raise InvalidSceneError("no collision-free goal configuration found in this scene")
+        from cadp_gym.robot.kinematics import tcp_position
+
+        return tcp_position(q[0])
+
+    # ------------------------------------------------------------------ reset
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - _RESET_KEYS
+        if unknown:
+            raise InvalidResetOptionsError(f"unknown reset option(s) {sorted(unknown)}; valid: {sorted(_RESET_KEYS)}")
+        layout = self._layout_from_options(options)
+        c = self.config
+        self.world.set_scene(layout.scene)
+        self.world.set_goal(layout.goal)
+        d = self.data
+        mujoco.mj_resetData(self.model, d)
+        d.qpos[:7] = layout.q_start
+        self.world.place_obstacles(0.0, force=True)
+        mujoco.mj_forward(self.model, d)
+        if "qpos" in options and d.ncon > 0:
+            raise StartInCollisionError(f"start configuration {layout.q_start.tolist()} is in contact with the scene")
+        self.layout = layout
+        self._q_target = layout.q_start.copy()
+        self._v_target = np.zeros(7)
+        self._tau[:] = 0.0
+        self._packed_t = -1.0
+        self._steps = 0
+        self._collided = False
+        self._succeeded = False
+        self._goal_dist = float(np.linalg.norm(self._ee() - layout.goal))
+        self._warnings0 = int(sum(w.number for w in d.warning))
+        del c
+        info = self._info(zero_costs=True)
+        return self._obs(), info
+
+    def _layout_from_options(self, options: dict[str, Any]) -> Layout:
+        rng = self.np_random
+        if not options:
+            return self.sample_layout(rng)
+        if "scene" in options:
+            scene = options["scene"]
+            if not isinstance(scene, Scene):
+                try:
+                    scene = Scene.from_dict(scene) if isinstance(scene, dict) else Scene.from_json(scene)
+                except (TypeError, AttributeError) as e:
+                    raise InvalidSceneError(f"options['scene'] must be a Scene, a dict or JSON: {e}") from e
+            if len(scene.obstacles) > self.config.max_obstacles:
+                raise InvalidSceneError(
+                    f"scene has {len(scene.obstacles)} obstacles; this env holds at most "
+                    f"{self.config.max_obstacles} (set max_obstacles)"
+                )
+            base = Layout(scene, np.zeros(7), np.zeros(3))
+        else:
+            base = self.sample_layout(rng)
+            scene = base.scene
+        zones = base.speed_zones if "scene" not in options else ()
+        if "qpos" in options:
+            q = self._validate_start(options["qpos"], scene)
+        elif "scene" in options:
+            q = self.sample_start(rng, scene)
+        else:
+            q = base.q_start
+        if "goal" in options:
+            goal = self._validate_goal(options["goal"], scene)
+        elif "scene" in options:
+            goal = self.sample_goal(rng, scene)
+        else:
+            goal = base.goal
+        return Layout(scene, q, goal, zones)
+
+    def _validate_start(self, value: Any, scene: Scene) -> FloatArray:
+        q = np.asarray(value, dtype=np.float64)
+        if q.shape != (7,) or not np.all(np.isfinite(q)):
+            raise InvalidResetOptionsError(f"options['qpos'] must be 7 finite joint angles, got {value!r}")
+        out = (q < fr3.Q_MIN) | (q > fr3.Q_MAX)
+        if out.any():
+            j = int(np.flatnonzero(out)[0])
+            raise StartInCollisionError(
+                f"options['qpos'][{j}] = {q[j]:.4f} is outside the joint limits [{fr3.Q_MIN[j]}, {fr3.Q_MAX[j]}]"
+            )
+        return q
+
+    def _validate_goal(self, value: Any, scene: Scene) -> FloatArray:
+        g = np.asarray(value, dtype=np.float64)
+        if g.shape != (3,) or not np.all(np.isfinite(g)):
+            raise InvalidResetOptionsError(f"options['goal'] must be a finite (3,) position, got {value!r}")
+        if np.linalg.norm(g - SHOULDER) > MAX_REACH:
+            raise GoalUnreachableError(
+                f"goal {g.tolist()} is {np.linalg.norm(g - SHOULDER):.3f} m from the shoulder; the FR3 reaches {MAX_REACH} m"
+            )
+        if scene.table_height is not None and g[2] < scene.table_height + fr3.EE_RADIUS:
+            raise GoalUnreachableError(f"goal {g.tolist()} is below the table top (+ the tool radius)")
+        q = reach_configurations(self.np_random, g, scene, self.cover, 0.0)
+        if not len(q):
+            raise GoalUnreachableError(f"no collision-free configuration puts the TCP at the goal {g.tolist()}")
+        return g
+
+    # ------------------------------------------------------------------ step
+    def _validate_action(self, action: Any) -> FloatArray:
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise InvalidActionError(f"action must be numeric with shape {self.action_space.shape}: {e}") from e
+        if a.shape != self.action_space.shape:
+            raise InvalidActionError(f"action must have shape {self.action_space.shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise InvalidActionError("action contains NaN or inf")
+        return np.clip(a, -1.0, 1.0)
+
+    def _segment(self, a: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The new target ``q1`` and the reference segment's end velocities ``v0, v1``."""
+        c = self.config
+        q0, q = self._q_target, self.data.qpos[:7]
+        if c.action_mode == "joint_delta":
+            q1 = q0 + a * self._step_max
+            v1 = None
+        else:
+            wp = fr3.Q_MIN + (a + 1.0) * 0.5 * (fr3.Q_MAX - fr3.Q_MIN)  # (H, 7)
+            q1 = wp[0]
+            v1 = (wp[1] - q0) / (2 * c.dt) if len(wp) > 1 else np.zeros(7)
+        # Keep the target near the arm (no wind-up against an obstacle) and inside the stops.
+        q1 = np.clip(q1, q - 2 * self._step_max, q + 2 * self._step_max)
+        q1 = np.clip(q1, _Q_LO, _Q_HI)
+        if v1 is None:
+            v1 = (q1 - q0) / c.dt
+            v0 = v1
+        else:
+            v0 = self._v_target
+        return q0, q1, v0, v1
+
+    def step(
+        self, action: NDArray[np.float32]
+    ) -> tuple[dict[str, NDArray[Any]], float, bool, bool, dict[str, Any]]:
+        if self.layout is None:
+            raise RuntimeError("call reset() before step()")
+        a = self._validate_action(action)
+        c = self.config
+        m, d = self.model, self.data
+        q0, q1, v0, v1 = self._segment(a)
+        coeff = np.stack([q0, v0, q1, v1])  # (4, 7)
+        q_ref, qd_ref, qdd_ref = self._h @ coeff, self._dh @ coeff, self._ddh @ coeff
+        damping = fr3.JOINT_DAMPING
+        tau_max = fr3.TAU_MAX
+        qdd = np.zeros(7)
+        tau = self._tau
+        collision_steps = 0
+        torque_over = False
+        sub = c.substeps
+        i = 0
+        t0 = d.time
+        zones = self.layout.speed_zones
+        for k in range(c.ticks):
+            if self.world.moving:
+                self.world.place_obstacles(d.time)
+            q, qd = d.qpos[:7], d.qvel[:7]
+            np.multiply(q_ref[k] - q, c.kp, out=qdd)
+            qdd += c.kd * (qd_ref[k] - qd)
+            qdd += qdd_ref[k]
+            mujoco.mj_mulM(m, d, tau, qdd)
+            tau += d.qfrc_bias[:7]
+            tau += damping * qd
+            if np.any(np.abs(tau) > tau_max):
+                torque_over = True
+            np.clip(tau, -tau_max, tau_max, out=d.ctrl)
+            for _ in range(sub):
+                mujoco.mj_step(m, d)
+                if d.ncon:
+                    collision_steps += 1
+                self._buf_q[i] = d.qpos[:7]
+                self._buf_qd[i] = d.qvel[:7]
+                if zones:
+                    self._buf_ee[i] = d.site_xpos[self.world.site_ee]
+                i += 1
+        self.world.place_obstacles(d.time)
+        mujoco.mj_forward(m, d)
+        if d.ncon:
+            collision_steps += 1
+        self._q_target, self._v_target = q1, v1
+        self._steps += 1
+        del t0
+
+        # ---- constraints over every physics step of the period
+        bq, bqd = self._buf_q, self._buf_qd
+        joint_violation = bool(np.any(bq < fr3.Q_MIN) or np.any(bq > fr3.Q_MAX))
+        speed = np.sqrt(np.einsum("ij,ij->i", bqd, bqd))
+        v_lim = np.full(len(speed), c.v_max)
+        for z in zones:
+            v_lim = np.where(z.contains(self._buf_ee), np.minimum(v_lim, z.v_max), v_lim)
+        velocity_violation = bool(np.any(speed > v_lim) or np.any(np.abs(bqd) > fr3.QD_MAX))
+        costs = {
+            "cost_collision": float(collision_steps > 0),
+            "cost_joint_limit": float(joint_violation),
+            "cost_velocity": float(velocity_violation),
+            "cost_torque": float(torque_over),
+        }
+        self._collided |= collision_steps > 0
+
+        # ---- task and reward
+        dist = float(np.linalg.norm(self._ee() - self.layout.goal))
+        at_rest = float(np.linalg.norm(d.qvel[:7])) <= c.rest_speed
+        reached = dist <= c.goal_tolerance and at_rest
+        success_now = reached and not (c.success_requires_no_collision and self._collided)
+        first_success = success_now and not self._succeeded
+        self._succeeded |= success_now
+        joint_step = (q1 - q0) / self._step_max
+        rewards = {
+            "reward_progress": c.reward_progress * (self._goal_dist - dist),
+            "reward_success": c.reward_success * float(first_success),
+            "reward_collision": c.reward_collision * costs["cost_collision"],
+            "reward_action": c.reward_action * float(np.mean(joint_step**2)),
+        }
+        self._goal_dist = dist
+        reward = float(sum(rewards.values()))
+
+        terminated = bool(success_now and c.terminate_on_success)
+        truncated = False
+        info = self._info(costs=costs, rewards=rewards)
+        info["collision_steps"] = collision_steps
+        unstable = int(sum(w.number for w in d.warning)) > self._warnings0 or not np.all(np.isfinite(d.qpos))
+        if unstable:
+            truncated = True
+            info["truncation_reason"] = "unstable physics (MuJoCo warning)"
+            warnings.warn("FR3Env: MuJoCo reported a simulation warning; the episode is truncated", RuntimeWarning, stacklevel=2)
+        return self._obs(), reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ observation / info
+    def _ee(self) -> FloatArray:
+        return np.array(self.data.site_xpos[self.world.site_ee])
+
+    def _obs(self) -> dict[str, NDArray[Any]]:
+        d = self.data
+        n = self.config.max_obstacles
+        rows = np.zeros((n, OBSTACLE_FEATURES))
+        mask = self.world.present(d.time)
+        assert self.layout is not None
+        for k, ob in enumerate(self.layout.scene.obstacles):
+            if not mask[k]:
+                continue
+            rows[k, OBSTACLE_TYPES.index(ob.type)] = 1.0
+            rows[k, 4:7] = ob.position_at(d.time)
+            rows[k, 7:11] = ob.quat
+            rows[k, 11:14] = ob.size
+            rows[k, 14:17] = ob.velocity
+        return {
+            "qpos": np.array(d.qpos[:7]),
+            "qvel": np.array(d.qvel[:7]),
+            "ee_pos": self._ee(),
+            "goal": np.array(self.layout.goal, dtype=np.float64),
+            "obstacles": rows,
+            "obstacle_mask": mask.astype(np.int8),
+        }
+
+    def distances(self) -> tuple[float, float]:
+        """Exact distances (m) from the robot's capsules to the obstacles and to the table.
+
+        The sphere cover gives a lower bound ``lb`` per (capsule, obstacle) pair, within ``eps`` of
+        the exact distance; only pairs with ``lb <= min(lb) + eps`` can hold the minimum, and
+        only those are measured exactly by ``mj_geomDistance``.
+        """
+        assert self.layout is not None
+        d, m = self.data, self.model
+        scene = self.layout.scene
+        q = d.qpos[None, :7]
+        obstacle_d = math.inf
+        mask = self.world.present(d.time)
+        if mask.any():
+            centers = self.cover.world_centers(q)[0]  # (S, 3)
+            sd = scene.pack(d.time).signed_distances(centers) - self.cover.radii[:, None]  # (S, n)
+            sd[:, ~mask[: sd.shape[1]]] = np.inf
+            n_cap = len(CAPSULES)
+            lb = np.full((n_cap, sd.shape[1]), np.inf)
+            np.minimum.at(lb, self._capsule_of_sphere, sd)
+            cut = lb.min() + self.config.sphere_eps + 1e-9
+            fromto = np.zeros(6)
+            for ci, oj in zip(*np.nonzero(lb <= cut), strict=True):
+                dist = mujoco.mj_geomDistance(
+                    m, d, int(self._capsule_geom[ci]), int(self.world.slot_geom[oj]), 1.0, fromto
+                )
+                obstacle_d = min(obstacle_d, dist)
+        table_d = math.inf
+        if scene.table_height is not None:
+            xpos = d.geom_xpos[self._capsule_geom[self._nonbase_capsules]]
+            xmat = d.geom_xmat[self._capsule_geom[self._nonbase_capsules]].reshape(-1, 3, 3)
+            half = m.geom_size[self._capsule_geom[self._nonbase_capsules], 1]
+            rad = m.geom_size[self._capsule_geom[self._nonbase_capsules], 0]
+            zax = xmat[:, 2, 2] * half
+            table_d = float(np.min(xpos[:, 2] - np.abs(zax) - rad) - scene.table_height)
+        return float(obstacle_d), table_d
+
+    def _info(
+        self, zero_costs: bool = False, costs: dict[str, float] | None = None, rewards: dict[str, float] | None = None
+    ) -> dict[str, Any]:
+        c = self.config
+        d = self.data
+        if costs is None:
+            costs = dict.fromkeys(("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque"), 0.0)
+        obstacle_d, table_d = self.distances()
+        q, qd = d.qpos[:7], d.qvel[:7]
+        tau = d.ctrl[:7]
+        info: dict[str, Any] = {
+            "cost": float(sum(costs.values())),
+            **costs,
+            "is_success": bool(self._succeeded),
+            "goal_distance": float(np.linalg.norm(self._ee() - self.layout.goal)) if self.layout else math.nan,
+            "min_distance": obstacle_d,
+            "table_distance": table_d,
+            "barriers": {
+                "collision": min(obstacle_d, table_d) - c.delta_safe,
+                "joint": float(np.min(np.minimum(q - fr3.Q_MIN, fr3.Q_MAX - q))),
+                "velocity": float(c.v_max**2 - qd @ qd),
+                "torque": float(np.min(fr3.TAU_MAX**2 - tau**2)),
+            },
+            "time": float(d.time),
+        }
+        if rewards is not None:
+            info.update(rewards)
+        else:
+            info.update(dict.fromkeys(("reward_progress", "reward_success", "reward_collision", "reward_action"), 0.0))
+        return info
+
+    # ------------------------------------------------------------------ rendering
+    def render(self) -> NDArray[Any] | None:  # type: ignore[override]
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to make()")
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.config.render_height, self.config.render_width)
+        r = self._renderer
+        if self.render_mode == "depth_array":
+            r.enable_depth_rendering()
+        else:
+            r.disable_depth_rendering()
+        r.update_scene(self.data, camera=self._camera)
+        return r.render().copy()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        cam = self._camera
+        state["_camera"] = (tuple(cam.lookat), cam.distance, cam.azimuth, cam.elevation)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        lookat, dist, az, el = state.pop("_camera")
+        self.__dict__.update(state)
+        self._camera = mujoco.MjvCamera()
+        self._camera.lookat[:] = lookat
+        self._camera.distance, self._camera.azimuth, self._camera.elevation = dist, az, el

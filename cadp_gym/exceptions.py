@@ -1,0 +1,51 @@
+"""The package's errors: one base class, one subclass per kind of failure.
+
+Every error a user can provoke with bad input is a :class:`CADPError`. The ones that are about a
+bad value also derive from :class:`ValueError`, so code that already catches ``ValueError``
+(gymnasium's checkers, stable-baselines3) keeps working.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "CADPError",
+    "InvalidActionError",
+    "InvalidObstacleError",
+    "InvalidResetOptionsError",
+    "InvalidSceneError",
+    "StartInCollisionError",
+    "GoalUnreachableError",
+    "ScenarioSamplingError",
+]
+
+
+class CADPError(Exception):
+    """Base class of every error raised by cadp_gym."""
+
+
+class InvalidObstacleError(CADPError, ValueError):
+    """An obstacle description is malformed (unknown type, bad size, non-finite pose, ...)."""
+
+
+class InvalidSceneError(CADPError, ValueError):
+    """A scene description is malformed (not a mapping, too many obstacles, ...)."""
+
+
+class InvalidActionError(CADPError, ValueError):
+    """An action has the wrong shape or contains NaN/inf."""
+
+
+class InvalidResetOptionsError(CADPError, ValueError):
+    """``reset(options=...)`` holds an unknown key or a malformed value."""
+
+
+class StartInCollisionError(InvalidResetOptionsError):
+    """The requested start configuration is in collision or outside the joint limits."""
+
+
+class GoalUnreachableError(InvalidResetOptionsError):
+    """The requested goal lies outside the robot's reachable workspace."""
+
+
+class ScenarioSamplingError(CADPError, RuntimeError):
+    """A scenario sampler could not draw a valid layout within its attempt budget."""
