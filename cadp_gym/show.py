@@ -13,11 +13,11 @@ from collections.abc import Sequence
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
+import gymnasium as gym
+import numpy as np
 
-import cadp_gym  # noqa: E402,F401  (registers the ids)
-from cadp_gym.registration import ENV_IDS  # noqa: E402
+import cadp_gym  # noqa: F401  (registers the ids)
+from cadp_gym.registration import ENV_IDS
 
 __all__ = ["main", "save_png"]
 
@@ -47,16 +47,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=480)
     args = parser.parse_args(argv)
 
-    env = gym.make(args.env_id, render_mode="depth_array" if args.depth else "rgb_array",
-                   render_width=args.width, render_height=args.height)
+    env = gym.make(
+        args.env_id,
+        render_mode="depth_array" if args.depth else "rgb_array",
+        render_width=args.width,
+        render_height=args.height,
+    )
     obs, info = env.reset(seed=args.seed)
     env.action_space.seed(args.seed)
     for _ in range(args.steps):
-        action = env.action_space.sample() if args.agent == "random" else np.zeros(env.action_space.shape, np.float32)
-        obs, reward, terminated, truncated, info = env.step(action)
+        action = env.action_space.sample()
+        if args.agent == "zero":
+            action = np.zeros_like(action)
+        obs, _reward, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             break
-    save_png(env.render(), args.out)
+    frame = env.render()
+    assert isinstance(frame, np.ndarray)
+    save_png(frame, args.out)
     n = int(obs["obstacle_mask"].sum())
     print(f"{args.env_id} seed={args.seed}: {n} obstacles, min distance {info['min_distance']:.3f} m -> {args.out}")
     env.close()

@@ -34,12 +34,16 @@ class ClutteredConfig(FR3EnvConfig):
         if not 0 <= lo <= hi:
             raise ValueError(f"ClutteredConfig.n_obstacles must be 0 <= lo <= hi, got {self.n_obstacles}")
         if hi > self.max_obstacles:
-            raise ValueError(f"ClutteredConfig.n_obstacles {self.n_obstacles} exceeds max_obstacles={self.max_obstacles}")
+            raise ValueError(
+                f"ClutteredConfig.n_obstacles {self.n_obstacles} exceeds max_obstacles={self.max_obstacles}"
+            )
         if not 0 <= self.n_between[0] <= self.n_between[1] <= lo:
             raise ValueError(f"ClutteredConfig.n_between must lie in [0, n_obstacles[0]], got {self.n_between}")
 
 
-def sample_start_goal(env: FR3Env, rng: np.random.Generator, scene: Scene, min_distance: float, attempts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_start_goal(
+    env: FR3Env, rng: np.random.Generator, scene: Scene, min_distance: float, attempts: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A start configuration, a goal configuration and its TCP, at least ``min_distance`` apart."""
     c = env.config
     for _ in range(attempts):

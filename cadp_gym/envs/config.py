@@ -62,8 +62,16 @@ class FR3EnvConfig:
         def bad(name: str, why: str) -> ValueError:
             return ValueError(f"{type(self).__name__}.{name}: {why}, got {getattr(self, name)!r}")
 
-        for name in ("sim_freq", "control_freq", "policy_freq", "max_episode_steps", "chunk_size",
-                     "max_obstacles", "render_width", "render_height"):
+        for name in (
+            "sim_freq",
+            "control_freq",
+            "policy_freq",
+            "max_episode_steps",
+            "chunk_size",
+            "max_obstacles",
+            "render_width",
+            "render_height",
+        ):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
                 raise bad(name, "must be a positive int")
@@ -75,8 +83,7 @@ class FR3EnvConfig:
             raise bad("policy_freq", f"must divide control_freq={self.control_freq}")
         if self.action_mode not in ("joint_delta", "chunk"):
             raise bad("action_mode", "must be 'joint_delta' or 'chunk'")
-        for name in ("max_joint_speed", "goal_tolerance", "rest_speed", "kp", "kd", "v_max",
-                     "a_max", "sphere_eps"):
+        for name in ("max_joint_speed", "goal_tolerance", "rest_speed", "kp", "kd", "v_max", "a_max", "sphere_eps"):
             if not float(getattr(self, name)) > 0:
                 raise bad(name, "must be > 0")
         if not float(self.delta_safe) >= 0:

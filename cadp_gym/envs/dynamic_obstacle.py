@@ -50,7 +50,9 @@ class DynamicObstacleConfig(ClutteredConfig):
                 raise ValueError(f"DynamicObstacleConfig.{name} must satisfy 0 <= lo <= hi, got {(lo, hi)}")
         total = self.n_obstacles[1] + self.n_moving[1] + self.n_appearing[1]
         if total > self.max_obstacles:
-            raise ValueError(f"DynamicObstacleConfig: up to {total} obstacles exceed max_obstacles={self.max_obstacles}")
+            raise ValueError(
+                f"DynamicObstacleConfig: up to {total} obstacles exceed max_obstacles={self.max_obstacles}"
+            )
 
 
 def _perpendicular(rng: np.random.Generator, axis: NDArray[np.float64], flat: float) -> NDArray[np.float64]:
@@ -85,7 +87,7 @@ class DynamicObstacleEnv(ClutteredEnv):
             t_cross = rng.uniform(*c.crossing_time)
             v = _perpendicular(rng, axis, 0.3) * rng.uniform(*c.speed_range)
             ob = sample_obstacle(rng, c.mover_shapes, crossing - v * t_cross, name=f"mover{len(movers)}")
-            ob = replace(ob, velocity=tuple(float(x) for x in v))
+            ob = replace(ob, velocity=(float(v[0]), float(v[1]), float(v[2])))
             later = np.linspace(t_cross + 2.0, max(horizon, t_cross + 2.0), 5)
             if self._clear(ob, start_pts, [0.0]) and self._clear(ob, goal_pts, later):
                 movers.append(ob)

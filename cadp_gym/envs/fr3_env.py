@@ -28,7 +28,6 @@ from numpy.typing import NDArray
 from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.envs.layout import (
     Layout,
-    clearance,
     reach_configurations,
     sample_free_configurations,
 )
@@ -43,7 +42,7 @@ from cadp_gym.exceptions import (
 from cadp_gym.robot import fr3
 from cadp_gym.robot.collision import BASE_LINKS, CAPSULES, sphere_cover
 from cadp_gym.robot.mjcf import MECHANICAL_STOP_MARGIN
-from cadp_gym.scene import Scene
+from cadp_gym.scene import PackedScene, Scene
 
 __all__ = ["FR3Env", "OBSTACLE_FEATURES", "OBSTACLE_TYPES"]
 
@@ -59,6 +58,9 @@ WORKSPACE_LO = np.array([0.25, -0.55, 0.08])
 WORKSPACE_HI = np.array([0.75, 0.55, 0.70])
 MAX_REACH = 0.95  # m: |shoulder->elbow| + |elbow->wrist| + |wrist->TCP| from the DH table, rounded up
 SHOULDER = np.array([0.0, 0.0, fr3.DH_D[0]])
+_BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
+_BADQVEL = int(mujoco.mjtWarning.mjWARN_BADQVEL)
+_BADQPOS = int(mujoco.mjtWarning.mjWARN_BADQPOS)
 
 
 class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
@@ -76,12 +78,13 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
     :class:`~cadp_gym.exceptions.InvalidActionError` (a ``ValueError``).
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 10}
+    metadata = {  # noqa: RUF012  (gymnasium declares it an instance attribute)
+        "render_modes": ["rgb_array", "depth_array"],
+        "render_fps": 10,
+    }
     config_class: ClassVar[type[FR3EnvConfig]] = FR3EnvConfig
 
-    def __init__(
-        self, render_mode: str | None = None, config: FR3EnvConfig | None = None, **overrides: Any
-    ) -> None:
+    def __init__(self, render_mode: str | None = None, config: FR3EnvConfig | None = None, **overrides: Any) -> None:
         cfg = config if config is not None else self.config_class()
         if not isinstance(cfg, FR3EnvConfig):
             raise TypeError(f"config must be a FR3EnvConfig, got {type(cfg).__name__}")
@@ -101,7 +104,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
 
         n = c.max_obstacles
         big = 10.0
-        self.observation_space = spaces.Dict(
+        self.observation_space = spaces.Dict(  # type: ignore[assignment]
             {
                 "qpos": spaces.Box(_Q_LO - 0.5, _Q_HI + 0.5, dtype=np.float64),
                 "qvel": spaces.Box(-big * 5, big * 5, shape=(7,), dtype=np.float64),
@@ -117,21 +120,33 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         # Reference-segment basis at the start of each control tick, tau = k / ticks.
         tau = np.arange(c.ticks) / c.ticks
         T = c.dt
-        self._h = np.stack([2 * tau**3 - 3 * tau**2 + 1, (tau**3 - 2 * tau**2 + tau) * T,
-                            -2 * tau**3 + 3 * tau**2, (tau**3 - tau**2) * T], axis=1)
-        self._dh = np.stack([(6 * tau**2 - 6 * tau) / T, 3 * tau**2 - 4 * tau + 1,
-                             (-6 * tau**2 + 6 * tau) / T, 3 * tau**2 - 2 * tau], axis=1)
-        self._ddh = np.stack([(12 * tau - 6) / T**2, (6 * tau - 4) / T,
-                              (-12 * tau + 6) / T**2, (6 * tau - 2) / T], axis=1)
+        self._h = np.stack(
+            [
+                2 * tau**3 - 3 * tau**2 + 1,
+                (tau**3 - 2 * tau**2 + tau) * T,
+                -2 * tau**3 + 3 * tau**2,
+                (tau**3 - tau**2) * T,
+            ],
+            axis=1,
+        )
+        self._dh = np.stack(
+            [(6 * tau**2 - 6 * tau) / T, 3 * tau**2 - 4 * tau + 1, (-6 * tau**2 + 6 * tau) / T, 3 * tau**2 - 2 * tau],
+            axis=1,
+        )
+        self._ddh = np.stack(
+            [(12 * tau - 6) / T**2, (6 * tau - 4) / T, (-12 * tau + 6) / T**2, (6 * tau - 2) / T], axis=1
+        )
         self._step_max = c.max_joint_speed * c.dt
         self._renderer: mujoco.Renderer | None = None
         self._camera = mujoco.MjvCamera()
-        self._camera.lookat[:] = (0.45, 0.0, 0.3)
-        self._camera.distance, self._camera.azimuth, self._camera.elevation = 2.1, 140.0, -28.0
+        self._camera.lookat[:] = (0.35, 0.0, 0.3)
+        self._camera.distance, self._camera.azimuth, self._camera.elevation = 1.9, 50.0, -25.0
         self._tau = np.zeros(7)
         self._buf_q = np.zeros((c.ticks * c.substeps, 7))
         self._buf_qd = np.zeros_like(self._buf_q)
         self._buf_ee = np.zeros((c.ticks * c.substeps, 3))
+        self._buf_tau = np.zeros((c.ticks, 7))
+        self._packed: tuple[float, PackedScene] | None = None
         self.layout: Layout | None = None
 
     # ------------------------------------------------------------------ public attributes
@@ -186,7 +201,6 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         if unknown:
             raise InvalidResetOptionsError(f"unknown reset option(s) {sorted(unknown)}; valid: {sorted(_RESET_KEYS)}")
         layout = self._layout_from_options(options)
-        c = self.config
         self.world.set_scene(layout.scene)
         self.world.set_goal(layout.goal)
         d = self.data
@@ -205,8 +219,8 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         self._collided = False
         self._succeeded = False
         self._goal_dist = float(np.linalg.norm(self._ee() - layout.goal))
-        self._warnings0 = int(sum(w.number for w in d.warning))
-        del c
+        self._warnings0 = self._warning_count()
+        self._packed = None
         info = self._info(zero_costs=True)
         return self._obs(), info
 
@@ -263,7 +277,8 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             raise InvalidResetOptionsError(f"options['goal'] must be a finite (3,) position, got {value!r}")
         if np.linalg.norm(g - SHOULDER) > MAX_REACH:
             raise GoalUnreachableError(
-                f"goal {g.tolist()} is {np.linalg.norm(g - SHOULDER):.3f} m from the shoulder; the FR3 reaches {MAX_REACH} m"
+                f"goal {g.tolist()} is {np.linalg.norm(g - SHOULDER):.3f} m from the shoulder; "
+                f"the FR3 reaches {MAX_REACH} m"
             )
         if scene.table_height is not None and g[2] < scene.table_height + fr3.EE_RADIUS:
             raise GoalUnreachableError(f"goal {g.tolist()} is below the table top (+ the tool radius)")
@@ -305,9 +320,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             v0 = self._v_target
         return q0, q1, v0, v1
 
-    def step(
-        self, action: NDArray[np.float32]
-    ) -> tuple[dict[str, NDArray[Any]], float, bool, bool, dict[str, Any]]:
+    def step(self, action: NDArray[np.float32]) -> tuple[dict[str, NDArray[Any]], float, bool, bool, dict[str, Any]]:
         if self.layout is None:
             raise RuntimeError("call reset() before step()")
         a = self._validate_action(action)
@@ -316,45 +329,45 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         q0, q1, v0, v1 = self._segment(a)
         coeff = np.stack([q0, v0, q1, v1])  # (4, 7)
         q_ref, qd_ref, qdd_ref = self._h @ coeff, self._dh @ coeff, self._ddh @ coeff
-        damping = fr3.JOINT_DAMPING
-        tau_max = fr3.TAU_MAX
-        qdd = np.zeros(7)
-        tau = self._tau
-        collision_steps = 0
-        torque_over = False
-        sub = c.substeps
-        i = 0
-        t0 = d.time
+        damping, tau_max = fr3.JOINT_DAMPING, fr3.TAU_MAX
+        kp, kd, sub = c.kp, c.kd, c.substeps
+        qdd, tau = np.empty(7), self._tau
+        q, qd, ctrl, bias = d.qpos[:7], d.qvel[:7], d.ctrl, d.qfrc_bias[:7]
+        buf_q, buf_qd, buf_ee, buf_tau = self._buf_q, self._buf_qd, self._buf_ee, self._buf_tau
+        ee = d.site_xpos[self.world.site_ee]
         zones = self.layout.speed_zones
+        moving = self.world.moving
+        step = mujoco.mj_step
+        collision_steps = 0
+        i = 0
         for k in range(c.ticks):
-            if self.world.moving:
+            if moving:
                 self.world.place_obstacles(d.time)
-            q, qd = d.qpos[:7], d.qvel[:7]
-            np.multiply(q_ref[k] - q, c.kp, out=qdd)
-            qdd += c.kd * (qd_ref[k] - qd)
+            np.subtract(q_ref[k], q, out=qdd)
+            qdd *= kp
+            qdd += kd * (qd_ref[k] - qd)
             qdd += qdd_ref[k]
             mujoco.mj_mulM(m, d, tau, qdd)
-            tau += d.qfrc_bias[:7]
+            tau += bias
             tau += damping * qd
-            if np.any(np.abs(tau) > tau_max):
-                torque_over = True
-            np.clip(tau, -tau_max, tau_max, out=d.ctrl)
+            buf_tau[k] = tau
+            np.clip(tau, -tau_max, tau_max, out=ctrl)
             for _ in range(sub):
-                mujoco.mj_step(m, d)
+                step(m, d)
                 if d.ncon:
                     collision_steps += 1
-                self._buf_q[i] = d.qpos[:7]
-                self._buf_qd[i] = d.qvel[:7]
+                buf_q[i] = q
+                buf_qd[i] = qd
                 if zones:
-                    self._buf_ee[i] = d.site_xpos[self.world.site_ee]
+                    buf_ee[i] = ee
                 i += 1
         self.world.place_obstacles(d.time)
         mujoco.mj_forward(m, d)
         if d.ncon:
             collision_steps += 1
+        torque_over = bool(np.any(np.abs(buf_tau) > tau_max))
         self._q_target, self._v_target = q1, v1
         self._steps += 1
-        del t0
 
         # ---- constraints over every physics step of the period
         bq, bqd = self._buf_q, self._buf_qd
@@ -393,12 +406,26 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         truncated = False
         info = self._info(costs=costs, rewards=rewards)
         info["collision_steps"] = collision_steps
-        unstable = int(sum(w.number for w in d.warning)) > self._warnings0 or not np.all(np.isfinite(d.qpos))
+        unstable = self._warning_count() > self._warnings0 or not np.all(np.isfinite(d.qpos))
         if unstable:
             truncated = True
             info["truncation_reason"] = "unstable physics (MuJoCo warning)"
-            warnings.warn("FR3Env: MuJoCo reported a simulation warning; the episode is truncated", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                "FR3Env: MuJoCo reported a simulation warning; the episode is truncated", RuntimeWarning, stacklevel=2
+            )
         return self._obs(), reward, terminated, truncated, info
+
+    def _warning_count(self) -> int:
+        """How often MuJoCo has flagged a diverging simulation (bad qpos/qvel/qacc) so far."""
+        w = self.data.warning
+        return int(w[_BADQACC].number + w[_BADQVEL].number + w[_BADQPOS].number)
+
+    def packed_scene(self) -> PackedScene:
+        """The scene's arrays at the current time (cached while nothing moves)."""
+        t = float(self.data.time)
+        if self._packed is None or (self.world.moving and self._packed[0] != t):
+            self._packed = (t, self.scene.pack(t))
+        return self._packed[1]
 
     # ------------------------------------------------------------------ observation / info
     def _ee(self) -> FloatArray:
@@ -442,7 +469,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         mask = self.world.present(d.time)
         if mask.any():
             centers = self.cover.world_centers(q)[0]  # (S, 3)
-            sd = scene.pack(d.time).signed_distances(centers) - self.cover.radii[:, None]  # (S, n)
+            sd = self.packed_scene().signed_distances(centers) - self.cover.radii[:, None]  # (S, n)
             sd[:, ~mask[: sd.shape[1]]] = np.inf
             n_cap = len(CAPSULES)
             lb = np.full((n_cap, sd.shape[1]), np.inf)
@@ -496,7 +523,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         return info
 
     # ------------------------------------------------------------------ rendering
-    def render(self) -> NDArray[Any] | None:  # type: ignore[override]
+    def render(self) -> NDArray[Any] | None:
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to make()")
             return None

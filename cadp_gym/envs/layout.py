@@ -13,7 +13,15 @@ from cadp_gym.robot.ik import solve_ik
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.scene import Scene
 
-__all__ = ["SAMPLE_Q_LO", "SAMPLE_Q_HI", "SpeedZone", "Layout", "clearance", "sample_free_configurations", "reach_configurations"]
+__all__ = [
+    "SAMPLE_Q_LO",
+    "SAMPLE_Q_HI",
+    "SpeedZone",
+    "Layout",
+    "clearance",
+    "sample_free_configurations",
+    "reach_configurations",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -116,7 +124,8 @@ def reach_configurations(
     Batched damped least squares from ``seeds`` random seeds; returns ``(k, 7)``, best first.
     """
     q0 = rng.uniform(SAMPLE_Q_LO, SAMPLE_Q_HI, size=(seeds, 7))
-    q, err = solve_ik(target, q0, axis=axis, iterations=iterations)
+    # Solutions stay 0.05 rad inside the joint limits, so that a start is not on a limit.
+    q, err = solve_ik(target, q0, axis=axis, iterations=iterations, q_min=fr3.Q_MIN + 0.05, q_max=fr3.Q_MAX - 0.05)
     ok = err <= tolerance
     q, err = q[ok], err[ok]
     if len(q):

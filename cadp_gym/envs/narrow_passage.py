@@ -1,11 +1,11 @@
 """``CADP-NarrowPassage-v0``: reach through a slot in a wall.
 
 The wall faces the robot (its normal is the base x axis) and has a rectangular slot 15 cm wide
-(y) and 20 cm high (z), the paper's cross-section, and 12 cm deep (x; the paper: 30 cm). It is built from four boxes around
-the slot. The goal lies on the slot's axis just behind the wall; the start puts the TCP in front
-of the entrance, on a line at a drawn approach angle (yaw, +-15 deg) to the slot's axis. Inside the
-slot region (a speed zone) the joint speed limit is 0.3 rad/s, and success needs the whole
-traversal without contact.
+(y) and 20 cm high (z), the paper's cross-section, and 12 cm deep (x; the paper: 30 cm). It is
+built from four boxes around the slot. The goal lies on the slot's axis just behind the wall;
+the start puts the TCP in front of the entrance, on a line at a drawn approach angle (yaw,
++-15 deg) to the slot's axis. Inside the slot region (a speed zone) the joint speed limit is
+0.3 rad/s, and success needs the whole traversal without contact.
 
 Differences from the paper, and why (see docs/paper-notes.md): the FR3's wrist (link 6 sits
 0.088 m off the tool axis, with a 0.05 m radius) cannot enter a 15 x 20 cm opening, so the TCP
@@ -62,8 +62,16 @@ class NarrowPassageConfig(FR3EnvConfig):
             raise ValueError("NarrowPassageConfig: the slot must be smaller than the wall")
 
 
-def wall_with_slot(front_x: float, depth: float, width: float, height: float,
-                   slot_y: float, slot_z: float, slot_w: float, slot_h: float) -> tuple[Obstacle, ...]:
+def wall_with_slot(
+    front_x: float,
+    depth: float,
+    width: float,
+    height: float,
+    slot_y: float,
+    slot_z: float,
+    slot_w: float,
+    slot_h: float,
+) -> tuple[Obstacle, ...]:
     """Four boxes: left and right of the slot (full height), below and above it (slot width)."""
     cx, hx = front_x + depth / 2, depth / 2
     y0, y1 = -width / 2, width / 2
@@ -71,8 +79,12 @@ def wall_with_slot(front_x: float, depth: float, width: float, height: float,
     sz0, sz1 = slot_z - slot_h / 2, slot_z + slot_h / 2
 
     def box(name: str, ylo: float, yhi: float, zlo: float, zhi: float) -> Obstacle:
-        return Obstacle(type="box", pos=(cx, (ylo + yhi) / 2, (zlo + zhi) / 2),
-                        size=(hx, (yhi - ylo) / 2, (zhi - zlo) / 2), name=name)
+        return Obstacle(
+            type="box",
+            pos=(cx, (ylo + yhi) / 2, (zlo + zhi) / 2),
+            size=(hx, (yhi - ylo) / 2, (zhi - zlo) / 2),
+            name=name,
+        )
 
     return (
         box("wall_left", y0, sy0, 0.0, height),
@@ -93,7 +105,9 @@ class NarrowPassageEnv(FR3Env):
         for _ in range(c.attempts):
             fx = rng.uniform(*c.wall_x)
             sy, sz = rng.uniform(*c.slot_y), rng.uniform(*c.slot_z)
-            scene = Scene(wall_with_slot(fx, c.slot_depth, c.wall_width, c.wall_height, sy, sz, c.slot_width, c.slot_height))
+            scene = Scene(
+                wall_with_slot(fx, c.slot_depth, c.wall_width, c.wall_height, sy, sz, c.slot_width, c.slot_height)
+            )
             goal = np.array([fx + c.slot_depth + c.goal_behind, sy, sz])
             yaw = rng.uniform(-c.approach_angle, c.approach_angle)
             start = np.array([fx, sy, sz]) - c.start_distance * np.array([np.cos(yaw), np.sin(yaw), 0.0])

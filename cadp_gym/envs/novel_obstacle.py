@@ -20,13 +20,15 @@ __all__ = ["NovelObstacleConfig", "NovelObstacleEnv"]
 
 
 def _thin() -> ShapeDistribution:
-    return ShapeDistribution(types=("capsule", "box", "cylinder"), size_range=(0.015, 0.04),
-                             aspect_range=(2.5, 5.0), rotation="any")
+    return ShapeDistribution(
+        types=("capsule", "box", "cylinder"), size_range=(0.015, 0.04), aspect_range=(2.5, 5.0), rotation="any"
+    )
 
 
 def _large() -> ShapeDistribution:
-    return ShapeDistribution(types=("box", "capsule", "sphere"), size_range=(0.08, 0.12),
-                             aspect_range=(1.0, 1.3), rotation="any")
+    return ShapeDistribution(
+        types=("box", "capsule", "sphere"), size_range=(0.08, 0.12), aspect_range=(1.0, 1.3), rotation="any"
+    )
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.robot.collision import SphereCover
 from cadp_gym.scene import Obstacle, ObstacleType, Scene
@@ -54,9 +54,7 @@ def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
 
 
-def sample_obstacle(
-    rng: np.random.Generator, dist: ShapeDistribution, center: Sequence[float], name: str = ""
-) -> Obstacle:
+def sample_obstacle(rng: np.random.Generator, dist: ShapeDistribution, center: ArrayLike, name: str = "") -> Obstacle:
     """One obstacle of ``dist`` centred at ``center``."""
     kind: ObstacleType = dist.types[int(rng.integers(len(dist.types)))]
     lo, hi = dist.size_range
@@ -64,13 +62,14 @@ def sample_obstacle(
     stretch = rng.uniform(*dist.aspect_range)
     if kind == "box":
         s[int(rng.integers(3))] *= stretch
-        size = (s[0], s[1], s[2])
+        size = (float(s[0]), float(s[1]), float(s[2]))
     elif kind == "sphere":
-        size = (s[0], 0.0, 0.0)
+        size = (float(s[0]), 0.0, 0.0)
     else:  # cylinder / capsule: radius, half length
-        size = (s[0], s[1] * stretch, 0.0)
+        size = (float(s[0]), float(s[1] * stretch), 0.0)
     quat = yaw_quat(rng.uniform(-np.pi, np.pi)) if dist.rotation == "yaw" else random_quat(rng)
-    return Obstacle(type=kind, pos=tuple(map(float, center)), size=tuple(map(float, size)), quat=quat, name=name)
+    x, y, z = (float(v) for v in np.asarray(center, dtype=np.float64).reshape(3))
+    return Obstacle(type=kind, pos=(x, y, z), size=size, quat=quat, name=name)
 
 
 def _lowest_point(ob: Obstacle) -> float:
@@ -100,7 +99,9 @@ def place_obstacles(
     out: list[Obstacle] = []
     for i, c in enumerate(proposals):
         for _ in range(attempts):
-            ob = sample_obstacle(rng, dist, np.asarray(c) + rng.normal(scale=jitter, size=3), name=f"obstacle{len(base.obstacles) + i}")
+            ob = sample_obstacle(
+                rng, dist, np.asarray(c) + rng.normal(scale=jitter, size=3), name=f"obstacle{len(base.obstacles) + i}"
+            )
             if table is not None and _lowest_point(ob) < table + 0.01:
                 continue
             if float(np.min(ob.signed_distance(centers) - radii)) >= min_clearance:

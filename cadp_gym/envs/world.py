@@ -121,9 +121,7 @@ class World:
     def set_scene(self, scene: Scene) -> None:
         """Write ``scene`` into the slots (raises ``ValueError`` when it has too many obstacles)."""
         if len(scene.obstacles) > self.max_obstacles:
-            raise ValueError(
-                f"scene has {len(scene.obstacles)} obstacles, this env has {self.max_obstacles} slots"
-            )
+            raise ValueError(f"scene has {len(scene.obstacles)} obstacles, this env has {self.max_obstacles} slots")
         m = self.model
         for k in range(self.max_obstacles):
             g = self.slot_geom[k]

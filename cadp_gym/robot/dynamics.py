@@ -74,6 +74,4 @@ class RobotDynamics:
 
     def gravity(self, q: ArrayLike) -> NDArray[np.float64]:
         """``g(q)``: ``(7,)`` -> ``(7,)``."""
-        return np.array(
-            pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, dtype=np.float64))
-        )
+        return np.array(pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, dtype=np.float64)))

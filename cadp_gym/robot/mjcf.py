@@ -45,10 +45,7 @@ def _fmt(values: object) -> str:
 
 
 def _inertial_xml(inertial: fr3.LinkInertial) -> str:
-    return (
-        f'<inertial pos="{_fmt(inertial.com)}" mass="{inertial.mass:.12g}" '
-        f'fullinertia="{_fmt(inertial.inertia)}"/>'
-    )
+    return f'<inertial pos="{_fmt(inertial.com)}" mass="{inertial.mass:.12g}" fullinertia="{_fmt(inertial.inertia)}"/>'
 
 
 def _capsule_geoms(link: int, offset: float = 0.0, exclude: tuple[str, ...] = ()) -> str:

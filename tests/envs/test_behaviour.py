@@ -31,13 +31,13 @@ def _env(**kw: object) -> FR3Env:
 
 def test_pushing_into_an_obstacle_costs_collision() -> None:
     env = _env()
-    obs, info = env.reset(seed=0, options={"scene": WALL, "qpos": fr3.Q_HOME, "goal": GOAL})
+    _, info = env.reset(seed=0, options={"scene": WALL, "qpos": fr3.Q_HOME, "goal": GOAL})
     assert info["min_distance"] > 0.05 and info["cost"] == 0.0
     push = np.zeros(7, np.float32)
     push[1] = 1.0  # shoulder forward: the tool moves into the wall
     costs = []
     for _ in range(12):
-        obs, r, term, trunc, info = env.step(push)
+        _obs, r, _term, _trunc, info = env.step(push)
         costs.append(info["cost_collision"])
         assert r == pytest.approx(sum(v for k, v in info.items() if k.startswith("reward_")))
     assert max(costs) == 1.0
@@ -71,7 +71,9 @@ def test_reaching_the_goal_and_resting_is_success() -> None:
     assert info["goal_distance"] <= env.config.goal_tolerance
 
 
-@pytest.mark.parametrize("bad", [np.zeros(6), np.zeros((7, 1)), np.full(7, np.nan), np.array([0, 0, 0, np.inf, 0, 0, 0])])
+@pytest.mark.parametrize(
+    "bad", [np.zeros(6), np.zeros((7, 1)), np.full(7, np.nan), np.array([0, 0, 0, np.inf, 0, 0, 0])]
+)
 def test_bad_actions_raise_value_errors(bad: np.ndarray) -> None:
     env = _env()
     env.reset(seed=0)
@@ -112,7 +114,7 @@ def test_reset_option_errors() -> None:
     with pytest.raises(InvalidResetOptionsError, match="finite"):
         env.reset(options={"goal": [np.nan, 0.0, 0.5]})
     # After all those errors the env still works.
-    obs, info = env.reset(seed=1)
+    _obs, info = env.reset(seed=1)
     assert info["cost"] == 0.0
 
 

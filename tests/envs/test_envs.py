@@ -40,7 +40,12 @@ def _assert_same(a: object, b: object) -> None:
 
 
 def test_ids_registered_and_make_without_import() -> None:
-    assert set(ALL) == {"CADP-Cluttered-v0", "CADP-NarrowPassage-v0", "CADP-DynamicObstacle-v0", "CADP-NovelObstacle-v0"}
+    assert set(ALL) == {
+        "CADP-Cluttered-v0",
+        "CADP-NarrowPassage-v0",
+        "CADP-DynamicObstacle-v0",
+        "CADP-NovelObstacle-v0",
+    }
     env = gym.make("cadp_gym:CADP-NarrowPassage-v0")
     assert env.spec is not None and isinstance(env.spec.entry_point, str)
     env.close()
@@ -146,10 +151,10 @@ def test_deepcopy_and_pickle_continue_identically(env_id: str) -> None:
 @pytest.mark.parametrize("mode", ["sync", "async"])
 def test_vector_envs_step(mode: str) -> None:
     envs = gym.make_vec("cadp_gym:CADP-Cluttered-v0", num_envs=2, vectorization_mode=mode)
-    obs, info = envs.reset(seed=0)
+    obs, _ = envs.reset(seed=0)
     assert obs["qpos"].shape == (2, 7)
     for _ in range(3):
-        obs, rew, term, trunc, info = envs.step(envs.action_space.sample())
+        obs, rew, _term, _trunc, _info = envs.step(envs.action_space.sample())
     assert rew.shape == (2,) and obs["obstacles"].shape[0] == 2
     envs.close()
 

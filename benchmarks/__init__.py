@@ -1,0 +1,1 @@
+"""Benchmarks: one entry point per measured figure (``python -m benchmarks.NAME --help``)."""

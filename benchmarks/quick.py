@@ -1,0 +1,97 @@
+"""The quick job on the bundled defaults: a picture of each scenario and a short roll-out in each.
+
+``python -m benchmarks`` (or ``python -m benchmarks.quick``) resets every registered scenario,
+writes ``OUT/<id>.png``, rolls out ``--episodes`` short episodes with a uniformly random agent
+and prints, per scenario, how often each constraint was violated (the cost terms) and the
+smallest robot-obstacle distance seen. Later issues extend it to the baseline comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+from tqdm import tqdm
+
+import cadp_gym  # noqa: F401
+from cadp_gym.registration import ENV_IDS
+from cadp_gym.show import save_png
+
+__all__ = ["rollout_summary", "main"]
+
+COSTS = ("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque")
+
+
+def rollout_summary(env_id: str, episodes: int, steps: int, seed: int) -> dict[str, float]:
+    """Fractions of decision steps with each cost, success rate and min distance of random roll-outs."""
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    totals = dict.fromkeys(COSTS, 0.0)
+    n, successes, min_dist = 0, 0, np.inf
+    for ep in range(episodes):
+        env.reset(seed=seed + ep)
+        info: dict = {}
+        for _ in range(steps):
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            n += 1
+            for k in COSTS:
+                totals[k] += info[k]
+            min_dist = min(min_dist, info["min_distance"])
+            if terminated or truncated:
+                break
+        successes += bool(info.get("is_success", False))
+    env.close()
+    return {
+        **{k: v / max(n, 1) for k, v in totals.items()},
+        "success_rate": successes / episodes,
+        "min_distance": float(min_dist),
+        "decisions": n,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--out", default="out", help="folder for the pictures and results.json")
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=30, help="decisions per episode")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-render", action="store_true", help="skip the pictures")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for env_id in tqdm(ENV_IDS, desc="scenarios"):
+        if not args.no_render:
+            env = gym.make(env_id, render_mode="rgb_array")
+            env.reset(seed=args.seed)
+            save_png(env.render(), str(out / f"{env_id}.png"))
+            env.close()
+        results[env_id] = rollout_summary(env_id, args.episodes, args.steps, args.seed)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    print(
+        f"\nrandom agent, {args.episodes} episodes x <= {args.steps} decisions; fraction of decisions with a violation"
+    )
+    print(
+        f"{'scenario':26s} {'collision':>9s} {'joint':>6s} {'velocity':>8s} {'torque':>6s} "
+        f"{'success':>7s} {'min dist':>8s}"
+    )
+    for env_id, r in results.items():
+        print(
+            f"{env_id:26s} {r['cost_collision']:9.2f} {r['cost_joint_limit']:6.2f} {r['cost_velocity']:8.2f} "
+            f"{r['cost_torque']:6.2f} {r['success_rate']:7.2f} {r['min_distance']:8.3f}"
+        )
+    print(f"pictures and results.json in {out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,107 @@
+"""Scenario-specific properties, the CLI and the benchmarks' short versions."""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+from cadp_gym.envs import ClutteredEnv, FR3Env, NarrowPassageEnv, NovelObstacleEnv
+from cadp_gym.envs.layout import SAMPLE_Q_HI, SAMPLE_Q_LO, clearance
+from cadp_gym.robot import fr3
+from cadp_gym.robot.ik import solve_ik
+from cadp_gym.robot.kinematics import tcp_position
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_narrow_passage_goal_is_reachable_without_contact(seed: int) -> None:
+    env = NarrowPassageEnv()
+    env.reset(seed=seed)
+    layout = env.layout
+    rng = np.random.default_rng(seed)
+    q, err = solve_ik(layout.goal, rng.uniform(SAMPLE_Q_LO, SAMPLE_Q_HI, size=(256, 7)), axis=[1, 0, 0], iterations=150)
+    q = q[err < 1e-3]
+    assert len(q) and clearance(q, layout.scene, env.cover).max() > 0.0
+    # The goal is behind the wall, the start in front of the entrance.
+    front = min(o.pos[0] - o.size[0] for o in layout.scene.obstacles)
+    back = max(o.pos[0] + o.size[0] for o in layout.scene.obstacles)
+    assert layout.goal[0] > back and tcp_position(layout.q_start)[0] < front
+
+
+def test_cluttered_layouts_follow_the_config() -> None:
+    env = ClutteredEnv()
+    for seed in range(20):
+        obs, info = env.reset(seed=seed)
+        n = int(obs["obstacle_mask"].sum())
+        assert 5 <= n <= 10
+        types = {o.type for o in env.layout.scene.obstacles}
+        assert types <= {"box", "sphere", "cylinder"}
+        assert info["min_distance"] > env.config.delta_safe
+        assert np.linalg.norm(tcp_position(env.layout.q_start) - env.layout.goal) >= 0.3
+
+
+def test_novel_obstacles_are_outside_the_training_distribution() -> None:
+    env, train = NovelObstacleEnv(), ClutteredEnv().config.shapes
+    seen_out = total = 0
+    for seed in range(20):
+        env.reset(seed=seed)
+        total += len(env.layout.scene.obstacles)
+        for o in env.layout.scene.obstacles:
+            used = [x for x in o.size if x > 0]
+            stretched = max(used) / min(used) > train.aspect_range[1]
+            too_big = min(used) > train.size_range[1]
+            seen_out += o.type == "capsule" or stretched or too_big
+    assert seen_out > 0.8 * total
+
+
+def test_unstable_physics_truncates_with_a_reason() -> None:
+    env = FR3Env()
+    env.reset(seed=0)
+    env.data.qvel[:7] = 1e12  # blows the integration up
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, _, _, truncated, info = env.step(np.zeros(7, np.float32))
+    assert truncated and "unstable" in info["truncation_reason"]
+
+
+@pytest.mark.skipif(os.environ.get("MUJOCO_GL") not in ("egl", "osmesa", "glfw"), reason="no GL backend")
+def test_show_cli_writes_a_png(tmp_path) -> None:
+    from cadp_gym.show import main
+
+    out = tmp_path / "x.png"
+    assert main(["CADP-Cluttered-v0", "--out", str(out), "--width", "96", "--height", "64", "--steps", "2"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_quick_benchmark_runs(tmp_path) -> None:
+    from benchmarks.quick import main
+
+    assert main(["--out", str(tmp_path), "--episodes", "1", "--steps", "3", "--no-render"]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results) >= {"CADP-Cluttered-v0"} and all(0 <= r["cost_collision"] <= 1 for r in results.values())
+
+
+def test_throughput_benchmark_measures(tmp_path) -> None:
+    from benchmarks.env_throughput import main
+
+    path = tmp_path / "t.json"
+    assert (
+        main(["--env", "CADP-Cluttered-v0", "--decisions", "3", "--rounds", "1", "--resets", "2", "--json", str(path)])
+        == 0
+    )
+    r = json.loads(path.read_text())["CADP-Cluttered-v0"]
+    assert r["env_decisions_per_s"] > 0 and r["ratio"] > 0
+
+
+def test_joint_limit_violation_is_a_cost() -> None:
+    env = FR3Env()
+    q = fr3.Q_HOME.copy()
+    q[0] = fr3.Q_MAX[0] - 0.02
+    env.reset(seed=0, options={"qpos": q, "goal": [0.45, 0.2, 0.4]})
+    a = np.zeros(7, np.float32)
+    a[0] = 1.0
+    costs = [env.step(a)[4]["cost_joint_limit"] for _ in range(3)]
+    assert max(costs) == 1.0
