@@ -111,7 +111,7 @@ class NarrowPassageEnv(FR3Env):
             goal = np.array([fx + c.slot_depth + c.goal_behind, sy, sz])
             yaw = rng.uniform(-c.approach_angle, c.approach_angle)
             start = np.array([fx, sy, sz]) - c.start_distance * np.array([np.cos(yaw), np.sin(yaw), 0.0])
-            q = reach_configurations(rng, start, scene, self.cover, c.start_clearance, seeds=32)
+            q = reach_configurations(rng, start, scene, self.cover, c.start_clearance, seeds=24, iterations=40)
             if len(q):
                 zone = SpeedZone(
                     center=(fx + c.slot_depth / 2, sy, sz),

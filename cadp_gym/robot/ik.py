@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.robot import fr3
-from cadp_gym.robot.kinematics import link_frames
+from cadp_gym.robot.kinematics import cross, link_frames
 
 __all__ = ["solve_ik"]
 
@@ -29,8 +29,8 @@ def _tcp_and_jac(q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, Flo
     p = frames[:, -1, :3, 3] + (fr3.FLANGE_D + fr3.TCP_OFFSET) * z_tool
     axes = frames[:, 1:, :3, 2]  # (B, 7, 3)
     origins = frames[:, 1:, :3, 3]
-    jp = np.cross(axes, p[:, None, :] - origins)  # (B, 7, 3)
-    jz = np.cross(axes, z_tool[:, None, :])  # (B, 7, 3): d z_tool / d q_i
+    jp = cross(axes, p[:, None, :] - origins)  # (B, 7, 3)
+    jz = cross(axes, z_tool[:, None, :])  # (B, 7, 3): d z_tool / d q_i
     return p, z_tool, np.swapaxes(jp, 1, 2), np.swapaxes(jz, 1, 2)
 
 

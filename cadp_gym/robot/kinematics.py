@@ -20,9 +20,16 @@ from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.robot import fr3
 
-__all__ = ["dh_transforms", "link_frames", "flange_pose", "tcp_position", "tcp_jacobian"]
+__all__ = ["cross", "dh_transforms", "link_frames", "flange_pose", "tcp_position", "tcp_jacobian"]
 
 FloatArray = NDArray[np.float64]
+
+
+def cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a x b`` over the last axis (broadcasting); ``np.cross`` costs several times more here."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def dh_transforms(q: ArrayLike) -> FloatArray:
@@ -83,5 +90,5 @@ def tcp_jacobian(q: ArrayLike) -> FloatArray:
     p = frames[..., -1, :3, 3] + (fr3.FLANGE_D + fr3.TCP_OFFSET) * frames[..., -1, :3, 2]
     z = frames[..., 1:, :3, 2]  # (..., 7, 3)
     o = frames[..., 1:, :3, 3]
-    J = np.cross(z, p[..., None, :] - o)  # (..., 7, 3)
+    J = cross(z, p[..., None, :] - o)  # (..., 7, 3)
     return np.swapaxes(J, -1, -2)
