@@ -41,6 +41,7 @@ from cadp_gym.exceptions import (
 )
 from cadp_gym.robot import fr3
 from cadp_gym.robot.collision import BASE_LINKS, CAPSULES, sphere_cover
+from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.robot.mjcf import MECHANICAL_STOP_MARGIN
 from cadp_gym.scene import PackedScene, Scene
 
@@ -178,18 +179,15 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         return Layout(scene, self.sample_start(rng, scene), self.sample_goal(rng, scene))
 
     def sample_start(self, rng: np.random.Generator, scene: Scene) -> FloatArray:
+        """A collision-free configuration ``(7,)`` with its TCP in the sampling workspace."""
         q = sample_free_configurations(rng, scene, self.cover, 1, self.config.delta_safe, WORKSPACE_LO, WORKSPACE_HI)
         if not len(q):
-            raise InvalidSceneError("no collision-free start configuration found in this scene")
+            raise InvalidSceneError("no collision-free configuration with the TCP in the workspace in this scene")
         return q[0]
 
     def sample_goal(self, rng: np.random.Generator, scene: Scene) -> FloatArray:
-        q = sample_free_configurations(rng, scene, self.cover, 1, self.config.delta_safe, WORKSPACE_LO, WORKSPACE_HI)
-        if not len(q):
-            raise InvalidSceneError("no collision-free goal configuration found in this scene")
-        from cadp_gym.robot.kinematics import tcp_position
-
-        return tcp_position(q[0])
+        """A goal ``(3,)``: the TCP of another collision-free configuration."""
+        return tcp_position(self.sample_start(rng, scene))
 
     # ------------------------------------------------------------------ reset
     def reset(

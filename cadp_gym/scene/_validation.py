@@ -45,10 +45,7 @@ def check_vector(value: object, n: int, what: str, error: type[ValueError]) -> t
     """
     if isinstance(value, np.ndarray):
         if value.shape != (n,) or value.dtype.kind not in "iuf":
-            raise error(
-                f"{what} must be {n} real numbers, got an array of shape {value.shape} "
-                f"and dtype {value.dtype}"
-            )
+            raise error(f"{what} must be {n} real numbers, got an array of shape {value.shape} and dtype {value.dtype}")
         items: Sequence[object] = value.tolist()
     elif isinstance(value, Sequence) and not isinstance(value, (str, bytes)):
         items = value
@@ -72,20 +69,14 @@ def check_keys(
     keys = set(d)
     if missing := required - keys:
         raise error(
-            f"{what} is missing key(s) {sorted(missing)}; required: {sorted(required)}, "
-            f"optional: {sorted(optional)}"
+            f"{what} is missing key(s) {sorted(missing)}; required: {sorted(required)}, optional: {sorted(optional)}"
         )
     if unknown := keys - required - optional:
-        raise error(
-            f"{what} has unknown key(s) {sorted(map(repr, unknown))}; allowed: "
-            f"{sorted(required | optional)}"
-        )
+        raise error(f"{what} has unknown key(s) {sorted(map(str, unknown))}; allowed: {sorted(required | optional)}")
     return d
 
 
-def quat_normalize(
-    q: tuple[float, ...], what: str, error: type[ValueError]
-) -> tuple[float, float, float, float]:
+def quat_normalize(q: tuple[float, ...], what: str, error: type[ValueError]) -> tuple[float, float, float, float]:
     """Normalise a quaternion ``(w, x, y, z)``; refuse a zero (or overflowing) norm."""
     norm = math.sqrt(math.fsum(c * c for c in q))
     if not (norm > 0.0 and math.isfinite(norm)):

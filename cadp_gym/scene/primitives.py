@@ -64,50 +64,54 @@ Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Obstacle:
     """One primitive obstacle; see the module docstring for the conventions.
 
-    Fields given as lists or arrays are stored as tuples of ``float``; ``quat`` is normalised.
-    Any malformed field raises :class:`~cadp_gym.exceptions.InvalidObstacleError`.
+    Vectors may be given as any sequence or 1-D array; they are stored as tuples of ``float``,
+    ``quat`` normalised. Any malformed field raises
+    :class:`~cadp_gym.exceptions.InvalidObstacleError`.
     """
 
     type: ObstacleType
     pos: Vec3
     size: Vec3
-    quat: Quat = (1.0, 0.0, 0.0, 0.0)
-    velocity: Vec3 = (0.0, 0.0, 0.0)
-    appear_time: float = 0.0
-    name: str = ""
+    quat: Quat
+    velocity: Vec3
+    appear_time: float
+    name: str
 
-    def __post_init__(self) -> None:
+    def __init__(
+        self,
+        type: ObstacleType,
+        pos: ArrayLike,
+        size: ArrayLike,
+        quat: ArrayLike = (1.0, 0.0, 0.0, 0.0),
+        velocity: ArrayLike = (0.0, 0.0, 0.0),
+        appear_time: float = 0.0,
+        name: str = "",
+    ) -> None:
         err = InvalidObstacleError
-        if not isinstance(self.type, str) or self.type not in _SIZES:
-            raise err(f"Obstacle.type must be one of {list(OBSTACLE_TYPES)}, got {self.type!r}")
-        if not isinstance(self.name, str):
-            raise err(f"Obstacle.name must be a str, got {self.name!r}")
-        where = f"Obstacle {self.name!r}" if self.name else "Obstacle"
-        pos = check_vector(self.pos, 3, f"{where}.pos", err)
-        vel = check_vector(self.velocity, 3, f"{where}.velocity", err)
-        size = check_vector(self.size, 3, f"{where}.size", err)
-        used, meaning = _SIZES[self.type]
-        for i, s in enumerate(size):
-            if (i < used and s <= 0.0) or s < 0.0:
+        if not isinstance(type, str) or type not in _SIZES:
+            raise err(f"Obstacle.type must be one of {list(OBSTACLE_TYPES)}, got {type!r}")
+        if not isinstance(name, str):
+            raise err(f"Obstacle.name must be a str, got {name!r}")
+        where = f"Obstacle {name!r}" if name else "Obstacle"
+        p = check_vector(pos, 3, f"{where}.pos", err)
+        v = check_vector(velocity, 3, f"{where}.velocity", err)
+        sz = check_vector(size, 3, f"{where}.size", err)
+        used, meaning = _SIZES[type]
+        for i, x in enumerate(sz):
+            if (i < used and x <= 0.0) or x < 0.0:
                 need = "> 0" if i < used else ">= 0 (unused)"
-                raise err(
-                    f"{where}.size[{i}] must be {need} for a {self.type} whose size is "
-                    f"{meaning}, got {size!r}"
-                )
-        quat = check_vector(self.quat, 4, f"{where}.quat", err)
-        quat = quat_normalize(quat, f"{where}.quat", err)
-        t0 = check_real(self.appear_time, f"{where}.appear_time", err)
+                raise err(f"{where}.size[{i}] must be {need} for a {type} whose size is {meaning}, got {sz!r}")
+        q = quat_normalize(check_vector(quat, 4, f"{where}.quat", err), f"{where}.quat", err)
+        t0 = check_real(appear_time, f"{where}.appear_time", err)
         if t0 < 0.0:
             raise err(f"{where}.appear_time must be >= 0 (seconds), got {t0!r}")
-        for name, value in (("pos", pos), ("velocity", vel), ("size", size), ("quat", quat)):
-            object.__setattr__(self, name, value)
-        object.__setattr__(self, "appear_time", t0)
-
-    # ------------------------------------------------------------------ geometry
+        fields = {"type": str(type), "pos": p, "size": sz, "quat": q, "velocity": v}
+        for key, value in (*fields.items(), ("appear_time", t0), ("name", str(name))):
+            object.__setattr__(self, key, value)
 
     def position_at(self, t: float | ArrayLike) -> NDArray[np.float64]:
         """Centre :math:`c(t) = pos + t \\cdot velocity`: scalar -> (3,), (T,) -> (T, 3)."""
@@ -158,19 +162,10 @@ class Obstacle:
             d = sdf_capsule(flat, c, rot, r, a)
         return d.reshape(p.shape[:-1])
 
-    # ------------------------------------------------------------------ serialisation
-
     def to_dict(self) -> dict[str, Any]:
         """A plain JSON-able dict (lists and floats) that :meth:`from_dict` reads back."""
-        return {
-            "type": self.type,
-            "pos": list(self.pos),
-            "size": list(self.size),
-            "quat": list(self.quat),
-            "velocity": list(self.velocity),
-            "appear_time": self.appear_time,
-            "name": self.name,
-        }
+        fields = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in fields.items()}
 
     @classmethod
     def from_dict(cls, d: object) -> Obstacle:
@@ -178,7 +173,7 @@ class Obstacle:
         ``quat``, ``velocity``, ``appear_time``, ``name``; anything else raises
         :class:`~cadp_gym.exceptions.InvalidObstacleError`."""
         m = check_keys(d, _REQUIRED_KEYS, _OPTIONAL_KEYS, "an obstacle", InvalidObstacleError)
-        return cls(**m)  # type: ignore[arg-type]
+        return cls(**m)  # type: ignore[arg-type]  # the values are checked by __init__
 
 
 @dataclass(frozen=True)
@@ -189,28 +184,25 @@ class Scene:
     obstacle names must be unique. Column ``j`` of :meth:`signed_distances` is ``obstacles[j]``.
     """
 
-    obstacles: tuple[Obstacle, ...] = ()
-    table_height: float | None = 0.0
+    obstacles: tuple[Obstacle, ...]
+    table_height: float | None
 
-    def __post_init__(self) -> None:
-        obs = self.obstacles
-        if isinstance(obs, (str, bytes, Mapping)) or not isinstance(obs, Iterable):
-            raise InvalidSceneError(f"Scene.obstacles must be a sequence of Obstacle, got {obs!r}")
-        obs = tuple(obs)
+    def __init__(self, obstacles: Iterable[Obstacle] = (), table_height: float | None = 0.0) -> None:
+        if isinstance(obstacles, (str, bytes, Mapping)) or not isinstance(obstacles, Iterable):
+            raise InvalidSceneError(f"Scene.obstacles must be a sequence of Obstacle, got {obstacles!r}")
+        obs = tuple(obstacles)
         seen: set[str] = set()
         for i, o in enumerate(obs):
             if not isinstance(o, Obstacle):
-                raise InvalidSceneError(
-                    f"Scene.obstacles[{i}] must be an Obstacle, got {type(o).__name__}: {o!r}"
-                )
+                raise InvalidSceneError(f"Scene.obstacles[{i}] must be an Obstacle, got {type(o).__name__}: {o!r}")
             if o.name in seen:
                 raise InvalidSceneError(f"Scene.obstacles: duplicate obstacle name {o.name!r}")
             if o.name:
                 seen.add(o.name)
         object.__setattr__(self, "obstacles", obs)
-        if self.table_height is not None:
-            h = check_real(self.table_height, "Scene.table_height", InvalidSceneError)
-            object.__setattr__(self, "table_height", h)
+        if table_height is not None:
+            table_height = check_real(table_height, "Scene.table_height", InvalidSceneError)
+        object.__setattr__(self, "table_height", table_height)
 
     def __len__(self) -> int:
         return len(self.obstacles)
@@ -234,8 +226,6 @@ class Scene:
     def with_obstacles(self, *obstacles: Obstacle) -> Scene:
         """A copy with ``obstacles`` appended."""
         return self.replace(obstacles=self.obstacles + obstacles)
-
-    # ------------------------------------------------------------------ geometry
 
     @functools.cached_property
     def _arrays(self) -> tuple[NDArray[np.float64], ...]:
@@ -269,8 +259,6 @@ class Scene:
             return np.full(p.shape[:-1], np.inf)
         return p[..., 2] - self.table_height
 
-    # ------------------------------------------------------------------ serialisation
-
     def to_dict(self) -> dict[str, Any]:
         """``{"obstacles": [obstacle dicts], "table_height": float | None}``, JSON-able."""
         return {
@@ -288,17 +276,14 @@ class Scene:
         m = check_keys(d, _SCENE_REQUIRED, _SCENE_OPTIONAL, "a scene", InvalidSceneError)
         raw = m["obstacles"]
         if not isinstance(raw, (list, tuple)):
-            raise InvalidSceneError(
-                f"scene 'obstacles' must be a list of obstacle mappings, got {type(raw).__name__}"
-            )
+            raise InvalidSceneError(f"scene 'obstacles' must be a list of obstacle mappings, got {type(raw).__name__}")
         obstacles = []
         for i, od in enumerate(raw):
             try:
                 obstacles.append(Obstacle.from_dict(od))
             except InvalidObstacleError as e:
                 raise InvalidObstacleError(f"obstacles[{i}]: {e}") from e
-        table = m.get("table_height", 0.0)
-        return cls(tuple(obstacles), None if table is None else table)  # type: ignore[arg-type]
+        return cls(obstacles, m.get("table_height", 0.0))  # type: ignore[arg-type]
 
     def to_json(self, **kwargs: Any) -> str:
         """JSON text of :meth:`to_dict` (``kwargs`` go to :func:`json.dumps`, e.g. ``indent``)."""

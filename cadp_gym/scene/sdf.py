@@ -28,9 +28,19 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from cadp_gym.scene._kernels import (
+    box_local,
+    capsule_local,
+    cylinder_local,
+    frames,
+    sphere_dist,
+    to_local,
+)
 
 __all__ = [
     "PackedScene",
@@ -55,62 +65,25 @@ def _points(points: ArrayLike) -> FloatArray:
     return p
 
 
-def _local_coords(points: FloatArray, centers: ArrayLike, rotations: ArrayLike) -> FloatArray:
-    """Local coordinates :math:`q_{nm} = R_m^T (p_n - c_m)`, shape ``(N, M, 3)``."""
-    c = np.asarray(centers, dtype=np.float64)  # (M, 3)
-    r = np.asarray(rotations, dtype=np.float64)  # (M, 3, 3)
-    diff = points[:, None, :] - c[None, :, :]  # (N, M, 3)
-    q: FloatArray = np.einsum("nmj,mji->nmi", diff, r)
-    return q
-
-
-def _box_local(q: FloatArray, half_extents: FloatArray) -> FloatArray:
-    """Box SDF from local coordinates ``q`` (N, M, 3), ``half_extents`` (M, 3); overwrites q."""
-    e = np.abs(q, out=q)
-    e -= half_extents[None, :, :]  # (N, M, 3)
-    inside: FloatArray = np.minimum(e.max(axis=2), 0.0)  # (N, M)
-    np.maximum(e, 0.0, out=e)
-    outside: FloatArray = np.sqrt(np.einsum("nmi,nmi->nm", e, e))
-    return outside + inside
-
-
-def _cylinder_local(q: FloatArray, radius: FloatArray, half_height: FloatArray) -> FloatArray:
-    """Capped-cylinder SDF from local coordinates ``q`` (N, M, 3); radius, half_height (M,)."""
-    er = np.hypot(q[..., 0], q[..., 1]) - radius[None, :]  # (N, M)
-    ez = np.abs(q[..., 2]) - half_height[None, :]  # (N, M)
-    inside: FloatArray = np.minimum(np.maximum(er, ez), 0.0)
-    outside: FloatArray = np.hypot(np.maximum(er, 0.0), np.maximum(ez, 0.0))
-    return outside + inside
-
-
-def _capsule_local(q: FloatArray, radius: FloatArray, half_length: FloatArray) -> FloatArray:
-    """Capsule SDF from local coordinates ``q`` (N, M, 3); radius, half_length (M,)."""
-    ez = np.maximum(np.abs(q[..., 2]) - half_length[None, :], 0.0)  # (N, M)
-    axis_dist: FloatArray = np.sqrt(q[..., 0] ** 2 + q[..., 1] ** 2 + ez**2)  # (N, M)
-    return axis_dist - radius[None, :]
-
-
 def sdf_sphere(points: ArrayLike, centers: ArrayLike, radii: ArrayLike) -> FloatArray:
     """Signed distance to spheres: ``points`` (N, 3), ``centers`` (M, 3), ``radii`` (M,) -> (N, M).
 
     :math:`d_{nm} = \\lVert p_n - c_m \\rVert - r_m`.
     """
-    p = _points(points)
-    diff = p[:, None, :] - np.asarray(centers, dtype=np.float64)[None, :, :]  # (N, M, 3)
-    dist: FloatArray = np.sqrt(np.einsum("nmi,nmi->nm", diff, diff))  # (N, M)
-    return dist - np.asarray(radii, dtype=np.float64)[None, :]
+    c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(radii, dtype=np.float64).reshape(-1)
+    return np.ascontiguousarray(sphere_dist(_points(points).T, c, r).T)
 
 
-def sdf_box(
-    points: ArrayLike, centers: ArrayLike, rotations: ArrayLike, half_extents: ArrayLike
-) -> FloatArray:
+def sdf_box(points: ArrayLike, centers: ArrayLike, rotations: ArrayLike, half_extents: ArrayLike) -> FloatArray:
     """Exact signed distance to oriented boxes -> (N, M).
 
     ``points`` (N, 3), ``centers`` (M, 3), ``rotations`` (M, 3, 3), ``half_extents`` (M, 3).
     Inside, the result is minus the distance to the nearest face, :math:`-\\min_i (h_i - |q_i|)`.
     """
-    q = _local_coords(_points(points), centers, rotations)
-    return _box_local(q, np.asarray(half_extents, dtype=np.float64))
+    q = to_local(_points(points).T, *frames(centers, rotations))
+    h = np.asarray(half_extents, dtype=np.float64).reshape(-1, 3)
+    return np.ascontiguousarray(box_local(q, h[:, 0], h[:, 1], h[:, 2]).T)
 
 
 def sdf_cylinder(
@@ -125,10 +98,9 @@ def sdf_cylinder(
     ``points`` (N, 3), ``centers`` (M, 3), ``rotations`` (M, 3, 3), ``radius`` and
     ``half_height`` (M,).
     """
-    q = _local_coords(_points(points), centers, rotations)
-    return _cylinder_local(
-        q, np.asarray(radius, dtype=np.float64), np.asarray(half_height, dtype=np.float64)
-    )
+    q = to_local(_points(points).T, *frames(centers, rotations))
+    r, a = np.asarray(radius, dtype=np.float64), np.asarray(half_height, dtype=np.float64)
+    return np.ascontiguousarray(cylinder_local(q, r.reshape(-1), a.reshape(-1)).T)
 
 
 def sdf_capsule(
@@ -143,10 +115,9 @@ def sdf_capsule(
     ``points`` (N, 3), ``centers`` (M, 3), ``rotations`` (M, 3, 3), ``radius`` and
     ``half_length`` (M,).
     """
-    q = _local_coords(_points(points), centers, rotations)
-    return _capsule_local(
-        q, np.asarray(radius, dtype=np.float64), np.asarray(half_length, dtype=np.float64)
-    )
+    q = to_local(_points(points).T, *frames(centers, rotations))
+    r, a = np.asarray(radius, dtype=np.float64), np.asarray(half_length, dtype=np.float64)
+    return np.ascontiguousarray(capsule_local(q, r.reshape(-1), a.reshape(-1)).T)
 
 
 def sdf_halfspace_z(points: ArrayLike, height: float) -> FloatArray:
@@ -166,31 +137,29 @@ class ShapeGroup:
     centers: FloatArray  # (M, 3)
     rotations: FloatArray  # (M, 3, 3)
     sizes: FloatArray  # (M, 3)
-    _rt_flat: FloatArray = field(init=False, repr=False)  # (3, 3M): [R_1 | ... | R_M]
-    _c_local: FloatArray = field(init=False, repr=False)  # (3M,): the R_m^T c_m stacked
+    _rt: FloatArray = field(init=False, repr=False)  # (3M, 3), see frames
+    _c_local: FloatArray = field(init=False, repr=False)  # (3M, 1)
 
     def __post_init__(self) -> None:
-        m = self.index.shape[0]
+        index = np.array(self.index, dtype=np.intp).reshape(-1)  # own, read-only copies
+        m = index.shape[0]
+        arrays: dict[str, np.ndarray[Any, Any]] = {"index": index}
         for name, shape in (("centers", (m, 3)), ("rotations", (m, 3, 3)), ("sizes", (m, 3))):
-            if getattr(self, name).shape != shape:
+            arrays[name] = np.array(getattr(self, name), dtype=np.float64)
+            if arrays[name].shape != shape:
                 raise ValueError(f"ShapeGroup.{name} must have shape {shape}")
-        # p R_m is the row vector (R_m^T p)^T, so one (N,3)@(3,3M) matmul rotates every point
-        # into every frame at once.
-        rt_flat = np.ascontiguousarray(self.rotations.transpose(1, 0, 2).reshape(3, 3 * m))
-        c_local = np.einsum("mj,mji->mi", self.centers, self.rotations).reshape(3 * m)
-        for arr in (self.index, self.centers, self.rotations, self.sizes, rt_flat, c_local):
+        arrays["_rt"], arrays["_c_local"] = frames(arrays["centers"], arrays["rotations"])
+        for name, arr in arrays.items():
             arr.setflags(write=False)
-        object.__setattr__(self, "_rt_flat", rt_flat)
-        object.__setattr__(self, "_c_local", c_local)
+            object.__setattr__(self, name, arr)
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
 
-    def local_coords(self, points: FloatArray) -> FloatArray:
-        """Local coordinates of ``points`` (N, 3) in every frame of the group -> (N, M, 3)."""
-        q = points @ self._rt_flat  # (N, 3M)
-        q -= self._c_local
-        return q.reshape(points.shape[0], len(self), 3)
+    def local_coords(self, points_t: FloatArray) -> FloatArray:
+        """Local coordinates ``q[i, m, n]`` of ``points_t`` (3, N) in the group's frames:
+        (3, M, N)."""
+        return to_local(points_t, self._rt, self._c_local)
 
 
 @dataclass(frozen=True, eq=False)
@@ -228,7 +197,7 @@ class PackedScene:
         c = np.asarray(centers, dtype=np.float64).reshape(k, 3)
         r = np.asarray(rotations, dtype=np.float64).reshape(k, 3, 3)
         sz = np.asarray(sizes, dtype=np.float64).reshape(k, 3)
-        keep = np.ones(k, dtype=bool) if present is None else np.asarray(present, dtype=bool)
+        keep = np.ones(k, bool) if present is None else np.asarray(present, bool).reshape(k)
         if unknown := set(kinds.tolist()) - set(_KINDS):
             raise ValueError(f"unknown obstacle type(s) {sorted(unknown)}; expected {_KINDS}")
 
@@ -255,22 +224,21 @@ class PackedScene:
         if p.ndim == 0 or p.shape[-1] != 3:
             raise ValueError(f"points must have shape (..., 3), got {p.shape}")
         batch = p.shape[:-1]
-        p = p.reshape(-1, 3)  # (N, 3)
-        out = np.full((p.shape[0], self.n_obstacles), np.inf)  # (N, n_obstacles)
-        s = self.sphere
-        if len(s):
-            diff = p[:, None, :] - s.centers[None, :, :]  # (N, M, 3)
-            dist = np.sqrt(np.einsum("nmi,nmi->nm", diff, diff))
-            out[:, s.index] = dist - s.sizes[None, :, 0]
-        if len(self.box):
-            out[:, self.box.index] = _box_local(self.box.local_coords(p), self.box.sizes)
-        c = self.cylinder
-        if len(c):
-            out[:, c.index] = _cylinder_local(c.local_coords(p), c.sizes[:, 0], c.sizes[:, 1])
-        c = self.capsule
-        if len(c):
-            out[:, c.index] = _capsule_local(c.local_coords(p), c.sizes[:, 0], c.sizes[:, 1])
-        return out.reshape(*batch, self.n_obstacles)
+        pt = np.ascontiguousarray(p.reshape(-1, 3).T)  # (3, N)
+        out = np.full((self.n_obstacles, pt.shape[1]), np.inf)  # (n_obstacles, N)
+        g = self.sphere
+        if len(g):
+            out[g.index] = sphere_dist(pt, g.centers, g.sizes[:, 0])
+        g = self.box
+        if len(g):
+            out[g.index] = box_local(g.local_coords(pt), *g.sizes.T)
+        g = self.cylinder
+        if len(g):
+            out[g.index] = cylinder_local(g.local_coords(pt), g.sizes[:, 0], g.sizes[:, 1])
+        g = self.capsule
+        if len(g):
+            out[g.index] = capsule_local(g.local_coords(pt), g.sizes[:, 0], g.sizes[:, 1])
+        return np.ascontiguousarray(out.T).reshape(*batch, self.n_obstacles)
 
     def min_distance(self, points: ArrayLike, include_table: bool = True) -> FloatArray:
         """Smallest signed distance over obstacles (and the table): (..., 3) -> (...)."""

@@ -57,7 +57,8 @@ def test_novel_obstacles_are_outside_the_training_distribution() -> None:
     assert seen_out > 0.8 * total
 
 
-def test_unstable_physics_truncates_with_a_reason() -> None:
+def test_unstable_physics_truncates_with_a_reason(tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
     env = FR3Env()
     env.reset(seed=0)
     env.data.qvel[:7] = 1e12  # blows the integration up

@@ -28,9 +28,7 @@ def random_obstacle(rng: np.random.Generator, type_: ObstacleType, name: str = "
     """An obstacle with a random pose (uniform random unit quaternion) and random size."""
     size = np.zeros(3)
     size[: USED[type_]] = rng.uniform(0.03, 0.4, USED[type_])
-    return Obstacle(
-        type_, rng.uniform(-0.5, 0.5, 3), size, quat=rng.normal(size=4), name=name
-    )
+    return Obstacle(type_, rng.uniform(-0.5, 0.5, 3), size, quat=rng.normal(size=4), name=name)
 
 
 def local_half_box(o: Obstacle) -> FloatArray:
@@ -51,14 +49,15 @@ def points_near(rng: np.random.Generator, o: Obstacle, n: int, scale: float = 1.
     return np.asarray(o.pos) + local @ o.rotation_matrix().T
 
 
-def contains(o: Obstacle, points: FloatArray) -> NDArray[np.bool_]:
-    """Closed-form membership (closed set) of world points (N, 3) in ``o`` at t=0 -> (N,)."""
-    q = (np.asarray(points) - np.asarray(o.pos)) @ o.rotation_matrix()  # (N, 3) local
+def contains(o: Obstacle, points: FloatArray, t: float = 0.0) -> NDArray[np.bool_]:
+    """Closed-form membership (closed set) of world points (N, 3) in ``o`` at time t -> (N,)."""
+    q = (np.asarray(points) - o.position_at(t)) @ o.rotation_matrix()  # (N, 3) local
     r, a = o.size[0], o.size[1]
     if o.type == "box":
-        return np.all(np.abs(q) <= np.asarray(o.size), axis=1)
+        inside: NDArray[np.bool_] = np.all(np.abs(q) <= np.asarray(o.size), axis=1)
+        return inside
     if o.type == "sphere":
-        return np.sum(q * q, axis=1) <= r * r
+        return np.asarray(np.sum(q * q, axis=1) <= r * r)
     rho2 = q[:, 0] ** 2 + q[:, 1] ** 2
     if o.type == "cylinder":
         return (rho2 <= r * r) & (np.abs(q[:, 2]) <= a)
@@ -111,9 +110,7 @@ def fcl_distance(o: Obstacle, points: FloatArray) -> FloatArray:
     routines; ``enable_signed_distance=True`` switches to GJK/EPA, which is only ~1e-6 accurate
     and was seen to return a wrong (corner) distance for a point on a box's axis.
     """
-    shape = fcl.CollisionObject(
-        fcl_geometry(o), fcl.Transform(o.rotation_matrix(), np.asarray(o.pos))
-    )
+    shape = fcl.CollisionObject(fcl_geometry(o), fcl.Transform(o.rotation_matrix(), np.asarray(o.pos)))
     out = np.empty(len(points))
     for i, p in enumerate(points):
         probe = fcl.CollisionObject(fcl.Sphere(PROBE), fcl.Transform(np.asarray(p, float)))
@@ -125,9 +122,7 @@ def fcl_distance(o: Obstacle, points: FloatArray) -> FloatArray:
 
 finite = st.floats(-2.0, 2.0, allow_nan=False, allow_infinity=False)
 vec3 = st.tuples(finite, finite, finite)
-quats = st.tuples(finite, finite, finite, finite).filter(
-    lambda q: sum(c * c for c in q) > 1e-4
-)
+quats = st.tuples(finite, finite, finite, finite).filter(lambda q: sum(c * c for c in q) > 1e-4)
 names = st.text(alphabet="abcdefgh_0123", max_size=6)
 
 
@@ -140,7 +135,7 @@ def obstacles(draw: st.DrawFn, name: str | None = None) -> Obstacle:
     return Obstacle(
         type_,
         draw(vec3),
-        tuple(used + unused),  # type: ignore[arg-type]
+        tuple(used + unused),
         quat=draw(quats),
         velocity=draw(vec3),
         appear_time=draw(st.sampled_from([0.0, 0.0, 0.5, 1.0, 2.5])),

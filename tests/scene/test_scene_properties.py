@@ -3,6 +3,9 @@ motion and appearance in time, rotation conventions, bounding radii."""
 
 from __future__ import annotations
 
+import ast
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
@@ -13,6 +16,7 @@ from scene_testlib import contains, obstacles, points_near, random_obstacle, sce
 from cadp_gym.scene import OBSTACLE_TYPES, Obstacle, ObstacleType, PackedScene, Scene
 
 SETTINGS = settings(max_examples=60)
+ROOT = Path(__file__).resolve().parents[2]
 seeds = st.integers(0, 2**32 - 1)
 
 
@@ -30,10 +34,11 @@ def test_signed_distance_is_1_lipschitz(o: Obstacle, seed: int) -> None:
 @SETTINGS
 @given(obstacles(), seeds)
 def test_negative_exactly_inside(o: Obstacle, seed: int) -> None:
+    o = Obstacle(o.type, o.pos, o.size, o.quat, appear_time=o.appear_time)  # static
     p = points_near(np.random.default_rng(seed), o, 300)
     d = o.signed_distance(p, o.appear_time)
     clear = np.abs(d) > 1e-9  # leave out points on the surface, up to rounding
-    assert np.array_equal((d < 0)[clear], contains(o, p)[clear])
+    assert np.array_equal((d < 0)[clear], contains(o, p, o.appear_time)[clear])
 
 
 @pytest.mark.parametrize("type_", OBSTACLE_TYPES)
@@ -71,21 +76,20 @@ def test_packed_equals_per_obstacle(scene: Scene, t: float, seed: int) -> None:
 
 @SETTINGS
 @given(obstacles(), st.floats(0.0, 5.0))
-def test_moving_obstacle_is_at_pos_plus_v_t(o: Obstacle, t: float) -> None:
+def test_moving_obstacle_is_at_pos_plus_v_t(o: Obstacle, dt: float) -> None:
+    t = o.appear_time + dt
     c = np.asarray(o.pos) + t * np.asarray(o.velocity)
     np.testing.assert_allclose(o.position_at(t), c)
-    moved = Obstacle(o.type, tuple(c), o.size, o.quat)  # type: ignore[arg-type]
-    pts = points_near(np.random.default_rng(0), moved, 50)
-    got = Scene((o,)).signed_distances(pts, t + o.appear_time)[:, 0]
-    c2 = np.asarray(o.pos) + (t + o.appear_time) * np.asarray(o.velocity)
-    moved2 = Obstacle(o.type, tuple(c2), o.size, o.quat)  # type: ignore[arg-type]
-    np.testing.assert_allclose(got, moved2.signed_distance(pts), atol=1e-12)
+    static = Obstacle(o.type, c, o.size, o.quat)  # the same shape, parked at c
+    pts = points_near(np.random.default_rng(0), static, 50)
+    got = Scene((o,)).signed_distances(pts, t)[:, 0]
+    np.testing.assert_allclose(got, static.signed_distance(pts), atol=1e-12)
 
 
 def test_position_at_array_of_times() -> None:
     o = Obstacle("sphere", (1, 2, 3), (0.1, 0, 0), velocity=(1, 0, -1))
     got = o.position_at(np.array([0.0, 0.5, 2.0]))
-    np.testing.assert_allclose(got, [[1, 2, 3], [1.5, 2, 2.5], [3, 2, 1]])
+    np.testing.assert_allclose(got, np.array([[1, 2, 3], [1.5, 2, 2.5], [3, 2, 1]]))
     assert o.position_at(1.0).shape == (3,)
 
 
@@ -151,12 +155,39 @@ def test_bounding_radius_contains_the_shape(o: Obstacle, seed: int) -> None:
         "capsule": np.array([0, 0, o.size[0] + o.size[1]]),
     }[o.type]
     assert np.linalg.norm(far) == pytest.approx(rb)
-    assert o.signed_distance(np.asarray(o.pos) + o.rotation_matrix() @ far) == pytest.approx(
-        0.0, abs=1e-12
-    )
+    assert o.signed_distance(np.asarray(o.pos) + o.rotation_matrix() @ far) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_packed_scene_arrays_are_read_only() -> None:
     packed = Scene((Obstacle("box", (0, 0, 0), (1, 1, 1)),)).pack()
     with pytest.raises(ValueError):
         packed.box.centers[0, 0] = 1.0
+
+
+def test_packed_scene_copies_its_inputs_and_leaves_points_alone() -> None:
+    centers = np.zeros((2, 3))
+    packed = PackedScene.from_arrays(
+        ["sphere", "box"], centers, np.stack([np.eye(3)] * 2), np.ones((2, 3)), [True, False]
+    )
+    centers[0, 0] = 5.0  # the caller's array stays writable and is not aliased
+    assert packed.sphere.centers[0, 0] == 0.0 and len(packed.box) == 0
+    pts = np.array([[2.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
+    before = pts.copy()
+    d = packed.signed_distances(pts)
+    np.testing.assert_array_equal(pts, before)
+    np.testing.assert_allclose(d, [[1.0, np.inf], [-0.5, np.inf]])
+    assert packed.signed_distances(np.zeros((0, 3))).shape == (0, 2)
+
+
+def test_scene_package_is_pure_numpy() -> None:
+    """House rule: cadp_gym/scene never imports mujoco or gymnasium (nor fcl)."""
+    for path in (ROOT / "cadp_gym" / "scene").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            else:
+                continue
+            roots = {n.split(".")[0] for n in names}
+            assert not roots & {"mujoco", "gymnasium", "fcl"}, f"{path.name} imports {roots}"

@@ -111,7 +111,8 @@ def test_kernels_reject_bad_point_shapes() -> None:
 
 
 def test_kernels_handle_empty_batches() -> None:
-    assert sdf_box(np.zeros((0, 3)), np.zeros((2, 3)), np.stack([np.eye(3)] * 2),
-                   np.ones((2, 3))).shape == (0, 2)
-    assert sdf_capsule(np.zeros((5, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0),
-                       np.zeros(0)).shape == (5, 0)
+    assert sdf_box(np.zeros((0, 3)), np.zeros((2, 3)), np.stack([np.eye(3)] * 2), np.ones((2, 3))).shape == (0, 2)
+    assert sdf_capsule(np.zeros((5, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0)).shape == (
+        5,
+        0,
+    )
