@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 from cadp_gym.envs.cluttered import ClutteredConfig, ClutteredEnv, sample_cluttered
 from cadp_gym.envs.layout import Layout
 from cadp_gym.envs.sampling import ShapeDistribution, sample_obstacle
+from cadp_gym.exceptions import ScenarioSamplingError
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.scene import Obstacle, Scene
 
@@ -70,6 +71,14 @@ class DynamicObstacleEnv(ClutteredEnv):
     config: DynamicObstacleConfig
 
     def sample_layout(self, rng: np.random.Generator) -> Layout:
+        """Draw layouts until one holds the drawn numbers of moving and appearing obstacles."""
+        for _ in range(self.config.attempts):
+            layout = self._try_layout(rng)
+            if layout is not None:
+                return layout
+        raise ScenarioSamplingError("no layout with its moving and appearing obstacles placed")
+
+    def _try_layout(self, rng: np.random.Generator) -> Layout | None:
         c = self.config
         base, q_goal = sample_cluttered(self, rng, c, c.shapes)
         p0, axis = tcp_position(base.q_start), base.goal - tcp_position(base.q_start)
@@ -104,6 +113,8 @@ class DynamicObstacleEnv(ClutteredEnv):
             above = ob.pos[2] - ob.bounding_radius() > 0.01
             if above and self._clear(ob, goal_pts, [horizon]):
                 late.append(ob)
+        if len(movers) < n_moving or len(late) < n_appear:
+            return None
         return Layout(Scene(tuple(obstacles + movers + late)), base.q_start, base.goal)
 
     def _clear(self, ob: Obstacle, points: NDArray[np.float64], times: object) -> bool:

@@ -169,6 +169,14 @@ def test_dynamic_obstacles_move_and_appear() -> None:
     np.testing.assert_allclose(env.data.mocap_pos[env.world.slot_mocap[k]], ob.position_at(env.time))
 
 
+def test_every_dynamic_layout_has_movers_and_late_obstacles() -> None:
+    env = gym.make("CADP-DynamicObstacle-v0").unwrapped
+    for seed in range(25):
+        env.reset(seed=seed)
+        obstacles = env.layout.scene.obstacles
+        assert any(any(o.velocity) for o in obstacles) and any(o.appear_time > 0 for o in obstacles)
+
+
 def test_kwargs_override_config_and_unknown_ones_fail() -> None:
     env = gym.make("CADP-Cluttered-v0", control_freq=500)
     assert env.unwrapped.config.control_freq == 500

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import pickle
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -39,7 +41,18 @@ def _assert_same(a: object, b: object) -> None:
         assert a == b
 
 
-def test_ids_registered_and_make_without_import() -> None:
+def test_make_with_module_prefix_needs_no_prior_import() -> None:
+    code = (
+        "import sys, gymnasium as gym\n"
+        "assert 'cadp_gym' not in sys.modules\n"
+        "env = gym.make('cadp_gym:CADP-NarrowPassage-v0'); env.reset(seed=0)\n"
+        "print(env.spec.id)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "CADP-NarrowPassage-v0"
+
+
+def test_four_ids_registered_by_string_entry_point() -> None:
     assert set(ALL) == {
         "CADP-Cluttered-v0",
         "CADP-NarrowPassage-v0",
