@@ -100,7 +100,6 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         self._capsule_geom = np.array(
             [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, cap.name) for cap in CAPSULES]
         )
-        self._capsule_of_sphere = self.cover.capsule
         self._nonbase_capsules = np.array([k for k, cap in enumerate(CAPSULES) if cap.link not in BASE_LINKS])
 
         n = c.max_obstacles
@@ -212,14 +211,12 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         self._q_target = layout.q_start.copy()
         self._v_target = np.zeros(7)
         self._tau[:] = 0.0
-        self._packed_t = -1.0
-        self._steps = 0
         self._collided = False
         self._succeeded = False
         self._goal_dist = float(np.linalg.norm(self._ee() - layout.goal))
         self._warnings0 = self._warning_count()
         self._packed = None
-        info = self._info(zero_costs=True)
+        info = self._info()
         return self._obs(), info
 
     def _layout_from_options(self, options: dict[str, Any]) -> Layout:
@@ -365,7 +362,6 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             collision_steps += 1
         torque_over = bool(np.any(np.abs(buf_tau) > tau_max))
         self._q_target, self._v_target = q1, v1
-        self._steps += 1
 
         # ---- constraints over every physics step of the period
         bq, bqd = self._buf_q, self._buf_qd
@@ -471,7 +467,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             sd[:, ~mask[: sd.shape[1]]] = np.inf
             n_cap = len(CAPSULES)
             lb = np.full((n_cap, sd.shape[1]), np.inf)
-            np.minimum.at(lb, self._capsule_of_sphere, sd)
+            np.minimum.at(lb, self.cover.capsule, sd)
             cut = lb.min() + self.config.sphere_eps + 1e-9
             fromto = np.zeros(6)
             for ci, oj in zip(*np.nonzero(lb <= cut), strict=True):
@@ -489,9 +485,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             table_d = float(np.min(xpos[:, 2] - np.abs(zax) - rad) - scene.table_height)
         return float(obstacle_d), table_d
 
-    def _info(
-        self, zero_costs: bool = False, costs: dict[str, float] | None = None, rewards: dict[str, float] | None = None
-    ) -> dict[str, Any]:
+    def _info(self, costs: dict[str, float] | None = None, rewards: dict[str, float] | None = None) -> dict[str, Any]:
         c = self.config
         d = self.data
         if costs is None:

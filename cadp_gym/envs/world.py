@@ -95,7 +95,6 @@ class World:
         self.model = mujoco.MjModel.from_xml_string(world_mjcf(max_obstacles, timestep, width, height))
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self.robot_qpos = np.arange(7)
         self.site_ee = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ee")
         self.site_goal = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "goal")
         self.geom_table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
@@ -108,9 +107,6 @@ class World:
                 for k in range(max_obstacles)
             ]
         )
-        robot_bodies = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"link{i}") for i in range(8)}
-        robot_bodies.add(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tool"))
-        self.robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_bodies])
         # Per-slot state of the current scene: position at t = 0, velocity, appearance time.
         self.n_active = 0
         self._pos0 = np.zeros((max_obstacles, 3))
