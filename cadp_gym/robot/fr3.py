@@ -26,6 +26,7 @@ __all__ = [
     "DH_ALPHA",
     "FLANGE_D",
     "TCP_OFFSET",
+    "EE_INERTIAL",
     "Q_MIN",
     "Q_MAX",
     "QD_MAX",
@@ -179,3 +180,17 @@ EE_RADIUS = 0.04
 TCP_OFFSET = 0.1034
 EE_LENGTH = TCP_OFFSET
 EE_MASS = 0.5  # kg; a light aluminium tool, our choice
+
+# The tool as a solid cylinder, in the flange frame (its axis is the flange's z).
+EE_INERTIAL = LinkInertial(
+    EE_MASS,
+    (0.0, 0.0, EE_LENGTH / 2),
+    (
+        EE_MASS * (3 * EE_RADIUS**2 + EE_LENGTH**2) / 12.0,
+        EE_MASS * (3 * EE_RADIUS**2 + EE_LENGTH**2) / 12.0,
+        EE_MASS * EE_RADIUS**2 / 2.0,
+        0.0,
+        0.0,
+        0.0,
+    ),
+)

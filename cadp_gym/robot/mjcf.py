@@ -64,10 +64,7 @@ def _capsule_geoms(link: int, offset: float = 0.0, exclude: tuple[str, ...] = ()
 
 
 def _tool_inertial_xml() -> str:
-    m, r, h = fr3.EE_MASS, fr3.EE_RADIUS, fr3.EE_LENGTH
-    ixx = m * (3 * r**2 + h**2) / 12.0
-    izz = m * r**2 / 2.0
-    return f'<inertial pos="0 0 {h / 2:.12g}" mass="{m:.12g}" diaginertia="{ixx:.12g} {ixx:.12g} {izz:.12g}"/>'
+    return _inertial_xml(fr3.EE_INERTIAL)
 
 
 def robot_default_xml() -> str:

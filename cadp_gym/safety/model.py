@@ -1,0 +1,204 @@
+r"""The robot as the safety core sees it: batched kinematics, sphere Jacobians, inverse dynamics.
+
+Everything is numpy and batched over any leading shape ``(...)``; no Python loop runs over the
+batch. Frames are the Craig DH frames 0..7 of :mod:`cadp_gym.robot.kinematics`: joint ``j``
+(1..7) turns frame ``j`` about its own axis :math:`z_j` through its origin :math:`o_j`.
+
+Sphere Jacobians. A point :math:`p` fixed to frame ``k`` moves with joints ``1..k``:
+:math:`\partial p / \partial q_j = z_j \times (p - o_j)` for :math:`j \le k`, else 0.
+
+Inverse dynamics without a loop over the batch. With world-frame vectors and :math:`w_0 = 0`,
+:math:`a_{o_1} = -g` (the gravity trick), each joint's recursion is a cumulative sum:
+
+.. math::
+    w_i = \sum_{j \le i} \dot q_j z_j, \qquad
+    \dot w_i = \sum_{j \le i} \left(\ddot q_j z_j + w_{j-1} \times \dot q_j z_j\right),
+
+.. math::
+    a_{o_{i+1}} = a_{o_i} + \dot w_i \times r_i + w_i \times (w_i \times r_i),
+    \quad r_i = o_{i+1} - o_i .
+
+Body ``i`` (mass :math:`m_i`, first moment :math:`h_i = m_i R_i c_i`, inertia :math:`I_i` about
+:math:`o_i` in world axes) needs the force and the moment about its own origin
+
+.. math::
+    F_i = m_i a_{o_i} + \dot w_i \times h_i + w_i \times (w_i \times h_i), \qquad
+    N_i = I_i \dot w_i + w_i \times I_i w_i + h_i \times a_{o_i},
+
+and the joint torque is the moment of the whole subtree about the joint axis (reverse sums):
+
+.. math::
+    \tau_i = z_i \cdot \Big(\sum_{k \ge i} N_k + o_k \times F_k \;-\; o_i \times \sum_{k \ge i} F_k\Big)
+    + \text{armature}_i \, \ddot q_i .
+
+This equals Pinocchio's ``rnea`` (tested to 1e-9); the tool is lumped into link 7.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from cadp_gym.robot import fr3
+from cadp_gym.robot.collision import BASE_LINKS, SphereCover, sphere_cover
+from cadp_gym.robot.dynamics import pinocchio_model
+from cadp_gym.robot.kinematics import cross, link_frames
+
+__all__ = ["RobotModel", "GRAVITY"]
+
+FloatArray = NDArray[np.float64]
+GRAVITY = np.array([0.0, 0.0, -9.81])  # m/s^2, MuJoCo's and Pinocchio's default
+
+
+@functools.lru_cache(maxsize=1)
+def _pin() -> tuple[pin.Model, pin.Data]:
+    model = pinocchio_model()
+    return model, model.createData()
+
+
+def _lumped_inertials() -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Mass ``(7,)``, first moment ``m c`` ``(7, 3)`` and inertia about the frame origin
+    ``(7, 3, 3)`` of links 1..7 in their DH frames, the tool lumped into link 7."""
+    mass = np.zeros(7)
+    first = np.zeros((7, 3))
+    inertia = np.zeros((7, 3, 3))
+    bodies = [(i, fr3.LINK_INERTIALS[i + 1], np.zeros(3)) for i in range(7)]
+    bodies.append((6, fr3.EE_INERTIAL, np.array([0.0, 0.0, fr3.FLANGE_D])))
+    for i, body, offset in bodies:
+        c = np.asarray(body.com) + offset
+        mass[i] += body.mass
+        first[i] += body.mass * c
+        inertia[i] += body.inertia_matrix() + body.mass * (c @ c * np.eye(3) - np.outer(c, c))  # parallel axis
+    return mass, first, inertia
+
+
+@dataclass(frozen=True, eq=False)
+class RobotModel:
+    """Batched FR3 kinematics and dynamics for the barriers, plus the collision spheres.
+
+    Attributes:
+        cover: the sphere cover of the collision capsules (``S`` spheres).
+        table_spheres: ``(S,)`` bool, the spheres that must clear the table (not on the base links).
+        armature: ``(7,)`` rotor inertia added to the diagonal of ``M``.
+        damping: ``(7,)`` viscous joint damping (N m s/rad), not part of :meth:`inverse_dynamics`.
+        gravity: ``(3,)`` m/s^2.
+    """
+
+    cover: SphereCover
+    table_spheres: NDArray[np.bool_]
+    armature: FloatArray
+    damping: FloatArray
+    gravity: FloatArray
+    _mass: FloatArray
+    _first: FloatArray
+    _inertia: FloatArray
+    _chain: NDArray[np.bool_]  # (S, 7): joint j moves sphere s
+    _blocks: FloatArray  # (32, S): homogeneous sphere centres, in the rows of their link
+
+    @classmethod
+    def fr3(cls, sphere_eps: float = 0.01, cover: SphereCover | None = None) -> RobotModel:
+        """The FR3 of :mod:`cadp_gym.robot` with a sphere cover of margin ``sphere_eps`` (m)."""
+        cov = sphere_cover(sphere_eps) if cover is None else cover
+        mass, first, inertia = _lumped_inertials()
+        chain = np.arange(1, 8)[None, :] <= cov.link[:, None]
+        blocks = np.zeros((32, len(cov)))
+        for s, (k, c) in enumerate(zip(cov.link, cov.centers, strict=True)):
+            blocks[4 * k : 4 * k + 3, s] = c
+            blocks[4 * k + 3, s] = 1.0
+        return cls(
+            cover=cov,
+            table_spheres=~np.isin(cov.link, BASE_LINKS),
+            armature=fr3.JOINT_ARMATURE.copy(),
+            damping=fr3.JOINT_DAMPING.copy(),
+            gravity=GRAVITY.copy(),
+            _mass=mass,
+            _first=first,
+            _inertia=inertia,
+            _chain=chain,
+            _blocks=blocks,
+        )
+
+    @property
+    def n_spheres(self) -> int:
+        return len(self.cover)
+
+    # ------------------------------------------------------------------ kinematics
+    @staticmethod
+    def frames(q: ArrayLike) -> FloatArray:
+        """Frames 0..7 in the base: ``(..., 7)`` -> ``(..., 8, 4, 4)``."""
+        return link_frames(q)
+
+    def sphere_centers(self, frames: FloatArray) -> FloatArray:
+        """Sphere centres in the base from :meth:`frames`: ``(..., 8, 4, 4)`` -> ``(..., S, 3)``.
+
+        One matrix product: the rows ``[R_k | o_k]`` of all frames side by side, ``(..., 3, 32)``,
+        times the block matrix of homogeneous centres, ``(32, S)``."""
+        top = np.swapaxes(frames[..., :3, :], -3, -2).reshape(*frames.shape[:-3], 3, 32)  # (..., 3, 32)
+        return np.swapaxes(top @ self._blocks, -1, -2)
+
+    @staticmethod
+    def tcp(frames: FloatArray) -> FloatArray:
+        """Tool centre point ``(..., 3)`` from :meth:`frames`."""
+        f = frames[..., 7, :3, :]
+        return f[..., 3] + (fr3.FLANGE_D + fr3.TCP_OFFSET) * f[..., 2]
+
+    def point_jacobians(self, frames: FloatArray, points: FloatArray, sphere: NDArray[np.intp]) -> FloatArray:
+        r"""Positional Jacobians of points fixed to the frames of the given spheres.
+
+        ``frames`` ``(N, 8, 4, 4)``, ``points`` ``(N, 3)``, ``sphere`` ``(N,)`` -> ``(N, 3, 7)``:
+        column ``j`` is :math:`z_j \times (p - o_j)` where joint ``j`` moves the sphere, else 0.
+        """
+        z = frames[:, 1:, :3, 2]  # (N, 7, 3)
+        o = frames[:, 1:, :3, 3]
+        cols = cross(z, points[:, None, :] - o)  # (N, 7, 3)
+        cols *= self._chain[sphere][:, :, None]
+        return np.swapaxes(cols, 1, 2)
+
+    # ------------------------------------------------------------------ dynamics
+    def rnea(self, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> FloatArray:
+        """Pinocchio's C++ ``rnea`` over ``N`` waypoints ``(N, 7)`` x3 -> ``(N, 7)``.
+
+        Same values as :meth:`inverse_dynamics` (tested to 1e-9) and, on this CPU, faster at every
+        batch size: 2 us a waypoint against numpy's many small array operations."""
+        model, data = _pin()
+        out = np.empty_like(q)
+        for i in range(q.shape[0]):
+            out[i] = pin.rnea(model, data, q[i], qd[i], qdd[i])
+        return out
+
+    def inverse_dynamics(
+        self, q: ArrayLike, qd: ArrayLike, qdd: ArrayLike, frames: FloatArray | None = None
+    ) -> FloatArray:
+        """:math:`\\tau = M(q)\\ddot q + C(q, \\dot q)\\dot q + g(q)`: three ``(..., 7)`` -> ``(..., 7)``.
+
+        ``frames`` (from :meth:`frames` of the same ``q``) saves recomputing the kinematics.
+        """
+        q = np.asarray(q, dtype=np.float64)
+        qd = np.asarray(qd, dtype=np.float64)
+        qdd = np.asarray(qdd, dtype=np.float64)
+        f = link_frames(q) if frames is None else frames
+        R = f[..., 1:, :3, :3]  # (..., 7, 3, 3)
+        z = R[..., 2]  # (..., 7, 3): third column = joint axis
+        o = f[..., 1:, :3, 3]  # (..., 7, 3)
+        wz = qd[..., None] * z  # (..., 7, 3)
+        w = np.cumsum(wz, axis=-2)  # (..., 7, 3)
+        w_prev = np.concatenate([np.zeros_like(w[..., :1, :]), w[..., :-1, :]], axis=-2)
+        dw = np.cumsum(qdd[..., None] * z + cross(w_prev, wz), axis=-2)
+        r = o[..., 1:, :] - o[..., :-1, :]  # (..., 6, 3)
+        inc = cross(dw[..., :-1, :], r) + cross(w[..., :-1, :], cross(w[..., :-1, :], r))
+        a = np.concatenate([np.broadcast_to(-self.gravity, inc[..., :1, :].shape), inc], axis=-2)
+        a = np.cumsum(a, axis=-2)  # (..., 7, 3): acceleration of each origin
+        h = (R @ self._first[:, :, None])[..., 0]  # (..., 7, 3)
+        Rt = np.swapaxes(R, -1, -2)
+        inertia = R @ self._inertia @ Rt  # (..., 7, 3, 3), about o_i in world axes
+        Iw = (inertia @ w[..., None])[..., 0]
+        F = self._mass[:, None] * a + cross(dw, h) + cross(w, cross(w, h))
+        N = (inertia @ dw[..., None])[..., 0] + cross(w, Iw) + cross(h, a)
+        Fsub = np.flip(np.cumsum(np.flip(F, -2), axis=-2), -2)  # sum over k >= i
+        Nsub = np.flip(np.cumsum(np.flip(N + cross(o, F), -2), axis=-2), -2)
+        moment = Nsub - cross(o, Fsub)
+        return (z * moment).sum(axis=-1) + self.armature * qdd

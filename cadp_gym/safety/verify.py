@@ -1,0 +1,438 @@
+r"""Algorithm 1: verify trajectories against all barriers at once, and enforce them when unsafe.
+
+``verify`` is stages 1-2 (all barriers, then the unsafe waypoints); ``enforce`` adds stage 3 (the
+projection of :mod:`cadp_gym.safety.projection`, re-linearised until the configuration barriers
+hold) and stage 4 (the time scaling of :mod:`cadp_gym.safety.timing`), then verifies its own output:
+a result is ``ok`` only if that final verification passes. When it does not, ``ok`` is False, the
+reason is given, and ``fallback`` holds a braking trajectory from the start state (verified too).
+
+:class:`Verifier` holds what both verifiers share (input checks, the report, stage 4, the fallback);
+:class:`BatchVerifier` evaluates the barriers of all waypoints of all trajectories in one vectorised
+pass and projects in one sparse QP; :class:`cadp_gym.safety.sequential.SequentialVerifier` is the
+one-waypoint-at-a-time reference.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers, BarrierValues
+from cadp_gym.safety.field import TABLE, ObstacleField
+from cadp_gym.safety.limits import SafetyLimits, SpeedLimitZone
+from cadp_gym.safety.model import RobotModel
+from cadp_gym.safety.projection import ProjectionSettings, build_projection_qp, solve_projection
+from cadp_gym.safety.timing import braking_trajectory, time_scale
+from cadp_gym.scene import Scene
+
+__all__ = ["Verifier", "BatchVerifier", "VerificationReport", "EnforceResult"]
+
+FloatArray = NDArray[np.float64]
+_UNITS = {"collision": "m", "joint": "rad", "velocity": "rad^2/s^2", "torque": "N^2 m^2"}
+
+
+@dataclass(frozen=True, eq=False)
+class VerificationReport:
+    """The outcome of :meth:`Verifier.verify` for ``B`` trajectories of ``T`` waypoints.
+
+    Attributes:
+        safe: ``(B,)`` every barrier >= 0 at every checked waypoint, and all waypoints finite.
+        barriers: name -> ``(B, T)`` (``collision`` m, ``joint`` rad, ``velocity`` rad^2/s^2,
+            ``torque`` N^2 m^2); ``+inf`` before ``start``, ``-inf`` at non-finite waypoints.
+        min_barrier: ``(B, T)`` the composite ``B = min_i B_i`` (Eq. 6).
+        unsafe: ``(B, T)`` the unsafe waypoints (stage 2).
+        first_violation: ``(B,)`` index of the first unsafe waypoint, or -1.
+        reasons: one tuple of messages per trajectory (empty when safe).
+        max_acceleration: ``(B,)`` largest ``|qdd|_inf`` from ``start`` on (rad/s^2).
+        dt: ``(B,)`` the waypoint periods verified (s).
+        start: first waypoint checked.
+        elapsed_ms: wall time of the call.
+        details: the raw :class:`~cadp_gym.safety.barriers.BarrierValues`.
+    """
+
+    safe: NDArray[np.bool_]
+    barriers: dict[str, FloatArray]
+    min_barrier: FloatArray
+    unsafe: NDArray[np.bool_]
+    first_violation: NDArray[np.intp]
+    reasons: tuple[tuple[str, ...], ...]
+    max_acceleration: FloatArray
+    dt: FloatArray
+    start: int
+    elapsed_ms: float
+    details: BarrierValues = field(repr=False)
+
+    @property
+    def all_safe(self) -> bool:
+        """Whether every trajectory is safe."""
+        return bool(np.all(self.safe))
+
+
+@dataclass(frozen=True, eq=False)
+class EnforceResult:
+    """The outcome of :meth:`Verifier.enforce` for ``B`` plans.
+
+    Attributes:
+        q: ``(B, T, 7)`` the plans after projection (the input where nothing had to change).
+        dt: ``(B,)`` their periods after time scaling (>= the input's).
+        ok: ``(B,)`` whether ``q`` at ``dt`` passed the final verification. Never True for an
+            unsafe plan.
+        projected: ``(B,)`` whether stage 3 moved any waypoint; ``time_scaled`` ``(B,)`` whether
+            stage 4 stretched the period.
+        correction: ``(B,)`` largest joint displacement of the projection (rad).
+        reasons: per plan, what was changed and why, or why it failed.
+        report: the final :class:`VerificationReport` of ``q`` at ``dt``.
+        fallback: ``(B, T, 7)`` braking trajectories from each start state (period: the input
+            ``dt``), to execute where ``ok`` is False; ``fallback_safe`` ``(B,)`` their verdicts.
+        iterations: projection re-linearisations used; ``solver_status``: OSQP's last status.
+        elapsed_ms: wall time of the call.
+    """
+
+    q: FloatArray
+    dt: FloatArray
+    ok: NDArray[np.bool_]
+    projected: NDArray[np.bool_]
+    time_scaled: NDArray[np.bool_]
+    correction: FloatArray
+    reasons: tuple[tuple[str, ...], ...]
+    report: VerificationReport
+    fallback: FloatArray
+    fallback_safe: NDArray[np.bool_]
+    iterations: int
+    solver_status: str
+    elapsed_ms: float
+
+
+def _limits_from_env(env: Any) -> tuple[Scene, SafetyLimits, float, float]:
+    """Scene, limits, sphere margin and time of a cadp_gym env (duck-typed: no gymnasium import)."""
+    u = getattr(env, "unwrapped", env)
+    for attr in ("scene", "config", "time", "layout"):
+        if not hasattr(u, attr):
+            raise TypeError(f"from_env needs a cadp_gym FR3 env (missing attribute {attr!r}); got {type(env).__name__}")
+    c = u.config
+    zones = tuple(SpeedLimitZone(tuple(z.center), tuple(z.half_extents), float(z.v_max)) for z in u.layout.speed_zones)
+    limits = SafetyLimits(delta_safe=c.delta_safe, v_max=c.v_max, a_max=c.a_max, speed_zones=zones)
+    return u.scene, limits, float(c.sphere_eps), float(u.time)
+
+
+class Verifier(abc.ABC):
+    """The face shared by :class:`BatchVerifier` and ``SequentialVerifier``.
+
+    ``verify(q, dt)`` with ``q`` ``(B, T, 7)`` or ``(T, 7)`` (treated as ``B = 1``), ``dt`` the
+    waypoint period (s, scalar or ``(B,)``); waypoint ``k`` is at time ``t0 + k dt``; ``qd0``
+    ``(B, 7)`` or ``(7,)`` the measured velocity at waypoint 0 (default: the finite difference).
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        limits: SafetyLimits | None = None,
+        model: RobotModel | None = None,
+        t0: float = 0.0,
+        projection: ProjectionSettings | None = None,
+    ) -> None:
+        self.limits = SafetyLimits() if limits is None else limits
+        if not isinstance(self.limits, SafetyLimits):
+            raise TypeError(f"limits must be SafetyLimits, got {type(limits).__name__}")
+        self.model = RobotModel.fr3() if model is None else model
+        self.t0 = float(t0)
+        self.projection = ProjectionSettings() if projection is None else projection
+        self.update_scene(scene)
+
+    @classmethod
+    def from_env(cls, env: Any, **kwargs: Any) -> Verifier:
+        """A verifier with the scene, Table-I limits, speed zones, sphere margin and current time
+        of a cadp_gym env (wrapped or not)."""
+        scene, limits, eps, t = _limits_from_env(env)
+        kwargs.setdefault("limits", limits)
+        kwargs.setdefault("model", RobotModel.fr3(sphere_eps=eps))
+        kwargs.setdefault("t0", t)
+        return cls(scene, **kwargs)
+
+    def update_scene(self, scene: Scene, t0: float | None = None) -> None:
+        """Use ``scene`` from now on (a moved, new or removed obstacle); ``t0`` updates the time of
+        waypoint 0 of later calls."""
+        if not isinstance(scene, Scene):
+            raise TypeError(f"scene must be a cadp_gym.scene.Scene, got {type(scene).__name__}")
+        self.scene = scene
+        if t0 is not None:
+            self.t0 = float(t0)
+        self._set_scene(scene)
+
+    @abc.abstractmethod
+    def _set_scene(self, scene: Scene) -> None: ...
+
+    @abc.abstractmethod
+    def _evaluate(self, q: FloatArray, dt: FloatArray, t0: float, qd0: FloatArray | None, start: int) -> BarrierValues:
+        """Barriers of finite ``(B, T, 7)`` (non-finite waypoints already zeroed)."""
+
+    @abc.abstractmethod
+    def _project(
+        self, q_ref: FloatArray, q_lin: FloatArray, dt: FloatArray, t0: float, qd0: FloatArray | None
+    ) -> tuple[FloatArray, str]:
+        """One projection step of stage 3, linearised at ``q_lin``: new plans and a status."""
+
+    # ------------------------------------------------------------------ input checks
+    @staticmethod
+    def _check(
+        q: ArrayLike, dt: ArrayLike, qd0: ArrayLike | None, start: int
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None, int]:
+        a = np.asarray(q, dtype=np.float64)
+        if a.ndim == 2:
+            a = a[None]
+        if a.ndim != 3 or a.shape[2] != 7:
+            raise ValueError(f"q must have shape (B, T, 7) or (T, 7), got {np.shape(q)}")
+        B, T, _ = a.shape
+        if T == 0:
+            raise ValueError("q needs at least one waypoint (T >= 1)")
+        d = np.asarray(dt, dtype=np.float64)
+        if d.ndim > 1 or (d.ndim == 1 and d.shape[0] not in (1, B)):
+            raise ValueError(f"dt must be a scalar or have shape ({B},), got {d.shape}")
+        d = np.broadcast_to(d.reshape(-1), (B,)).copy()
+        if not np.all(np.isfinite(d)) or np.any(d <= 0):
+            raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+        v0 = None
+        if qd0 is not None:
+            v0 = np.asarray(qd0, dtype=np.float64)
+            if v0.shape == (7,):
+                v0 = np.broadcast_to(v0, (B, 7)).copy()
+            if v0.shape != (B, 7):
+                raise ValueError(f"qd0 must have shape ({B}, 7) or (7,), got {np.shape(qd0)}")
+        if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or not 0 <= start < T:
+            raise ValueError(f"start must be an int in [0, {T}), got {start!r}")
+        return a, d, v0, int(start)
+
+    # ------------------------------------------------------------------ stages 1-2
+    def verify(
+        self,
+        q: ArrayLike,
+        dt: ArrayLike,
+        start: int = 0,
+        t0: float | None = None,
+        qd0: ArrayLike | None = None,
+    ) -> VerificationReport:
+        """Check every barrier at every waypoint from ``start`` on (stages 1-2 of Algorithm 1)."""
+        tic = time.perf_counter()
+        a, d, v0, k = self._check(q, dt, qd0, start)
+        t = self.t0 if t0 is None else float(t0)
+        if a.shape[0] == 0:
+            return self._report(_empty_values(a.shape[1], k), d, tic)
+        finite = np.all(np.isfinite(a), axis=2)
+        if v0 is not None and not np.all(np.isfinite(v0)):
+            finite[~np.all(np.isfinite(v0), axis=1), 0] = False
+            v0 = np.where(np.isfinite(v0), v0, 0.0)
+        vals = self._evaluate(np.where(finite[:, :, None], a, 0.0), d, t, v0, k)
+        if not finite.all():
+            vals = _mark_nonfinite(vals, finite)
+        return self._report(vals, d, tic)
+
+    def _report(self, vals: BarrierValues, dt: FloatArray, tic: float) -> VerificationReport:
+        B, T = vals.finite.shape
+        k = vals.start
+        checked = np.zeros((B, T), bool)
+        checked[:, k:] = True
+        mb = vals.min_barrier
+        unsafe = checked & ~(mb >= 0)  # NaN counts as unsafe
+        safe = np.asarray(~unsafe.any(axis=1))
+        first = np.where(safe, -1, np.argmax(unsafe, axis=1)).astype(np.intp)
+        acc = np.abs(vals.qdd[:, k:]).max(axis=(1, 2), initial=0.0) if T else np.zeros(B)
+        reasons = tuple(self._reasons(vals, unsafe, b) for b in range(B))
+        return VerificationReport(
+            safe=safe,
+            barriers=vals.values,
+            min_barrier=mb,
+            unsafe=unsafe,
+            first_violation=first,
+            reasons=reasons,
+            max_acceleration=acc,
+            dt=dt,
+            start=k,
+            elapsed_ms=(time.perf_counter() - tic) * 1e3,
+            details=vals,
+        )
+
+    def _reasons(self, vals: BarrierValues, unsafe: NDArray[np.bool_], b: int) -> tuple[str, ...]:
+        if not unsafe[b].any():
+            return ()
+        out = []
+        bad = ~vals.finite[b] & unsafe[b]
+        if bad.any():
+            out.append(f"non-finite waypoint(s) {np.flatnonzero(bad).tolist()[:5]}")
+        for name in BARRIER_NAMES:
+            v = vals.values[name][b]
+            idx = np.flatnonzero((v < 0) & vals.finite[b] & unsafe[b])
+            if idx.size == 0:
+                continue
+            worst = int(idx[np.argmin(v[idx])])
+            msg = f"{name}: {idx.size} waypoint(s) from {int(idx[0])}, worst {v[worst]:.4g} {_UNITS[name]} at {worst}"
+            if name == "collision":
+                msg += f" ({self._describe_pair(vals, b, worst)})"
+            out.append(msg)
+        return tuple(out)
+
+    def _describe_pair(self, vals: BarrierValues, b: int, k: int) -> str:
+        o = int(vals.closest_obstacle[b, k])
+        what = "the table" if o == TABLE else f"obstacle {o} {self.scene.obstacles[o].name!r}".replace(" ''", "")
+        return f"body {int(vals.closest_sphere[b, k])} vs {what}"
+
+    # ------------------------------------------------------------------ stages 3-4
+    def enforce(
+        self,
+        q: ArrayLike,
+        dt: ArrayLike,
+        t0: float | None = None,
+        qd0: ArrayLike | None = None,
+    ) -> EnforceResult:
+        """Algorithm 1 in full: verify; project the unsafe plans (start waypoint fixed) until the
+        configuration barriers hold or the iterations run out; stretch the time where velocity,
+        acceleration or torque limits are exceeded; verify the result."""
+        tic = time.perf_counter()
+        a, d, v0, _ = self._check(q, dt, qd0, 0)
+        t = self.t0 if t0 is None else float(t0)
+        B, T, _ = a.shape
+        reasons: list[list[str]] = [[] for _ in range(B)]
+        out = a.copy()
+        finite = np.all(np.isfinite(a), axis=(1, 2))
+        if v0 is not None:
+            finite &= np.all(np.isfinite(v0), axis=1)
+        for b in np.flatnonzero(~finite):
+            reasons[b].append("non-finite plan: replaced by the braking fallback")
+            out[b] = np.where(np.isfinite(a[b, :1]), a[b, :1], 0.0)
+        start_q = np.where(np.isfinite(a[:, 0]), a[:, 0], 0.0)
+        iterations, status = 0, "not needed"
+        # Stage 3: the configuration barriers (collision, joint) by projection.
+        todo = finite.copy()
+        projected = np.zeros(B, bool)
+        settings = self.projection
+        for it in range(settings.max_iterations + 1):
+            rep = self.verify(out, d, 0, t, v0) if B else None
+            if rep is None:
+                break
+            geo = (rep.barriers["collision"] < 0) | (rep.barriers["joint"] < 0)
+            need = todo & geo[:, 1:].any(axis=1) & ~geo[:, 0]
+            for b in np.flatnonzero(todo & geo[:, 0]):
+                reasons[b].append("the start waypoint violates a configuration barrier; it cannot be moved")
+                todo[b] = False
+            if not need.any() or it == settings.max_iterations:
+                break
+            idx = np.flatnonzero(need)
+            new, status = self._project(a[idx], out[idx], d[idx], t, None if v0 is None else v0[idx])
+            iterations += 1
+            if status not in ("solved", "solved inaccurate"):
+                for b in idx:
+                    reasons[b].append(f"projection failed: OSQP status {status!r}")
+                todo[idx] = False
+                break
+            out[idx] = new
+            projected[idx] = True
+        correction = np.abs(out - np.where(np.isfinite(a), a, 0.0)).max(axis=(1, 2), initial=0.0) if T else np.zeros(B)
+        for b in np.flatnonzero(projected):
+            reasons[b].append(f"projected {iterations} time(s): largest joint correction {correction[b]:.4f} rad")
+        # Stage 4: time scaling for velocity, acceleration, torque.
+        dt_new = d.copy()
+        scaled = np.zeros(B, bool)
+        for b in np.flatnonzero(finite):
+            v_lim = None
+            if self.limits.speed_zones:
+                v_lim = self.limits.speed_limit(self.model.tcp(self.model.frames(out[b])))
+            k, why = time_scale(self.model, self.limits, out[b], float(d[b]), None if v0 is None else v0[b], v_lim)
+            if math.isinf(k):
+                reasons[b].append(f"time scaling cannot meet the {why} limit")
+                continue
+            if k > 1.0:
+                k *= 1.0 + 1e-6
+                dt_new[b] = d[b] * k
+                scaled[b] = True
+                reasons[b].append(f"time scaled by {k:.3f} for the {why} limit (dt {d[b]:.4g} -> {dt_new[b]:.4g} s)")
+        final = self.verify(out, dt_new, 0, t, v0) if B else self._report(_empty_values(T, 0), dt_new, tic)
+        acc_ok = final.max_acceleration <= self.limits.a_max * (1 + 1e-6)
+        if v0 is not None and B:  # the start acceleration is set by the measured velocity; it cannot scale
+            acc_ok = np.abs(final.details.qdd[:, 1:]).max(axis=(1, 2), initial=0.0) <= self.limits.a_max * (1 + 1e-6)
+        ok = final.safe & acc_ok & finite
+        for b in np.flatnonzero(~ok & finite):
+            if not final.safe[b]:
+                reasons[b].extend(f"still unsafe: {r}" for r in final.reasons[b])
+            if not acc_ok[b]:
+                reasons[b].append(f"acceleration {final.max_acceleration[b]:.3g} rad/s^2 above a_max")
+        fallback = np.empty_like(out)
+        for i in range(B):
+            vb = np.zeros(7) if v0 is None else v0[i]
+            fallback[i] = braking_trajectory(
+                start_q[i], vb, float(d[i]), T, self.limits.a_max, self.limits.q_min, self.limits.q_max
+            )
+        fb_safe = self.verify(fallback, d, 0, t, v0).safe if B else np.zeros(0, bool)
+        return EnforceResult(
+            q=out,
+            dt=dt_new,
+            ok=ok,
+            projected=projected,
+            time_scaled=scaled,
+            correction=correction,
+            reasons=tuple(tuple(r) for r in reasons),
+            report=final,
+            fallback=fallback,
+            fallback_safe=fb_safe,
+            iterations=iterations,
+            solver_status=status,
+            elapsed_ms=(time.perf_counter() - tic) * 1e3,
+        )
+
+
+def _empty_values(T: int, start: int) -> BarrierValues:
+    z = np.zeros((0, T))
+    return BarrierValues(
+        values={n: z.copy() for n in BARRIER_NAMES},
+        sdf=z.copy(),
+        closest_sphere=np.zeros((0, T), np.intp),
+        closest_obstacle=np.zeros((0, T), np.intp),
+        qd=np.zeros((0, T, 7)),
+        qdd=np.zeros((0, T, 7)),
+        tau=np.zeros((0, T, 7)),
+        finite=np.zeros((0, T), bool),
+        start=start,
+    )
+
+
+def _mark_nonfinite(vals: BarrierValues, finite: NDArray[np.bool_]) -> BarrierValues:
+    values = {n: np.where(finite, v, -np.inf) for n, v in vals.values.items()}
+    return BarrierValues(
+        values=values,
+        sdf=np.where(finite, vals.sdf, -np.inf),
+        closest_sphere=vals.closest_sphere,
+        closest_obstacle=vals.closest_obstacle,
+        qd=vals.qd,
+        qdd=vals.qdd,
+        tau=vals.tau,
+        finite=finite,
+        start=vals.start,
+    )
+
+
+class BatchVerifier(Verifier):
+    """Algorithm 1 vectorised: every barrier of every waypoint of every trajectory in one pass
+    (batched kinematics, sphere cover against the packed scene), one sparse QP for all projections.
+    """
+
+    def _set_scene(self, scene: Scene) -> None:
+        self.barriers = Barriers(self.model, ObstacleField(scene), self.limits)
+
+    def _evaluate(self, q: FloatArray, dt: FloatArray, t0: float, qd0: FloatArray | None, start: int) -> BarrierValues:
+        return self.barriers.evaluate(q, dt, t0, qd0, start)
+
+    def _project(
+        self, q_ref: FloatArray, q_lin: FloatArray, dt: FloatArray, t0: float, qd0: FloatArray | None
+    ) -> tuple[FloatArray, str]:
+        st = self.projection
+        T = q_lin.shape[1]
+        times = (t0 + dt[:, None] * np.arange(T)[None, :]).reshape(-1)
+        pairs = self.barriers.collision_pairs(
+            q_lin.reshape(-1, 7), times, self.limits.delta_safe + st.activation, st.pairs_per_waypoint
+        )
+        qp = build_projection_qp(q_ref, q_lin, pairs, self.limits, st)
+        return solve_projection(qp, q_lin, st)
