@@ -7,8 +7,12 @@ reference uses (:func:`finite_differences`). :class:`Barriers` evaluates, for ev
 * ``collision``: :math:`\mathrm{SDF}(q, t) - \delta_{safe}` with
   :math:`\mathrm{SDF}(q, t) = \min_{s, k} \left(d_k(c_s(q), t) - r_s\right)` over the cover's
   spheres ``s`` (centre :math:`c_s`, radius :math:`r_s`) and the obstacles ``k`` present at ``t``
-  (and the table for the spheres above the base). The spheres contain the capsules, so this never
-  exceeds the capsules' true distance (sound) and falls short of it by at most the cover's margin;
+  (and the table for the spheres above the base). The spheres contain the capsules, so while the
+  robot is clear of an obstacle this never exceeds the capsules' true distance (sound) and falls
+  short of it by at most the cover's margin (tight). It is negative whenever a capsule penetrates
+  (a point inside the obstacle lies in some sphere); its value then is the deepest *sphere's*
+  depth, which can be less than the capsules' penetration depth (a long link through an obstacle
+  needs a longer push than any one of its spheres), so in penetration only its sign is exact;
 * ``joint``, ``velocity``, ``torque``: see :mod:`cadp_gym.safety.limits`;
 
 and the composite :math:`B = \min(B_{col}, B_{joint}, B_{vel}, B_{dyn})`. The units differ (m, rad,

@@ -147,7 +147,7 @@ def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSetti
     )
     n = int(np.prod(qp.shape))
     solver.warm_start(x=np.concatenate([x0.reshape(-1), np.zeros(qp.n_collision)]))
-    res = solver.solve()
+    res = solver.solve(raise_error=False)
     status = str(res.info.status)
     if res.x is None or not np.all(np.isfinite(res.x)):
         return x0.copy(), status if status != "solved" else "non-finite solution"

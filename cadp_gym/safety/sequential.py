@@ -3,11 +3,13 @@ r"""The sequential reference: the same checks one waypoint at a time, with exact
 This is the paper's "Diffusion + CBF" filter and the yardstick of the batch speed-up, written the
 way a careful engineer would write a per-waypoint safety filter (nothing is slowed on purpose):
 
-* distances: python-fcl between each link's collision capsule (the geometry MuJoCo simulates, not
-  its sphere cover) and each obstacle primitive, exact; a broad phase visits the pairs in the
-  order of a bounding-sphere lower bound and stops as soon as no remaining pair can be closer;
-  penetrations are measured by FCL's contact (depth along its normal). The table is a half-space,
-  so the distance of a capsule to it is exact in closed form;
+* distances: exact signed distances between each link's collision capsule (the geometry MuJoCo
+  simulates, not its sphere cover) and each obstacle primitive, from coal (the maintained successor
+  of FCL, installed with Pinocchio; GJK/EPA, signed in penetration) or python-fcl
+  (``backend="fcl"``: its GJK distance is off by up to 2e-4 m for cylinders, and a penetration
+  is measured by its contact's depth). A broad phase visits the pairs in the order of a
+  bounding-sphere lower bound and stops as soon as no remaining pair can be closer. The table is a
+  half-space, so the distance of a capsule to it is exact in closed form;
 * joint, velocity and torque barriers per waypoint (Pinocchio's ``rnea``), the same finite
   differences as the batch verifier;
 * projection: one small QP per unsafe waypoint, :math:`\min \lVert q - \hat q_k \rVert^2` subject
@@ -19,7 +21,9 @@ way a careful engineer would write a per-waypoint safety filter (nothing is slow
 from __future__ import annotations
 
 import math
+from typing import Any
 
+import coal
 import fcl
 import numpy as np
 import osqp
@@ -36,18 +40,74 @@ from cadp_gym.scene import Obstacle, Scene
 __all__ = ["SequentialVerifier"]
 
 FloatArray = NDArray[np.float64]
+_Hit = tuple[float, FloatArray, FloatArray]  # signed distance, robot witness point, gradient there
 _Pair = tuple[float, int, int, FloatArray, FloatArray]  # distance, capsule, obstacle, witness, gradient
 
 
-def _fcl_geometry(o: Obstacle) -> fcl.CollisionGeometry:
-    s = o.size
-    if o.type == "box":
-        return fcl.Box(2 * s[0], 2 * s[1], 2 * s[2])
-    if o.type == "sphere":
-        return fcl.Sphere(s[0])
-    if o.type == "cylinder":
-        return fcl.Cylinder(s[0], 2 * s[1])
-    return fcl.Capsule(s[0], 2 * s[1])
+class _Coal:
+    """Exact signed distances from coal: ``distance`` -> (d, robot witness point, gradient)."""
+
+    def __init__(self) -> None:
+        self.req = coal.DistanceRequest()
+
+    @staticmethod
+    def geometry(o: Obstacle) -> Any:
+        s = o.size
+        if o.type == "box":
+            return coal.Box(2 * s[0], 2 * s[1], 2 * s[2])
+        if o.type == "sphere":
+            return coal.Sphere(s[0])
+        if o.type == "cylinder":
+            return coal.Cylinder(s[0], 2 * s[1])
+        return coal.Capsule(s[0], 2 * s[1])
+
+    @staticmethod
+    def capsule(radius: float, length: float) -> Any:
+        return coal.Capsule(radius, length)
+
+    def distance(self, g1: Any, R1: FloatArray, p1: FloatArray, g2: Any, R2: FloatArray, p2: FloatArray) -> _Hit:
+        res = coal.DistanceResult()
+        d = coal.distance(g1, coal.Transform3s(R1, p1), g2, coal.Transform3s(R2, p2), self.req, res)
+        return float(d), np.array(res.getNearestPoint1()), -np.array(res.normal)  # normal: from 1 to 2
+
+
+class _Fcl:
+    """The same with python-fcl: GJK distance when apart, the contact's depth when penetrating."""
+
+    def __init__(self) -> None:
+        self.dreq = fcl.DistanceRequest(enable_nearest_points=True)
+        self.creq = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
+
+    @staticmethod
+    def geometry(o: Obstacle) -> Any:
+        s = o.size
+        if o.type == "box":
+            return fcl.Box(2 * s[0], 2 * s[1], 2 * s[2])
+        if o.type == "sphere":
+            return fcl.Sphere(s[0])
+        if o.type == "cylinder":
+            return fcl.Cylinder(s[0], 2 * s[1])
+        return fcl.Capsule(s[0], 2 * s[1])
+
+    @staticmethod
+    def capsule(radius: float, length: float) -> Any:
+        return fcl.Capsule(radius, length)
+
+    def distance(self, g1: Any, R1: FloatArray, p1: FloatArray, g2: Any, R2: FloatArray, p2: FloatArray) -> _Hit:
+        a = fcl.CollisionObject(g1, fcl.Transform(R1, p1))
+        b = fcl.CollisionObject(g2, fcl.Transform(R2, p2))
+        res = fcl.DistanceResult()
+        d = fcl.distance(a, b, self.dreq, res)
+        if d > 0:
+            w1, w2 = (np.asarray(w) for w in res.nearest_points)
+            n = w1 - w2
+            return float(d), w1, n / max(float(np.linalg.norm(n)), 1e-12)
+        cres = fcl.CollisionResult()
+        fcl.collide(a, b, self.creq, cres)
+        if not cres.contacts:  # touching
+            return 0.0, np.asarray(res.nearest_points[0]), np.array([0.0, 0.0, 1.0])
+        ct = cres.contacts[0]
+        return -float(ct.penetration_depth), np.asarray(ct.pos), -np.asarray(ct.normal)
 
 
 def _axis_rotation(axis: FloatArray) -> FloatArray:
@@ -60,10 +120,21 @@ def _axis_rotation(axis: FloatArray) -> FloatArray:
 
 
 class SequentialVerifier(Verifier):
-    """Per-waypoint verification with exact FCL distances; the face of :class:`Verifier`."""
+    """Per-waypoint verification with exact distances; the face of :class:`Verifier`.
+
+    ``backend``: ``"coal"`` (default) or ``"fcl"`` (python-fcl); other arguments as
+    :class:`~cadp_gym.safety.verify.Verifier`.
+    """
+
+    def __init__(self, scene: Scene, *args: Any, backend: str = "coal", **kwargs: Any) -> None:
+        if backend not in ("coal", "fcl"):
+            raise ValueError(f"backend must be 'coal' or 'fcl', got {backend!r}")
+        self.backend = backend
+        self._geo: _Coal | _Fcl = _Coal() if backend == "coal" else _Fcl()
+        super().__init__(scene, *args, **kwargs)
 
     def _set_scene(self, scene: Scene) -> None:
-        self._obs = [fcl.CollisionObject(_fcl_geometry(o), fcl.Transform()) for o in scene.obstacles]
+        self._obs = [self._geo.geometry(o) for o in scene.obstacles]
         self._obs_rot = [o.rotation_matrix() for o in scene.obstacles]
         self._obs_radius = np.array([o.bounding_radius() for o in scene.obstacles])
         self._caps = []
@@ -71,11 +142,10 @@ class SequentialVerifier(Verifier):
             p0, p1 = np.asarray(c.p0), np.asarray(c.p1)
             length = float(np.linalg.norm(p1 - p0))
             rot = _axis_rotation(p1 - p0) if length > 0 else np.eye(3)
-            geom = fcl.Capsule(c.radius, length)
-            self._caps.append((c, fcl.CollisionObject(geom, fcl.Transform()), rot, (p0 + p1) / 2, length))
+            self._caps.append((c, self._geo.capsule(c.radius, length), rot, (p0 + p1) / 2, length))
         self._cap_bound = np.array([c.radius + length / 2 for c, _, _, _, length in self._caps])
-        self._dreq = fcl.DistanceRequest(enable_nearest_points=True)
-        self._creq = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
+        self._poses: list[tuple[FloatArray, FloatArray]] = []
+        self._obs_pos: list[FloatArray] = []
         self._qp: osqp.OSQP | None = None
 
     # ------------------------------------------------------------------ one waypoint
@@ -85,34 +155,22 @@ class SequentialVerifier(Verifier):
         frames = link_frames(q)
         centers = np.empty((len(self._caps), 3))
         ends = np.empty((len(self._caps), 2, 3))
-        for i, (c, obj, rot, mid, _) in enumerate(self._caps):
+        self._poses = []
+        for i, (c, _, rot, mid, _) in enumerate(self._caps):
             F = frames[c.link]
             R, o = F[:3, :3], F[:3, 3]
             centers[i] = R @ mid + o
             ends[i, 0] = R @ np.asarray(c.p0) + o
             ends[i, 1] = R @ np.asarray(c.p1) + o
-            obj.setTransform(fcl.Transform(R @ rot, centers[i]))
-        for j, o in enumerate(self.scene.obstacles):
-            self._obs[j].setTransform(fcl.Transform(self._obs_rot[j], o.position_at(t)))
+            self._poses.append((R @ rot, centers[i]))
+        self._obs_pos = [o.position_at(t) for o in self.scene.obstacles]
         return centers, ends, frames
 
-    def _pair(self, i: int, j: int) -> tuple[float, FloatArray, FloatArray]:
-        """Exact signed distance of capsule ``i`` to obstacle ``j``, the robot's witness point
-        and the distance's gradient with respect to that point (world frame)."""
-        a, b = self._caps[i][1], self._obs[j]
-        res = fcl.DistanceResult()
-        d = fcl.distance(a, b, self._dreq, res)
-        if d > 0:
-            p1, p2 = (np.asarray(p) for p in res.nearest_points)
-            n = p1 - p2
-            return float(d), p1, n / max(float(np.linalg.norm(n)), 1e-12)
-        cres = fcl.CollisionResult()
-        fcl.collide(a, b, self._creq, cres)
-        if not cres.contacts:  # touching: distance 0
-            p1 = np.asarray(res.nearest_points[0])
-            return 0.0, p1, np.array([0.0, 0.0, 1.0])
-        ct = cres.contacts[0]
-        return -float(ct.penetration_depth), np.asarray(ct.pos), -np.asarray(ct.normal)
+    def _pair(self, i: int, j: int) -> _Hit:
+        """Exact signed distance of capsule ``i`` to obstacle ``j`` (posed by :meth:`_place`), the
+        robot's witness point and the distance's gradient with respect to that point (world)."""
+        R, p = self._poses[i]
+        return self._geo.distance(self._caps[i][1], R, p, self._obs[j], self._obs_rot[j], self._obs_pos[j])
 
     def _distances(self, q: FloatArray, t: float, cutoff: float = -math.inf) -> list[_Pair]:
         """``(distance, capsule, obstacle, witness, gradient)`` of the closest pair (first), and of
@@ -251,7 +309,7 @@ class SequentialVerifier(Verifier):
                     u=np.concatenate([hi, np.full(m, np.inf), np.full(m, np.inf)]),
                     Ax=data,
                 )
-                res = solver.solve()
+                res = solver.solve(raise_error=False)
                 status = str(res.info.status)
                 if status not in ("solved", "solved inaccurate") or res.x is None:
                     return out, status

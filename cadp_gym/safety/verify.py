@@ -223,11 +223,15 @@ class Verifier(abc.ABC):
         t = self.t0 if t0 is None else float(t0)
         if a.shape[0] == 0:
             return self._report(_empty_values(a.shape[1], k), d, tic)
-        finite = np.all(np.isfinite(a), axis=2)
+        finite = np.all(np.isfinite(a), axis=2)  # (B, T)
         if v0 is not None and not np.all(np.isfinite(v0)):
             finite[~np.all(np.isfinite(v0), axis=1), 0] = False
             v0 = np.where(np.isfinite(v0), v0, 0.0)
-        vals = self._evaluate(np.where(finite[:, :, None], a, 0.0), d, t, v0, k)
+        zeroed = np.where(finite[:, :, None], a, 0.0)
+        if not finite.all():  # a waypoint's finite differences use its neighbours: they are undefined too
+            finite[:, 1:] &= finite[:, :-1].copy()
+            finite[:, :-1] &= np.all(np.isfinite(a[:, 1:]), axis=2)
+        vals = self._evaluate(zeroed, d, t, v0, k)
         if not finite.all():
             vals = _mark_nonfinite(vals, finite)
         return self._report(vals, d, tic)
@@ -329,6 +333,7 @@ class Verifier(abc.ABC):
                     reasons[b].append(f"projection failed: OSQP status {status!r}")
                 todo[idx] = False
                 break
+            new[:, 0] = a[idx, 0]  # exactly: the solver's equality rows hold only to its tolerance
             out[idx] = new
             projected[idx] = True
         correction = np.abs(out - np.where(np.isfinite(a), a, 0.0)).max(axis=(1, 2), initial=0.0) if T else np.zeros(B)

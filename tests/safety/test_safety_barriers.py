@@ -1,0 +1,137 @@
+"""Barrier values, their soundness and tightness, and their gradients."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from safety_testlib import random_scene, random_trajectories
+
+from cadp_gym.robot import fr3
+from cadp_gym.safety import Barriers, ObstacleField, RobotModel, SafetyLimits, SpeedLimitZone, finite_differences
+from cadp_gym.safety.sequential import SequentialVerifier
+from cadp_gym.scene import Obstacle, Scene
+
+
+@pytest.fixture(scope="module")
+def model() -> RobotModel:
+    return RobotModel.fr3()
+
+
+def test_finite_differences_are_exact_for_quadratics() -> None:
+    t = 0.1 * np.arange(6)
+    a = np.linspace(-1, 1, 7)
+    q = (0.5 * a * t[:, None] ** 2 + 0.3 * t[:, None])[None]  # q = a t^2 / 2 + 0.3 t
+    qd, qdd = finite_differences(q, 0.1)
+    np.testing.assert_allclose(qd[0, 1:-1], a * t[1:-1, None] + 0.3, atol=1e-12)
+    np.testing.assert_allclose(qdd[0, 1:-1], np.broadcast_to(a, (4, 7)), atol=1e-10)
+    qd1, qdd1 = finite_differences(q[:, :1], 0.1)
+    assert not qd1.any() and not qdd1.any()
+
+
+def test_finite_differences_take_the_measured_start_velocity() -> None:
+    q = np.zeros((2, 4, 7))
+    v0 = np.ones((2, 7))
+    qd, qdd = finite_differences(q, np.array([0.1, 0.2]), v0)
+    np.testing.assert_array_equal(qd[:, 0], v0)
+    np.testing.assert_allclose(qdd[:, 0], -v0 / np.array([[0.1], [0.2]]))
+
+
+def test_sphere_sdf_is_sound_and_tight_against_exact_capsule_distances(model: RobotModel) -> None:
+    """The cover never overestimates the exact (coal) capsule distance and is at most eps under."""
+    rng = np.random.default_rng(0)
+    gaps = []
+    for _ in range(8):
+        scene = random_scene(rng)
+        bar = Barriers(model, ObstacleField(scene), SafetyLimits())
+        ref = SequentialVerifier(scene)
+        q = random_trajectories(rng, 1, 15)[0]
+        sdf, _, _ = bar.sdf(q)
+        exact = ref.verify(q, 0.1).details.sdf[0]
+        gaps.append((exact - sdf)[exact >= 0])  # in penetration only the sign is comparable
+    gap = np.concatenate(gaps)
+    # within the tolerance of coal's GJK (1e-6) the cover is
+    assert gap.min() >= -1e-5  # sound, and
+    assert gap.max() <= 0.01 + 1e-5  # tight: within the cover's margin eps = 1 cm
+
+
+def test_collision_barrier_subtracts_delta_safe(model: RobotModel) -> None:
+    scene = Scene([Obstacle("sphere", (0.5, 0.0, 0.5), (0.05, 0, 0))])
+    q = np.array(fr3.Q_HOME)[None, None]
+    a = Barriers(model, ObstacleField(scene), SafetyLimits(delta_safe=0.0)).evaluate(q, 0.1).values["collision"]
+    b = Barriers(model, ObstacleField(scene), SafetyLimits(delta_safe=0.05)).evaluate(q, 0.1).values["collision"]
+    assert a[0, 0] - b[0, 0] == pytest.approx(0.05)
+
+
+def test_table_only_counts_for_links_above_the_base(model: RobotModel) -> None:
+    bar = Barriers(model, ObstacleField(Scene([], table_height=0.0)), SafetyLimits())
+    sdf, sphere, obstacle = bar.sdf(np.array(fr3.Q_HOME)[None])
+    assert obstacle[0] == -1 and model.table_spheres[sphere[0]]
+    assert sdf[0] > 0.1  # the base sits on the table; the arm in its home pose is well above it
+    off = Barriers(model, ObstacleField(Scene([], table_height=0.0)), SafetyLimits(check_table=False))
+    assert np.isinf(off.sdf(np.array(fr3.Q_HOME)[None])[0][0])
+
+
+def test_barrier_signs_follow_the_limits(model: RobotModel) -> None:
+    bar = Barriers(model, ObstacleField(Scene([])), SafetyLimits())
+    q = np.repeat(np.array(fr3.Q_HOME)[None, None], 3, axis=1)
+    v = bar.evaluate(q, 0.1).values
+    assert (v["joint"] > 0).all() and (v["velocity"] > 0).all() and (v["torque"] > 0).all()
+    q_out = q.copy()
+    q_out[0, 1, 0] = fr3.Q_MAX[0] + 0.01
+    assert bar.evaluate(q_out, 0.1).values["joint"][0, 1] == pytest.approx(-0.01)
+    fast = np.linspace(fr3.Q_HOME, fr3.Q_HOME + 0.3, 3)[None]  # 3 rad/s on each joint
+    assert (bar.evaluate(fast, 0.1).values["velocity"] < 0).all()
+    jerk = np.array([fr3.Q_HOME, fr3.Q_HOME + 0.5, fr3.Q_HOME])[None]  # 100 rad/s^2
+    assert bar.evaluate(jerk, 0.1).values["torque"][0, 1] < 0
+
+
+def test_velocity_barrier_per_joint_limit_and_speed_zone(model: RobotModel) -> None:
+    q = np.linspace(fr3.Q_HOME, fr3.Q_HOME + np.array([0.1, 0, 0, 0, 0, 0, 0]), 3)[None]  # 0.5 rad/s
+    tcp = model.tcp(model.frames(q[0, 1]))
+    zone = SpeedLimitZone(tuple(tcp), (0.05, 0.05, 0.05), 0.3)
+    fast_ok = Barriers(model, ObstacleField(Scene([])), SafetyLimits()).evaluate(q, 0.1).values["velocity"]
+    slow = Barriers(model, ObstacleField(Scene([])), SafetyLimits(speed_zones=(zone,))).evaluate(q, 0.1)
+    assert fast_ok[0, 1] == pytest.approx(1.0 - 0.25)
+    assert slow.values["velocity"][0, 1] == pytest.approx(0.09 - 0.25)
+
+
+def test_start_leaves_earlier_waypoints_unchecked(model: RobotModel) -> None:
+    rng = np.random.default_rng(1)
+    bar = Barriers(model, ObstacleField(random_scene(rng, moving=True)), SafetyLimits())
+    q = random_trajectories(rng, 2, 10)
+    full = bar.evaluate(q, 0.1, t0=0.5)
+    tail = bar.evaluate(q, 0.1, t0=0.5, start=4)
+    for name, v in tail.values.items():
+        assert np.isinf(v[:, :4]).all()
+        np.testing.assert_allclose(v[:, 4:], full.values[name][:, 4:], atol=1e-12)
+
+
+def test_collision_gradient_matches_finite_differences(model: RobotModel) -> None:
+    rng = np.random.default_rng(2)
+    bar = Barriers(model, ObstacleField(random_scene(rng, n=6, moving=True)), SafetyLimits())
+    q = random_trajectories(rng, 40, 1)[:, 0]
+    t = rng.uniform(0, 2, 40)
+    _, g = bar.collision_gradient(q, t)
+    eps = 1e-7
+    fd = np.stack(
+        [
+            (bar.collision_gradient(q + eps * e, t)[0] - bar.collision_gradient(q - eps * e, t)[0]) / (2 * eps)
+            for e in np.eye(7)
+        ],
+        axis=1,
+    )
+    close = np.all(np.abs(g - fd) < 1e-5, axis=1)  # a few points sit where the closest pair switches
+    assert close.mean() > 0.9
+
+
+def test_joint_gradient_matches_finite_differences(model: RobotModel) -> None:
+    rng = np.random.default_rng(3)
+    bar = Barriers(model, ObstacleField(Scene([])), SafetyLimits())
+    q = rng.uniform(fr3.Q_MIN, fr3.Q_MAX, (30, 7))
+    v, g = bar.joint_gradient(q)
+    eps = 1e-7
+    fd = np.stack(
+        [(bar.joint_gradient(q + eps * e)[0] - bar.joint_gradient(q - eps * e)[0]) / (2 * eps) for e in np.eye(7)], 1
+    )
+    np.testing.assert_allclose(g, fd, atol=1e-6)
+    np.testing.assert_allclose(v, np.minimum(q - fr3.Q_MIN, fr3.Q_MAX - q).min(axis=1))
