@@ -137,7 +137,8 @@ class Barriers:
         obstacles ``(N, S, n)`` and table ``(N, S)`` (``+inf`` where not checked)."""
         n_pts, s = centers.shape[:2]
         r = self.model.cover.radii
-        d_obs = self.field.signed_distances(centers.reshape(-1, 3), np.repeat(times, s)).reshape(n_pts, s, -1)
+        d_obs = self.field.signed_distances(centers.reshape(-1, 3), np.repeat(times, s))
+        d_obs = d_obs.reshape(n_pts, s, self.field.n)
         d_obs -= r[None, :, None]
         d_tab = np.full((n_pts, s), np.inf)
         h = self.field.table_height

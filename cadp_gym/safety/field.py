@@ -69,7 +69,7 @@ class ObstacleField:
         self.appear = np.array([o.appear_time for o in obs], dtype=np.float64).reshape(-1)
         self.moving = bool(np.any(self.vel != 0.0))
         self.radius = np.array([o.bounding_radius() for o in obs], dtype=np.float64).reshape(-1)
-        self._groups: list[tuple[int, _Group]] = []
+        self.groups: list[tuple[int, _Group]] = []  # (kind code, arrays) per shape type present
         for code in range(len(_KINDS)):
             idx = np.flatnonzero(self.kinds == code)
             if idx.size == 0:
@@ -79,11 +79,31 @@ class ObstacleField:
             v_local = None
             if np.any(v != 0.0):
                 v_local = np.einsum("mj,mji->im", v, self.rot[idx])[:, :, None]  # (3, M, 1)
-            self._groups.append((code, _Group(idx, rt, c_local, v_local, self.sizes[idx], self.appear[idx])))
+            self.groups.append((code, _Group(idx, rt, c_local, v_local, self.sizes[idx], self.appear[idx])))
 
     def centers_at(self, t: float) -> FloatArray:
         """Obstacle centres at time ``t``: ``(n, 3)``."""
         return self.pos + t * self.vel
+
+    def group_distances(self, code: int, g: _Group, pt: FloatArray, t: FloatArray) -> FloatArray:
+        """One shape group's signed distances ``(M, N)`` for points ``pt`` ``(3, N)`` at times ``t``."""
+        x = to_local(pt, g.rt, g.c_local)  # (3, M, N)
+        if g.v_local is not None:
+            x -= g.v_local * t[None, None, :]
+        if code == 0:
+            d = box_local(x, g.sizes[:, 0], g.sizes[:, 1], g.sizes[:, 2])
+        elif code == 1:
+            x *= x
+            d = x[0] + x[1] + x[2]
+            np.sqrt(d, out=d)
+            d -= g.sizes[:, :1]
+        elif code == 2:
+            d = cylinder_local(x, g.sizes[:, 0], g.sizes[:, 1])
+        else:
+            d = capsule_local(x, g.sizes[:, 0], g.sizes[:, 1])
+        if np.any(g.appear > 0.0):
+            d[g.appear[:, None] > t[None, :]] = np.inf
+        return d
 
     def signed_distances(self, points: ArrayLike, times: ArrayLike | float = 0.0) -> FloatArray:
         """Signed distance of each point to each obstacle: ``points`` (N, 3), ``times`` (N,) or a
@@ -96,24 +116,8 @@ class ObstacleField:
         if self.n == 0:
             return out.T
         pt = np.ascontiguousarray(p.T)  # (3, N)
-        for code, g in self._groups:
-            x = to_local(pt, g.rt, g.c_local)  # (3, M, N)
-            if g.v_local is not None:
-                x -= g.v_local * t[None, None, :]
-            if code == 0:
-                d = box_local(x, g.sizes[:, 0], g.sizes[:, 1], g.sizes[:, 2])
-            elif code == 1:
-                x *= x
-                d = x[0] + x[1] + x[2]
-                np.sqrt(d, out=d)
-                d -= g.sizes[:, :1]
-            elif code == 2:
-                d = cylinder_local(x, g.sizes[:, 0], g.sizes[:, 1])
-            else:
-                d = capsule_local(x, g.sizes[:, 0], g.sizes[:, 1])
-            if np.any(g.appear > 0.0):
-                d[g.appear[:, None] > t[None, :]] = np.inf
-            out[g.index] = d
+        for code, g in self.groups:
+            out[g.index] = self.group_distances(code, g, pt, t)
         return out.T
 
     def gradients(self, points: ArrayLike, times: ArrayLike, obstacle: ArrayLike) -> FloatArray:
