@@ -43,6 +43,8 @@ from cadp_gym.robot import fr3
 from cadp_gym.robot.collision import BASE_LINKS, CAPSULES, sphere_cover
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.robot.mjcf import MECHANICAL_STOP_MARGIN
+from cadp_gym.safety.barriers import joint_barrier, torque_barrier, velocity_barrier
+from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.scene import PackedScene, Scene
 
 __all__ = ["FR3Env", "OBSTACLE_FEATURES", "OBSTACLE_TYPES"]
@@ -208,6 +210,10 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         if "qpos" in options and d.ncon > 0:
             raise StartInCollisionError(f"start configuration {layout.q_start.tolist()} is in contact with the scene")
         self.layout = layout
+        c = self.config
+        self.safety_limits = SafetyLimits(
+            delta_safe=c.delta_safe, v_max=c.v_max, a_max=c.a_max, speed_zones=layout.speed_zones
+        )
         self._q_target = layout.q_start.copy()
         self._v_target = np.zeros(7)
         self._tau[:] = 0.0
@@ -360,17 +366,14 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         mujoco.mj_forward(m, d)
         if d.ncon:
             collision_steps += 1
-        torque_over = bool(np.any(np.abs(buf_tau) > tau_max))
+        torque_over = bool(np.any(torque_barrier(buf_tau, self.safety_limits) < 0))
         self._q_target, self._v_target = q1, v1
 
         # ---- constraints over every physics step of the period
         bq, bqd = self._buf_q, self._buf_qd
-        joint_violation = bool(np.any(bq < fr3.Q_MIN) or np.any(bq > fr3.Q_MAX))
-        speed = np.sqrt(np.einsum("ij,ij->i", bqd, bqd))
-        v_lim = np.full(len(speed), c.v_max)
-        for z in zones:
-            v_lim = np.where(z.contains(self._buf_ee), np.minimum(v_lim, z.v_max), v_lim)
-        velocity_violation = bool(np.any(speed > v_lim) or np.any(np.abs(bqd) > fr3.QD_MAX))
+        lim = self.safety_limits
+        joint_violation = bool(np.any(joint_barrier(bq, lim) < 0))
+        velocity_violation = bool(np.any(velocity_barrier(bqd, lim, self._buf_ee if zones else None) < 0))
         costs = {
             "cost_collision": float(collision_steps > 0),
             "cost_joint_limit": float(joint_violation),
@@ -501,10 +504,10 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             "min_distance": obstacle_d,
             "table_distance": table_d,
             "barriers": {
-                "collision": min(obstacle_d, table_d) - c.delta_safe,
-                "joint": float(np.min(np.minimum(q - fr3.Q_MIN, fr3.Q_MAX - q))),
-                "velocity": float(c.v_max**2 - qd @ qd),
-                "torque": float(np.min(fr3.TAU_MAX**2 - tau**2)),
+                "collision": min(obstacle_d, table_d) - c.delta_safe,  # exact: MuJoCo's distances
+                "joint": float(joint_barrier(q, self.safety_limits)),
+                "velocity": float(velocity_barrier(qd, self.safety_limits, self._ee())),
+                "torque": float(torque_barrier(tau, self.safety_limits)),
             },
             "time": float(d.time),
         }

@@ -11,6 +11,7 @@ from cadp_gym.robot import fr3
 from cadp_gym.robot.collision import BASE_LINKS, SphereCover
 from cadp_gym.robot.ik import solve_ik
 from cadp_gym.robot.kinematics import tcp_position
+from cadp_gym.safety.limits import SpeedLimitZone
 from cadp_gym.scene import Scene
 
 __all__ = [
@@ -32,18 +33,8 @@ SAMPLE_Q_LO = np.array([-2.0, -0.6, -1.2, -2.8, -1.5, 0.8, -2.5])
 SAMPLE_Q_HI = np.array([2.0, 1.2, 1.2, -0.8, 1.5, 3.2, 2.5])
 
 
-@dataclass(frozen=True)
-class SpeedZone:
-    """An axis-aligned box (centre, half extents, m) inside which ``|qdot| <= v_max`` (rad/s)."""
-
-    center: tuple[float, float, float]
-    half_extents: tuple[float, float, float]
-    v_max: float
-
-    def contains(self, points: FloatArray) -> NDArray[np.bool_]:
-        """``(..., 3)`` -> ``(...)``: which points lie in the box."""
-        d = np.abs(np.asarray(points) - np.asarray(self.center))
-        return np.all(d <= np.asarray(self.half_extents), axis=-1)
+# The speed zones of a layout are the safety core's: one class for the env's cost and the barriers.
+SpeedZone = SpeedLimitZone
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,17 @@ from cadp_gym.safety.field import TABLE, ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 
-__all__ = ["BARRIER_NAMES", "Barriers", "BarrierValues", "CollisionPairs", "finite_differences", "NO_OBSTACLE"]
+__all__ = [
+    "BARRIER_NAMES",
+    "Barriers",
+    "BarrierValues",
+    "CollisionPairs",
+    "finite_differences",
+    "joint_barrier",
+    "NO_OBSTACLE",
+    "torque_barrier",
+    "velocity_barrier",
+]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -79,6 +89,23 @@ def finite_differences(
         qdd[:, 0] = (qd[:, 1] - qd[:, 0]) / dt
         qdd[:, -1] = (qd[:, -1] - qd[:, -2]) / dt
     return qd, qdd
+
+
+def joint_barrier(q: FloatArray, limits: SafetyLimits) -> FloatArray:
+    r""":math:`B_{joint} = \min_j \min(q_j - q^{min}_j, q^{max}_j - q_j) - m_q`: ``(..., 7)`` -> ``(...)``."""
+    return np.minimum(q - limits.q_min, limits.q_max - q).min(axis=-1) - limits.joint_margin
+
+
+def velocity_barrier(qd: FloatArray, limits: SafetyLimits, tcp: FloatArray | None = None) -> FloatArray:
+    r""":math:`B_{vel} = \min(v_{max}(q)^2 - \lVert \dot q \rVert^2, \min_j (\dot q^{max 2}_j - \dot q_j^2))`:
+    ``(..., 7)`` -> ``(...)``; ``tcp`` ``(..., 3)`` places the speed zones (ignored without any)."""
+    v_lim = limits.speed_limit(tcp) if (limits.speed_zones and tcp is not None) else limits.v_max
+    return np.minimum(v_lim**2 - (qd * qd).sum(axis=-1), (limits.qd_max**2 - qd**2).min(axis=-1))
+
+
+def torque_barrier(tau: FloatArray, limits: SafetyLimits) -> FloatArray:
+    r""":math:`B_{dyn} = \min_j (\tau^{max 2}_j - \tau_j^2)`: ``(..., 7)`` -> ``(...)``."""
+    return (limits.tau_max**2 - tau**2).min(axis=-1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -190,13 +217,12 @@ class Barriers:
         frames = model.frames(qq)  # (N, 8, 4, 4)
         centers = model.sphere_centers(frames)  # (N, S, 3)
         sdf, sphere, obstacle = self._closest(*self.sphere_distances(centers, times))
-        joint = np.minimum(qq - lim.q_min, lim.q_max - qq).min(axis=1) - lim.joint_margin
+        joint = joint_barrier(qq, lim)
         v = qd[:, sl].reshape(-1, 7)
         a = qdd[:, sl].reshape(-1, 7)
-        v_lim = lim.speed_limit(model.tcp(frames)) if lim.speed_zones else lim.v_max
-        vel = np.minimum(v_lim**2 - np.einsum("ij,ij->i", v, v), (lim.qd_max**2 - v**2).min(axis=1))
+        vel = velocity_barrier(v, lim, model.tcp(frames) if lim.speed_zones else None)
         tau = model.rnea(qq, v, a) + model.damping * v
-        trq = (lim.tau_max**2 - tau**2).min(axis=1)
+        trq = torque_barrier(tau, lim)
 
         def full(x: NDArray[Any], fill: float) -> NDArray[Any]:
             out = np.full((b, T, *x.shape[1:]), fill, dtype=x.dtype)

@@ -32,7 +32,13 @@ from numpy.typing import NDArray
 
 from cadp_gym.robot.collision import BASE_LINKS, CAPSULES
 from cadp_gym.robot.kinematics import link_frames
-from cadp_gym.safety.barriers import BarrierValues, finite_differences
+from cadp_gym.safety.barriers import (
+    BarrierValues,
+    finite_differences,
+    joint_barrier,
+    torque_barrier,
+    velocity_barrier,
+)
 from cadp_gym.safety.field import TABLE
 from cadp_gym.safety.verify import Verifier
 from cadp_gym.scene import Obstacle, Scene
@@ -224,14 +230,12 @@ class SequentialVerifier(Verifier):
                 if pairs:
                     sdf[b, k], body[b, k], obst[b, k] = pairs[0][0], pairs[0][1], pairs[0][2]
                 values["collision"][b, k] = sdf[b, k] - lim.delta_safe
-                values["joint"][b, k] = float(np.min(np.minimum(qk - lim.q_min, lim.q_max - qk))) - lim.joint_margin
-                v_lim = lim.v_max
-                if lim.speed_zones:
-                    v_lim = float(lim.speed_limit(model.tcp(link_frames(qk))))
-                values["velocity"][b, k] = min(v_lim**2 - float(vk @ vk), float(np.min(lim.qd_max**2 - vk**2)))
+                values["joint"][b, k] = joint_barrier(qk, lim)
+                tcp = model.tcp(link_frames(qk)) if lim.speed_zones else None
+                values["velocity"][b, k] = velocity_barrier(vk, lim, tcp)
                 tau = model.rnea(qk[None], vk[None], ak[None])[0] + model.damping * vk
                 tau_all[b, k] = tau
-                values["torque"][b, k] = float(np.min(lim.tau_max**2 - tau**2))
+                values["torque"][b, k] = torque_barrier(tau, lim)
         return BarrierValues(
             values=values,
             sdf=sdf,

@@ -25,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers, BarrierValues
 from cadp_gym.safety.field import TABLE, ObstacleField
-from cadp_gym.safety.limits import SafetyLimits, SpeedLimitZone
+from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings, build_projection_qp, solve_projection
 from cadp_gym.safety.timing import braking_trajectory, time_scale
@@ -112,13 +112,12 @@ class EnforceResult:
 def _limits_from_env(env: Any) -> tuple[Scene, SafetyLimits, float, float]:
     """Scene, limits, sphere margin and time of a cadp_gym env (duck-typed: no gymnasium import)."""
     u = getattr(env, "unwrapped", env)
-    for attr in ("scene", "config", "time", "layout"):
+    for attr in ("config", "layout", "cover"):
         if not hasattr(u, attr):
             raise TypeError(f"from_env needs a cadp_gym FR3 env (missing attribute {attr!r}); got {type(env).__name__}")
-    c = u.config
-    zones = tuple(SpeedLimitZone(tuple(z.center), tuple(z.half_extents), float(z.v_max)) for z in u.layout.speed_zones)
-    limits = SafetyLimits(delta_safe=c.delta_safe, v_max=c.v_max, a_max=c.a_max, speed_zones=zones)
-    return u.scene, limits, float(c.sphere_eps), float(u.time)
+    if u.layout is None:
+        raise RuntimeError("from_env needs an env that has been reset (its scene and limits come with the layout)")
+    return u.scene, u.safety_limits, float(u.config.sphere_eps), float(u.time)
 
 
 class Verifier(abc.ABC):

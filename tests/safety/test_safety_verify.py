@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from safety_testlib import random_scene, random_trajectories, smoothstep_plan
@@ -176,7 +179,8 @@ def test_enforce_never_calls_an_unsafe_plan_ok() -> None:
 
 
 def test_from_env_takes_the_envs_limits_scene_and_time() -> None:
-    gym = pytest.importorskip("gymnasium")
+    import gymnasium as gym
+
     import cadp_gym  # noqa: F401
 
     env = gym.make("CADP-NarrowPassage-v0")
@@ -240,3 +244,26 @@ def test_time_scale_braking_and_resample() -> None:
     np.testing.assert_allclose(dense[0], SWEEP[0])
     np.testing.assert_allclose(dense[-1], SWEEP[-1])
     assert len(dense) == 124
+
+
+def test_from_env_needs_a_reset_env() -> None:
+    import gymnasium as gym
+
+    import cadp_gym  # noqa: F401
+
+    env = gym.make("CADP-Cluttered-v0")
+    with pytest.raises(RuntimeError, match="reset"):
+        BatchVerifier.from_env(env)
+    env.close()
+
+
+def test_verification_benchmark_short_run(tmp_path: Path) -> None:
+    from benchmarks.verification import main
+
+    args = ["--scenes", "1", "--reps", "2", "--seq-reps", "1", "--enforce-plans", "1", "--plans", "8"]
+    args += ["--out", str(tmp_path)]
+    assert main(args) == 0
+    r = json.loads((tmp_path / "verification.json").read_text())
+    assert r["verify_1_ms"] > 0 and r["speedup_single"] > 0
+    assert 0.0 <= r["agreement_64"] <= 1.0
+    assert "Table VII" in (tmp_path / "verification.md").read_text()
