@@ -182,7 +182,7 @@ def report(r: dict[str, Any]) -> str:
             f"| speed-up per trajectory at 64 | {r['speedup_per_trajectory_at_64']:.1f}x |",
             f"| update_scene + re-verify from waypoint 10 | {r['update_plus_reverify_ms']:.3f} ms "
             f"({r['update_scene_ms']:.3f} + {r['reverify_rest_ms']:.3f}) |",
-            f"| safe/unsafe verdicts equal to the exact reference (64 plans a layout) | {100 * r['agreement_64']:.1f} % "
+            f"| verdicts equal to the exact reference (64 plans a layout) | {100 * r['agreement_64']:.1f} % "
             f"({100 * r['unsafe_fraction_64']:.0f} % of plans unsafe) |",
             f"| plans the reference finds unsafe and the batch passes | {r['missed_violations_64']} |",
             f"| plans the batch rejects and the reference passes (the cover's 1 cm) | "
