@@ -91,6 +91,7 @@ def measure(
     n64 = min(64, plans)
     t1, t64, t1024, tseq, treverify, tupdate = [], [], [], [], [], []
     agree = n_unsafe = missed = alarms = 0
+    gaps: list[np.ndarray] = []
     for scene, qs, t_env in tqdm(cases, desc="scenes", leave=False):
         batch = BatchVerifier(scene, t0=t_env)
         seq = SequentialVerifier(scene, t0=t_env)
@@ -107,6 +108,8 @@ def measure(
         n_unsafe += int(np.sum(~rs.safe))
         missed += int(np.sum(rb.safe & ~rs.safe))  # unsafe by the exact check, safe by the batch: must be 0
         alarms += int(np.sum(~rb.safe & rs.safe))  # the sphere cover's conservatism
+        clear = rs.details.sdf >= 0
+        gaps.append((rs.details.sdf - rb.details.sdf)[clear])  # exact minus sphere-model distance
         for _ in range(max(3, reps // 5)):
             moved = _moved(scene, rng)
             t0 = time.perf_counter()
@@ -145,6 +148,8 @@ def measure(
         "agreement_64": agree / (n64 * n_scenes),
         "unsafe_fraction_64": n_unsafe / (n64 * n_scenes),
         "missed_violations_64": missed,
+        "sdf_underestimate_median_m": float(np.median(np.concatenate(gaps))),
+        "sdf_underestimate_max_m": float(np.max(np.concatenate(gaps))),
         "conservative_rejections_64": alarms / (n64 * n_scenes),
         "enforce_ms_median": med(tenf),
         "enforce_ms_worst": float(np.max(tenf)) if tenf else float("nan"),
@@ -185,6 +190,8 @@ def report(r: dict[str, Any]) -> str:
             f"| verdicts equal to the exact reference (64 plans a layout) | {100 * r['agreement_64']:.1f} % "
             f"({100 * r['unsafe_fraction_64']:.0f} % of plans unsafe) |",
             f"| plans the reference finds unsafe and the batch passes | {r['missed_violations_64']} |",
+            f"| sphere-model distance below the exact one (clear waypoints): median / max | "
+            f"{1e3 * r['sdf_underestimate_median_m']:.2f} / {1e3 * r['sdf_underestimate_max_m']:.2f} mm |",
             f"| plans the batch rejects and the reference passes (the cover's 1 cm) | "
             f"{100 * r['conservative_rejections_64']:.1f} % |",
             f"| enforce, {r['enforce_plans']} plans with 1-15 unsafe waypoints: median / worst | "
