@@ -53,6 +53,19 @@ class FR3EnvConfig:
     reward_collision: float = -1.0  # times cost_collision
     reward_action: float = -0.01  # times the mean squared normalised joint step
 
+    # Faults (the wrapper's robustness benchmark; zero = none): a torque disturbance drawn uniformly
+    # in +-fault_torque (N m) per joint and control tick; link masses and inertias of the simulated
+    # robot scaled by fault_mass_scale (controllers that use the nominal model see a mismatch);
+    # Gaussian noise of std fault_sensor_noise (rad) on the joint positions that the controller and
+    # the observation see (the constraints are judged on the true state).
+    # An obstacle due to appear while the robot is closer than this (m, sphere-cover distance)
+    # waits, one decision at a time, until the robot is clear: objects are not placed into the arm.
+    appear_clearance: float = 0.1
+
+    fault_torque: float = 0.0
+    fault_mass_scale: float = 1.0
+    fault_sensor_noise: float = 0.0
+
     max_obstacles: int = 12
     sphere_eps: float = 0.01  # m, the sphere cover's margin over the capsules
     render_width: int = 640
@@ -88,6 +101,11 @@ class FR3EnvConfig:
                 raise bad(name, "must be > 0")
         if not float(self.delta_safe) >= 0:
             raise bad("delta_safe", "must be >= 0")
+        for name in ("fault_torque", "fault_sensor_noise", "appear_clearance"):
+            if not float(getattr(self, name)) >= 0:
+                raise bad(name, "must be >= 0")
+        if not float(self.fault_mass_scale) > 0:
+            raise bad("fault_mass_scale", "must be > 0")
 
     @property
     def substeps(self) -> int:

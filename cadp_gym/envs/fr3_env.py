@@ -44,6 +44,7 @@ from cadp_gym.robot.collision import BASE_LINKS, CAPSULES, sphere_cover
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.robot.mjcf import MECHANICAL_STOP_MARGIN
 from cadp_gym.safety.barriers import joint_barrier, torque_barrier, velocity_barrier
+from cadp_gym.safety.control import Controller
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.scene import PackedScene, Scene
 
@@ -150,6 +151,14 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         self._buf_tau = np.zeros((c.ticks, 7))
         self._packed: tuple[float, PackedScene] | None = None
         self.layout: Layout | None = None
+        # A controller other than the built-in computed torque (see ``controller``), and a one-shot
+        # reference segment that replaces the action's (see ``override_segment``).
+        self.controller: Controller | None = None
+        self._override: tuple[FloatArray, FloatArray] | None = None
+        if c.fault_mass_scale != 1.0:
+            robot = self.world.robot_bodies
+            self.model.body_mass[robot] *= c.fault_mass_scale
+            self.model.body_inertia[robot] *= c.fault_mass_scale
 
     # ------------------------------------------------------------------ public attributes
     @property
@@ -300,10 +309,33 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             raise InvalidActionError("action contains NaN or inf")
         return np.clip(a, -1.0, 1.0)
 
+    def override_segment(self, q1: FloatArray, v1: FloatArray) -> None:
+        """Make the next ``step`` follow the cubic segment from the current reference state to
+        ``(q1, v1)`` (joint positions and velocities at the end of the decision period) instead of
+        the one its action asks for; the action is still validated and scored. One step only.
+
+        This is how a safety layer (``CADPSafetyWrapper``) drives the env through the wrappers
+        above it (``TimeLimit`` still counts the step)."""
+        q1 = np.asarray(q1, dtype=np.float64).reshape(7)
+        v1 = np.asarray(v1, dtype=np.float64).reshape(7)
+        if not (np.all(np.isfinite(q1)) and np.all(np.isfinite(v1))):
+            raise InvalidActionError("override_segment needs finite q1 and v1")
+        self._override = (q1.copy(), v1.copy())
+
+    @property
+    def reference_state(self) -> tuple[FloatArray, FloatArray]:
+        """The reference's current position and velocity ``(q, qdot)``, ``(7,)`` each: where the
+        next segment starts."""
+        return self._q_target.copy(), self._v_target.copy()
+
     def _segment(self, a: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """The new target ``q1`` and the reference segment's end velocities ``v0, v1``."""
         c = self.config
         q0, q = self._q_target, self.data.qpos[:7]
+        if self._override is not None:
+            q_over, v_over = self._override
+            self._override = None
+            return q0, np.clip(q_over, _Q_LO, _Q_HI), self._v_target, v_over
         if c.action_mode == "joint_delta":
             q1 = q0 + a * self._step_max
             v1 = None
@@ -321,12 +353,28 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             v0 = self._v_target
         return q0, q1, v0, v1
 
+    def _postpone_appearances(self) -> None:
+        """Obstacles due in this decision period wait while the robot is within ``appear_clearance``."""
+        assert self.layout is not None
+        t = self.data.time
+        due = self.world.pending(t, t + self.config.dt)
+        if due.size == 0:
+            return
+        centers = self.cover.world_centers(self.data.qpos[None, :7])[0]  # (S, 3)
+        for k in due:
+            ob = self.layout.scene.obstacles[int(k)]
+            clear = float(np.min(ob.signed_distance(centers, ob.appear_time) - self.cover.radii))
+            if clear < self.config.appear_clearance:
+                self.world.postpone(int(k), t + self.config.dt)
+                self._packed = None
+
     def step(self, action: NDArray[np.float32]) -> tuple[dict[str, NDArray[Any]], float, bool, bool, dict[str, Any]]:
         if self.layout is None:
             raise RuntimeError("call reset() before step()")
         a = self._validate_action(action)
         c = self.config
         m, d = self.model, self.data
+        self._postpone_appearances()
         q0, q1, v0, v1 = self._segment(a)
         coeff = np.stack([q0, v0, q1, v1])  # (4, 7)
         q_ref, qd_ref, qdd_ref = self._h @ coeff, self._dh @ coeff, self._ddh @ coeff
@@ -341,18 +389,27 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         step = mujoco.mj_step
         collision_steps = 0
         i = 0
+        controller = self.controller
+        noise, disturb = c.fault_sensor_noise, c.fault_torque
+        rng = self.np_random
         for k in range(c.ticks):
             if moving:
                 self.world.place_obstacles(d.time)
-            np.subtract(q_ref[k], q, out=qdd)
-            qdd *= kp
-            qdd += kd * (qd_ref[k] - qd)
-            qdd += qdd_ref[k]
-            mujoco.mj_mulM(m, d, tau, qdd)
-            tau += bias
-            tau += damping * qd
+            q_meas = q + rng.normal(0.0, noise, 7) if noise else q
+            if controller is not None:
+                tau[:] = controller(d.time, np.array(q_meas), np.array(qd), q_ref[k], qd_ref[k], qdd_ref[k])
+            else:
+                np.subtract(q_ref[k], q_meas, out=qdd)
+                qdd *= kp
+                qdd += kd * (qd_ref[k] - qd)
+                qdd += qdd_ref[k]
+                mujoco.mj_mulM(m, d, tau, qdd)
+                tau += bias
+                tau += damping * qd
             buf_tau[k] = tau
             np.clip(tau, -tau_max, tau_max, out=ctrl)
+            if disturb:
+                d.qfrc_applied[:7] = rng.uniform(-disturb, disturb, 7)
             for _ in range(sub):
                 step(m, d)
                 if d.ncon:
@@ -442,8 +499,9 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             rows[k, 7:11] = ob.quat
             rows[k, 11:14] = ob.size
             rows[k, 14:17] = ob.velocity
+        noise = self.config.fault_sensor_noise
         return {
-            "qpos": np.array(d.qpos[:7]),
+            "qpos": np.array(d.qpos[:7]) + (self.np_random.normal(0.0, noise, 7) if noise else 0.0),
             "qvel": np.array(d.qvel[:7]),
             "ee_pos": self._ee(),
             "goal": np.array(self.layout.goal, dtype=np.float64),

@@ -98,6 +98,11 @@ class World:
         self.site_ee = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ee")
         self.site_goal = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "goal")
         self.geom_table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
+        # The moving bodies of the robot (links 1-7 and the tool), e.g. for a mass mismatch.
+        self.robot_bodies = np.array(
+            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"link{i}") for i in range(1, 8)]
+            + [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tool")]
+        )
         self.slot_geom = np.array(
             [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"obstacle{k}") for k in range(max_obstacles)]
         )
@@ -167,6 +172,15 @@ class World:
         if absent.any():
             pos[absent] = PARK_POSITION
         return pos
+
+    def pending(self, t0: float, t1: float) -> NDArray[np.intp]:
+        """Slots whose obstacle appears in ``(t0, t1]``."""
+        a = self._appear[: self.n_active]
+        return np.flatnonzero((a > t0) & (a <= t1))
+
+    def postpone(self, slot: int, t: float) -> None:
+        """Make the obstacle of ``slot`` appear at ``t`` instead (not before)."""
+        self._appear[slot] = max(float(self._appear[slot]), t)
 
     def present(self, t: float) -> NDArray[np.bool_]:
         """``(max_obstacles,)`` which slots hold an obstacle that exists at time ``t``."""

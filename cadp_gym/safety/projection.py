@@ -56,6 +56,7 @@ class ProjectionSettings:
     activation: float = 0.05  # m: pairs closer than delta_safe + activation become rows
     pairs_per_waypoint: int = 8
     max_iterations: int = 8  # re-linearisations
+    dynamics: bool = True  # velocity and acceleration rows (no time scaling needed afterwards)
     osqp_eps: float = 1e-6
     osqp_max_iter: int = 10000
 
@@ -86,16 +87,81 @@ def _smoothness(T: int) -> sp.csr_matrix:
     return sp.kron(D, sp.eye(7), format="csr")
 
 
+def _dynamics_rows(
+    q_lin: FloatArray,
+    dt: FloatArray,
+    limits: SafetyLimits,
+    qd0: FloatArray | None,
+    v_lim: FloatArray | None,
+) -> tuple[sp.csc_matrix, FloatArray, FloatArray]:
+    r"""Velocity and acceleration rows ``(A, l, u)`` over the ``(B, T, 7)`` waypoints.
+
+    Per joint and segment :math:`|q_{k+1} - q_k| \le \dot q^{max} dt`; per segment the norm,
+    linearised along the current segment direction :math:`u_k`,
+    :math:`u_k^T (q_{k+1} - q_k) \le v_{max} dt`; per joint the finite-difference accelerations of
+    :func:`~cadp_gym.safety.barriers.finite_differences` within :math:`\pm a_{max}`."""
+    B, T, J = q_lin.shape
+    blocks, lows, highs = [], [], []
+    eye = sp.eye(J, format="csr")
+    for b in range(B):
+        h = float(dt[b])
+        rows, lo, hi = [], [], []
+        if T >= 2:
+            D1 = sp.diags([-np.ones(T - 1), np.ones(T - 1)], [0, 1], shape=(T - 1, T), format="csr")
+            rows.append(sp.kron(D1, eye))
+            v_joint = np.minimum(limits.qd_max, limits.v_max if v_lim is None else float(np.min(v_lim[b])))
+            bound = np.tile(v_joint * h, T - 1)  # |v|_2 <= v_max bounds every joint too
+            lo.append(-bound)
+            hi.append(bound)
+            diff = np.diff(q_lin[b], axis=0)  # (T-1, 7)
+            norm = np.linalg.norm(diff, axis=1, keepdims=True)
+            u = np.where(norm > 1e-9, diff / np.maximum(norm, 1e-12), 0.0)
+            R = sp.lil_matrix((T - 1, T * J))
+            for k in range(T - 1):
+                R[k, k * J : (k + 1) * J] = -u[k]
+                R[k, (k + 1) * J : (k + 2) * J] = u[k]
+            rows.append(R.tocsr())
+            vl = np.full(T - 1, limits.v_max) if v_lim is None else np.minimum(v_lim[b, :-1], v_lim[b, 1:])
+            lo.append(np.full(T - 1, -np.inf))
+            hi.append(vl * h)
+        if T >= 3:
+            D2 = sp.diags(
+                [np.ones(T - 2), -2 * np.ones(T - 2), np.ones(T - 2)], [0, 1, 2], shape=(T - 2, T), format="csr"
+            )
+            end = sp.csr_matrix(([0.5, -1.0, 0.5], ([0, 0, 0], [T - 3, T - 2, T - 1])), shape=(1, T))
+            rows.append(sp.kron(sp.vstack([D2, end]), eye))
+            acc = np.full((T - 1) * J, limits.a_max * h * h)
+            lo.append(-acc)
+            hi.append(acc)
+            if qd0 is not None:  # qdd_0 = ((q_2 - q_0) / (2 dt) - qd0) / dt
+                S = sp.csr_matrix(([-0.5, 0.5], ([0, 0], [0, 2])), shape=(1, T))
+                rows.append(sp.kron(S, eye))
+                lo.append(qd0[b] * h - limits.a_max * h * h)
+                hi.append(qd0[b] * h + limits.a_max * h * h)
+        if rows:
+            blocks.append(sp.vstack(rows, format="csr"))
+            lows.append(np.concatenate(lo))
+            highs.append(np.concatenate(hi))
+    if not blocks:
+        return sp.csc_matrix((0, B * T * J)), np.zeros(0), np.zeros(0)
+    return sp.block_diag(blocks, format="csc"), np.concatenate(lows), np.concatenate(highs)
+
+
 def build_projection_qp(
     q_ref: FloatArray,
     q_lin: FloatArray,
     pairs: CollisionPairs,
     limits: SafetyLimits,
     settings: ProjectionSettings,
+    dt: FloatArray | None = None,
+    qd0: FloatArray | None = None,
+    v_lim: FloatArray | None = None,
 ) -> ProjectionQP:
     """The QP of the module docstring for plans ``q_ref`` ``(B, T, 7)`` linearised at ``q_lin``
     (same shape), with the collision rows of ``pairs`` (``waypoint`` flat in ``B * T``; pairs on
-    a start waypoint are dropped, since the start cannot move)."""
+    a start waypoint are dropped, since the start cannot move). With ``settings.dynamics`` and the
+    periods ``dt`` ``(B,)``, also the velocity and acceleration rows of :func:`_dynamics_rows`
+    (``qd0`` ``(B, 7)`` the start velocities, ``v_lim`` ``(B, T)`` the norm bound per waypoint)."""
     B, T, J = q_ref.shape
     n = B * T * J
     w, lam = settings.deviation_weight, settings.smoothness_weight
@@ -125,6 +191,11 @@ def build_projection_qp(
     A = sp.vstack([sp.eye(n + m, format="csc"), sp.hstack([G, sp.eye(m)])], format="csc")
     l = np.concatenate([lo.reshape(-1), np.zeros(m), lo_c])
     u = np.concatenate([hi.reshape(-1), np.full(2 * m, np.inf)])
+    if settings.dynamics and dt is not None:
+        Ad, ld, ud = _dynamics_rows(q_lin, dt, limits, qd0, v_lim)
+        A = sp.vstack([A, sp.hstack([Ad, sp.csc_matrix((Ad.shape[0], m))])], format="csc")
+        l = np.concatenate([l, ld])
+        u = np.concatenate([u, ud])
     return ProjectionQP(P=P, c=c, A=A, l=l, u=u, shape=(B, T, J), n_collision=m)
 
 

@@ -438,5 +438,8 @@ class BatchVerifier(Verifier):
         pairs = self.barriers.collision_pairs(
             q_lin.reshape(-1, 7), times, self.limits.delta_safe + st.activation, st.pairs_per_waypoint
         )
-        qp = build_projection_qp(q_ref, q_lin, pairs, self.limits, st)
+        v_lim = None
+        if self.limits.speed_zones:
+            v_lim = self.limits.speed_limit(self.model.tcp(self.model.frames(q_lin)))
+        qp = build_projection_qp(q_ref, q_lin, pairs, self.limits, st, dt=dt, qd0=qd0, v_lim=v_lim)
         return solve_projection(qp, q_lin, st)

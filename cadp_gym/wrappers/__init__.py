@@ -1,0 +1,5 @@
+"""Gymnasium wrappers over the cadp_gym environments, thin over :mod:`cadp_gym.safety`."""
+
+from cadp_gym.wrappers.safety import CADPSafetyWrapper, WrapperConfig, scene_from_observation
+
+__all__ = ["CADPSafetyWrapper", "WrapperConfig", "scene_from_observation"]

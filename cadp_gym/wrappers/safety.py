@@ -1,0 +1,400 @@
+r"""``CADPSafetyWrapper``: any agent's actions, executed only along verified plans.
+
+The invariant. After every decision the wrapper holds a *committed plan*: waypoints
+:math:`(q_k, \dot q_k)` a decision period apart, starting at the env's reference state and ending
+at rest, every dense sample of which (the cubic segments the env will execute, ``substeps`` per
+period) passed the batch verifier with the wrapper's margins. Each decision:
+
+1. the agent's action becomes a *candidate*: one segment to the target it asks for, followed by a
+   braking continuation at ``a_max`` to rest;
+2. the candidate is verified (Algorithm 1, stages 1-2) against the obstacles observed now, moving
+   obstacles at their predicted positions; if unsafe, its target is projected (stages 3-4) and the
+   candidate rebuilt and verified again;
+3. a verified candidate becomes the committed plan; otherwise the wrapper keeps the previous
+   committed plan, whose next segment is the start of its verified stop, after re-verifying its
+   rest against the current observation (if an obstacle has moved into it, its waypoints are
+   projected, and failing that the robot brakes along its current path: ``fallback`` says so);
+4. the env executes the plan's first segment with the wrapper's controller.
+
+By induction from the rest state at reset, the executed reference is always the head of a verified
+plan that ends at rest: a verified stop exists from wherever the robot is. The controller keeps the
+robot within a small tube of that reference (``cadp_gym.safety.smc``), which the margins cover.
+The guarantee is as strong as the verifier's model: the sphere cover (sound while clear), the
+dense sampling of the segments (``substeps``), and obstacles that move as observed.
+
+A NaN/inf action or a failing solver never reaches the robot: the step continues the committed
+plan, with a ``RuntimeWarning`` and the reason in ``info["cadp"]["fallback"]``; a wrong shape
+raises ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+from cadp_gym.exceptions import InvalidActionError
+from cadp_gym.robot import fr3
+from cadp_gym.safety.barriers import BARRIER_NAMES
+from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
+from cadp_gym.safety.control import ComputedTorque, Controller
+from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.smc import SlidingModeController
+from cadp_gym.safety.timing import braking_trajectory, resample
+from cadp_gym.safety.verify import BatchVerifier
+from cadp_gym.scene import Obstacle, ObstacleType, Scene
+
+__all__ = ["CADPSafetyWrapper", "WrapperConfig", "scene_from_observation"]
+
+FloatArray = NDArray[np.float64]
+ControllerName = Literal["smc", "clf_cbf_qp", "nominal"]
+_TYPES: tuple[ObstacleType, ...] = ("box", "sphere", "cylinder", "capsule")
+
+
+@dataclass(frozen=True)
+class WrapperConfig:
+    """Margins, resolution and controller of :class:`CADPSafetyWrapper`.
+
+    ``min_clearance`` (m) is the collision margin where the env's ``delta_safe`` is smaller (the
+    narrow passage uses 0); ``joint_margin`` (rad) keeps the plan off the joint limits;
+    ``torque_headroom`` and ``velocity_headroom`` scale the limits the plan is verified against,
+    leaving the rest to the controller's feedback and to the tracking error.
+    """
+
+    controller: ControllerName = "smc"
+    min_clearance: float = 0.01
+    joint_margin: float = 0.02
+    torque_headroom: float = 0.8
+    velocity_headroom: float = 0.9
+    substeps: int = 5
+    horizon: float = 1.5  # s: a plan is verified with its final rest held at least this long
+    project: bool = True
+    controller_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.controller not in ("smc", "clf_cbf_qp", "nominal"):
+            raise ValueError(
+                f"WrapperConfig.controller must be 'smc', 'clf_cbf_qp' or 'nominal', got {self.controller!r}"
+            )
+        if not (0 < self.torque_headroom <= 1 and 0 < self.velocity_headroom <= 1):
+            raise ValueError("WrapperConfig.torque_headroom and velocity_headroom must lie in (0, 1]")
+        if self.min_clearance < 0 or self.joint_margin < 0 or self.substeps < 1:
+            raise ValueError("WrapperConfig: min_clearance, joint_margin >= 0 and substeps >= 1")
+
+
+def scene_from_observation(obs: dict[str, NDArray[Any]], table_height: float | None) -> Scene:
+    """The obstacles an observation shows (``obstacles`` rows with ``obstacle_mask`` set), posed at
+    the observation's time (``t = 0`` of the returned scene) with their observed velocities."""
+    rows = np.asarray(obs["obstacles"])
+    obstacles = []
+    for k in np.flatnonzero(np.asarray(obs["obstacle_mask"])):
+        r = rows[k]
+        kind = _TYPES[int(np.argmax(r[:4]))]
+        obstacles.append(Obstacle(kind, r[4:7], r[11:14], r[7:11], r[14:17], name=f"obstacle{k}"))
+    return Scene(obstacles, table_height=table_height)
+
+
+def _hermite_samples(q0: FloatArray, v0: FloatArray, q1: FloatArray, v1: FloatArray, dt: float, n: int) -> FloatArray:
+    """``n`` samples ``(n, 7)`` of the cubic from ``(q0, v0)`` to ``(q1, v1)`` over ``dt`` at
+    ``s = 1/n, 2/n, ..., 1`` (the segment the env executes)."""
+    s = (np.arange(1, n + 1) / n)[:, None]
+    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+    return h00 * q0 + h10 * dt * v0 + h01 * q1 + h11 * dt * v1
+
+
+class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any]):
+    """Wrap a cadp_gym FR3 env so that no action can make it collide or violate a limit.
+
+    Same observation and action spaces as the wrapped env; ``info["cadp"]`` reports what the
+    safety layer did (see :meth:`step`). The wrapper installs its controller in the env.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], config: WrapperConfig | None = None) -> None:
+        super().__init__(env)
+        u: Any = env.unwrapped
+        for attr in ("override_segment", "config", "controller", "cover"):
+            if not hasattr(u, attr):
+                raise TypeError(
+                    f"CADPSafetyWrapper needs a cadp_gym FR3 env (missing {attr!r}), got {type(u).__name__}"
+                )
+        self.config = WrapperConfig() if config is None else config
+        if not isinstance(self.config, WrapperConfig):
+            raise TypeError(f"config must be a WrapperConfig, got {type(config).__name__}")
+        c = u.config
+        self._mode = c.action_mode
+        self._dt = c.dt
+        self._step = c.max_joint_speed * c.dt
+        self._n = self.config.substeps
+        self.controller: Controller = self._make_controller()
+        u.controller = self.controller
+        self._plan = np.zeros((0, 2, 7))  # committed waypoints after the reference state: (q, qd)
+        self._verifier: BatchVerifier | None = None
+        self._limits: SafetyLimits | None = None
+
+    def _make_controller(self) -> Controller:
+        kw = self.config.controller_kwargs
+        name = self.config.controller
+        if name == "smc":
+            return SlidingModeController(**kw)
+        if name == "nominal":
+            return ComputedTorque(**kw)
+        return CLFCBFQP(**kw)
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        u: Any = self.env.unwrapped
+        base: SafetyLimits = u.safety_limits
+        cfg = self.config
+        self._limits = base.replace(
+            delta_safe=max(base.delta_safe, cfg.min_clearance),
+            joint_margin=cfg.joint_margin,
+            v_max=base.v_max * cfg.velocity_headroom,
+            qd_max=base.qd_max * cfg.velocity_headroom,
+            tau_max=base.tau_max * cfg.torque_headroom,
+            speed_zones=tuple(
+                z.__class__(z.center, z.half_extents, z.v_max * cfg.velocity_headroom) for z in base.speed_zones
+            ),
+        )
+        self._table = u.scene.table_height
+        self._verifier = BatchVerifier(scene_from_observation(obs, self._table), self._limits, t0=0.0)
+        self.controller.reset()
+        if isinstance(self.controller, CLFCBFQP):
+            self.controller.set_scene(self._verifier.barriers, u.time)
+        self._plan = np.zeros((0, 2, 7))
+        self._obs = obs
+        info["cadp"] = self._cadp_info(False, 0.0, None, "not needed", 0.0, 0.0, float("nan"))
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        u: Any = self.env.unwrapped
+        assert self._verifier is not None
+        a = np.asarray(action, dtype=np.float64)
+        shape = self.env.action_space.shape
+        if a.shape != shape:
+            raise InvalidActionError(f"action must have shape {shape}, got {a.shape}")
+        tic = time.perf_counter()
+        obs_scene = scene_from_observation(self._obs, self._table)
+        self._verifier.update_scene(obs_scene, t0=0.0)
+        q0, v0 = u.reference_state
+        fallback: str | None = None
+        status = "not needed"
+        min_b = float("nan")
+        intervened = False
+        chosen: FloatArray | None = None
+        if not np.all(np.isfinite(a)):
+            fallback = "non-finite action"
+        else:
+            a = np.clip(a, -1.0, 1.0)
+            q1, v1 = self._shape(q0, v0, self._target(a, q0)[0])
+            cand = self._candidate(q0, v0, q1, v1)
+            ok, min_b = self._verify(q0, v0, cand)
+            if ok:
+                chosen = cand
+            elif self.config.project:
+                intervened = True
+                try:
+                    proj, status = self._project(q0, v0, q1, v1)
+                except Exception as e:  # a solver failure must not reach the robot
+                    proj, status = None, f"projection error: {type(e).__name__}: {e}"
+                if proj is not None:
+                    chosen, min_b = proj
+                else:
+                    fallback = f"unsafe action, projection failed ({status})"
+            else:
+                intervened = True
+                fallback = "unsafe action"
+        if chosen is None:
+            intervened = True
+            chosen, why, min_b = self._continue_committed(q0, v0)
+            if why:
+                fallback = f"{fallback}; {why}" if fallback else why
+            if fallback and "non-finite" in fallback:
+                warnings.warn(
+                    f"CADPSafetyWrapper: {fallback}; continuing the verified plan", RuntimeWarning, stacklevel=2
+                )
+        if isinstance(self.controller, CLFCBFQP):
+            self.controller.set_scene(self._verifier.barriers, u.time)
+        verification_ms = 1e3 * (time.perf_counter() - tic)
+        q1, v1 = chosen[0]
+        wanted = self._target(np.clip(np.nan_to_num(a), -1, 1), q0)[0] if np.all(np.isfinite(a)) else q1
+        correction = float(np.linalg.norm(q1 - wanted))
+        u.override_segment(q1, v1)
+        self._plan = chosen[1:]
+        t_ctrl = _Timed(self.controller)
+        u.controller = t_ctrl
+        try:
+            obs, reward, terminated, truncated, info = self.env.step(
+                np.where(np.isfinite(a), a, 0.0).astype(np.float32)
+            )
+        finally:
+            u.controller = self.controller
+        self._obs = obs
+        info["cadp"] = self._cadp_info(intervened, correction, fallback, status, verification_ms, t_ctrl.ms, min_b)
+        return obs, float(reward), terminated, truncated, info
+
+    # ------------------------------------------------------------------ plans
+    def _target(self, a: FloatArray, q0: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The segment end the agent asks for: position and velocity."""
+        if self._mode == "joint_delta":
+            q1 = q0 + a * self._step
+            return q1, (q1 - q0) / self._dt
+        wp = fr3.Q_MIN + (a + 1.0) * 0.5 * (fr3.Q_MAX - fr3.Q_MIN)
+        q1 = wp[0]
+        v1 = (wp[1] - q0) / (2 * self._dt) if len(wp) > 1 else np.zeros(7)
+        return q1, v1
+
+    def _shape(self, q0: FloatArray, v0: FloatArray, q1: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The segment end that follows the agent's target ``q1`` within the plan's velocity and
+        acceleration bounds: desired velocity ``(q1 - q0) / dt`` scaled into the speed limits (norm,
+        per joint, speed zones), reached from ``v0`` with at most ``a_max`` (infinity norm), and
+        ``q1' = q0 + (v0 + v1') dt / 2`` so that the cubic segment has constant acceleration (no
+        velocity overshoot between the waypoints)."""
+        assert self._limits is not None
+        lim = self._limits
+        v_des = (q1 - q0) / self._dt
+        v_lim = lim.v_max
+        if lim.speed_zones:
+            from cadp_gym.robot.kinematics import tcp_position
+
+            v_lim = float(np.min(lim.speed_limit(tcp_position(np.stack([q0, q1])))))
+        k = max(float(np.linalg.norm(v_des)) / v_lim, float(np.max(np.abs(v_des) / lim.qd_max)), 1.0)
+        dv = v_des / k - v0
+        k_a = max(float(np.max(np.abs(dv))) / (lim.a_max * self._dt), 1.0)
+        v1 = v0 + dv / k_a
+        return q0 + 0.5 * (v0 + v1) * self._dt, v1
+
+    def _candidate(self, q0: FloatArray, v0: FloatArray, q1: FloatArray, v1: FloatArray) -> FloatArray:
+        """Waypoints ``(K, 2, 7)``: the segment end ``(q1, v1)``, then a stop at ``a_max``."""
+        assert self._limits is not None
+        a_max = self._limits.a_max
+        t_stop = float(np.max(np.abs(v1))) / a_max
+        n = max(1, math.ceil(t_stop / self._dt)) + 1
+        qs = braking_trajectory(q1, v1, self._dt, n + 1, a_max, self._limits.q_min, self._limits.q_max)[1:]
+        ts = self._dt * np.arange(1, n + 1)[:, None]
+        vs = v1 * np.clip(1.0 - ts / max(t_stop, 1e-12), 0.0, 1.0) if t_stop > 0 else np.zeros((n, 7))
+        head = np.stack([q1, v1])[None]
+        return np.concatenate([head, np.stack([qs, vs], axis=1)], axis=0)
+
+    def _dense(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> FloatArray:
+        """The executed reference of ``plan`` sampled ``substeps`` times a period: ``(1 + K n, 7)``."""
+        pts = [q0[None]]
+        qa, va = q0, v0
+        for qb, vb in plan:
+            pts.append(_hermite_samples(qa, va, qb, vb, self._dt, self._n))
+            qa, va = qb, vb
+        return np.concatenate(pts, axis=0)
+
+    def _held(self, plan: FloatArray) -> FloatArray:
+        """``plan`` with its last waypoint held at rest until it spans ``horizon`` seconds, so that
+        obstacles moving towards the stopped robot are seen early enough to dodge."""
+        need = math.ceil(self.config.horizon / self._dt - 1e-9) - len(plan)
+        if need <= 0:
+            return plan
+        rest = np.stack([plan[-1, 0], np.zeros(7)])[None].repeat(need, axis=0)
+        return np.concatenate([plan, rest], axis=0)
+
+    def _verify(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[bool, float]:
+        assert self._verifier is not None
+        dense = self._dense(q0, v0, self._held(plan))
+        rep = self._verifier.verify(dense, self._dt / self._n, qd0=v0)
+        b = min(float(np.min(rep.barriers[name])) for name in BARRIER_NAMES)
+        return bool(rep.safe[0]), b
+
+    def _project(
+        self, q0: FloatArray, v0: FloatArray, q1: FloatArray, v1: FloatArray
+    ) -> tuple[tuple[FloatArray, float] | None, str]:
+        """Algorithm 1 on the candidate's waypoints; the projected segment end, rebuilt with its
+        own stop and verified densely (with its smallest barrier), or None."""
+        assert self._verifier is not None
+        cand = self._held(self._candidate(q0, v0, q1, v1))
+        coarse = np.concatenate([q0[None], cand[:, 0]], axis=0)
+        res = self._verifier.enforce(coarse, self._dt, qd0=v0)
+        if res.ok[0]:  # the whole projected plan, e.g. a dodge of a moving obstacle
+            alt = self._plan_from(res.q[0], float(res.dt[0]))
+            ok, b = self._verify(q0, v0, alt)
+            if ok:
+                return (alt, b), res.solver_status
+        if not res.projected[0]:
+            return None, res.solver_status
+        q1p = res.q[0, 1]
+        for scale in (1.0, 0.5, 0.25):  # the projected target, then slower versions of it
+            alt = self._candidate(q0, v0, *self._shape(q0, v0, q0 + scale * (q1p - q0)))
+            ok, b = self._verify(q0, v0, alt)
+            if ok:
+                return (alt, b), res.solver_status
+        return None, res.solver_status
+
+    def _continue_committed(self, q0: FloatArray, v0: FloatArray) -> tuple[FloatArray, str | None, float]:
+        """The committed plan's rest (its verified stop), re-verified now; an evasive or a bare
+        stop if the scene has changed under it."""
+        plan = self._plan
+        if len(plan) == 0:
+            plan = np.stack([q0, np.zeros(7)])[None]  # at rest: hold
+        ok, b = self._verify(q0, v0, plan)
+        if ok:
+            return plan, None, b
+        if self.config.project:
+            assert self._verifier is not None
+            coarse = np.concatenate([q0[None], self._held(plan)[:, 0]], axis=0)
+            res = self._verifier.enforce(coarse, self._dt, qd0=v0)
+            if res.ok[0]:
+                alt = self._plan_from(res.q[0], float(res.dt[0]))
+                ok2, b2 = self._verify(q0, v0, alt)
+                if ok2:
+                    return alt, "the committed stop became unsafe; evasive stop", b2
+        return plan, "the committed stop became unsafe and no evasive stop verified; braking", b
+
+    def _plan_from(self, q: FloatArray, dt: float) -> FloatArray:
+        """Waypoints ``(T, 7)`` from the reference state at period ``dt`` (Algorithm 1's output) as
+        a plan at the env's period: re-sampled, central-difference velocities, at rest at the end."""
+        qs = resample(q, dt, self._dt) if abs(dt - self._dt) > 1e-12 else q
+        v = np.gradient(qs, self._dt, axis=0)
+        v[-1] = 0.0
+        return np.stack([qs[1:], v[1:]], axis=1)
+
+    def _cadp_info(
+        self,
+        intervened: bool,
+        correction: float,
+        fallback: str | None,
+        status: str,
+        verification_ms: float,
+        control_ms: float,
+        min_barrier: float,
+    ) -> dict[str, Any]:
+        return {
+            "intervened": bool(intervened),
+            "correction_norm": float(correction),
+            "min_barrier": float(min_barrier),
+            "verification_ms": float(verification_ms),
+            "control_ms": float(control_ms),
+            "fallback": fallback,
+            "solver_status": status,
+        }
+
+
+class _Timed:
+    """A controller that adds up the time spent in it (ms)."""
+
+    def __init__(self, inner: Controller) -> None:
+        self.inner = inner
+        self.ms = 0.0
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def __call__(
+        self, t: float, q: FloatArray, qd: FloatArray, q_ref: FloatArray, qd_ref: FloatArray, qdd_ref: FloatArray
+    ) -> FloatArray:
+        t0 = time.perf_counter()
+        out = self.inner(t, q, qd, q_ref, qd_ref, qdd_ref)
+        self.ms += 1e3 * (time.perf_counter() - t0)
+        return out
