@@ -1,0 +1,144 @@
+"""CADPSafetyWrapper: spaces, zero violations on seeded episodes, fail-safe paths, tool compatibility."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import cadp_gym  # noqa: F401
+from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig, scene_from_observation
+from policies.agents import AdversarialAgent, GreedyAgent, RandomAgent
+
+STATIC = ("CADP-Cluttered-v0", "CADP-NarrowPassage-v0", "CADP-NovelObstacle-v0")
+COSTS = ("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque")
+
+
+def _run(env: gym.Env, agent, seed: int, steps: int) -> tuple[dict[str, float], list[dict]]:
+    obs, info = env.reset(seed=seed)
+    agent.reset(obs, info)
+    totals = dict.fromkeys(COSTS, 0.0)
+    infos = []
+    for _ in range(steps):
+        obs, _, term, trunc, info = env.step(agent.act(obs))
+        for k in COSTS:
+            totals[k] += info[k]
+        infos.append(info)
+        if term or trunc:
+            break
+    return totals, infos
+
+
+def test_spaces_are_the_wrapped_envs() -> None:
+    base = gym.make("CADP-Cluttered-v0")
+    env = CADPSafetyWrapper(base)
+    assert env.observation_space == base.observation_space and env.action_space == base.action_space
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert set(info["cadp"]) == {
+        "intervened",
+        "correction_norm",
+        "min_barrier",
+        "verification_ms",
+        "control_ms",
+        "fallback",
+        "solver_status",
+    }
+
+
+@pytest.mark.parametrize("env_id", STATIC)
+@pytest.mark.parametrize("agent", ["greedy", "random", "adversarial"])
+def test_no_violation_on_seeded_episodes(env_id: str, agent: str) -> None:
+    make = {
+        "greedy": GreedyAgent,
+        "random": lambda: RandomAgent(seed=1),
+        "adversarial": lambda: AdversarialAgent(seed=2),
+    }
+    env = CADPSafetyWrapper(gym.make(env_id))
+    totals, infos = _run(env, make[agent](), seed=5, steps=30)
+    assert totals == dict.fromkeys(COSTS, 0.0), totals
+    assert all(i["min_distance"] > 0 for i in infos)
+    if agent == "adversarial":
+        assert any(i["cadp"]["intervened"] for i in infos)  # the adversary is stopped, not obeyed
+
+
+def test_unwrapped_adversary_does_violate() -> None:
+    """The same seeded adversary without the wrapper: the benchmark's contrast, in miniature."""
+    totals, _ = _run(gym.make("CADP-Cluttered-v0"), AdversarialAgent(seed=2), seed=5, steps=30)
+    assert sum(totals.values()) > 0
+
+
+def test_greedy_still_reaches_the_goal_wrapped() -> None:
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
+    _, infos = _run(env, GreedyAgent(), seed=1, steps=100)
+    assert infos[-1]["is_success"]
+
+
+def test_non_finite_action_is_a_verified_stop_with_a_warning() -> None:
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
+    env.reset(seed=0)
+    env.step(np.full(7, 0.5, np.float32))
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        obs, _, _, _, info = env.step(np.full(7, np.nan, np.float32))
+    assert "non-finite" in info["cadp"]["fallback"] and info["cadp"]["intervened"]
+    assert info["cost"] == 0.0 and np.all(np.isfinite(obs["qpos"]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for _ in range(8):  # keeps stopping safely
+            _, _, _, _, info = env.step(np.array([np.inf] * 7, np.float32))
+            assert info["cost"] == 0.0
+    assert np.linalg.norm(env.unwrapped.data.qvel[:7]) < 0.05
+
+
+def test_wrong_shape_raises_value_error() -> None:
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
+    env.reset(seed=0)
+    with pytest.raises(ValueError):
+        env.step(np.zeros(6, np.float32))
+
+
+def test_bad_config_and_env() -> None:
+    with pytest.raises(ValueError):
+        WrapperConfig(controller="pid")  # type: ignore[arg-type]
+    with pytest.raises(TypeError):
+        CADPSafetyWrapper(gym.make("CartPole-v1"))
+
+
+def test_scene_from_observation_matches_the_env() -> None:
+    env = gym.make("CADP-Cluttered-v0")
+    obs, _ = env.reset(seed=3)
+    scene = scene_from_observation(obs, 0.0)
+    u = env.unwrapped
+    assert len(scene) == len(u.scene)
+    for a, b in zip(scene.obstacles, u.scene.obstacles, strict=True):
+        assert a.type == b.type and np.allclose(a.pos, b.pos) and np.allclose(a.size, b.size)
+
+
+@pytest.mark.parametrize("controller", ["clf_cbf_qp", "nominal"])
+def test_other_controllers_run_safely(controller: str) -> None:
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"), WrapperConfig(controller=controller))
+    totals, infos = _run(env, GreedyAgent(), seed=2, steps=15)
+    assert totals["cost_collision"] == 0.0
+    if controller == "clf_cbf_qp":
+        qp = env.controller
+        assert qp.ticks == 15 * 25 and 0 <= qp.infeasible <= qp.ticks
+
+
+def test_make_vec_and_stable_baselines3() -> None:
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3 import PPO
+
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
+    check_env(env.unwrapped, skip_render_check=True)
+    vec = gym.make_vec("CADP-Cluttered-v0", num_envs=2, vectorization_mode="sync", wrappers=[CADPSafetyWrapper])
+    obs, _ = vec.reset(seed=0)
+    obs, _, _, _, infos = vec.step(vec.action_space.sample())
+    assert obs["qpos"].shape == (2, 7) and "cadp" in infos
+    vec.close()
+    model = PPO("MultiInputPolicy", env, n_steps=32, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=32)
+    obs, _ = env.reset(seed=1)
+    action, _ = model.predict(obs, deterministic=True)
+    assert env.action_space.contains(action)
