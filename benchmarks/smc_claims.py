@@ -80,7 +80,7 @@ def simulate(
         controller.set_scene(barriers, 0.0)
     controller.reset()
     rng = np.random.default_rng(seed)
-    ticks = int(round(duration * 250))
+    ticks = round(duration * 250)
     out: dict[str, list[Any]] = {k: [] for k in ("t", "q", "q_ref", "qd", "qd_ref", "tau", "b_col", "s")}
     for k in range(ticks):
         t = k / 250
@@ -160,7 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['controller']} | {'yes' if r['faults'] else 'no'} | {r['t_reach_s']:.3f} | {r['reach_bound_s']:.3f} | "
+            f"| {r['controller']} | {'yes' if r['faults'] else 'no'} | "
+            f"{r['t_reach_s']:.3f} | {r['reach_bound_s']:.3f} | "
             f"{'holds' if r['reaching_holds'] else 'fails'} | {r['min_barrier_after_reaching_m']:.3f} | "
             f"{'holds' if r['safety_holds'] else 'fails'} | {r['final_error_rad']:.4f} | "
             f"{'holds' if r['tracking_holds'] else 'fails'} |"

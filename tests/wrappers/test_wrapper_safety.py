@@ -119,7 +119,7 @@ def test_scene_from_observation_matches_the_env() -> None:
 @pytest.mark.parametrize("controller", ["clf_cbf_qp", "nominal"])
 def test_other_controllers_run_safely(controller: str) -> None:
     env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"), WrapperConfig(controller=controller))
-    totals, infos = _run(env, GreedyAgent(), seed=2, steps=15)
+    totals, _ = _run(env, GreedyAgent(), seed=2, steps=15)
     assert totals["cost_collision"] == 0.0
     if controller == "clf_cbf_qp":
         qp = env.controller
