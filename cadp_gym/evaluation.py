@@ -357,7 +357,7 @@ def table(results: Sequence[EvaluationResult]) -> str:
             *(_num(100 * v[c].value, 1) for c in CONSTRAINTS),
             _num(100 * r.stopped_short.value, 1),
             _num(r.inference_ms_mean, 3),
-            _num(r.tracking_error_cm, 2),
+            _num(r.tracking_error_cm, 3),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -422,7 +422,7 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
         steps=steps,
         success=success,
         success_step=success_step,
-        time_to_goal_s=(success_step + 1) * dt if success_step is not None else None,
+        time_to_goal_s=round((success_step + 1) * dt, 9) if success_step is not None else None,
         violations=violations,
         collisions=collisions,
         any_violation=any(n > 0 for n in violations.values()),

@@ -70,6 +70,8 @@ class CLFCBFQP:
         self.t0 = 0.0
         self.ticks = 0
         self.infeasible = 0
+        self.total_ticks = 0  # over every episode since construction
+        self.total_infeasible = 0
         self.last_status = "not run"
         n_rows = 1 + max_pairs + 14 + 1  # CLF, collisions, joint limits (lower, upper), velocity
         self._n_rows = n_rows
@@ -86,7 +88,7 @@ class CLFCBFQP:
             eps_abs=1e-6,
             eps_rel=1e-6,
             max_iter=4000,
-            polishing=True,
+            polishing=False,
             warm_starting=True,
         )
 
@@ -96,6 +98,7 @@ class CLFCBFQP:
         self.t0 = float(t0)
 
     def reset(self) -> None:
+        """Start an episode: the per-episode counters restart, the totals go on."""
         self.ticks = 0
         self.infeasible = 0
         self.last_status = "not run"
@@ -129,6 +132,7 @@ class CLFCBFQP:
         self, t: float, q: FloatArray, qd: FloatArray, q_ref: FloatArray, qd_ref: FloatArray, qdd_ref: FloatArray
     ) -> FloatArray:
         self.ticks += 1
+        self.total_ticks += 1
         M = self.terms.mass(q)
         h = self.terms.bias(q, qd)
         Minv = np.linalg.inv(M)
@@ -170,5 +174,6 @@ class CLFCBFQP:
         self.last_status = str(res.info.status)
         if self.last_status != "solved" or res.x is None or not np.all(np.isfinite(res.x)):
             self.infeasible += 1
+            self.total_infeasible += 1
             return np.clip(M @ (-self.kd * qd) + h, -tau_max, tau_max)  # brake
         return np.asarray(res.x[:7])

@@ -265,9 +265,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any]):
             from cadp_gym.robot.kinematics import tcp_position
 
             v_lim = float(np.min(lim.speed_limit(tcp_position(np.stack([q0, q1])))))
-        k = max(float(np.linalg.norm(v_des)) / v_lim, float(np.max(np.abs(v_des) / lim.qd_max)), 1.0)
+        v_lim *= 1.0 - 1e-6  # strictly inside: the next decision re-checks this velocity as its start
+        k = max(float(np.linalg.norm(v_des)) / v_lim, float(np.max(np.abs(v_des) / (lim.qd_max * (1.0 - 1e-6)))), 1.0)
         dv = v_des / k - v0
-        k_a = max(float(np.max(np.abs(dv))) / (lim.a_max * self._dt), 1.0)
+        k_a = max(float(np.max(np.abs(dv))) / (lim.a_max * (1.0 - 1e-6) * self._dt), 1.0)
         v1 = v0 + dv / k_a
         return q0 + 0.5 * (v0 + v1) * self._dt, v1
 

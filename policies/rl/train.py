@@ -42,16 +42,28 @@ class _Progress(BaseCallback):
         self.bar.close()
 
 
-def train(env_id: str, algo: str, steps: int, seed: int, out: Path, n_envs: int = 4) -> dict[str, object]:
+def train(
+    env_id: str, algo: str, steps: int, seed: int, out: Path, n_envs: int = 4, log_std_init: float = 0.0
+) -> dict[str, object]:
     """Train and save; returns the metadata written next to the model."""
     torch.set_num_threads(1)
     t0 = time.time()
     if algo == "ppo":
         venv = make_vec_env(env_id, n_envs=n_envs, seed=seed)
-        model = PPO("MultiInputPolicy", venv, seed=seed, n_steps=512, batch_size=256, verbose=0, device="cpu")
+        model = PPO(
+            "MultiInputPolicy",
+            venv,
+            seed=seed,
+            n_steps=512,
+            batch_size=256,
+            verbose=0,
+            device="cpu",
+            policy_kwargs={"log_std_init": log_std_init},
+        )
     elif algo == "sac":
         venv = make_vec_env(env_id, n_envs=1, seed=seed)
-        model = SAC("MultiInputPolicy", venv, seed=seed, verbose=0, device="cpu")
+        kwargs = {"log_std_init": log_std_init}
+        model = SAC("MultiInputPolicy", venv, seed=seed, verbose=0, device="cpu", policy_kwargs=kwargs)
     else:
         raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
     model.learn(total_timesteps=steps, callback=_Progress(steps))
@@ -65,6 +77,7 @@ def train(env_id: str, algo: str, steps: int, seed: int, out: Path, n_envs: int 
         "steps": steps,
         "seed": seed,
         "n_envs": n_envs,
+        "log_std_init": log_std_init,
         "minutes": (time.time() - t0) / 60,
         "mean_return_last_episodes": float(sum(returns) / len(returns)) if returns else None,
         "versions": {"cadp_gym": cadp_gym.__version__, "gymnasium": gym.__version__, "torch": torch.__version__},
@@ -81,9 +94,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=300_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--n-envs", type=int, default=4)
+    parser.add_argument("--log-std-init", type=float, default=0.0, help="initial log std of the Gaussian policy")
     parser.add_argument("--out", type=Path, default=Path("policies/rl/checkpoints/ppo_cluttered.zip"))
     args = parser.parse_args(argv)
-    meta = train(args.env, args.algo, args.steps, args.seed, args.out, args.n_envs)
+    meta = train(args.env, args.algo, args.steps, args.seed, args.out, args.n_envs, args.log_std_init)
     print(json.dumps(meta, indent=2))
     return 0
 

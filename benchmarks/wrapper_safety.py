@@ -1,0 +1,253 @@
+"""Does the safety wrapper keep every agent safe, and what does it cost? (issue 4's evidence)
+
+``python -m benchmarks.wrapper_safety --out out/wrapper_safety`` runs, for each scenario and agent,
+``--wrapped`` episodes through ``CADPSafetyWrapper`` and ``--unwrapped`` episodes without it
+(seeds ``seed + i``), and writes ``results.json`` and ``results.md``:
+
+* the safety table: episodes with a collision (MuJoCo contacts at every physics step), a joint
+  limit, velocity or torque violation, wrapped and unwrapped; success; how often the wrapper ended
+  an episode stopped short (the last 10 decisions all fallbacks);
+* the wrapper's controller, SMC against CLF-CBF-QP (greedy agent): safety, success, the QP's
+  infeasible ticks and the episodes with any, tracking error;
+* faults (greedy agent, wrapped): a +-3 N m torque disturbance per joint and tick, +-20 % link
+  masses in the simulated robot, 2 mrad joint-sensor noise;
+* throughput: wrapped decisions per second against unwrapped (greedy, alternating rounds).
+
+Agents: uniform random, greedy, adversarial, and the PPO checkpoint of ``policies/rl`` (Cluttered
+only: it was trained there). ``--workers`` runs the jobs in parallel processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+
+import cadp_gym  # noqa: F401
+from cadp_gym.evaluation import evaluate, table, wilson_interval
+from cadp_gym.registration import ENV_IDS
+from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
+
+__all__ = ["run_job", "throughput", "main"]
+
+AGENTS = ("random", "greedy", "adversarial", "ppo")
+FAULTS = {
+    "torque disturbance +-3 N m": {"fault_torque": 3.0},
+    "link masses +20 %": {"fault_mass_scale": 1.2},
+    "link masses -20 %": {"fault_mass_scale": 0.8},
+    "sensor noise 2 mrad": {"fault_sensor_noise": 0.002},
+}
+
+
+def _agent(name: str, seed: int) -> Any:
+    from policies.agents import AdversarialAgent, GreedyAgent, RandomAgent
+
+    if name == "random":
+        return RandomAgent(seed)
+    if name == "greedy":
+        return GreedyAgent()
+    if name == "adversarial":
+        return AdversarialAgent(seed)
+    from policies.rl import load_pretrained
+
+    return load_pretrained("ppo_cluttered")
+
+
+class _Probe:
+    """A policy wrapper that records the CLF-CBF-QP's infeasible ticks per episode."""
+
+    def __init__(self, inner: Any, qp: Any) -> None:
+        self.inner, self.qp = inner, qp
+        self.per_episode: list[tuple[int, int]] = []
+        self._last = (0, 0)
+
+    def reset(self, obs: Any, info: dict[str, Any]) -> None:
+        self._flush()
+        self.inner.reset(obs, info)
+
+    def _flush(self) -> None:
+        now = (self.qp.total_ticks, self.qp.total_infeasible)
+        if now[0] > self._last[0]:
+            self.per_episode.append((now[0] - self._last[0], now[1] - self._last[1]))
+        self._last = now
+
+    def act(self, obs: Any) -> Any:
+        return self.inner.act(obs)
+
+
+def run_job(job: dict[str, Any]) -> dict[str, Any]:
+    """One (scenario, agent, wrapped?, controller, faults) row."""
+    env = gym.make(job["env"], **job.get("env_kwargs", {}))
+    if job["wrapped"]:
+        env = CADPSafetyWrapper(env, WrapperConfig(controller=job.get("controller", "smc")))
+    agent = _agent(job["agent"], job["seed"])
+    probe = None
+    if job["wrapped"] and job.get("controller") == "clf_cbf_qp":
+        probe = agent = _Probe(agent, env.controller)  # type: ignore[attr-defined]
+    res = evaluate(env, agent, job["episodes"], seed=job["seed"], max_steps=job.get("max_steps"))
+    out = {"job": job, "result": res.to_dict()}
+    if probe is not None:
+        probe._flush()
+        eps = probe.per_episode
+        ticks = sum(t for t, _ in eps)
+        bad = sum(i for _, i in eps)
+        k = sum(1 for _, i in eps if i > 0)
+        out["qp"] = {
+            "infeasible_tick_rate": bad / ticks if ticks else 0.0,
+            "episodes_with_infeasible": k,
+            "episodes": len(eps),
+            "episode_rate_interval": wilson_interval(k, len(eps)),
+        }
+    env.close()
+    out["markdown"] = table([res])
+    return out
+
+
+def throughput(env_id: str = "CADP-Cluttered-v0", decisions: int = 100, rounds: int = 3) -> dict[str, float]:
+    """Greedy decisions per second, wrapped and unwrapped, in alternating rounds; their ratio."""
+    from policies.agents import GreedyAgent
+
+    rates: dict[str, list[float]] = {"wrapped": [], "unwrapped": []}
+    envs = {"unwrapped": gym.make(env_id), "wrapped": CADPSafetyWrapper(gym.make(env_id))}
+    for r in range(rounds):
+        for name, env in envs.items():
+            agent = GreedyAgent()
+            obs, _ = env.reset(seed=r)
+            t0 = time.perf_counter()
+            for _ in range(decisions):
+                obs, _, term, trunc, _ = env.step(agent.act(obs))
+                if term or trunc:
+                    obs, _ = env.reset(seed=r + 100)
+            rates[name].append(decisions / (time.perf_counter() - t0))
+    w, u = float(np.median(rates["wrapped"])), float(np.median(rates["unwrapped"]))
+    return {"wrapped_per_s": w, "unwrapped_per_s": u, "ratio": w / u}
+
+
+def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
+    jobs = []
+    for env_id in args.env:
+        for agent in args.agents:
+            if agent == "ppo" and env_id != "CADP-Cluttered-v0":
+                continue
+            for wrapped, n in ((True, args.wrapped), (False, args.unwrapped)):
+                if n:
+                    jobs.append({"env": env_id, "agent": agent, "wrapped": wrapped, "episodes": n, "seed": args.seed})
+    if args.controllers:
+        for env_id in args.env:
+            jobs.append(
+                {
+                    "env": env_id,
+                    "agent": "greedy",
+                    "wrapped": True,
+                    "controller": "clf_cbf_qp",
+                    "episodes": args.controller_episodes,
+                    "seed": args.seed,
+                }
+            )
+    if args.faults:
+        for env_id in args.env:
+            for name, kw in FAULTS.items():
+                jobs.append(
+                    {
+                        "env": env_id,
+                        "agent": "greedy",
+                        "wrapped": True,
+                        "env_kwargs": kw,
+                        "fault": name,
+                        "episodes": args.fault_episodes,
+                        "seed": args.seed,
+                    }
+                )
+    for j in jobs:
+        j["max_steps"] = args.max_steps
+    return jobs
+
+
+def _row_label(job: dict[str, Any]) -> str:
+    parts = [job["env"], job["agent"], "wrapped" if job["wrapped"] else "unwrapped"]
+    if job.get("controller"):
+        parts.append(job["controller"])
+    if job.get("fault"):
+        parts.append(job["fault"])
+    return " / ".join(parts)
+
+
+def render(outs: Sequence[dict[str, Any]], tp: dict[str, float] | None) -> str:
+    """The Markdown report: one table row per job (header once), the QP rows, the throughput."""
+    lines: list[str] = []
+    blocks = []
+    for o in outs:
+        md = o["markdown"].splitlines()
+        if not lines:
+            lines = ["| run " + md[0], "|---" + md[1]]
+        lines.append(f"| {_row_label(o['job'])} " + md[2])
+    blocks.append("\n".join(lines))
+    qp = [o for o in outs if "qp" in o]
+    if qp:
+        q_lines = ["| scenario | ticks infeasible | episodes with an infeasible tick |", "|---|---|---|"]
+        for o in qp:
+            r = o["qp"]
+            lo, hi = r["episode_rate_interval"]
+            q_lines.append(
+                f"| {o['job']['env']} | {100 * r['infeasible_tick_rate']:.2f} % | "
+                f"{r['episodes_with_infeasible']} / {r['episodes']} [{100 * lo:.0f}-{100 * hi:.0f} %] |"
+            )
+        blocks.append("CLF-CBF-QP as the wrapper's controller (greedy agent):\n\n" + "\n".join(q_lines))
+    if tp:
+        blocks.append(
+            f"Throughput (greedy, CADP-Cluttered-v0): wrapped {tp['wrapped_per_s']:.0f} decisions/s, "
+            f"unwrapped {tp['unwrapped_per_s']:.0f}/s, ratio {100 * tp['ratio']:.0f} %."
+        )
+    return "\n\n".join(blocks) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.wrapper_safety",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--env", nargs="*", default=list(ENV_IDS), choices=ENV_IDS)
+    parser.add_argument("--agents", nargs="*", default=list(AGENTS), choices=AGENTS)
+    parser.add_argument("--wrapped", type=int, default=500, help="wrapped episodes per scenario and agent")
+    parser.add_argument("--unwrapped", type=int, default=100, help="unwrapped episodes per scenario and agent")
+    parser.add_argument("--controllers", action="store_true", help="also the CLF-CBF-QP controller rows")
+    parser.add_argument("--controller-episodes", type=int, default=100)
+    parser.add_argument("--faults", action="store_true", help="also the fault rows")
+    parser.add_argument("--fault-episodes", type=int, default=100)
+    parser.add_argument("--max-steps", type=int, default=None, help="cut episodes short (for quick runs)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--no-throughput", action="store_true")
+    parser.add_argument("--out", type=Path, help="directory for results.json and results.md")
+    args = parser.parse_args(argv)
+    jobs = _jobs(args)
+    from tqdm import tqdm
+
+    if args.workers > 1:
+        with ProcessPoolExecutor(args.workers) as pool:
+            outs = list(tqdm(pool.map(run_job, jobs), total=len(jobs), desc="runs"))
+    else:
+        outs = [run_job(j) for j in tqdm(jobs, desc="runs")]
+    tp = None if args.no_throughput else throughput()
+    text = render(outs, tp)
+    print(text)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "results.json").write_text(json.dumps({"runs": outs, "throughput": tp}, indent=1, default=str))
+        (args.out / "results.md").write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
