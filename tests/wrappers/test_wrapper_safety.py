@@ -142,3 +142,17 @@ def test_make_vec_and_stable_baselines3() -> None:
     obs, _ = env.reset(seed=1)
     action, _ = model.predict(obs, deterministic=True)
     assert env.action_space.contains(action)
+
+
+def test_wrapper_safety_benchmark_short_run(tmp_path) -> None:
+    import json
+
+    from benchmarks.wrapper_safety import main
+
+    args = ["--env", "CADP-Cluttered-v0", "--agents", "greedy", "--wrapped", "1", "--unwrapped", "1"]
+    args += ["--controllers", "--controller-episodes", "1", "--max-steps", "4", "--no-throughput"]
+    args += ["--out", str(tmp_path)]
+    assert main(args) == 0
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert len(data["runs"]) == 3 and "qp" in data["runs"][-1]
+    assert "CLF-CBF-QP" in (tmp_path / "results.md").read_text()
