@@ -138,6 +138,11 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._verifier: BatchVerifier | None = None
         self._limits: SafetyLimits | None = None
 
+    @property
+    def verifier(self) -> BatchVerifier | None:
+        """The batch verifier of the current episode (its scene: the last observation's obstacles)."""
+        return self._verifier
+
     def _make_controller(self) -> Controller:
         kw = self.config.controller_kwargs
         name = self.config.controller
