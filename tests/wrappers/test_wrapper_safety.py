@@ -156,3 +156,21 @@ def test_wrapper_safety_benchmark_short_run(tmp_path) -> None:
     data = json.loads((tmp_path / "results.json").read_text())
     assert len(data["runs"]) == 3 and "qp" in data["runs"][-1]
     assert "CLF-CBF-QP" in (tmp_path / "results.md").read_text()
+
+
+def test_record_video_of_the_wrapped_env(tmp_path) -> None:
+    from gymnasium.wrappers import RecordVideo
+
+    env = gym.make("CADP-Cluttered-v0", render_mode="rgb_array", render_width=96, render_height=64)  # quick frames
+    try:
+        env.reset(seed=0)
+        env.render()
+    except Exception as e:  # noqa: BLE001 - a machine without a GL backend cannot render at all
+        pytest.skip(f"no GL backend: {e}")
+    env = RecordVideo(CADPSafetyWrapper(env), str(tmp_path), episode_trigger=lambda i: True, disable_logger=True)
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs, _, _, _, info = env.step(GreedyAgent().act(obs))
+        assert "cadp" in info
+    env.close()
+    assert list(tmp_path.glob("*.mp4"))
