@@ -165,7 +165,7 @@ def test_record_video_of_the_wrapped_env(tmp_path) -> None:
     try:
         env.reset(seed=0)
         env.render()
-    except Exception as e:  # noqa: BLE001 - a machine without a GL backend cannot render at all
+    except Exception as e:  # a machine without a GL backend cannot render at all
         pytest.skip(f"no GL backend: {e}")
     env = RecordVideo(CADPSafetyWrapper(env), str(tmp_path), episode_trigger=lambda i: True, disable_logger=True)
     obs, _ = env.reset(seed=0)
