@@ -75,6 +75,9 @@ class WrapperConfig:
     substeps: int = 5
     horizon: float = 1.5  # s: a plan is verified with its final rest held at least this long
     project: bool = True
+    # verification_ms and control_ms in info["cadp"]; False puts None there, so that two runs with one
+    # seed give equal infos (what gymnasium's check_env demands)
+    report_timings: bool = True
     controller_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -109,7 +112,7 @@ def _hermite_samples(q0: FloatArray, v0: FloatArray, q1: FloatArray, v1: FloatAr
     return h00 * q0 + h10 * dt * v0 + h01 * q1 + h11 * dt * v1
 
 
-class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any]):
+class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
     """Wrap a cadp_gym FR3 env so that no action can make it collide or violate a limit.
 
     Same observation and action spaces as the wrapped env; ``info["cadp"]`` reports what the
@@ -117,7 +120,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any]):
     """
 
     def __init__(self, env: gym.Env[Any, Any], config: WrapperConfig | None = None) -> None:
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, config=config)
+        gym.Wrapper.__init__(self, env)
         u: Any = env.unwrapped
         for attr in ("override_segment", "config", "controller", "cover"):
             if not hasattr(u, attr):
@@ -376,12 +380,13 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any]):
         control_ms: float,
         min_barrier: float,
     ) -> dict[str, Any]:
+        timed = self.config.report_timings
         return {
             "intervened": bool(intervened),
             "correction_norm": float(correction),
             "min_barrier": float(min_barrier),
-            "verification_ms": float(verification_ms),
-            "control_ms": float(control_ms),
+            "verification_ms": float(verification_ms) if timed else None,
+            "control_ms": float(control_ms) if timed else None,
             "fallback": fallback,
             "solver_status": status,
         }

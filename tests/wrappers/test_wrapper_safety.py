@@ -127,11 +127,13 @@ def test_other_controllers_run_safely(controller: str) -> None:
 
 
 def test_make_vec_and_stable_baselines3() -> None:
-    from gymnasium.utils.env_checker import check_env
     from stable_baselines3 import PPO
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
     env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
-    check_env(env.unwrapped, skip_render_check=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the 2-D obstacle array
+        sb3_check_env(env)
     vec = gym.make_vec("CADP-Cluttered-v0", num_envs=2, vectorization_mode="sync", wrappers=[CADPSafetyWrapper])
     obs, _ = vec.reset(seed=0)
     obs, _, _, _, infos = vec.step(vec.action_space.sample())
@@ -174,3 +176,29 @@ def test_record_video_of_the_wrapped_env(tmp_path) -> None:
         assert "cadp" in info
     env.close()
     assert list(tmp_path.glob("*.mp4"))
+
+
+def test_chunk_planners_are_wrapped_too() -> None:
+    from cadp_gym.robot import fr3
+
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0", action_mode="chunk"))
+    obs, _ = env.reset(seed=0)
+    q_start = obs["qpos"].copy()
+    cost = 0.0
+    for _ in range(20):  # a planner that sweeps joints 1, 2 and 4 through whatever is there
+        q0 = obs["qpos"]
+        plan = np.linspace(q0, q0 + np.array([1.5, 0.5, 0, 0.5, 0, 0, 0]), 51)[1:]
+        a = np.clip((plan - fr3.Q_MIN) / (fr3.Q_MAX - fr3.Q_MIN) * 2 - 1, -1, 1).astype(np.float32)
+        obs, _, _, _, info = env.step(a)
+        cost += info["cost"]
+    assert cost == 0.0
+    assert np.linalg.norm(obs["qpos"] - q_start) > 0.3  # it moved along the plan where it could
+
+
+def test_gymnasium_check_env_on_the_wrapped_env() -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"), WrapperConfig(report_timings=False))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        check_env(env, skip_render_check=True)
