@@ -351,6 +351,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         ok, b = self._verify(q0, v0, plan)
         if ok:
             return plan, None, b
+        dodge = self._dodge(q0, v0, plan)
+        if dodge is not None:
+            return dodge[0], "the committed stop became unsafe; dodge", dodge[1]
         if self.config.project:
             assert self._verifier is not None
             coarse = np.concatenate([q0[None], self._held(plan)[:, 0]], axis=0)
@@ -361,6 +364,34 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
                 if ok2:
                     return alt, "the committed stop became unsafe; evasive stop", b2
         return plan, "the committed stop became unsafe and no evasive stop verified; braking", b
+
+    def _dodge(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[FloatArray, float] | None:
+        """Move away from the predicted collision: cruise along the collision barrier's gradient at
+        the first violated sample for 1-8 decisions, then stop; the first such plan that verifies."""
+        assert self._verifier is not None and self._limits is not None
+        dense = self._dense(q0, v0, self._held(plan))
+        rep = self._verifier.verify(dense, self._dt / self._n, qd0=v0)
+        bad = np.flatnonzero(rep.barriers["collision"][0] < 0)
+        if bad.size == 0:
+            return None
+        k = int(bad[0])
+        _, g = self._verifier.barriers.collision_gradient(dense[k : k + 1], np.array([k * self._dt / self._n]))
+        norm = float(np.linalg.norm(g[0]))
+        if norm < 1e-9:
+            return None
+        d = g[0] / norm
+        for n_cruise in (1, 2, 3, 5, 8):
+            qa, va = q0, v0
+            heads = []
+            for _ in range(n_cruise):
+                qa, va = self._shape(qa, va, qa + d * self._limits.v_max * self._dt)
+                heads.append(np.stack([qa, va]))
+            stop = self._candidate(qa, va, qa, va)[1:] if np.any(va) else np.zeros((0, 2, 7))
+            alt = np.concatenate([np.stack(heads), stop], axis=0)
+            ok, b = self._verify(q0, v0, alt)
+            if ok:
+                return alt, b
+        return None
 
     def _plan_from(self, q: FloatArray, dt: float) -> FloatArray:
         """Waypoints ``(T, 7)`` from the reference state at period ``dt`` (Algorithm 1's output) as
