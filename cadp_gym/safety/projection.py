@@ -116,11 +116,10 @@ def _dynamics_rows(
             diff = np.diff(q_lin[b], axis=0)  # (T-1, 7)
             norm = np.linalg.norm(diff, axis=1, keepdims=True)
             u = np.where(norm > 1e-9, diff / np.maximum(norm, 1e-12), 0.0)
-            R = sp.lil_matrix((T - 1, T * J))
-            for k in range(T - 1):
-                R[k, k * J : (k + 1) * J] = -u[k]
-                R[k, (k + 1) * J : (k + 2) * J] = u[k]
-            rows.append(R.tocsr())
+            r_idx = np.repeat(np.arange(T - 1), 2 * J)
+            c_idx = (np.arange(T - 1)[:, None] * J + np.arange(2 * J)[None, :]).reshape(-1)
+            vals = np.concatenate([-u, u], axis=1).reshape(-1)
+            rows.append(sp.csr_matrix((vals, (r_idx, c_idx)), shape=(T - 1, T * J)))
             vl = np.full(T - 1, limits.v_max) if v_lim is None else np.minimum(v_lim[b, :-1], v_lim[b, 1:])
             lo.append(np.full(T - 1, -np.inf))
             hi.append(vl * h)

@@ -207,7 +207,16 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             ok, min_b = self._verify(q0, v0, cand)
             if ok:
                 chosen = cand
-            elif self.config.project:
+            else:  # the same direction, slower: cheap, and often enough next to an obstacle
+                intervened = True
+                for scale in (0.5, 0.25):
+                    slow = self._candidate(q0, v0, *self._shape(q0, v0, q0 + scale * (q1 - q0)))
+                    ok, min_b = self._verify(q0, v0, slow)
+                    if ok:
+                        chosen = slow
+                        status = "slowed"
+                        break
+            if chosen is None and self.config.project:
                 intervened = True
                 try:
                     proj, status = self._project(q0, v0, q1, v1)
@@ -217,8 +226,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
                     chosen, min_b = proj
                 else:
                     fallback = f"unsafe action, projection failed ({status})"
-            else:
-                intervened = True
+            elif chosen is None:
                 fallback = "unsafe action"
         if chosen is None:
             intervened = True
@@ -306,7 +314,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         """``plan`` with its last waypoint held at rest until it spans ``horizon`` seconds, so that
         obstacles moving towards the stopped robot are seen early enough to dodge."""
         need = math.ceil(self.config.horizon / self._dt - 1e-9) - len(plan)
-        if need <= 0:
+        assert self._verifier is not None
+        if need <= 0 or not self._verifier.barriers.field.moving:  # nothing can come at a static robot
             return plan
         rest = np.stack([plan[-1, 0], np.zeros(7)])[None].repeat(need, axis=0)
         return np.concatenate([plan, rest], axis=0)
