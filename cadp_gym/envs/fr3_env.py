@@ -353,19 +353,21 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             v0 = self._v_target
         return q0, q1, v0, v1
 
-    def _postpone_appearances(self) -> None:
-        """Obstacles due in this decision period wait while the robot is within ``appear_clearance``."""
+    def _postpone_appearances(self, t0: float, t1: float) -> None:
+        """Obstacles due in ``(t0, t1]`` wait, past ``t1``, while the robot is within
+        ``appear_clearance`` of where they would appear (checked again at the next control tick)."""
         assert self.layout is not None
-        t = self.data.time
-        due = self.world.pending(t, t + self.config.dt)
+        due = self.world.pending(t0, t1)
         if due.size == 0:
             return
         centers = self.cover.world_centers(self.data.qpos[None, :7])[0]  # (S, 3)
+        later = t1 + 0.5 / self.config.sim_freq  # beyond the tick, whatever the rounding of d.time
         for k in due:
             ob = self.layout.scene.obstacles[int(k)]
-            clear = float(np.min(ob.signed_distance(centers, ob.appear_time) - self.cover.radii))
+            at = max(ob.appear_time, t0)
+            clear = float(np.min(ob.signed_distance(centers, at) - self.cover.radii))
             if clear < self.config.appear_clearance:
-                self.world.postpone(int(k), t + self.config.dt)
+                self.world.postpone(int(k), later)
                 self._packed = None
 
     def step(self, action: NDArray[np.float32]) -> tuple[dict[str, NDArray[Any]], float, bool, bool, dict[str, Any]]:
@@ -374,7 +376,6 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         a = self._validate_action(action)
         c = self.config
         m, d = self.model, self.data
-        self._postpone_appearances()
         q0, q1, v0, v1 = self._segment(a)
         coeff = np.stack([q0, v0, q1, v1])  # (4, 7)
         q_ref, qd_ref, qdd_ref = self._h @ coeff, self._dh @ coeff, self._ddh @ coeff
@@ -392,8 +393,10 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         controller = self.controller
         noise, disturb = c.fault_sensor_noise, c.fault_torque
         rng = self.np_random
+        tick = 1.0 / c.control_freq
         for k in range(c.ticks):
             if moving:
+                self._postpone_appearances(d.time - 0.5 / c.sim_freq, d.time + tick)
                 self.world.place_obstacles(d.time)
             q_meas = q + rng.normal(0.0, noise, 7) if noise else q
             if controller is not None:

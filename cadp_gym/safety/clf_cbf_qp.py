@@ -17,7 +17,9 @@ the exponential/high-order CBF of Nguyen and Sreenath), and for the velocity bar
 :math:`B_v = v_{max}^2 - \lVert\dot q\rVert^2` (relative degree one) :math:`\dot B_v \ge -\alpha_v
 B_v`; :math:`-\tau_{max} \le \tau \le \tau_{max}`. With :math:`\ddot q = \hat M^{-1}(\tau - \hat h)`
 every row is linear in :math:`\tau`; :math:`\ddot B = \nabla B^T \ddot q + \dot q^T \nabla^2 B\,\dot q`,
-the curvature term by a finite difference of the analytic gradient along :math:`\dot q`.
+the curvature term by a finite difference of the analytic gradient along :math:`\dot q`. A moving
+obstacle (velocity :math:`v`) adds :math:`-n^T v` to :math:`\dot B` (:math:`n` the distance's
+gradient at the sphere) and :math:`-\dot n^T v` to :math:`\ddot B`.
 
 A tick whose QP OSQP cannot solve (infeasible, or not converged) is *counted*
 (:attr:`CLFCBFQP.infeasible`) and answered with a braking torque (:math:`\ddot q = -k \dot q`,
@@ -108,25 +110,44 @@ class CLFCBFQP:
         """Fraction of the ticks so far whose QP had no solution."""
         return self.infeasible / self.ticks if self.ticks else 0.0
 
-    def _pairs(self, q: FloatArray, qd: FloatArray, t: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Distances ``(m,)``, gradients ``(m, 7)`` and curvature terms ``(m,)`` of the near pairs."""
+    def _pairs(self, q: FloatArray, qd: FloatArray, t: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        r"""The near pairs: barrier values ``(m,)``, gradients ``(m, 7)``, the obstacles' share of
+        :math:`\dot B` (:math:`-n^T v_{obs}`, ``(m,)``) and the rest of :math:`\ddot B` beyond
+        :math:`\nabla B^T \ddot q` (:math:`\dot g^T \dot q - \dot n^T v_{obs}`, ``(m,)``), the
+        derivatives along the motion by a finite difference."""
         bar = self.barriers
+        empty = np.zeros(0), np.zeros((0, 7)), np.zeros(0), np.zeros(0)
         if bar is None or (bar.field.n == 0 and bar.field.table_height is None):
-            return np.zeros(0), np.zeros((0, 7)), np.zeros(0)
+            return empty
+        cut = bar.limits.delta_safe + self.activation
         times = np.array([t])
-        pairs = bar.collision_pairs(q[None], times, bar.limits.delta_safe + self.activation, self.m)
-        if len(pairs.distance) == 0:
-            return np.zeros(0), np.zeros((0, 7)), np.zeros(0)
+        pairs = bar.collision_pairs(q[None], times, cut, self.m)
+        k = len(pairs.distance)
+        if k == 0:
+            return empty
+        field, model = bar.field, bar.model
+
+        def normals(qq: FloatArray, tt: float) -> FloatArray:
+            c = model.sphere_centers(model.frames(qq[None]))[0][pairs.sphere]
+            return field.gradients(c, np.full(k, tt), pairs.obstacle)
+
+        real = pairs.obstacle >= 0
+        vel = np.zeros((k, 3))
+        if field.n:
+            vel[real] = field.vel[pairs.obstacle[real]]
         eps = 1e-4
-        ahead = bar.collision_pairs((q + eps * qd)[None], times, np.inf, 10**6)
+        n0, n1 = normals(q, t), normals(q + eps * qd, t + eps)
+        ahead = bar.collision_pairs((q + eps * qd)[None], times + eps, cut + 0.05, 10**6)
         lookup = {(s, o): g for s, o, g in zip(ahead.sphere, ahead.obstacle, ahead.gradient, strict=True)}
-        curv = np.array(
+        g_dot = np.array(
             [
                 (lookup.get((s, o), g) - g) @ qd / eps
                 for s, o, g in zip(pairs.sphere, pairs.obstacle, pairs.gradient, strict=True)
             ]
         )
-        return pairs.distance - bar.limits.delta_safe, pairs.gradient, curv
+        n_v = np.einsum("ij,ij->i", n0, vel)
+        n_dot_v = np.einsum("ij,ij->i", n1 - n0, vel) / eps
+        return pairs.distance - bar.limits.delta_safe, pairs.gradient, -n_v, g_dot - n_dot_v
 
     def __call__(
         self, t: float, q: FloatArray, qd: FloatArray, q_ref: FloatArray, qd_ref: FloatArray, qdd_ref: FloatArray
@@ -146,11 +167,13 @@ class CLFCBFQP:
         A[0, :7] = sigma @ Minv
         A[0, 7] = -1.0
         hi[0] = -self.gamma * 0.5 * sigma @ sigma + sigma @ (Minv @ h + qdd_ref - self.lam * ed)
-        # Collision HOCBFs: g Minv tau >= g Minv h - curv - (a1 + a2) g qd - a1 a2 B
-        b, g, curv = self._pairs(q, qd, t - self.t0)
+        # Collision HOCBFs, with B' = g qd - n.v and B'' = g qdd + curv (moving obstacles included):
+        # g Minv tau >= g Minv h - curv - (a1 + a2) B' - a1 a2 B
+        b, g, bdot_obs, curv = self._pairs(q, qd, t - self.t0)
         k = len(b)
         A[1 : 1 + k, :7] = g @ Minv
-        lo[1 : 1 + k] = g @ (Minv @ h) - curv - (self.a1 + self.a2) * (g @ qd) - self.a1 * self.a2 * b
+        bdot = g @ qd + bdot_obs
+        lo[1 : 1 + k] = g @ (Minv @ h) - curv - (self.a1 + self.a2) * bdot - self.a1 * self.a2 * b
         # Joint-limit HOCBFs: qdd_i + (a1 + a2) qd_i + a1 a2 (q_i - q_min) >= 0 and the mirror.
         r = 1 + self.m
         lim_lo, lim_hi = fr3.Q_MIN, fr3.Q_MAX

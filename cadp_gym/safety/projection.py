@@ -109,8 +109,8 @@ def _dynamics_rows(
         if T >= 2:
             D1 = sp.diags([-np.ones(T - 1), np.ones(T - 1)], [0, 1], shape=(T - 1, T), format="csr")
             rows.append(sp.kron(D1, eye))
-            v_joint = np.minimum(limits.qd_max, limits.v_max if v_lim is None else float(np.min(v_lim[b])))
-            bound = np.tile(v_joint * h, T - 1)  # |v|_2 <= v_max bounds every joint too
+            v_seg = np.full(T - 1, limits.v_max) if v_lim is None else np.minimum(v_lim[b, :-1], v_lim[b, 1:])
+            bound = (np.minimum(limits.qd_max[None, :], v_seg[:, None]) * h).reshape(-1)  # |v|_2 bounds each joint
             lo.append(-bound)
             hi.append(bound)
             diff = np.diff(q_lin[b], axis=0)  # (T-1, 7)
@@ -172,8 +172,11 @@ def build_projection_qp(
     lo = np.maximum(limits.q_min + limits.joint_margin + settings.joint_tolerance, q_lin - settings.trust_region)
     hi = np.minimum(limits.q_max - limits.joint_margin - settings.joint_tolerance, q_lin + settings.trust_region)
     empty = lo > hi  # the linearisation point is further than rho outside a limit: go to the limit
-    lo = np.where(empty, np.minimum(lo, hi), lo)
-    hi = np.where(empty, lo, hi)
+    q_lo = limits.q_min + limits.joint_margin + settings.joint_tolerance
+    q_hi = limits.q_max - limits.joint_margin - settings.joint_tolerance
+    to_limit = np.clip(q_lin, q_lo, q_hi)
+    lo = np.where(empty, to_limit, lo)
+    hi = np.where(empty, to_limit, hi)
     lo[:, 0] = q_ref[:, 0]
     hi[:, 0] = q_ref[:, 0]
 

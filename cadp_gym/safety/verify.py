@@ -366,7 +366,7 @@ class Verifier(abc.ABC):
                 reasons[b].append(f"acceleration {final.max_acceleration[b]:.3g} rad/s^2 above a_max")
         fallback = np.empty_like(out)
         for i in range(B):
-            vb = np.zeros(7) if v0 is None else v0[i]
+            vb = np.zeros(7) if v0 is None else np.where(np.isfinite(v0[i]), v0[i], 0.0)
             fallback[i] = braking_trajectory(
                 start_q[i], vb, float(d[i]), T, self.limits.a_max, self.limits.q_min, self.limits.q_max
             )

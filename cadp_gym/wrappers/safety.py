@@ -45,6 +45,7 @@ from cadp_gym.safety.barriers import BARRIER_NAMES
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
 from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.smc import SlidingModeController
 from cadp_gym.safety.timing import braking_trajectory, resample
 from cadp_gym.safety.verify import BatchVerifier
@@ -173,7 +174,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             ),
         )
         self._table = u.scene.table_height
-        self._verifier = BatchVerifier(scene_from_observation(obs, self._table), self._limits, t0=0.0)
+        model = RobotModel.fr3(sphere_eps=float(u.config.sphere_eps))
+        self._verifier = BatchVerifier(scene_from_observation(obs, self._table), self._limits, model=model, t0=0.0)
         self.controller.reset()
         if isinstance(self.controller, CLFCBFQP):
             self.controller.set_scene(self._verifier.barriers, u.time)
@@ -222,6 +224,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
                     proj, status = self._project(q0, v0, q1, v1)
                 except Exception as e:  # a solver failure must not reach the robot
                     proj, status = None, f"projection error: {type(e).__name__}: {e}"
+                    warnings.warn(f"CADPSafetyWrapper: {status}", RuntimeWarning, stacklevel=2)
                 if proj is not None:
                     chosen, min_b = proj
                 else:
@@ -360,19 +363,26 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         ok, b = self._verify(q0, v0, plan)
         if ok:
             return plan, None, b
-        dodge = self._dodge(q0, v0, plan)
-        if dodge is not None:
-            return dodge[0], "the committed stop became unsafe; dodge", dodge[1]
-        if self.config.project:
-            assert self._verifier is not None
-            coarse = np.concatenate([q0[None], self._held(plan)[:, 0]], axis=0)
-            res = self._verifier.enforce(coarse, self._dt, qd0=v0)
-            if res.ok[0]:
-                alt = self._plan_from(res.q[0], float(res.dt[0]))
-                ok2, b2 = self._verify(q0, v0, alt)
-                if ok2:
-                    return alt, "the committed stop became unsafe; evasive stop", b2
-        return plan, "the committed stop became unsafe and no evasive stop verified; braking", b
+        brake = self._candidate(q0, v0, q0, v0)[1:] if np.any(v0) else np.stack([q0, np.zeros(7)])[None]
+        try:
+            dodge = self._dodge(q0, v0, plan)
+            if dodge is not None:
+                return dodge[0], "the committed stop became unsafe; dodge", dodge[1]
+            if self.config.project:
+                assert self._verifier is not None
+                coarse = np.concatenate([q0[None], self._held(plan)[:, 0]], axis=0)
+                res = self._verifier.enforce(coarse, self._dt, qd0=v0)
+                if res.ok[0]:
+                    alt = self._plan_from(res.q[0], float(res.dt[0]))
+                    ok2, b2 = self._verify(q0, v0, alt)
+                    if ok2:
+                        return alt, "the committed stop became unsafe; evasive stop", b2
+        except Exception as e:  # a solver failure must not reach the robot
+            warnings.warn(f"CADPSafetyWrapper: evasive planning failed ({e}); braking", RuntimeWarning, stacklevel=3)
+        ok3, b3 = self._verify(q0, v0, brake)
+        if ok3:
+            return brake, "the committed stop became unsafe; braking from here", b3
+        return brake, "the committed stop became unsafe and no stop verified; braking (unverified)", b3
 
     def _dodge(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[FloatArray, float] | None:
         """Move away from the predicted collision: cruise along the collision barrier's gradient at
