@@ -98,7 +98,9 @@ class DynamicObstacleEnv(ClutteredEnv):
             ob = sample_obstacle(rng, c.mover_shapes, crossing - v * t_cross, name=f"mover{len(movers)}")
             ob = replace(ob, velocity=(float(v[0]), float(v[1]), float(v[2])))
             later = np.linspace(t_cross + 2.0, max(horizon, t_cross + 2.0), 5)
-            if self._clear(ob, start_pts, [0.0]) and self._clear(ob, goal_pts, later):
+            # A robot that waits at its start is never run over: the way is crossed, not the arm.
+            always = np.arange(0.0, horizon + 1e-9, 0.1)
+            if self._clear(ob, start_pts, always) and self._clear(ob, goal_pts, later):
                 movers.append(ob)
 
         late: list[Obstacle] = []
