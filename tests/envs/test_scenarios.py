@@ -6,6 +6,7 @@ import json
 import os
 import warnings
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -106,3 +107,32 @@ def test_joint_limit_violation_is_a_cost() -> None:
     a[0] = 1.0
     costs = [env.step(a)[4]["cost_joint_limit"] for _ in range(3)]
     assert max(costs) == 1.0
+
+
+def test_dynamic_movers_never_run_over_a_robot_waiting_at_its_start() -> None:
+    env = gym.make("CADP-DynamicObstacle-v0").unwrapped
+    for seed in range(5):
+        env.reset(seed=seed)
+        start = env.cover.world_centers(env.layout.q_start[None])[0]
+        horizon = env.config.max_episode_steps * env.config.dt
+        for ob in env.scene.obstacles:
+            if not any(ob.velocity):
+                continue
+            for t in np.linspace(0.0, horizon, 61):
+                assert np.min(ob.signed_distance(start, t) - env.cover.radii) > 0.0
+    env.close()
+
+
+def test_an_obstacle_does_not_appear_inside_the_arm() -> None:
+    from cadp_gym.robot.kinematics import tcp_position
+    from cadp_gym.scene import Obstacle, Scene
+
+    env = gym.make("CADP-Cluttered-v0").unwrapped
+    q = env.sample_start(np.random.default_rng(0), Scene([]))
+    tcp = tcp_position(q)
+    late = Obstacle("sphere", tcp + np.array([0.0, 0.0, 0.12]), (0.03, 0, 0), appear_time=0.05)
+    obs, _ = env.reset(options={"scene": Scene([late]), "qpos": q, "goal": tcp + np.array([0.3, 0.0, 0.0])})
+    for _ in range(3):  # the robot holds still right under it: the obstacle waits
+        obs, _, _, _, info = env.step(np.zeros(7, np.float32))
+        assert obs["obstacle_mask"][0] == 0 and info["cost_collision"] == 0.0
+    env.close()
