@@ -120,6 +120,12 @@ class DynamicObstacleEnv(ClutteredEnv):
         return Layout(Scene(tuple(obstacles + movers + late)), base.q_start, base.goal)
 
     def _clear(self, ob: Obstacle, points: NDArray[np.float64], times: object) -> bool:
+        """Whether ``ob`` keeps the scenario's clearance from the spheres at ``points`` at all ``times``
+        (one query: a point ``p`` at time ``t`` is ``p - v t`` at time 0 for an obstacle of velocity ``v``)."""
         radii = np.resize(self.cover.radii, len(points))
-        margin = self.config.obstacle_clearance
-        return all(float(np.min(ob.signed_distance(points, float(t)) - radii)) >= margin for t in times)  # type: ignore[attr-defined]
+        t = np.asarray(times, dtype=np.float64).reshape(-1, 1, 1)  # (n, 1, 1)
+        shifted = points[None] - t * np.asarray(ob.velocity)  # (n, S, 3)
+        if ob.appear_time > 0.0:  # appearing obstacles do not move: check them where they stand
+            return bool(np.min(ob.signed_distance(points, ob.appear_time) - radii) >= self.config.obstacle_clearance)
+        d = ob.signed_distance(shifted.reshape(-1, 3), 0.0).reshape(t.shape[0], -1) - radii
+        return bool(np.min(d) >= self.config.obstacle_clearance)
