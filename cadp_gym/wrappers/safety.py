@@ -203,34 +203,11 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if not np.all(np.isfinite(a)):
             fallback = "non-finite action"
         else:
-            a = np.clip(a, -1.0, 1.0)
-            q1, v1 = self._shape(q0, v0, self._target(a, q0)[0])
-            cand = self._candidate(q0, v0, q1, v1)
-            ok, min_b = self._verify(q0, v0, cand)
-            if ok:
-                chosen = cand
-            else:  # the same direction, slower: cheap, and often enough next to an obstacle
-                intervened = True
-                for scale in (0.5, 0.25):
-                    slow = self._candidate(q0, v0, *self._shape(q0, v0, q0 + scale * (q1 - q0)))
-                    ok, min_b = self._verify(q0, v0, slow)
-                    if ok:
-                        chosen = slow
-                        status = "slowed"
-                        break
-            if chosen is None and self.config.project:
-                intervened = True
-                try:
-                    proj, status = self._project(q0, v0, q1, v1)
-                except Exception as e:  # a solver failure must not reach the robot
-                    proj, status = None, f"projection error: {type(e).__name__}: {e}"
-                    warnings.warn(f"CADPSafetyWrapper: {status}", RuntimeWarning, stacklevel=2)
-                if proj is not None:
-                    chosen, min_b = proj
-                else:
-                    fallback = f"unsafe action, projection failed ({status})"
-            elif chosen is None:
-                fallback = "unsafe action"
+            try:
+                chosen, intervened, status, fallback, min_b = self._decide(np.clip(a, -1.0, 1.0), q0, v0)
+            except Exception as e:  # a verification or solver failure must not reach the robot
+                chosen, intervened, fallback = None, True, f"verification error: {type(e).__name__}: {e}"
+                warnings.warn(f"CADPSafetyWrapper: {fallback}", RuntimeWarning, stacklevel=2)
         if chosen is None:
             intervened = True
             chosen, why, min_b = self._continue_committed(q0, v0)
@@ -240,6 +217,58 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
                 warnings.warn(
                     f"CADPSafetyWrapper: {fallback}; continuing the verified plan", RuntimeWarning, stacklevel=2
                 )
+        return self._execute(u, a, q0, chosen, intervened, fallback, status, min_b, tic)
+
+    def _decide(
+        self, a: FloatArray, q0: FloatArray, v0: FloatArray
+    ) -> tuple[FloatArray | None, bool, str, str | None, float]:
+        """The plan for action ``a``: verified as asked, slower, or projected; or None with the
+        reason. Returns ``(plan, intervened, solver status, fallback reason, min barrier)``."""
+        intervened, status, fallback = False, "not needed", None
+        chosen: FloatArray | None = None
+        q1, v1 = self._shape(q0, v0, self._target(a, q0)[0])
+        cand = self._candidate(q0, v0, q1, v1)
+        ok, min_b = self._verify(q0, v0, cand)
+        if ok:
+            chosen = cand
+        else:  # the same direction, slower: cheap, and often enough next to an obstacle
+            intervened = True
+            for scale in (0.5, 0.25):
+                slow = self._candidate(q0, v0, *self._shape(q0, v0, q0 + scale * (q1 - q0)))
+                ok, min_b = self._verify(q0, v0, slow)
+                if ok:
+                    chosen = slow
+                    status = "slowed"
+                    break
+        if chosen is None and self.config.project:
+            intervened = True
+            try:
+                proj, status = self._project(q0, v0, q1, v1)
+            except Exception as e:  # a solver failure must not reach the robot
+                proj, status = None, f"projection error: {type(e).__name__}: {e}"
+                warnings.warn(f"CADPSafetyWrapper: {status}", RuntimeWarning, stacklevel=2)
+            if proj is not None:
+                chosen, min_b = proj
+            else:
+                fallback = f"unsafe action, projection failed ({status})"
+        elif chosen is None:
+            fallback = "unsafe action"
+        return chosen, intervened, status, fallback, min_b
+
+    def _execute(
+        self,
+        u: Any,
+        a: FloatArray,
+        q0: FloatArray,
+        chosen: FloatArray,
+        intervened: bool,
+        fallback: str | None,
+        status: str,
+        min_b: float,
+        tic: float,
+    ) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """Commit ``chosen``, run the env's step along its first segment, report."""
+        assert self._verifier is not None
         if isinstance(self.controller, CLFCBFQP):
             self.controller.set_scene(self._verifier.barriers, u.time)
         verification_ms = 1e3 * (time.perf_counter() - tic)

@@ -202,3 +202,17 @@ def test_gymnasium_check_env_on_the_wrapped_env() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         check_env(env, skip_render_check=True)
+
+
+def test_a_failing_verification_is_a_stop_not_a_crash(monkeypatch) -> None:
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
+    env.reset(seed=0)
+    env.step(np.full(7, 0.5, np.float32))
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("solver exploded")
+
+    monkeypatch.setattr(env, "_decide", broken)
+    with pytest.warns(RuntimeWarning, match="solver exploded"):
+        _, _, _, _, info = env.step(np.full(7, 0.5, np.float32))
+    assert "verification error" in info["cadp"]["fallback"] and info["cost"] == 0.0
