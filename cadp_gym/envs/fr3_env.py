@@ -209,10 +209,10 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         if unknown:
             raise InvalidResetOptionsError(f"unknown reset option(s) {sorted(unknown)}; valid: {sorted(_RESET_KEYS)}")
         layout = self._layout_from_options(options)
+        d = self.data
+        mujoco.mj_resetData(self.model, d)  # first: it also resets the mocap bodies' poses
         self.world.set_scene(layout.scene)
         self.world.set_goal(layout.goal)
-        d = self.data
-        mujoco.mj_resetData(self.model, d)
         d.qpos[:7] = layout.q_start
         self.world.place_obstacles(0.0, force=True)
         mujoco.mj_forward(self.model, d)

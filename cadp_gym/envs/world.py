@@ -115,6 +115,7 @@ class World:
         # Per-slot state of the current scene: position at t = 0, velocity, appearance time.
         self.n_active = 0
         self._pos0 = np.zeros((max_obstacles, 3))
+        self._quat = np.tile([1.0, 0.0, 0.0, 0.0], (max_obstacles, 1))
         self._vel = np.zeros((max_obstacles, 3))
         self._appear = np.zeros(max_obstacles)
         self._moving = False
@@ -136,7 +137,7 @@ class World:
                 m.geom_rgba[g] = _COLORS[k % len(_COLORS)]
                 m.geom_contype[g] = mjcf.WORLD_CONTYPE
                 m.geom_conaffinity[g] = mjcf.WORLD_CONAFFINITY
-                self.data.mocap_quat[self.slot_mocap[k]] = ob.quat
+                self._quat[k] = ob.quat
                 self._pos0[k] = ob.pos
                 self._vel[k] = ob.velocity
                 self._appear[k] = ob.appear_time
@@ -144,6 +145,7 @@ class World:
                 m.geom_contype[g] = 0
                 m.geom_conaffinity[g] = 0
                 m.geom_rgba[g, 3] = 0.0
+                self._quat[k] = (1.0, 0.0, 0.0, 0.0)
                 self._pos0[k] = PARK_POSITION
                 self._vel[k] = 0.0
                 self._appear[k] = 0.0
@@ -190,6 +192,8 @@ class World:
 
     def place_obstacles(self, t: float, force: bool = False) -> None:
         """Move the mocap bodies to where the obstacles are at time ``t``."""
+        if force:  # orientations are constant: set them with every full placement
+            self.data.mocap_quat[self.slot_mocap] = self._quat
         if self._moving or force:
             self.data.mocap_pos[self.slot_mocap] = self.obstacle_positions(t)
 

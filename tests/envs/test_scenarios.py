@@ -136,3 +136,19 @@ def test_an_obstacle_does_not_appear_inside_the_arm() -> None:
         obs, _, _, _, info = env.step(np.zeros(7, np.float32))
         assert obs["obstacle_mask"][0] == 0 and info["cost_collision"] == 0.0
     env.close()
+
+
+def test_simulated_obstacles_have_the_scenes_poses() -> None:
+    """MuJoCo's obstacle geoms sit exactly where the scene (and so the verifier) puts them."""
+    import mujoco
+
+    env = gym.make("CADP-NovelObstacle-v0").unwrapped  # rotated capsules, rods and plates
+    for seed in range(3):
+        env.reset(seed=seed)
+        d = env.data
+        mujoco.mj_forward(env.model, d)
+        for k, ob in enumerate(env.scene.obstacles):
+            g = env.world.slot_geom[k]
+            np.testing.assert_allclose(d.geom_xmat[g].reshape(3, 3), ob.rotation_matrix(), atol=1e-9)
+            np.testing.assert_allclose(d.geom_xpos[g], ob.pos, atol=1e-9)
+    env.close()
