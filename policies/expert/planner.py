@@ -1,0 +1,691 @@
+r"""An expert motion planner: OMPL in joint space, toppra time parameterisation, verified plans.
+
+Pipeline of :func:`plan_problem` (pure: a scene, limits, a start and a goal TCP in; a plan out):
+
+1. **Goal configuration.** Batched damped-least-squares IK (:func:`cadp_gym.robot.ik.solve_ik`)
+   for the goal TCP position :math:`p^*` from ``max_ik_seeds`` seeds (the start, perturbations of
+   it, uniform draws in the joint box). A solution :math:`q_g` is kept if
+   :math:`\lVert p(q_g) - p^* \rVert \le` ``ik_tolerance`` and it is valid (step 2); the kept one
+   nearest the start, :math:`\arg\min \lVert q_g - q_s \rVert_2`, is the goal.
+2. **Joint-space problem.** The state space is the box
+   :math:`[q^{min} + m, q^{max} - m] \subset \mathbb{R}^7` (``m`` = ``joint_margin`` plus the
+   limits' own margin; widened to contain the start). A state is valid iff it satisfies the
+   verifier's two configuration barriers,
+
+   .. math::
+       \mathrm{SDF}(q, t_0) \ge c \quad (c = \text{clearance, default } \delta_{safe}), \qquad
+       B_{joint}(q) \ge 0,
+
+   with :math:`\mathrm{SDF}` the batched sphere-cover distance of
+   :meth:`cadp_gym.safety.barriers.Barriers.sdf` (a lower bound of the true distance) against the
+   obstacles present at the planning time :math:`t_0` and the table. The search demands
+   ``padding`` more (less if the start or the goal has less), room for step 4's spline. Motions
+   are checked by OMPL's discrete motion validator: states every ``validity_resolution`` times the
+   space's maximum extent along the straight segment.
+3. **Search** (``planner``, RRT-Connect by default) within ``time_budget_s``, ``attempts`` times
+   (each with its own seed), each followed by OMPL's path simplification (vertex reduction,
+   shortcutting, B-spline smoothing; every change re-checked); the shortest path is kept.
+4. **Time parameterisation.** The simplified polyline is densified to ``path_step`` rad, made a
+   cubic spline :math:`q(s)` over its chord length, and retimed by TOPP-RA, rest to rest, under
+
+   .. math::
+       \lVert q'(s)\,\dot s \rVert_2 \le \alpha_v\, v_{max}(q(s)), \qquad
+       |q'_j(s)\,\dot s| \le \alpha_v\, \dot q^{max}_j, \qquad
+       |q'_j(s)\,\ddot s + q''_j(s)\,\dot s^2| \le \alpha_a\, a_{max},
+
+   (:math:`\alpha_v, \alpha_a` = ``velocity_scale``, ``acceleration_scale``; :math:`v_{max}(q)`
+   lowered inside the speed zones that contain the TCP). The norm bound is exact: it enters
+   TOPP-RA as the per-joint bounds :math:`\alpha_v v_{max} |q'_j| / \lVert q' \rVert`, which all
+   give :math:`\dot s \le \alpha_v v_{max} / \lVert q' \rVert`. If the dense samples still exceed
+   the norm bound, the whole trajectory is slowed uniformly (:math:`t \mapsto t / k`, which scales
+   velocities by :math:`1/k` and accelerations by :math:`1/k^2`).
+5. **Sampling.** :math:`q_k = q(k\,dt)`, ``dt`` = 0.1 s, until the trajectory ends; then the goal
+   is held up to ``horizon`` waypoints. A motion that needs more than ``horizon`` waypoints is a
+   failure (reported, never cut).
+6. **Verification.** The sampled plan ``(horizon, 7)`` goes through
+   :class:`cadp_gym.safety.BatchVerifier` (all four barriers at every waypoint, at times
+   :math:`t_0 + k\,dt`) and must keep :math:`\lVert \ddot q \rVert_\infty \le a_{max}`; the
+   continuous trajectory between the waypoints is also checked every ``dense_check_dt`` s for
+   :math:`\mathrm{SDF} \ge` ``between_clearance`` (default: the clearance). A plan that fails is a
+   failure with the reasons.
+
+:class:`ExpertPlanner` is the :class:`policies.base.Planner` adapter for a cadp_gym env in
+``action_mode="chunk"`` (or ``"joint_delta"``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cadp_gym.robot import fr3
+from cadp_gym.robot.ik import solve_ik
+from cadp_gym.robot.kinematics import tcp_position
+from cadp_gym.safety.barriers import Barriers
+from cadp_gym.safety.field import ObstacleField
+from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.model import RobotModel
+from cadp_gym.safety.verify import BatchVerifier
+from cadp_gym.scene import Scene
+
+__all__ = ["PLANNERS", "ExpertPlanner", "PlanResult", "PlannerConfig", "plan_problem"]
+
+FloatArray = NDArray[np.float64]
+Observation = dict[str, NDArray[Any]]
+PlannerName = Literal["rrtconnect", "rrt", "rrtstar", "informedrrtstar", "prm", "prmstar", "bitstar"]
+# name -> OMPL geometric planner class (all work on a bare RealVectorStateSpace: no projection needed).
+PLANNERS: dict[str, str] = {
+    "rrtconnect": "RRTConnect",
+    "rrt": "RRT",
+    "rrtstar": "RRTstar",
+    "informedrrtstar": "InformedRRTstar",
+    "prm": "PRM",
+    "prmstar": "PRMstar",
+    "bitstar": "BITstar",
+}
+_EXACT = "Exact solution"
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Settings of :func:`plan_problem` and :class:`ExpertPlanner`, validated on construction.
+
+    Attributes:
+        planner: OMPL geometric planner (a key of :data:`PLANNERS`). The optimising ones
+            (``rrtstar``, ``bitstar``, ...) use their whole budget, so their result
+            depends on the machine's speed; RRT-Connect stops at its first solution
+            (deterministic for a seed).
+        time_budget_s: OMPL's search time limit per attempt (s); simplification has its own.
+        attempts: independent searches (each simplified); the shortest path is kept.
+        seed: seed of the IK seeds and of OMPL's random numbers when no generator is given.
+        validity_resolution: OMPL's motion-checking resolution, a fraction of the state space's
+            maximum extent (about 11 rad for the FR3 box: 0.004 checks every ~0.045 rad).
+        horizon: number of waypoints of a plan ``T``.
+        dt: waypoint period (s); the env's decision period.
+        simplify: run OMPL's path simplification (shortcutting, vertex reduction, smoothing).
+        simplify_budget_s: time limit of the simplification (s; 0 = until it converges).
+        clearance: distance (m) demanded from obstacles and the table; ``None`` = the limits'
+            ``delta_safe`` (what the verifier checks).
+        padding: extra distance (m) the search keeps on top of ``clearance``: room for the
+            spline's deviation from the checked polyline (IK goals need only ``clearance``).
+        joint_margin: distance (rad) the planner keeps from the joint limits, on top of the
+            limits' own ``joint_margin``.
+        max_ik_seeds: IK seeds for the goal configuration.
+        ik_iterations: damped-least-squares iterations per IK solve.
+        ik_tolerance: largest TCP error (m) of an accepted goal configuration.
+        velocity_scale, acceleration_scale: fractions of ``v_max`` (norm), ``qd_max`` (per joint)
+            and ``a_max`` (per joint) the trajectory may use; the rest is room for the tracking
+            controller and the cubic segments between waypoints.
+        path_step: densification of the polyline before the spline (rad).
+        dense_check_dt: period (s) of the collision check of the continuous trajectory between
+            waypoints (0 = off).
+        between_clearance: SDF (m) demanded by that check; ``None`` = ``clearance`` (0 would
+            only demand no contact of the sphere model).
+        replan_on_change: :class:`ExpertPlanner` re-plans when the observed obstacles change.
+        quiet: silence OMPL's console log (process-wide: OMPL's log level is global).
+    """
+
+    planner: PlannerName = "rrtconnect"
+    time_budget_s: float = 1.0
+    attempts: int = 4
+    seed: int = 0
+    validity_resolution: float = 0.004
+    horizon: int = 50
+    dt: float = 0.1
+    simplify: bool = True
+    simplify_budget_s: float = 1.0
+    clearance: float | None = None
+    padding: float = 0.002
+    joint_margin: float = 0.02
+    max_ik_seeds: int = 64
+    ik_iterations: int = 100
+    ik_tolerance: float = 1e-3
+    velocity_scale: float = 0.9
+    acceleration_scale: float = 0.9
+    path_step: float = 0.05
+    dense_check_dt: float = 0.02
+    between_clearance: float | None = None
+    replan_on_change: bool = True
+    quiet: bool = True
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(f"PlannerConfig.{name}: {why}, got {getattr(self, name)!r}")
+
+        if self.planner not in PLANNERS:
+            raise bad("planner", f"must be one of {sorted(PLANNERS)}")
+        for name in ("seed", "horizon", "attempts", "max_ik_seeds", "ik_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise bad(name, "must be an int")
+            object.__setattr__(self, name, int(v))
+        if self.seed < 0:
+            raise bad("seed", "must be >= 0")
+        if self.horizon < 2:
+            raise bad("horizon", "must be >= 2")
+        for name in ("attempts", "max_ik_seeds", "ik_iterations"):
+            if getattr(self, name) < 1:
+                raise bad(name, "must be >= 1")
+        floats = (
+            "time_budget_s",
+            "validity_resolution",
+            "dt",
+            "simplify_budget_s",
+            "joint_margin",
+            "ik_tolerance",
+            "velocity_scale",
+            "acceleration_scale",
+            "path_step",
+            "dense_check_dt",
+            "padding",
+        )
+        for name in floats:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+                raise bad(name, "must be a finite number")
+            object.__setattr__(self, name, float(v))
+        for name in ("time_budget_s", "dt", "ik_tolerance", "path_step"):
+            if not getattr(self, name) > 0:
+                raise bad(name, "must be > 0")
+        if not 0 < self.validity_resolution <= 0.1:
+            raise bad("validity_resolution", "must lie in (0, 0.1]")
+        for name in ("velocity_scale", "acceleration_scale"):
+            if not 0 < getattr(self, name) <= 1:
+                raise bad(name, "must lie in (0, 1]")
+        for name in ("simplify_budget_s", "joint_margin", "dense_check_dt", "padding"):
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
+        for name in ("clearance", "between_clearance"):
+            c = getattr(self, name)
+            if c is None:
+                continue
+            if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)) or not math.isfinite(c):
+                raise bad(name, "must be None or a finite number")
+            object.__setattr__(self, name, float(c))
+        for name in ("simplify", "replan_on_change", "quiet"):
+            if not isinstance(getattr(self, name), bool):
+                raise bad(name, "must be a bool")
+
+    def replace(self, **changes: Any) -> PlannerConfig:
+        """A validated copy with ``changes``."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanResult:
+    """The outcome of :func:`plan_problem`.
+
+    Attributes:
+        success: whether ``plan`` exists and passed the verification.
+        plan: ``(horizon, 7)`` joint positions at ``dt`` (waypoint 0 = the start; the goal held
+            at the end), or ``None``.
+        planning_time_s: wall time of the whole call (IK, search, simplification, retiming,
+            verification; not the one-off import of OMPL and toppra).
+        reason: ``"ok"``, or why it failed.
+        path: ``(K, 7)`` the geometric path (after simplification), or ``None`` if none was found.
+        goal_q: ``(7,)`` the goal configuration, or ``None`` if IK found none.
+        duration_s: the time-parameterised motion's duration (s; ``nan`` without one).
+        timings: seconds per stage (``ik``, ``search``, ``simplify``, ``retime``, ``verify``).
+    """
+
+    success: bool
+    plan: FloatArray | None
+    planning_time_s: float
+    reason: str
+    path: FloatArray | None = None
+    goal_q: FloatArray | None = None
+    duration_s: float = math.nan
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+def _frozen(a: FloatArray | None) -> FloatArray | None:
+    if a is not None:
+        a = np.array(a, dtype=np.float64)
+        a.setflags(write=False)
+    return a
+
+
+def _toppra() -> tuple[Any, Any, Any]:
+    try:
+        import toppra as ta
+        import toppra.algorithm as algo
+        import toppra.constraint as constraint
+    except ImportError as e:  # pragma: no cover - the environment ships it
+        raise ImportError("ExpertPlanner needs toppra: pip install toppra") from e
+    logging.getLogger("toppra").setLevel(logging.ERROR)
+    return ta, algo, constraint
+
+
+def _ompl() -> tuple[Any, Any, Any]:
+    try:
+        from ompl import base as ob
+        from ompl import geometric as og
+        from ompl import util as ou
+    except ImportError as e:  # pragma: no cover - the environment ships it
+        raise ImportError("ExpertPlanner needs OMPL's Python bindings: pip install ompl") from e
+    return ob, og, ou
+
+
+class _Problem:
+    """The joint-space problem of one call: bounds, validity, the batched SDF."""
+
+    def __init__(self, scene: Scene, limits: SafetyLimits, model: RobotModel, cfg: PlannerConfig, t0: float) -> None:
+        self.limits = limits
+        self.barriers = Barriers(model, ObstacleField(scene), limits)
+        self.clearance = limits.delta_safe if cfg.clearance is None else cfg.clearance
+        self.padding = cfg.padding
+        self.t0 = t0
+        m = limits.joint_margin + cfg.joint_margin
+        self.lo = limits.q_min + m
+        self.hi = limits.q_max - m
+
+    def valid(self, q: FloatArray, padding: float = 0.0) -> NDArray[np.bool_]:
+        """``(N, 7)`` -> ``(N,)``: ``SDF(q, t0) >= clearance + padding`` and inside the joint limits
+        (``B_joint >= 0``)."""
+        q = np.asarray(q, dtype=np.float64).reshape(-1, 7)
+        m = self.limits.joint_margin
+        inside = np.all((q >= self.limits.q_min + m) & (q <= self.limits.q_max - m), axis=1)
+        return inside & (self.barriers.sdf(q, self.t0)[0] >= self.clearance + padding)
+
+    def sdf(self, q: FloatArray, times: FloatArray | float) -> FloatArray:
+        return self.barriers.sdf(q, times)[0]
+
+
+def _goal_configuration(
+    prob: _Problem, cfg: PlannerConfig, q_start: FloatArray, goal: FloatArray, rng: np.random.Generator
+) -> tuple[FloatArray | None, str]:
+    """The valid IK solution nearest ``q_start`` (or ``None`` and why)."""
+    n = cfg.max_ik_seeds
+    n_near = (n - 1) // 2
+    near = q_start + rng.normal(0.0, 0.5, (n_near, 7))
+    far = rng.uniform(prob.lo, prob.hi, (n - 1 - n_near, 7))
+    seeds = np.clip(np.concatenate([q_start[None], near, far]), prob.lo, prob.hi)
+    q, err = solve_ik(goal, seeds, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
+    reach = err <= cfg.ik_tolerance
+    if not reach.any():
+        return None, f"goal {np.round(goal, 4).tolist()} out of reach: best IK residual {float(err.min()):.3f} m"
+    q = q[reach]
+    ok = prob.valid(q)
+    if not ok.any():
+        best = float(prob.sdf(q, prob.t0).max())
+        return None, (
+            f"goal {np.round(goal, 4).tolist()}: all {len(q)} IK solutions violate the clearance "
+            f"{prob.clearance:.3f} m (best SDF {best:.3f} m)"
+        )
+    q = q[ok]
+    return q[int(np.argmin(np.linalg.norm(q - q_start, axis=1)))], "ok"
+
+
+def _search_once(
+    prob: _Problem, cfg: PlannerConfig, q_start: FloatArray, q_goal: FloatArray, ompl_seed: int
+) -> tuple[FloatArray | None, str, float, float]:
+    """One OMPL search (and simplification): ``(K, 7)`` path or ``None``, a reason, the search and
+    simplification times."""
+    ob, og, ou = _ompl()
+    if cfg.quiet:
+        ou.setLogLevel(ou.LOG_NONE)
+    # A fresh seed for OMPL's generator of seeds: every RNG that OMPL creates after this (the
+    # planner's sampler, the simplifier's) is then the same for the same seed.
+    ou.RNG.setSeed(int(ompl_seed))
+    lo = np.minimum(prob.lo, q_start)
+    hi = np.maximum(prob.hi, q_start)
+    space = ob.RealVectorStateSpace(7)
+    bounds = ob.RealVectorBounds(7)
+    for i in range(7):
+        bounds.setLow(i, float(lo[i]))
+        bounds.setHigh(i, float(hi[i]))
+    space.setBounds(bounds)
+    ss = og.SimpleSetup(space)
+
+    def is_valid(state: Any) -> bool:
+        try:
+            return bool(prob.valid(np.array([state[i] for i in range(7)]), prob.padding)[0])
+        except Exception:  # an exception must not cross into C++: treat the state as invalid
+            return False
+
+    ss.setStateValidityChecker(is_valid)
+    si = ss.getSpaceInformation()
+    si.setStateValidityCheckingResolution(cfg.validity_resolution)
+    start, goal = space.allocState(), space.allocState()
+    for i in range(7):
+        start[i] = float(q_start[i])
+        goal[i] = float(q_goal[i])
+    ss.setStartAndGoalStates(start, goal)
+    ss.setPlanner(getattr(og, PLANNERS[cfg.planner])(si))
+    tic = time.perf_counter()
+    status = ss.solve(cfg.time_budget_s)
+    t_search = time.perf_counter() - tic
+    if not ss.haveExactSolutionPath():
+        return None, f"{cfg.planner} found no path in {cfg.time_budget_s:.2f} s ({status.asString()})", t_search, 0.0
+    tic = time.perf_counter()
+    if cfg.simplify:
+        ss.simplifySolution(cfg.simplify_budget_s)
+    t_simp = time.perf_counter() - tic
+    p = ss.getSolutionPath()
+    path = np.array([[p.getState(k)[i] for i in range(7)] for k in range(p.getStateCount())])
+    if len(path) < 2 or not (np.allclose(path[0], q_start, atol=1e-6) and np.allclose(path[-1], q_goal, atol=1e-6)):
+        # Seen with OMPL 2.0.1's AORRTC ([goal, goal]); never trust a path that does not join the two.
+        return None, f"{cfg.planner} returned a path that does not join start and goal", t_search, t_simp
+    return path, "ok", t_search, t_simp
+
+
+def _search(
+    prob: _Problem, cfg: PlannerConfig, q_start: FloatArray, q_goal: FloatArray, rng: np.random.Generator
+) -> tuple[FloatArray | None, str, float, float]:
+    r"""``attempts`` searches with seeds from ``rng``; the shortest path (joint-space length
+    :math:`\sum_k \lVert q_{k+1} - q_k \rVert_2`, which bounds the duration at the norm limit)."""
+    best: FloatArray | None = None
+    best_len = math.inf
+    why = "no attempt"
+    t_search = t_simp = 0.0
+    for seed in rng.integers(1, 2**31 - 1, size=cfg.attempts):
+        path, reason, ts, tsi = _search_once(prob, cfg, q_start, q_goal, int(seed))
+        t_search += ts
+        t_simp += tsi
+        if path is None:
+            why = reason
+            continue
+        length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+        if length < best_len:
+            best, best_len = path, length
+    if best is None:
+        return None, f"{why}, in all {cfg.attempts} attempt(s)", t_search, t_simp
+    return best, "ok", t_search, t_simp
+
+
+def _densify(path: FloatArray, step: float) -> FloatArray:
+    """Polyline ``(K, 7)`` -> ``(M, 7)``, every segment cut into pieces of at most ``step`` rad."""
+    out = [path[:1]]
+    for a, b in itertools.pairwise(path):
+        n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step))
+        out.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
+    return np.concatenate(out)
+
+
+def _retime(path: FloatArray, limits: SafetyLimits, cfg: PlannerConfig) -> tuple[Any, float, str]:
+    """TOPP-RA, rest to rest: a trajectory ``traj(t, order)`` and its duration, or ``None``."""
+    ta, algo, constraint = _toppra()
+    pts = _densify(path, cfg.path_step)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    pts = pts[keep]
+    if len(pts) < 2:
+        return None, 0.0, "degenerate path"
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    spline = ta.SplineInterpolator(s, pts)
+    n_grid = int(np.clip(math.ceil(s[-1] / 0.01), 100, 2000))
+    grid = np.linspace(0.0, s[-1], n_grid + 1)
+    h = grid[1] - grid[0]
+    v_norm = cfg.velocity_scale * limits.v_max
+    qd_max = cfg.velocity_scale * limits.qd_max
+
+    def vlim(si: float) -> FloatArray:
+        d = spline(si, 1)
+        n = float(np.linalg.norm(d))
+        v = v_norm
+        if limits.speed_zones:  # the lowest zone limit around this grid point (covers the interval)
+            ss_ = np.clip(si + h * np.linspace(-1.0, 1.0, 5), 0.0, s[-1])
+            v = cfg.velocity_scale * float(limits.speed_limit(tcp_position(spline(ss_))).min())
+        lim = np.minimum(qd_max, v * np.abs(d) / max(n, 1e-12))
+        lim = np.maximum(lim, 1e-9)
+        return np.stack([-lim, lim], axis=1)
+
+    cons = [
+        constraint.JointVelocityConstraintVarying(vlim),
+        constraint.JointAccelerationConstraint(np.full(7, cfg.acceleration_scale * limits.a_max)),
+    ]
+    inst = algo.TOPPRA(cons, spline, gridpoints=grid, parametrizer="ParametrizeConstAccel")
+    traj = inst.compute_trajectory(0.0, 0.0)
+    if traj is None:
+        return None, 0.0, "TOPP-RA could not parameterise the path"
+    return traj, float(traj.duration), "ok"
+
+
+def _sample(traj: Any, duration: float, k: float, times: NDArray[np.floating[Any]], q_goal: FloatArray) -> FloatArray:
+    """Positions of the trajectory slowed by ``k`` at ``times`` (the goal after its end)."""
+    tt = np.clip(times / k, 0.0, duration)
+    q = np.asarray(traj(tt), dtype=np.float64).reshape(len(times), 7)
+    q[times / k >= duration] = q_goal
+    return q
+
+
+def plan_problem(
+    scene: Scene,
+    limits: SafetyLimits,
+    q_start: ArrayLike,
+    goal_tcp: ArrayLike,
+    rng: np.random.Generator | int | None = None,
+    config: PlannerConfig | None = None,
+    model: RobotModel | None = None,
+    t0: float = 0.0,
+) -> PlanResult:
+    """Plan a verified ``(horizon, 7)`` motion from ``q_start`` ``(7,)`` to a configuration with
+    the TCP at ``goal_tcp`` ``(3,)`` in ``scene`` (see the module docstring for the steps).
+
+    Pure: no env. ``rng`` (a generator or a seed; default ``config.seed``) draws the IK seeds and
+    OMPL's seed, so the same seed gives the same plan (unless the search runs out of time).
+    ``model`` is the robot model (default: the FR3 with a 1 cm sphere cover, the env's);
+    ``t0`` the time of waypoint 0 (moving obstacles are planned around as they are at ``t0``
+    and verified as they move). Never raises for an unsolvable problem: ``success`` is False and
+    ``reason`` says why; malformed inputs raise ``ValueError``/``TypeError``.
+    """
+    _ompl(), _toppra()  # imported once per process (about 1 s): not counted as planning time
+    tic = time.perf_counter()
+    cfg = PlannerConfig() if config is None else config
+    if not isinstance(cfg, PlannerConfig):
+        raise TypeError(f"config must be a PlannerConfig, got {type(config).__name__}")
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene must be a cadp_gym.scene.Scene, got {type(scene).__name__}")
+    if not isinstance(limits, SafetyLimits):
+        raise TypeError(f"limits must be SafetyLimits, got {type(limits).__name__}")
+    qs = np.asarray(q_start, dtype=np.float64).reshape(-1)
+    goal = np.asarray(goal_tcp, dtype=np.float64).reshape(-1)
+    if qs.shape != (7,) or not np.all(np.isfinite(qs)):
+        raise ValueError(f"q_start must be 7 finite joint angles, got {q_start!r}")
+    if goal.shape != (3,) or not np.all(np.isfinite(goal)):
+        raise ValueError(f"goal_tcp must be a finite (3,) position, got {goal_tcp!r}")
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(cfg.seed if rng is None else rng)
+    model = RobotModel.fr3() if model is None else model
+    prob = _Problem(scene, limits, model, cfg, float(t0))
+    timings: dict[str, float] = {}
+
+    def fail(reason: str, **kw: Any) -> PlanResult:
+        return PlanResult(
+            False, None, time.perf_counter() - tic, reason, _frozen(kw.get("path")), _frozen(kw.get("goal_q")),
+            kw.get("duration", math.nan), timings,
+        )  # fmt: skip
+
+    if not prob.valid(qs)[0]:
+        sdf0 = float(prob.sdf(qs[None], prob.t0)[0])
+        return fail(f"start configuration invalid: SDF {sdf0:.3f} m (clearance {prob.clearance:.3f}) or joint limits")
+    t = time.perf_counter()
+    q_goal, why = _goal_configuration(prob, cfg, qs, goal, gen)  # (7,) or None
+    timings["ik"] = time.perf_counter() - t
+    if q_goal is None:
+        return fail(why)
+    path: FloatArray | None
+    if float(np.linalg.norm(q_goal - qs)) < 1e-9:  # already there: hold
+        path = np.stack([qs, qs])
+        traj, duration, k = None, 0.0, 1.0
+        plan = np.repeat(qs[None], cfg.horizon, axis=0)
+    else:
+        # The padding may not exclude the start or the goal themselves.
+        ends = prob.sdf(np.stack([qs, q_goal]), prob.t0)
+        prob.padding = float(np.clip(min(cfg.padding, *(ends - prob.clearance)), 0.0, None))
+        path, why, timings["search"], timings["simplify"] = _search(prob, cfg, qs, q_goal, gen)
+        if path is None:
+            return fail(why, goal_q=q_goal)
+        t = time.perf_counter()
+        traj, duration, why = _retime(path, limits, cfg)
+        timings["retime"] = time.perf_counter() - t
+        if traj is None:
+            return fail(why, path=path, goal_q=q_goal)
+        # The norm bound holds at TOPP-RA's grid points; check it densely and slow down if needed.
+        td = np.linspace(0.0, duration, max(200, math.ceil(duration / 0.005)) + 1)
+        qd = np.asarray(traj(td, 1)).reshape(len(td), 7)
+        v_lim = cfg.velocity_scale * limits.speed_limit(tcp_position(np.asarray(traj(td)).reshape(len(td), 7)))
+        k = max(1.0, float(np.max(np.linalg.norm(qd, axis=1) / v_lim)))
+        n_wp = math.ceil(k * duration / cfg.dt - 1e-9) + 1
+        if n_wp > cfg.horizon:
+            return fail(
+                f"motion needs {n_wp} waypoints ({k * duration:.2f} s) > horizon {cfg.horizon}",
+                path=path, goal_q=q_goal, duration=k * duration,
+            )  # fmt: skip
+        plan = _sample(traj, duration, k, np.arange(cfg.horizon) * cfg.dt, q_goal)
+        plan[0] = qs
+    t = time.perf_counter()
+    verifier = BatchVerifier(scene, limits=limits, model=model, t0=prob.t0)
+    rep = verifier.verify(plan, cfg.dt)
+    reasons = list(rep.reasons[0])
+    if float(rep.max_acceleration[0]) > limits.a_max * (1 + 1e-9):
+        reasons.append(f"acceleration {float(rep.max_acceleration[0]):.3f} rad/s^2 above a_max {limits.a_max}")
+    if traj is not None and cfg.dense_check_dt > 0 and not reasons:
+        td = np.arange(0.0, k * duration + cfg.dense_check_dt, cfg.dense_check_dt)
+        sd = prob.sdf(_sample(traj, duration, k, td, q_goal), prob.t0 + td)
+        need = prob.clearance if cfg.between_clearance is None else cfg.between_clearance
+        if float(sd.min()) < need:
+            j = int(np.argmin(sd))
+            reasons.append(f"between waypoints: SDF {float(sd[j]):.4f} m < {need:.4f} m at t = {td[j]:.2f} s")
+    timings["verify"] = time.perf_counter() - t
+    duration *= k
+    if reasons:
+        return fail("verification failed: " + "; ".join(reasons), path=path, goal_q=q_goal, duration=duration)
+    return PlanResult(
+        True, _frozen(plan), time.perf_counter() - tic, "ok", _frozen(path), _frozen(q_goal), duration, timings
+    )
+
+
+def _normalise(q: FloatArray) -> NDArray[np.float32]:
+    """Joint positions ``(..., 7)`` -> the chunk action ``a = 2 (q - Q_MIN) / (Q_MAX - Q_MIN) - 1``."""
+    a = 2.0 * (q - fr3.Q_MIN) / (fr3.Q_MAX - fr3.Q_MIN) - 1.0
+    return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+
+class ExpertPlanner:
+    """The :class:`policies.base.Planner` of :func:`plan_problem` for a cadp_gym env.
+
+    ``ExpertPlanner(env, config)`` reads, at every (re-)plan, the env's documented attributes
+    ``env.unwrapped.scene``, ``.safety_limits``, ``.config`` (``dt``, ``chunk_size``,
+    ``action_mode``, ``sphere_eps``) and ``.time``; start and goal come from the observation
+    (``qpos``, ``goal``). ``ExpertPlanner(config=...)`` without an env only offers
+    :meth:`plan_problem`.
+
+    * ``reset(obs, info)`` plans from ``obs["qpos"]`` to ``obs["goal"]``; the outcome is
+      :attr:`result` (on failure the plan holds the observed configuration).
+    * ``act(obs)`` at decision ``k`` after planning: ``chunk`` mode, the normalised waypoints
+      ``plan[k+1 : k+1+chunk_size]`` ``(chunk_size, 7)``, padded with the last waypoint (the env
+      executes the first one; the second shapes its velocity); ``joint_delta`` mode,
+      ``(plan[k+1] - plan[k]) / (max_joint_speed dt)``, clipped to [-1, 1].
+    * ``plan(obs)`` the remaining plan ``plan[k:]`` padded to ``(horizon, 7)``.
+
+    Both re-plan first (from ``obs["qpos"]``, at the env's time) when ``replan_on_change`` and
+    ``obs["obstacles"]`` or ``obs["obstacle_mask"]`` differ from those at planning time (never in
+    a static scene). A re-plan assumes the arm at rest: with moving obstacles it re-plans at every
+    decision and is not a dynamic-obstacle planner.
+    """
+
+    def __init__(self, env: Any | None = None, config: PlannerConfig | None = None) -> None:
+        if isinstance(env, PlannerConfig) and config is None:
+            env, config = None, env
+        self.config = PlannerConfig() if config is None else config
+        if not isinstance(self.config, PlannerConfig):
+            raise TypeError(f"config must be a PlannerConfig, got {type(config).__name__}")
+        self.env = env
+        eps = 0.01
+        if env is not None:
+            u = getattr(env, "unwrapped", env)
+            if not hasattr(u, "config") or not hasattr(type(u), "scene"):
+                raise TypeError(f"ExpertPlanner needs a cadp_gym FR3 env, got {type(env).__name__}")
+            env_dt = float(u.config.dt)
+            if abs(env_dt - self.config.dt) > 1e-12:
+                raise ValueError(f"PlannerConfig.dt={self.config.dt} differs from the env's decision period {env_dt}")
+            eps = float(u.config.sphere_eps)
+        self.model = RobotModel.fr3(sphere_eps=eps)
+        self._rng = np.random.default_rng(self.config.seed)
+        self.result: PlanResult | None = None
+        self._plan: FloatArray | None = None
+        self._k = 0
+        self._obstacles: tuple[FloatArray, FloatArray] | None = None
+        self.replans = 0
+
+    # ------------------------------------------------------------------ pure planning
+    def plan_problem(
+        self,
+        scene: Scene,
+        limits: SafetyLimits,
+        q_start: ArrayLike,
+        goal_tcp: ArrayLike,
+        rng: np.random.Generator | int | None = None,
+        t0: float = 0.0,
+    ) -> PlanResult:
+        """:func:`plan_problem` with this planner's config and robot model."""
+        return plan_problem(scene, limits, q_start, goal_tcp, rng, self.config, self.model, t0)
+
+    # ------------------------------------------------------------------ Policy protocol
+    def _unwrapped(self) -> Any:
+        if self.env is None:
+            raise RuntimeError("ExpertPlanner(env, config) needs the env for reset/act/plan")
+        return getattr(self.env, "unwrapped", self.env)
+
+    def _replan(self, obs: Observation) -> None:
+        u = self._unwrapped()
+        q = np.asarray(obs["qpos"], dtype=np.float64)
+        # One generator per episode, seeded by the config: the same seed gives the same plans.
+        self.result = self.plan_problem(u.scene, u.safety_limits, q, obs["goal"], self._rng, float(u.time))
+        if self.result.success and self.result.plan is not None:
+            self._plan = np.array(self.result.plan)
+        else:
+            self._plan = np.repeat(q[None], self.config.horizon, axis=0)
+        self._k = 0
+        self._obstacles = (np.array(obs["obstacles"], copy=True), np.array(obs["obstacle_mask"], copy=True))
+
+    def _changed(self, obs: Observation) -> bool:
+        if self._obstacles is None:
+            return True
+        rows, mask = self._obstacles
+        return not (np.array_equal(rows, obs["obstacles"]) and np.array_equal(mask, obs["obstacle_mask"]))
+
+    def _ensure(self, obs: Observation) -> FloatArray:
+        if self._plan is None:
+            raise RuntimeError("call reset(obs, info) before act/plan")
+        if self.config.replan_on_change and self._changed(obs):
+            self.replans += 1
+            self._replan(obs)
+        assert self._plan is not None
+        return self._plan
+
+    def reset(self, obs: Observation, info: dict[str, Any] | None = None) -> None:
+        """Plan the episode (see the class docstring)."""
+        self._rng = np.random.default_rng(self.config.seed)
+        self.replans = 0
+        self._replan(obs)
+
+    def plan(self, obs: Observation) -> FloatArray:
+        """The remaining plan from the current decision, ``(horizon, 7)`` (goal-padded)."""
+        p = self._ensure(obs)
+        rest = p[min(self._k, len(p) - 1) :]
+        pad = np.repeat(rest[-1:], max(0, self.config.horizon - len(rest)), axis=0)
+        return np.concatenate([rest, pad])[: max(self.config.horizon, len(rest))]
+
+    def act(self, obs: Observation) -> NDArray[np.float32]:
+        """The env action of the current decision (then the decision counter advances)."""
+        p = self._ensure(obs)
+        c = self._unwrapped().config
+        k = self._k
+        self._k += 1
+        if c.action_mode == "joint_delta":
+            nxt = p[min(k + 1, len(p) - 1)]
+            return np.clip((nxt - p[min(k, len(p) - 1)]) / (c.max_joint_speed * c.dt), -1.0, 1.0).astype(np.float32)
+        rest = p[k + 1 : k + 1 + c.chunk_size]
+        if len(rest) == 0:
+            rest = p[-1:]
+        chunk = np.concatenate([rest, np.repeat(rest[-1:], c.chunk_size - len(rest), axis=0)])
+        return _normalise(chunk)
