@@ -55,7 +55,7 @@ def solve_ik(
 
     Returns:
         ``(q, err)``: ``(B, 7)`` solutions and ``(B,)`` residuals (position error in m, plus the
-        norm of the axis misalignment ``|z x z*|`` when ``axis`` is given).
+        norm of the axis error ``|z - z*|`` when ``axis`` is given).
     """
     q = np.array(seeds, dtype=np.float64, copy=True)
     if q.ndim != 2 or q.shape[1] != fr3.NUM_JOINTS:
