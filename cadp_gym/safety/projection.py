@@ -29,6 +29,7 @@ OSQP. The caller re-linearises at the solution and repeats until the barriers ho
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import osqp
@@ -38,7 +39,7 @@ from numpy.typing import NDArray
 from cadp_gym.safety.barriers import CollisionPairs
 from cadp_gym.safety.limits import SafetyLimits
 
-__all__ = ["ProjectionQP", "ProjectionSettings", "build_projection_qp", "solve_projection"]
+__all__ = ["ProjectionQP", "ProjectionSettings", "build_projection_qp", "osqp_settings", "solve_projection"]
 
 FloatArray = NDArray[np.float64]
 
@@ -201,23 +202,23 @@ def build_projection_qp(
     return ProjectionQP(P=P, c=c, A=A, l=l, u=u, shape=(B, T, J), n_collision=m)
 
 
+def osqp_settings(settings: ProjectionSettings) -> dict[str, Any]:
+    """OSQP 1.1's settings for the projection QPs (quiet, tolerances, polishing, warm starts)."""
+    return {
+        "verbose": False,
+        "eps_abs": settings.osqp_eps,
+        "eps_rel": settings.osqp_eps,
+        "max_iter": settings.osqp_max_iter,
+        "polishing": True,
+        "warm_starting": True,
+    }
+
+
 def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSettings) -> tuple[FloatArray, str]:
     """Solve with OSQP, warm-started at ``x0`` ``(B, T, 7)``: the waypoints (same shape) and
     OSQP's status text (``"solved"`` on success; anything else means the result is unusable)."""
     solver = osqp.OSQP()
-    solver.setup(
-        qp.P,
-        qp.c,
-        qp.A,
-        qp.l,
-        qp.u,
-        verbose=False,
-        eps_abs=settings.osqp_eps,
-        eps_rel=settings.osqp_eps,
-        max_iter=settings.osqp_max_iter,
-        polishing=True,
-        warm_starting=True,
-    )
+    solver.setup(qp.P, qp.c, qp.A, qp.l, qp.u, **osqp_settings(settings))
     n = int(np.prod(qp.shape))
     solver.warm_start(x=np.concatenate([x0.reshape(-1), np.zeros(qp.n_collision)]))
     res = solver.solve(raise_error=False)

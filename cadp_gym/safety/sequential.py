@@ -40,6 +40,7 @@ from cadp_gym.safety.barriers import (
     velocity_barrier,
 )
 from cadp_gym.safety.field import TABLE
+from cadp_gym.safety.projection import osqp_settings
 from cadp_gym.safety.verify import Verifier
 from cadp_gym.scene import Obstacle, Scene
 
@@ -50,6 +51,19 @@ _Hit = tuple[float, FloatArray, FloatArray]  # signed distance, robot witness po
 _Pair = tuple[float, int, int, FloatArray, FloatArray]  # distance, capsule, obstacle, witness, gradient
 
 
+def _primitive(lib: Any, o: Obstacle) -> Any:
+    """``o`` as a coal or python-fcl shape (the two share the class names; full extents, MuJoCo's
+    sizes are halves)."""
+    s = o.size
+    if o.type == "box":
+        return lib.Box(2 * s[0], 2 * s[1], 2 * s[2])
+    if o.type == "sphere":
+        return lib.Sphere(s[0])
+    if o.type == "cylinder":
+        return lib.Cylinder(s[0], 2 * s[1])
+    return lib.Capsule(s[0], 2 * s[1])
+
+
 class _Coal:
     """Exact signed distances from coal: ``distance`` -> (d, robot witness point, gradient)."""
 
@@ -58,14 +72,7 @@ class _Coal:
 
     @staticmethod
     def geometry(o: Obstacle) -> Any:
-        s = o.size
-        if o.type == "box":
-            return coal.Box(2 * s[0], 2 * s[1], 2 * s[2])
-        if o.type == "sphere":
-            return coal.Sphere(s[0])
-        if o.type == "cylinder":
-            return coal.Cylinder(s[0], 2 * s[1])
-        return coal.Capsule(s[0], 2 * s[1])
+        return _primitive(coal, o)
 
     @staticmethod
     def capsule(radius: float, length: float) -> Any:
@@ -86,14 +93,7 @@ class _Fcl:
 
     @staticmethod
     def geometry(o: Obstacle) -> Any:
-        s = o.size
-        if o.type == "box":
-            return fcl.Box(2 * s[0], 2 * s[1], 2 * s[2])
-        if o.type == "sphere":
-            return fcl.Sphere(s[0])
-        if o.type == "cylinder":
-            return fcl.Cylinder(s[0], 2 * s[1])
-        return fcl.Capsule(s[0], 2 * s[1])
+        return _primitive(fcl, o)
 
     @staticmethod
     def capsule(radius: float, length: float) -> Any:
@@ -256,19 +256,7 @@ class SequentialVerifier(Verifier):
         G = sp.csc_matrix(np.ones((m, 7)))
         A = sp.vstack([sp.eye(n, format="csc"), sp.hstack([G, sp.eye(m)])], format="csc")
         solver = osqp.OSQP()
-        solver.setup(
-            P,
-            np.zeros(n),
-            A,
-            np.zeros(n + m),
-            np.ones(n + m),
-            verbose=False,
-            eps_abs=st.osqp_eps,
-            eps_rel=st.osqp_eps,
-            max_iter=st.osqp_max_iter,
-            polishing=True,
-            warm_starting=True,
-        )
+        solver.setup(P, np.zeros(n), A, np.zeros(n + m), np.ones(n + m), **osqp_settings(st))
         return solver
 
     def _project(
