@@ -57,7 +57,10 @@ class ProjectionSettings:
     activation: float = 0.05  # m: pairs closer than delta_safe + activation become rows
     pairs_per_waypoint: int = 8
     max_iterations: int = 8  # re-linearisations
-    dynamics: bool = True  # velocity and acceleration rows (no time scaling needed afterwards)
+    # Velocity and acceleration rows, so that no time scaling is needed afterwards (which would move
+    # the waypoints in time against moving obstacles); off by default: the paper's stage 4 scales
+    # time instead, and the rows make the QP slower and harder for OSQP. The wrapper turns them on.
+    dynamics: bool = False
     osqp_eps: float = 1e-6
     osqp_max_iter: int = 10000
 

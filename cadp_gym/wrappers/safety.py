@@ -46,6 +46,7 @@ from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
+from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.smc import SlidingModeController
 from cadp_gym.safety.timing import braking_trajectory, resample
 from cadp_gym.safety.verify import BatchVerifier
@@ -175,7 +176,13 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         )
         self._table = u.scene.table_height
         model = RobotModel.fr3(sphere_eps=float(u.config.sphere_eps))
-        self._verifier = BatchVerifier(scene_from_observation(obs, self._table), self._limits, model=model, t0=0.0)
+        self._verifier = BatchVerifier(
+            scene_from_observation(obs, self._table),
+            self._limits,
+            model=model,
+            t0=0.0,
+            projection=ProjectionSettings(dynamics=True),  # keep the timing that moving obstacles were checked at
+        )
         self.controller.reset()
         if isinstance(self.controller, CLFCBFQP):
             self.controller.set_scene(self._verifier.barriers, u.time)
