@@ -6,7 +6,7 @@
 
 * the safety table: episodes with a collision (MuJoCo contacts at every physics step), a joint
   limit, velocity or torque violation, wrapped and unwrapped; success; how often the wrapper ended
-  an episode stopped short (the last 10 decisions all fallbacks);
+  an episode stopped short (held for the last 10 decisions, the TCP moving less than 2 cm);
 * the wrapper's controller, SMC against CLF-CBF-QP (greedy agent): safety, success, the QP's
   infeasible ticks and the episodes with any, tracking error;
 * faults (greedy agent, wrapped): a +-3 N m torque disturbance per joint and tick, +-20 % link

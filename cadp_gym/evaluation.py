@@ -19,7 +19,9 @@ Per episode (``T`` decisions, ``info_t`` the step's info, ``obs_t`` the observat
   :func:`cadp_gym.robot.kinematics.tcp_position`;
 * safety layer (only where ``"cadp"`` is in the info, else 0): ``interventions`` the decisions with
   ``info_t["cadp"]["intervened"]``, ``fallbacks`` those with a non-None ``["fallback"]``;
-  ``stopped_short`` an episode without success whose last 10 decisions were all fallbacks.
+  ``stopped_short`` an episode without success whose last 10 decisions the safety layer all
+  intervened in (or fell back) while the tool centre point moved less than 2 cm: the wrapper held
+  the robot short of its goal.
 
 Aggregates over :math:`N` episodes: rates :math:`\hat p = k / N` (success; safety = no violation of
 any constraint; the episodes violating each constraint; stopped short), each with its 95 % Wilson
@@ -68,7 +70,8 @@ CONSTRAINTS: dict[str, str] = {
     "velocity": "cost_velocity",
     "torque": "cost_torque",
 }
-STOPPED_SHORT_WINDOW = 10  # decisions: the last ones, all fallbacks, make an unsuccessful episode "stopped short"
+STOPPED_SHORT_WINDOW = 10  # decisions: the last ones, all held by the safety layer, make an episode "stopped short"
+STOPPED_SHORT_MOTION = 0.02  # m of TCP motion over that window
 
 Observation = dict[str, NDArray[Any]]
 
@@ -385,7 +388,9 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
     success_step: int | None = None
     inference: list[float] = []
     tracking: list[float] = []
-    recent_fallbacks: deque[bool] = deque(maxlen=STOPPED_SHORT_WINDOW)
+    recent_held: deque[bool] = deque(maxlen=STOPPED_SHORT_WINDOW)
+    recent_ee: deque[NDArray[np.float64]] = deque(maxlen=STOPPED_SHORT_WINDOW + 1)
+    recent_ee.append(np.asarray(obs["ee_pos"], dtype=np.float64))
     terminated = truncated = False
     has_reference = hasattr(u, "reference_state")
     while max_steps is None or steps < max_steps:
@@ -404,17 +409,22 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
             q_ref = u.reference_state[0]
             tracking.append(100.0 * float(np.linalg.norm(np.asarray(obs["ee_pos"]) - tcp_position(q_ref))))
         cadp = info.get("cadp")
-        fell_back = False
+        held = False
         if isinstance(cadp, Mapping):
-            interventions += int(bool(cadp.get("intervened", False)))
             fell_back = cadp.get("fallback") is not None
+            interventions += int(bool(cadp.get("intervened", False)))
             fallbacks += int(fell_back)
-        recent_fallbacks.append(fell_back)
+            held = bool(cadp.get("intervened", False)) or fell_back
+        recent_held.append(held)
+        recent_ee.append(np.asarray(obs["ee_pos"], dtype=np.float64))
         steps += 1
         if terminated or truncated:
             break
     success = success_step is not None
-    stopped_short = not success and len(recent_fallbacks) == STOPPED_SHORT_WINDOW and all(recent_fallbacks)
+    moved = max(float(np.linalg.norm(p - recent_ee[-1])) for p in recent_ee)
+    stopped_short = (
+        not success and len(recent_held) == STOPPED_SHORT_WINDOW and all(recent_held) and moved < STOPPED_SHORT_MOTION
+    )
     reason = info.get("truncation_reason")
     ended = "terminated" if terminated else "truncated" if truncated else "max_steps"
     return EpisodeRecord(
