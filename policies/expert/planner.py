@@ -302,13 +302,40 @@ class _Problem:
 def _goal_configuration(
     prob: _Problem, cfg: PlannerConfig, q_start: FloatArray, goal: FloatArray, rng: np.random.Generator
 ) -> tuple[FloatArray | None, str]:
-    """The valid IK solution nearest ``q_start`` (or ``None`` and why)."""
+    """The valid IK solution nearest ``q_start`` (or ``None`` and why).
+
+    Free tool orientation first; if no solution is valid, the tool's axis pointed horizontally
+    away from the base, then along the approach from the start TCP (a goal inside an opening, such
+    as the narrow passage's slot, is reachable only with the tool along the opening)."""
     n = cfg.max_ik_seeds
     n_near = (n - 1) // 2
     near = q_start + rng.normal(0.0, 0.5, (n_near, 7))
     far = rng.uniform(prob.lo, prob.hi, (n - 1 - n_near, 7))
     seeds = np.clip(np.concatenate([q_start[None], near, far]), prob.lo, prob.hi)
-    q, err = solve_ik(goal, seeds, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
+    radial = np.array([goal[0], goal[1], 0.0])
+    approach = goal - tcp_position(q_start)
+    axes: list[FloatArray | None] = [None]
+    for v in (radial, approach):
+        if np.linalg.norm(v) > 1e-6:
+            axes.append(v / np.linalg.norm(v))
+    why = "no IK solution"
+    for axis in axes:
+        q_goal, why = _ik_valid(prob, cfg, q_start, goal, seeds, axis)
+        if q_goal is not None:
+            return q_goal, why
+    return None, why
+
+
+def _ik_valid(
+    prob: _Problem,
+    cfg: PlannerConfig,
+    q_start: FloatArray,
+    goal: FloatArray,
+    seeds: FloatArray,
+    axis: FloatArray | None,
+) -> tuple[FloatArray | None, str]:
+    """IK from ``seeds`` (tool axis ``axis`` if given); the valid solution nearest the start."""
+    q, err = solve_ik(goal, seeds, axis=axis, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
     reach = err <= cfg.ik_tolerance
     if not reach.any():
         return None, f"goal {np.round(goal, 4).tolist()} out of reach: best IK residual {float(err.min()):.3f} m"
