@@ -3,7 +3,8 @@
 ``python -m benchmarks`` (or ``python -m benchmarks.quick``) resets every registered scenario,
 writes ``OUT/<id>.png``, rolls out ``--episodes`` short episodes with a uniformly random agent
 and prints, per scenario, how often each constraint was violated (the cost terms) and the
-smallest robot-obstacle distance seen. Later issues extend it to the baseline comparison.
+smallest robot-obstacle distance seen; then the greedy agent with and without the safety wrapper
+(success, safety, violations by constraint) in every scenario.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=30, help="decisions per episode")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-render", action="store_true", help="skip the pictures")
+    parser.add_argument("--no-compare", action="store_true", help="skip the wrapped / unwrapped comparison")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -89,8 +91,26 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{env_id:26s} {r['cost_collision']:9.2f} {r['cost_joint_limit']:6.2f} {r['cost_velocity']:8.2f} "
             f"{r['cost_torque']:6.2f} {r['success_rate']:7.2f} {r['min_distance']:8.3f}"
         )
+    if not args.no_compare:
+        print("\n" + compare(args.episodes, args.steps, args.seed, out))
     print(f"pictures and results.json in {out}/")
     return 0
+
+
+def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
+    """The greedy agent with and without ``CADPSafetyWrapper`` in every scenario: a Markdown table
+    (also written to ``OUT/compare.md``; the full benchmark is ``benchmarks.wrapper_safety``)."""
+    from cadp_gym.evaluation import evaluate, table
+    from cadp_gym.wrappers import CADPSafetyWrapper
+    from policies.agents import GreedyAgent
+
+    results = []
+    for env_id in tqdm(ENV_IDS, desc="greedy, wrapped and not"):
+        for wrapper in (None, CADPSafetyWrapper):
+            results.append(evaluate(env_id, GreedyAgent(), episodes, seed=seed, wrapper=wrapper, max_steps=steps))
+    text = table(results)
+    (out / "compare.md").write_text(text + "\n")
+    return text
 
 
 if __name__ == "__main__":
