@@ -26,12 +26,14 @@ four barriers through the finite differences by autograd.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cadp_gym.safety._jit import closest_pairs
 from cadp_gym.safety.field import TABLE, ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
@@ -182,6 +184,28 @@ class Barriers:
         centers = self.model.sphere_centers(self.model.frames(q))
         return self._closest(*self.sphere_distances(centers, t))
 
+    def closest(self, centers: FloatArray, times: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
+        """``SDF`` of sphere centres ``(N, S, 3)`` at ``times`` ``(N,)``: value, closest sphere and
+        obstacle ``(N,)``, by the compiled loop of :mod:`cadp_gym.safety._jit` (equal to
+        ``_closest(*sphere_distances(...))``, without its ``(N, S, n)`` temporaries)."""
+        f = self.field
+        h = f.table_height if (f.table_height is not None and self.limits.check_table) else math.nan
+        value, sphere, obstacle = closest_pairs(
+            np.ascontiguousarray(centers),
+            np.ascontiguousarray(times, dtype=np.float64),
+            self.model.cover.radii,
+            self.model.table_spheres,
+            float(h),
+            f.kinds.astype(np.int64),
+            f.pos,
+            f.vel,
+            f.rot,
+            f.sizes,
+            f.appear,
+            f.radius,
+        )
+        return value, sphere.astype(np.intp), obstacle.astype(np.intp)
+
     @staticmethod
     def _closest(d_obs: FloatArray, d_tab: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
         n_pts, _, k = d_obs.shape
@@ -216,7 +240,7 @@ class Barriers:
         qq = qs[:, sl].reshape(-1, 7)
         frames = model.frames(qq)  # (N, 8, 4, 4)
         centers = model.sphere_centers(frames)  # (N, S, 3)
-        sdf, sphere, obstacle = self._closest(*self.sphere_distances(centers, times))
+        sdf, sphere, obstacle = self.closest(centers, times)
         joint = joint_barrier(qq, lim)
         v = qd[:, sl].reshape(-1, 7)
         a = qdd[:, sl].reshape(-1, 7)

@@ -135,3 +135,17 @@ def test_joint_gradient_matches_finite_differences(model: RobotModel) -> None:
     )
     np.testing.assert_allclose(g, fd, atol=1e-6)
     np.testing.assert_allclose(v, np.minimum(q - fr3.Q_MIN, fr3.Q_MAX - q).min(axis=1))
+
+
+def test_compiled_closest_pair_equals_the_numpy_kernels(model: RobotModel) -> None:
+    rng = np.random.default_rng(21)
+    for i in range(20):
+        scene = random_scene(rng, n=int(rng.integers(0, 7)), moving=bool(i % 2))
+        bar = Barriers(model, ObstacleField(scene), SafetyLimits(check_table=bool(i % 3)))
+        q = random_trajectories(rng, 2, 10, 0.1).reshape(-1, 7)
+        centers = model.sphere_centers(model.frames(q))
+        t = rng.uniform(0, 2, len(q))
+        fast = bar.closest(centers, t)
+        ref = bar._closest(*bar.sphere_distances(centers, t))
+        np.testing.assert_allclose(fast[0], ref[0], atol=1e-12)
+        np.testing.assert_array_equal(fast[2], ref[2])
