@@ -18,7 +18,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["closest_pairs"]
+__all__ = ["closest_pairs", "link_frames_batch"]
 
 FloatArray = NDArray[np.float64]
 
@@ -90,3 +90,30 @@ def closest_pairs(
                 if d < best[n]:
                     best[n], best_s[n], best_o[n] = d, s, k
     return best, best_s, best_o
+
+
+@numba.njit(cache=True)
+def link_frames_batch(q: FloatArray, ca: FloatArray, sa: FloatArray, a: FloatArray, d: FloatArray) -> FloatArray:
+    """DH frames 0..7 of configurations ``q`` ``(N, 7)`` -> ``(N, 8, 4, 4)`` (Craig's convention, as
+    :func:`cadp_gym.robot.kinematics.link_frames`; ``ca``, ``sa`` the twists' cos and sin)."""
+    n = q.shape[0]
+    out = np.zeros((n, 8, 4, 4))
+    T = np.zeros((4, 4))
+    for b in range(n):
+        for r in range(4):
+            out[b, 0, r, r] = 1.0
+        for i in range(7):
+            c, s = math.cos(q[b, i]), math.sin(q[b, i])
+            T[0, 0], T[0, 1], T[0, 2], T[0, 3] = c, -s, 0.0, a[i]
+            T[1, 0], T[1, 1], T[1, 2], T[1, 3] = s * ca[i], c * ca[i], -sa[i], -sa[i] * d[i]
+            T[2, 0], T[2, 1], T[2, 2], T[2, 3] = s * sa[i], c * sa[i], ca[i], ca[i] * d[i]
+            for r in range(3):
+                for k in range(4):
+                    acc = 0.0
+                    for j in range(3):
+                        acc += out[b, i, r, j] * T[j, k]
+                    if k == 3:
+                        acc += out[b, i, r, 3]
+                    out[b, i + 1, r, k] = acc
+            out[b, i + 1, 3, 3] = 1.0
+    return out

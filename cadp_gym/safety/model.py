@@ -47,11 +47,14 @@ from cadp_gym.robot import fr3
 from cadp_gym.robot.collision import BASE_LINKS, SphereCover, sphere_cover
 from cadp_gym.robot.dynamics import pinocchio_model
 from cadp_gym.robot.kinematics import cross, link_frames
+from cadp_gym.safety._jit import link_frames_batch
 
 __all__ = ["RobotModel", "GRAVITY"]
 
 FloatArray = NDArray[np.float64]
 GRAVITY = np.array([0.0, 0.0, -9.81])  # m/s^2, MuJoCo's and Pinocchio's default
+_CA = np.round(np.cos(fr3.DH_ALPHA), 15)  # the twists' cos and sin, their zeros exact
+_SA = np.round(np.sin(fr3.DH_ALPHA), 15)
 
 
 @functools.lru_cache(maxsize=1)
@@ -129,8 +132,14 @@ class RobotModel:
     # ------------------------------------------------------------------ kinematics
     @staticmethod
     def frames(q: ArrayLike) -> FloatArray:
-        """Frames 0..7 in the base: ``(..., 7)`` -> ``(..., 8, 4, 4)``."""
-        return link_frames(q)
+        """Frames 0..7 in the base: ``(..., 7)`` -> ``(..., 8, 4, 4)`` (the compiled loop of
+        :func:`cadp_gym.safety._jit.link_frames_batch`, equal to
+        :func:`cadp_gym.robot.kinematics.link_frames`)."""
+        qa = np.asarray(q, dtype=np.float64)
+        if qa.shape[-1] != 7:
+            raise ValueError(f"q must have shape (..., 7), got {qa.shape}")
+        flat = np.ascontiguousarray(qa.reshape(-1, 7))
+        return link_frames_batch(flat, _CA, _SA, fr3.DH_A, fr3.DH_D).reshape(*qa.shape[:-1], 8, 4, 4)
 
     def sphere_centers(self, frames: FloatArray) -> FloatArray:
         """Sphere centres in the base from :meth:`frames`: ``(..., 8, 4, 4)`` -> ``(..., S, 3)``.

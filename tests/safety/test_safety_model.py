@@ -114,3 +114,14 @@ def test_table_gradient_is_up() -> None:
     field = ObstacleField(Scene([], table_height=0.1))
     g = field.gradients(np.zeros((2, 3)), np.zeros(2), np.array([TABLE, TABLE]))
     np.testing.assert_array_equal(g, [[0, 0, 1], [0, 0, 1]])
+
+
+def test_compiled_frames_equal_the_numpy_chain(model: RobotModel) -> None:
+    from cadp_gym.robot.kinematics import link_frames
+
+    rng = np.random.default_rng(9)
+    q = rng.uniform(fr3.Q_MIN, fr3.Q_MAX, (3, 11, 7))
+    np.testing.assert_allclose(model.frames(q), link_frames(q), atol=1e-12)
+    assert model.frames(q[0, 0]).shape == (8, 4, 4)
+    with pytest.raises(ValueError):
+        model.frames(np.zeros((2, 6)))
