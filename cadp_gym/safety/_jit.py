@@ -18,7 +18,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["closest_pairs", "link_frames_batch"]
+__all__ = ["closest_pairs", "link_frames_batch", "rnea_batch"]
 
 FloatArray = NDArray[np.float64]
 
@@ -117,3 +117,106 @@ def link_frames_batch(q: FloatArray, ca: FloatArray, sa: FloatArray, a: FloatArr
                     out[b, i + 1, r, k] = acc
             out[b, i + 1, 3, 3] = 1.0
     return out
+
+
+@numba.njit(cache=True, inline="always")
+def _cr(ax: float, ay: float, az: float, bx: float, by: float, bz: float) -> tuple[float, float, float]:
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+@numba.njit(cache=True)
+def rnea_batch(
+    frames: FloatArray,  # (N, 8, 4, 4)
+    qd: FloatArray,  # (N, 7)
+    qdd: FloatArray,  # (N, 7)
+    mass: FloatArray,  # (7,)
+    first: FloatArray,  # (7, 3): m c in the link frame
+    inertia: FloatArray,  # (7, 3, 3): about the frame origin, in link axes
+    armature: FloatArray,  # (7,)
+    gravity: FloatArray,  # (3,)
+) -> FloatArray:
+    """The cumulative-sum inverse dynamics of
+    :meth:`cadp_gym.safety.model.RobotModel.inverse_dynamics`, as scalar loops: ``(N, 7)``."""
+    n = qd.shape[0]
+    tau = np.zeros((n, 7))
+    w = np.zeros((7, 3))
+    dw = np.zeros((7, 3))
+    ac = np.zeros((7, 3))
+    F = np.zeros((7, 3))
+    Nm = np.zeros((7, 3))
+    Rt = np.zeros((3, 3))
+    for b in range(n):
+        wx = wy = wz = 0.0
+        dx = dy = dz = 0.0
+        for i in range(7):
+            zx, zy, zz = frames[b, i + 1, 0, 2], frames[b, i + 1, 1, 2], frames[b, i + 1, 2, 2]
+            v = qd[b, i]
+            cx, cy, cz = _cr(wx, wy, wz, v * zx, v * zy, v * zz)
+            a = qdd[b, i]
+            dx, dy, dz = dx + a * zx + cx, dy + a * zy + cy, dz + a * zz + cz
+            wx, wy, wz = wx + v * zx, wy + v * zy, wz + v * zz
+            w[i, 0], w[i, 1], w[i, 2] = wx, wy, wz
+            dw[i, 0], dw[i, 1], dw[i, 2] = dx, dy, dz
+        ac[0, 0], ac[0, 1], ac[0, 2] = -gravity[0], -gravity[1], -gravity[2]
+        for i in range(6):
+            rx = frames[b, i + 2, 0, 3] - frames[b, i + 1, 0, 3]
+            ry = frames[b, i + 2, 1, 3] - frames[b, i + 1, 1, 3]
+            rz = frames[b, i + 2, 2, 3] - frames[b, i + 1, 2, 3]
+            ax1, ay1, az1 = _cr(dw[i, 0], dw[i, 1], dw[i, 2], rx, ry, rz)
+            ux, uy, uz = _cr(w[i, 0], w[i, 1], w[i, 2], rx, ry, rz)
+            ax2, ay2, az2 = _cr(w[i, 0], w[i, 1], w[i, 2], ux, uy, uz)
+            ac[i + 1, 0] = ac[i, 0] + ax1 + ax2
+            ac[i + 1, 1] = ac[i, 1] + ay1 + ay2
+            ac[i + 1, 2] = ac[i, 2] + az1 + az2
+        for i in range(7):
+            for r in range(3):  # R^T, to take world vectors into the link's axes
+                for c in range(3):
+                    Rt[r, c] = frames[b, i + 1, c, r]
+            # world-axis first moment h = R first
+            f0, f1, f2 = first[i, 0], first[i, 1], first[i, 2]
+            hx = Rt[0, 0] * f0 + Rt[1, 0] * f1 + Rt[2, 0] * f2
+            hy = Rt[0, 1] * f0 + Rt[1, 1] * f1 + Rt[2, 1] * f2
+            hz = Rt[0, 2] * f0 + Rt[1, 2] * f1 + Rt[2, 2] * f2
+            wxi, wyi, wzi = w[i, 0], w[i, 1], w[i, 2]
+            dxi, dyi, dzi = dw[i, 0], dw[i, 1], dw[i, 2]
+            c1x, c1y, c1z = _cr(dxi, dyi, dzi, hx, hy, hz)
+            ux, uy, uz = _cr(wxi, wyi, wzi, hx, hy, hz)
+            c2x, c2y, c2z = _cr(wxi, wyi, wzi, ux, uy, uz)
+            m = mass[i]
+            F[i, 0] = m * ac[i, 0] + c1x + c2x
+            F[i, 1] = m * ac[i, 1] + c1y + c2y
+            F[i, 2] = m * ac[i, 2] + c1z + c2z
+            # I_world v = R (I (R^T v)) for v = dw and v = w
+            lw = np.zeros(3)
+            ld = np.zeros(3)
+            for r in range(3):
+                lw[r] = Rt[r, 0] * wxi + Rt[r, 1] * wyi + Rt[r, 2] * wzi
+                ld[r] = Rt[r, 0] * dxi + Rt[r, 1] * dyi + Rt[r, 2] * dzi
+            iw = np.zeros(3)
+            idw = np.zeros(3)
+            for r in range(3):
+                iw[r] = inertia[i, r, 0] * lw[0] + inertia[i, r, 1] * lw[1] + inertia[i, r, 2] * lw[2]
+                idw[r] = inertia[i, r, 0] * ld[0] + inertia[i, r, 1] * ld[1] + inertia[i, r, 2] * ld[2]
+            gwx = Rt[0, 0] * iw[0] + Rt[1, 0] * iw[1] + Rt[2, 0] * iw[2]
+            gwy = Rt[0, 1] * iw[0] + Rt[1, 1] * iw[1] + Rt[2, 1] * iw[2]
+            gwz = Rt[0, 2] * iw[0] + Rt[1, 2] * iw[1] + Rt[2, 2] * iw[2]
+            gdx = Rt[0, 0] * idw[0] + Rt[1, 0] * idw[1] + Rt[2, 0] * idw[2]
+            gdy = Rt[0, 1] * idw[0] + Rt[1, 1] * idw[1] + Rt[2, 1] * idw[2]
+            gdz = Rt[0, 2] * idw[0] + Rt[1, 2] * idw[1] + Rt[2, 2] * idw[2]
+            e1x, e1y, e1z = _cr(wxi, wyi, wzi, gwx, gwy, gwz)
+            e2x, e2y, e2z = _cr(hx, hy, hz, ac[i, 0], ac[i, 1], ac[i, 2])
+            Nm[i, 0] = gdx + e1x + e2x
+            Nm[i, 1] = gdy + e1y + e2y
+            Nm[i, 2] = gdz + e1z + e2z
+        fx = fy = fz = 0.0
+        nx = ny = nz = 0.0
+        for i in range(6, -1, -1):
+            ox, oy, oz = frames[b, i + 1, 0, 3], frames[b, i + 1, 1, 3], frames[b, i + 1, 2, 3]
+            fx, fy, fz = fx + F[i, 0], fy + F[i, 1], fz + F[i, 2]
+            px, py, pz = _cr(ox, oy, oz, F[i, 0], F[i, 1], F[i, 2])
+            nx, ny, nz = nx + Nm[i, 0] + px, ny + Nm[i, 1] + py, nz + Nm[i, 2] + pz
+            qx, qy, qz = _cr(ox, oy, oz, fx, fy, fz)
+            mx, my, mz = nx - qx, ny - qy, nz - qz
+            zx, zy, zz = frames[b, i + 1, 0, 2], frames[b, i + 1, 1, 2], frames[b, i + 1, 2, 2]
+            tau[b, i] = zx * mx + zy * my + zz * mz + armature[i] * qdd[b, i]
+    return tau

@@ -245,7 +245,7 @@ class Barriers:
         v = qd[:, sl].reshape(-1, 7)
         a = qdd[:, sl].reshape(-1, 7)
         vel = velocity_barrier(v, lim, model.tcp(frames) if lim.speed_zones else None)
-        tau = model.rnea(qq, v, a) + model.damping * v
+        tau = model.rnea(qq, v, a, frames=frames) + model.damping * v
         trq = torque_barrier(tau, lim)
 
         def full(x: NDArray[Any], fill: float) -> NDArray[Any]:

@@ -47,7 +47,7 @@ from cadp_gym.robot import fr3
 from cadp_gym.robot.collision import BASE_LINKS, SphereCover, sphere_cover
 from cadp_gym.robot.dynamics import pinocchio_model
 from cadp_gym.robot.kinematics import cross, link_frames
-from cadp_gym.safety._jit import link_frames_batch
+from cadp_gym.safety._jit import link_frames_batch, rnea_batch
 
 __all__ = ["RobotModel", "GRAVITY"]
 
@@ -168,11 +168,20 @@ class RobotModel:
         return np.swapaxes(cols, 1, 2)
 
     # ------------------------------------------------------------------ dynamics
-    def rnea(self, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> FloatArray:
-        """Pinocchio's C++ ``rnea`` over ``N`` waypoints ``(N, 7)`` x3 -> ``(N, 7)``.
+    def rnea(self, q: FloatArray, qd: FloatArray, qdd: FloatArray, frames: FloatArray | None = None) -> FloatArray:
+        """Inverse dynamics over ``N`` waypoints ``(N, 7)`` x3 -> ``(N, 7)``: the formula of
+        :meth:`inverse_dynamics` as a compiled loop (:func:`cadp_gym.safety._jit.rnea_batch`, about
+        0.7 us a waypoint; equal to Pinocchio's ``rnea`` to 1e-9, tested). ``frames`` (of ``q``)
+        saves the kinematics."""
+        f = self.frames(q) if frames is None else frames
+        qd = np.ascontiguousarray(qd, dtype=np.float64)
+        qdd = np.ascontiguousarray(qdd, dtype=np.float64)
+        f = np.ascontiguousarray(f)
+        return rnea_batch(f, qd, qdd, self._mass, self._first, self._inertia, self.armature, self.gravity)
 
-        Same values as :meth:`inverse_dynamics` (tested to 1e-9) and, on this CPU, faster at every
-        batch size: 2 us a waypoint against numpy's many small array operations."""
+    def rnea_pinocchio(self, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> FloatArray:
+        """Pinocchio's C++ ``rnea`` waypoint by waypoint (the reference; about 1.6 us a waypoint
+        with the Python call)."""
         model, data = _pin()
         out = np.empty_like(q)
         for i in range(q.shape[0]):

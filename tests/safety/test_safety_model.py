@@ -31,7 +31,10 @@ def test_inverse_dynamics_equals_pinocchio(model: RobotModel) -> None:
     batched = model.inverse_dynamics(q, qd, qdd)
     assert batched.shape == (4, 25, 7)
     np.testing.assert_allclose(batched.reshape(-1, 7), ref, atol=1e-9, rtol=0)
-    np.testing.assert_allclose(model.rnea(q.reshape(-1, 7), qd.reshape(-1, 7), qdd.reshape(-1, 7)), ref, atol=1e-12)
+    np.testing.assert_allclose(model.rnea(q.reshape(-1, 7), qd.reshape(-1, 7), qdd.reshape(-1, 7)), ref, atol=1e-9)
+    np.testing.assert_allclose(
+        model.rnea_pinocchio(q.reshape(-1, 7), qd.reshape(-1, 7), qdd.reshape(-1, 7)), ref, atol=1e-12
+    )
 
 
 def test_inverse_dynamics_at_rest_is_gravity(model: RobotModel) -> None:
