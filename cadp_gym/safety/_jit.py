@@ -145,6 +145,10 @@ def rnea_batch(
     F = np.zeros((7, 3))
     Nm = np.zeros((7, 3))
     Rt = np.zeros((3, 3))
+    lw = np.zeros(3)
+    ld = np.zeros(3)
+    iw = np.zeros(3)
+    idw = np.zeros(3)
     for b in range(n):
         wx = wy = wz = 0.0
         dx = dy = dz = 0.0
@@ -187,13 +191,9 @@ def rnea_batch(
             F[i, 1] = m * ac[i, 1] + c1y + c2y
             F[i, 2] = m * ac[i, 2] + c1z + c2z
             # I_world v = R (I (R^T v)) for v = dw and v = w
-            lw = np.zeros(3)
-            ld = np.zeros(3)
             for r in range(3):
                 lw[r] = Rt[r, 0] * wxi + Rt[r, 1] * wyi + Rt[r, 2] * wzi
                 ld[r] = Rt[r, 0] * dxi + Rt[r, 1] * dyi + Rt[r, 2] * dzi
-            iw = np.zeros(3)
-            idw = np.zeros(3)
             for r in range(3):
                 iw[r] = inertia[i, r, 0] * lw[0] + inertia[i, r, 1] * lw[1] + inertia[i, r, 2] * lw[2]
                 idw[r] = inertia[i, r, 0] * ld[0] + inertia[i, r, 1] * ld[1] + inertia[i, r, 2] * ld[2]
