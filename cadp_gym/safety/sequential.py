@@ -233,7 +233,7 @@ class SequentialVerifier(Verifier):
                 values["joint"][b, k] = joint_barrier(qk, lim)
                 tcp = model.tcp(link_frames(qk)) if lim.speed_zones else None
                 values["velocity"][b, k] = velocity_barrier(vk, lim, tcp)
-                tau = model.rnea(qk[None], vk[None], ak[None])[0] + model.damping * vk
+                tau = model.rnea_pinocchio(qk[None], vk[None], ak[None])[0] + model.damping * vk
                 tau_all[b, k] = tau
                 values["torque"][b, k] = torque_barrier(tau, lim)
         return BarrierValues(
