@@ -24,6 +24,7 @@ from cadp_gym.robot.dynamics import pinocchio_model
 __all__ = ["Controller", "ComputedTorque", "RobotTerms"]
 
 FloatArray = NDArray[np.float64]
+_LOWER = np.tril_indices(7, -1)
 
 
 @runtime_checkable
@@ -46,8 +47,10 @@ class RobotTerms:
         self.damping = fr3.JOINT_DAMPING.copy()
 
     def mass(self, q: FloatArray) -> FloatArray:
-        M = pin.crba(self.model, self.data, q)
-        return np.triu(M) + np.triu(M, 1).T
+        """``M(q)`` ``(7, 7)``: Pinocchio's ``crba`` fills the upper triangle; mirror it."""
+        M = np.array(pin.crba(self.model, self.data, q))
+        M[_LOWER] = M.T[_LOWER]
+        return M
 
     def bias(self, q: FloatArray, qd: FloatArray) -> FloatArray:
         return np.array(pin.nonLinearEffects(self.model, self.data, q, qd)) + self.damping * qd
