@@ -234,14 +234,14 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         intervened, status, fallback = False, "not needed", None
         chosen: FloatArray | None = None
         q1, v1 = self._shape(q0, v0, self._target(a, q0)[0])
-        cand = self._candidate(q0, v0, q1, v1)
+        cand = self._candidate(q1, v1)
         ok, min_b = self._verify(q0, v0, cand)
         if ok:
             chosen = cand
         else:  # the same direction, slower: cheap, and often enough next to an obstacle
             intervened = True
             for scale in (0.5, 0.25):
-                slow = self._candidate(q0, v0, *self._shape(q0, v0, q0 + scale * (q1 - q0)))
+                slow = self._candidate(*self._shape(q0, v0, q0 + scale * (q1 - q0)))
                 ok, min_b = self._verify(q0, v0, slow)
                 if ok:
                     chosen = slow
@@ -328,17 +328,21 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         v1 = v0 + dv / k_a
         return q0 + 0.5 * (v0 + v1) * self._dt, v1
 
-    def _candidate(self, q0: FloatArray, v0: FloatArray, q1: FloatArray, v1: FloatArray) -> FloatArray:
-        """Waypoints ``(K, 2, 7)``: the segment end ``(q1, v1)``, then a stop at ``a_max``."""
+    def _candidate(self, q1: FloatArray, v1: FloatArray) -> FloatArray:
+        """Waypoints ``(K, 2, 7)``: the segment end ``(q1, v1)``, then :meth:`_stop` from it."""
+        return np.concatenate([np.stack([q1, v1])[None], self._stop(q1, v1)], axis=0)
+
+    def _stop(self, q: FloatArray, v: FloatArray) -> FloatArray:
+        """The waypoints ``(K, 2, 7)`` after ``(q, v)`` of a stop at ``a_max`` along the current path
+        (:func:`~cadp_gym.safety.timing.braking_trajectory`), the last one at rest."""
         assert self._limits is not None
         a_max = self._limits.a_max
-        t_stop = float(np.max(np.abs(v1))) / a_max
+        t_stop = float(np.max(np.abs(v))) / a_max
         n = max(1, math.ceil(t_stop / self._dt)) + 1
-        qs = braking_trajectory(q1, v1, self._dt, n + 1, a_max, self._limits.q_min, self._limits.q_max)[1:]
+        qs = braking_trajectory(q, v, self._dt, n + 1, a_max, self._limits.q_min, self._limits.q_max)[1:]
         ts = self._dt * np.arange(1, n + 1)[:, None]
-        vs = v1 * np.clip(1.0 - ts / max(t_stop, 1e-12), 0.0, 1.0) if t_stop > 0 else np.zeros((n, 7))
-        head = np.stack([q1, v1])[None]
-        return np.concatenate([head, np.stack([qs, vs], axis=1)], axis=0)
+        vs = v * np.clip(1.0 - ts / max(t_stop, 1e-12), 0.0, 1.0) if t_stop > 0 else np.zeros((n, 7))
+        return np.stack([qs, vs], axis=1)
 
     def _dense(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> FloatArray:
         """The executed reference of ``plan`` sampled ``substeps`` times a period: ``(1 + K n, 7)``."""
@@ -372,7 +376,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         """Algorithm 1 on the candidate's waypoints; the projected segment end, rebuilt with its
         own stop and verified densely (with its smallest barrier), or None."""
         assert self._verifier is not None
-        cand = self._held(self._candidate(q0, v0, q1, v1))
+        cand = self._held(self._candidate(q1, v1))
         coarse = np.concatenate([q0[None], cand[:, 0]], axis=0)
         res = self._verifier.enforce(coarse, self._dt, qd0=v0)
         if res.ok[0]:  # the whole projected plan, e.g. a dodge of a moving obstacle
@@ -384,7 +388,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             return None, res.solver_status
         q1p = res.q[0, 1]
         for scale in (1.0, 0.5, 0.25):  # the projected target, then slower versions of it
-            alt = self._candidate(q0, v0, *self._shape(q0, v0, q0 + scale * (q1p - q0)))
+            alt = self._candidate(*self._shape(q0, v0, q0 + scale * (q1p - q0)))
             ok, b = self._verify(q0, v0, alt)
             if ok:
                 return (alt, b), res.solver_status
@@ -399,7 +403,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         ok, b = self._verify(q0, v0, plan)
         if ok:
             return plan, None, b
-        brake = self._candidate(q0, v0, q0, v0)[1:] if np.any(v0) else np.stack([q0, np.zeros(7)])[None]
+        brake = self._stop(q0, v0) if np.any(v0) else np.stack([q0, np.zeros(7)])[None]
         try:
             dodge = self._dodge(q0, v0, plan)
             if dodge is not None:
@@ -441,7 +445,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             for _ in range(n_cruise):
                 qa, va = self._shape(qa, va, qa + d * self._limits.v_max * self._dt)
                 heads.append(np.stack([qa, va]))
-            stop = self._candidate(qa, va, qa, va)[1:] if np.any(va) else np.zeros((0, 2, 7))
+            stop = self._stop(qa, va) if np.any(va) else np.zeros((0, 2, 7))
             alt = np.concatenate([np.stack(heads), stop], axis=0)
             ok, b = self._verify(q0, v0, alt)
             if ok:
