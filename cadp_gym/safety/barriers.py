@@ -182,12 +182,13 @@ class Barriers:
         q = np.asarray(q, dtype=np.float64).reshape(-1, 7)
         t = np.broadcast_to(np.asarray(times, dtype=np.float64), (q.shape[0],))
         centers = self.model.sphere_centers(self.model.frames(q))
-        return self._closest(*self.sphere_distances(centers, t))
+        return self.closest(centers, t)
 
     def closest(self, centers: FloatArray, times: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
         """``SDF`` of sphere centres ``(N, S, 3)`` at ``times`` ``(N,)``: value, closest sphere and
         obstacle ``(N,)``, by the compiled loop of :mod:`cadp_gym.safety._jit` (equal to
-        ``_closest(*sphere_distances(...))``, without its ``(N, S, n)`` temporaries)."""
+        ``_closest(*sphere_distances(...))``, the numpy reference kept for the tests, without its
+        ``(N, S, n)`` temporaries)."""
         f = self.field
         h = f.table_height if (f.table_height is not None and self.limits.check_table) else math.nan
         value, sphere, obstacle = closest_pairs(
@@ -283,7 +284,7 @@ class Barriers:
         t = np.broadcast_to(np.asarray(times, dtype=np.float64), (q.shape[0],))
         frames = self.model.frames(q)
         centers = self.model.sphere_centers(frames)
-        value, sphere, obstacle = self._closest(*self.sphere_distances(centers, t))
+        value, sphere, obstacle = self.closest(centers, t)
         grad = np.zeros_like(q)
         ok = obstacle != NO_OBSTACLE
         if np.any(ok):
