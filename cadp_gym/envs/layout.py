@@ -8,10 +8,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cadp_gym.robot import fr3
-from cadp_gym.robot.collision import BASE_LINKS, SphereCover
+from cadp_gym.robot.collision import SphereCover
 from cadp_gym.robot.ik import solve_ik
 from cadp_gym.robot.kinematics import tcp_position
-from cadp_gym.safety.limits import SpeedLimitZone
+from cadp_gym.safety.barriers import Barriers
+from cadp_gym.safety.field import ObstacleField
+from cadp_gym.safety.limits import SafetyLimits, SpeedLimitZone
+from cadp_gym.safety.model import RobotModel
 from cadp_gym.scene import Scene
 
 __all__ = [
@@ -52,19 +55,11 @@ def clearance(q: FloatArray, scene: Scene, cover: SphereCover, t: float = 0.0) -
 
     ``q`` ``(B, 7)`` -> ``(B,)``: the smallest signed distance from any cover sphere to any obstacle
     present at time ``t``, and from the non-base spheres to the table top. Never larger than the
-    exact distance of the capsules (the spheres contain them).
+    exact distance of the capsules (the spheres contain them). This is the verifier's ``SDF``
+    (:meth:`cadp_gym.safety.barriers.Barriers.sdf`): one definition for sampling and verification.
     """
-    centers = cover.world_centers(q)  # (B, S, 3)
-    b, s = centers.shape[:2]
-    out = np.full(b, np.inf)
-    if len(scene.obstacles):
-        sd = scene.pack(t).signed_distances(centers.reshape(-1, 3)).reshape(b, s, -1)
-        out = np.minimum(out, (sd - cover.radii[None, :, None]).min(axis=(1, 2)))
-    if scene.table_height is not None:
-        free = ~np.isin(cover.link, BASE_LINKS)
-        h = centers[:, free, 2] - cover.radii[free] - scene.table_height
-        out = np.minimum(out, h.min(axis=1))
-    return out
+    barriers = Barriers(RobotModel.fr3(cover=cover), ObstacleField(scene), SafetyLimits(delta_safe=0.0))
+    return barriers.sdf(q, t)[0]
 
 
 def sample_free_configurations(
