@@ -16,6 +16,10 @@ __all__ = [
     "StartInCollisionError",
     "GoalUnreachableError",
     "ScenarioSamplingError",
+    "DatasetError",
+    "DatasetNotFoundError",
+    "DatasetFormatError",
+    "DatasetMismatchError",
 ]
 
 
@@ -49,3 +53,19 @@ class GoalUnreachableError(InvalidResetOptionsError):
 
 class ScenarioSamplingError(CADPError, RuntimeError):
     """A scenario sampler could not draw a valid layout within its attempt budget."""
+
+
+class DatasetError(CADPError):
+    """A demonstration dataset is missing, malformed, corrupted or not the one asked for."""
+
+
+class DatasetNotFoundError(DatasetError, FileNotFoundError):
+    """No dataset at the given id or path."""
+
+
+class DatasetFormatError(DatasetError, ValueError):
+    """A dataset lacks a field, holds a value of the wrong shape, or cannot be read (corrupted)."""
+
+
+class DatasetMismatchError(DatasetError, ValueError):
+    """A dataset is valid but not what the caller asked for (another env, a held-out scenario)."""
