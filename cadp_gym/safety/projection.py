@@ -28,6 +28,7 @@ OSQP. The caller re-linearises at the solution and repeats until the barriers ho
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -83,12 +84,73 @@ class ProjectionQP:
     n_collision: int
 
 
-def _smoothness(T: int) -> sp.csr_matrix:
-    """Second differences over ``T`` waypoints of 7 joints: ``((T - 2) 7, T 7)``."""
+def _smoothness(T: int, J: int = 7) -> sp.csr_matrix:
+    """Second differences over ``T`` waypoints of ``J`` joints: ``((T - 2) J, T J)``."""
     if T < 3:
-        return sp.csr_matrix((0, 7 * T))
+        return sp.csr_matrix((0, J * T))
     D = sp.diags([np.ones(T - 2), -2 * np.ones(T - 2), np.ones(T - 2)], [0, 1, 2], shape=(T - 2, T))
-    return sp.kron(D, sp.eye(7), format="csr")
+    return sp.kron(D, sp.eye(J), format="csr")
+
+
+@functools.lru_cache(maxsize=64)
+def _objective(B: int, T: int, J: int, w: float, lam: float) -> sp.csc_matrix:
+    """Upper triangle of the Hessian over the ``(B, T, J)`` waypoints: ``B`` copies of
+    ``2 (w I + lam D^T D)`` (cached: it depends on the shape and the weights only)."""
+    D = _smoothness(T, J)
+    H = 2.0 * (w * sp.eye(T * J) + lam * (D.T @ D))
+    P = sp.triu(sp.kron(sp.eye(B), H, format="csc"), format="csc")
+    P.sort_indices()
+    for a in (P.data, P.indices, P.indptr):
+        a.setflags(write=False)
+    return P
+
+
+@functools.lru_cache(maxsize=64)
+def _dynamics_pattern(T: int, J: int, with_qd0: bool) -> tuple[NDArray[np.int64], NDArray[np.int64], FloatArray, int]:
+    """Triplets ``(rows, cols, vals)`` of one plan's constant velocity/acceleration rows and the
+    block's row count. Row order: the ``(T - 1) J`` per-joint velocity rows, ``T - 1`` norm rows
+    (their values vary: left at 0 here, see :func:`_dynamics_rows`), the ``(T - 2) J``
+    second differences, ``J`` end rows ``(q_{T-3} - 2 q_{T-2} + q_{T-1}) / 2``, and with
+    ``with_qd0`` ``J`` start rows ``(q_2 - q_0) / 2``."""
+    rows: list[NDArray[np.int64]] = []
+    cols: list[NDArray[np.int64]] = []
+    vals: list[FloatArray] = []
+    r0 = 0
+
+    def add(r: NDArray[np.int64], c: NDArray[np.int64], v: FloatArray) -> None:
+        rows.append(r.reshape(-1))
+        cols.append(c.reshape(-1))
+        vals.append(np.broadcast_to(v, r.shape).reshape(-1).astype(np.float64))
+
+    j = np.arange(J)
+    if T >= 2:
+        i = np.arange(T - 1)[:, None]
+        add(i * J + j, i * J + j, np.array(-1.0))
+        add(i * J + j, (i + 1) * J + j, np.array(1.0))
+        r0 += (T - 1) * J
+        r0 += T - 1  # the norm rows
+    if T >= 3:
+        i = np.arange(T - 2)[:, None]
+        for k, v in enumerate((1.0, -2.0, 1.0)):
+            add(r0 + i * J + j, (i + k) * J + j, np.array(v))
+        r0 += (T - 2) * J
+        for k, v in enumerate((0.5, -1.0, 0.5)):
+            add(r0 + j, (T - 3 + k) * J + j, np.array(v))
+        r0 += J
+        if with_qd0:
+            add(r0 + j, 0 * J + j, np.array(-0.5))
+            add(r0 + j, 2 * J + j, np.array(0.5))
+            r0 += J
+    empty_i = np.zeros(0, dtype=np.int64)
+    out = (
+        np.concatenate(rows) if rows else empty_i,
+        np.concatenate(cols) if cols else empty_i,
+        np.concatenate(vals) if vals else np.zeros(0),
+        r0,
+    )
+    for a in out[:3]:
+        a.setflags(write=False)
+    return out
 
 
 def _dynamics_rows(
@@ -97,57 +159,56 @@ def _dynamics_rows(
     limits: SafetyLimits,
     qd0: FloatArray | None,
     v_lim: FloatArray | None,
-) -> tuple[sp.csc_matrix, FloatArray, FloatArray]:
-    r"""Velocity and acceleration rows ``(A, l, u)`` over the ``(B, T, 7)`` waypoints.
+) -> tuple[tuple[NDArray[np.int64], NDArray[np.int64], FloatArray], int, FloatArray, FloatArray]:
+    r"""Velocity and acceleration rows over the ``(B, T, 7)`` waypoints, as triplets
+    ``(rows, cols, vals)`` with the row count and the bounds ``(l, u)``.
 
     Per joint and segment :math:`|q_{k+1} - q_k| \le \dot q^{max} dt`; per segment the norm,
     linearised along the current segment direction :math:`u_k`,
     :math:`u_k^T (q_{k+1} - q_k) \le v_{max} dt`; per joint the finite-difference accelerations of
-    :func:`~cadp_gym.safety.barriers.finite_differences` within :math:`\pm a_{max}`."""
+    :func:`~cadp_gym.safety.barriers.finite_differences` within :math:`\pm a_{max}`. The constant
+    part of the pattern is cached per ``(T, J)``; per call only the norm rows' directions and the
+    bounds are computed (building these rows with scipy's ``kron``/``vstack`` cost more than
+    solving the QP)."""
     B, T, J = q_lin.shape
-    blocks, lows, highs = [], [], []
-    eye = sp.eye(J, format="csr")
+    pr, pc, pv, R = _dynamics_pattern(T, J, qd0 is not None)
+    if R == 0:
+        z = np.zeros(0)
+        return (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), z), 0, z, z
+    h = np.asarray(dt, dtype=np.float64).reshape(B)
+    rows, cols, vals, lows, highs = [], [], [], [], []
+    n_norm = T - 1 if T >= 2 else 0
+    if n_norm:
+        diff = np.diff(q_lin, axis=1)  # (B, T-1, 7)
+        norm = np.linalg.norm(diff, axis=2, keepdims=True)
+        u = np.where(norm > 1e-9, diff / np.maximum(norm, 1e-12), 0.0)
+        nr = (T - 1) * J + np.repeat(np.arange(T - 1), 2 * J)
+        nc = (np.arange(T - 1)[:, None] * J + np.arange(2 * J)[None, :]).reshape(-1)
+        v_seg = np.full((B, T - 1), limits.v_max) if v_lim is None else np.minimum(v_lim[:, :-1], v_lim[:, 1:])
     for b in range(B):
-        h = float(dt[b])
-        rows, lo, hi = [], [], []
-        if T >= 2:
-            D1 = sp.diags([-np.ones(T - 1), np.ones(T - 1)], [0, 1], shape=(T - 1, T), format="csr")
-            rows.append(sp.kron(D1, eye))
-            v_seg = np.full(T - 1, limits.v_max) if v_lim is None else np.minimum(v_lim[b, :-1], v_lim[b, 1:])
-            bound = (np.minimum(limits.qd_max[None, :], v_seg[:, None]) * h).reshape(-1)  # |v|_2 bounds each joint
-            lo.append(-bound)
-            hi.append(bound)
-            diff = np.diff(q_lin[b], axis=0)  # (T-1, 7)
-            norm = np.linalg.norm(diff, axis=1, keepdims=True)
-            u = np.where(norm > 1e-9, diff / np.maximum(norm, 1e-12), 0.0)
-            r_idx = np.repeat(np.arange(T - 1), 2 * J)
-            c_idx = (np.arange(T - 1)[:, None] * J + np.arange(2 * J)[None, :]).reshape(-1)
-            vals = np.concatenate([-u, u], axis=1).reshape(-1)
-            rows.append(sp.csr_matrix((vals, (r_idx, c_idx)), shape=(T - 1, T * J)))
-            vl = np.full(T - 1, limits.v_max) if v_lim is None else np.minimum(v_lim[b, :-1], v_lim[b, 1:])
-            lo.append(np.full(T - 1, -np.inf))
-            hi.append(vl * h)
+        r_off, c_off = b * R, b * T * J
+        rows.append(pr + r_off)
+        cols.append(pc + c_off)
+        vals.append(pv)
+        lo, hi = [], []
+        if n_norm:
+            rows.append(nr + r_off)
+            cols.append(nc + c_off)
+            vals.append(np.concatenate([-u[b], u[b]], axis=1).reshape(-1))
+            bound = (np.minimum(limits.qd_max[None, :], v_seg[b][:, None]) * h[b]).reshape(-1)
+            lo += [-bound, np.full(T - 1, -np.inf)]
+            hi += [bound, v_seg[b] * h[b]]
         if T >= 3:
-            D2 = sp.diags(
-                [np.ones(T - 2), -2 * np.ones(T - 2), np.ones(T - 2)], [0, 1, 2], shape=(T - 2, T), format="csr"
-            )
-            end = sp.csr_matrix(([0.5, -1.0, 0.5], ([0, 0, 0], [T - 3, T - 2, T - 1])), shape=(1, T))
-            rows.append(sp.kron(sp.vstack([D2, end]), eye))
-            acc = np.full((T - 1) * J, limits.a_max * h * h)
+            acc = np.full((T - 1) * J, limits.a_max * h[b] ** 2)
             lo.append(-acc)
             hi.append(acc)
             if qd0 is not None:  # qdd_0 = ((q_2 - q_0) / (2 dt) - qd0) / dt
-                S = sp.csr_matrix(([-0.5, 0.5], ([0, 0], [0, 2])), shape=(1, T))
-                rows.append(sp.kron(S, eye))
-                lo.append(qd0[b] * h - limits.a_max * h * h)
-                hi.append(qd0[b] * h + limits.a_max * h * h)
-        if rows:
-            blocks.append(sp.vstack(rows, format="csr"))
-            lows.append(np.concatenate(lo))
-            highs.append(np.concatenate(hi))
-    if not blocks:
-        return sp.csc_matrix((0, B * T * J)), np.zeros(0), np.zeros(0)
-    return sp.block_diag(blocks, format="csc"), np.concatenate(lows), np.concatenate(highs)
+                lo.append(qd0[b] * h[b] - limits.a_max * h[b] ** 2)
+                hi.append(qd0[b] * h[b] + limits.a_max * h[b] ** 2)
+        lows.append(np.concatenate(lo))
+        highs.append(np.concatenate(hi))
+    trip = (np.concatenate(rows), np.concatenate(cols), np.concatenate(vals))
+    return trip, B * R, np.concatenate(lows), np.concatenate(highs)
 
 
 def build_projection_qp(
@@ -164,14 +225,12 @@ def build_projection_qp(
     (same shape), with the collision rows of ``pairs`` (``waypoint`` flat in ``B * T``; pairs on
     a start waypoint are dropped, since the start cannot move). With ``settings.dynamics`` and the
     periods ``dt`` ``(B,)``, also the velocity and acceleration rows of :func:`_dynamics_rows`
-    (``qd0`` ``(B, 7)`` the start velocities, ``v_lim`` ``(B, T)`` the norm bound per waypoint)."""
+    (``qd0`` ``(B, 7)`` the start velocities, ``v_lim`` ``(B, T)`` the norm bound per waypoint).
+
+    ``A`` is assembled once from index triplets (``[I_{n+m}; G, I_m; A_dyn, 0]``) and ``P`` from
+    the cached objective, so a build costs a fraction of the solve."""
     B, T, J = q_ref.shape
     n = B * T * J
-    w, lam = settings.deviation_weight, settings.smoothness_weight
-    D = _smoothness(T)
-    H = 2.0 * (w * sp.eye(T * J) + lam * (D.T @ D))
-    P = sp.triu(sp.kron(sp.eye(B), H, format="csc"), format="csc")
-    c = -2.0 * w * q_ref.reshape(-1)
 
     lo = np.maximum(limits.q_min + limits.joint_margin + settings.joint_tolerance, q_lin - settings.trust_region)
     hi = np.minimum(limits.q_max - limits.joint_margin - settings.joint_tolerance, q_lin + settings.trust_region)
@@ -187,22 +246,36 @@ def build_projection_qp(
     keep = pairs.waypoint % T != 0
     wp, g, d = pairs.waypoint[keep], pairs.gradient[keep], pairs.distance[keep]
     m = wp.shape[0]
-    rows = np.repeat(np.arange(m), J)
-    cols = (wp[:, None] * J + np.arange(J)[None, :]).reshape(-1)
-    G = sp.csc_matrix((g.reshape(-1), (rows, cols)), shape=(m, n))
     ql = q_lin.reshape(-1, J)[wp]  # (m, 7)
     lo_c = limits.delta_safe + settings.collision_margin - d + np.einsum("ij,ij->i", g, ql)
-    P = sp.block_diag([P, sp.csc_matrix((m, m))], format="csc")
-    c = np.concatenate([c, np.full(m, settings.slack_penalty)])
-    A = sp.vstack([sp.eye(n + m, format="csc"), sp.hstack([G, sp.eye(m)])], format="csc")
-    l = np.concatenate([lo.reshape(-1), np.zeros(m), lo_c])
-    u = np.concatenate([hi.reshape(-1), np.full(2 * m, np.inf)])
+
+    P0 = _objective(B, T, J, float(settings.deviation_weight), float(settings.smoothness_weight))
+    indptr = np.concatenate([P0.indptr, np.full(m, P0.indptr[-1], dtype=P0.indptr.dtype)])
+    P = sp.csc_matrix((P0.data, P0.indices, indptr), shape=(n + m, n + m))
+    c = np.concatenate([-2.0 * settings.deviation_weight * q_ref.reshape(-1), np.full(m, settings.slack_penalty)])
+
+    eye = np.arange(n + m)
+    crow = n + m + np.arange(m)
+    r_parts = [eye, np.repeat(crow, J), crow]
+    c_parts = [eye, (wp[:, None] * J + np.arange(J)[None, :]).reshape(-1), n + np.arange(m)]
+    v_parts = [np.ones(n + m), g.reshape(-1), np.ones(m)]
+    l_parts = [lo.reshape(-1), np.zeros(m), lo_c]
+    u_parts = [hi.reshape(-1), np.full(2 * m, np.inf)]
+    n_rows = n + 2 * m
     if settings.dynamics and dt is not None:
-        Ad, ld, ud = _dynamics_rows(q_lin, dt, limits, qd0, v_lim)
-        A = sp.vstack([A, sp.hstack([Ad, sp.csc_matrix((Ad.shape[0], m))])], format="csc")
-        l = np.concatenate([l, ld])
-        u = np.concatenate([u, ud])
-    return ProjectionQP(P=P, c=c, A=A, l=l, u=u, shape=(B, T, J), n_collision=m)
+        (dr, dc, dv), R, ld, ud = _dynamics_rows(q_lin, np.asarray(dt), limits, qd0, v_lim)
+        r_parts.append(dr + n_rows)
+        c_parts.append(dc)
+        v_parts.append(dv)
+        l_parts.append(ld)
+        u_parts.append(ud)
+        n_rows += R
+    A = sp.csc_matrix(
+        (np.concatenate(v_parts), (np.concatenate(r_parts), np.concatenate(c_parts))), shape=(n_rows, n + m)
+    )
+    return ProjectionQP(
+        P=P, c=c, A=A, l=np.concatenate(l_parts), u=np.concatenate(u_parts), shape=(B, T, J), n_collision=m
+    )
 
 
 def osqp_settings(settings: ProjectionSettings) -> dict[str, Any]:
