@@ -142,6 +142,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         u.controller = self.controller
         self._plan = np.zeros((0, 2, 7))  # committed waypoints after the reference state: (q, qd)
         self._verifier: BatchVerifier | None = None
+        self._scene_key: tuple[bytes, bytes] | None = None  # the observed obstacles the verifier holds
         self._limits: SafetyLimits | None = None
 
     @property
@@ -188,6 +189,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             self.controller.set_scene(self._verifier.barriers, u.time)
         self._plan = np.zeros((0, 2, 7))
         self._obs = obs
+        self._scene_key = (np.asarray(obs["obstacles"]).tobytes(), np.asarray(obs["obstacle_mask"]).tobytes())
         info["cadp"] = self._cadp_info(False, 0.0, None, "not needed", 0.0, 0.0, float("nan"))
         return obs, info
 
@@ -199,8 +201,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if a.shape != shape:
             raise InvalidActionError(f"action must have shape {shape}, got {a.shape}")
         tic = time.perf_counter()
-        obs_scene = scene_from_observation(self._obs, self._table)
-        self._verifier.update_scene(obs_scene, t0=0.0)
+        key = (np.asarray(self._obs["obstacles"]).tobytes(), np.asarray(self._obs["obstacle_mask"]).tobytes())
+        if key != self._scene_key:  # a static scene is built once, not at every decision
+            self._verifier.update_scene(scene_from_observation(self._obs, self._table), t0=0.0)
+            self._scene_key = key
         q0, v0 = u.reference_state
         fallback: str | None = None
         status = "not needed"
@@ -240,13 +244,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             chosen = cand
         else:  # the same direction, slower: cheap, and often enough next to an obstacle
             intervened = True
-            for scale in (0.5, 0.25):
-                slow = self._candidate(*self._shape(q0, v0, q0 + scale * (q1 - q0)))
-                ok, min_b = self._verify(q0, v0, slow)
-                if ok:
-                    chosen = slow
-                    status = "slowed"
-                    break
+            slow = [self._candidate(*self._shape(q0, v0, q0 + scale * (q1 - q0))) for scale in (0.5, 0.25)]
+            i, ok, min_b = self._verify_first(q0, v0, slow)
+            if ok:
+                chosen, status = slow[i], "slowed"
         if chosen is None and self.config.project:
             intervened = True
             try:
@@ -364,11 +365,22 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         return np.concatenate([plan, rest], axis=0)
 
     def _verify(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[bool, float]:
+        return self._verify_first(q0, v0, [plan])[1:]
+
+    def _verify_first(self, q0: FloatArray, v0: FloatArray, plans: list[FloatArray]) -> tuple[int, bool, float]:
+        """Verify ``plans`` (each ``(K_i, 2, 7)``) in one batched call: ``(i, True, b_i)`` for the
+        first safe one, else ``(-1, False, b_last)``. The dense references are padded to one length
+        by holding their last sample (every plan ends at rest, so the padding changes no barrier)."""
         assert self._verifier is not None
-        dense = self._dense(q0, v0, self._held(plan))
-        rep = self._verifier.verify(dense, self._dt / self._n, qd0=v0)
-        b = min(float(np.min(rep.barriers[name])) for name in BARRIER_NAMES)
-        return bool(rep.safe[0]), b
+        dense = [self._dense(q0, v0, self._held(p)) for p in plans]
+        T = max(len(d) for d in dense)
+        batch = np.stack([np.concatenate([d, d[-1:].repeat(T - len(d), axis=0)]) for d in dense])
+        rep = self._verifier.verify(batch, self._dt / self._n, qd0=np.repeat(v0[None], len(plans), axis=0))
+        b = np.min(np.stack([rep.barriers[name] for name in BARRIER_NAMES]), axis=(0, 2))  # (B,)
+        for i in range(len(plans)):
+            if rep.safe[i]:
+                return i, True, float(b[i])
+        return -1, False, float(b[-1])
 
     def _project(
         self, q0: FloatArray, v0: FloatArray, q1: FloatArray, v1: FloatArray
@@ -387,12 +399,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if not res.projected[0]:
             return None, res.solver_status
         q1p = res.q[0, 1]
-        for scale in (1.0, 0.5, 0.25):  # the projected target, then slower versions of it
-            alt = self._candidate(*self._shape(q0, v0, q0 + scale * (q1p - q0)))
-            ok, b = self._verify(q0, v0, alt)
-            if ok:
-                return (alt, b), res.solver_status
-        return None, res.solver_status
+        # the projected target, then slower versions of it
+        alts = [self._candidate(*self._shape(q0, v0, q0 + scale * (q1p - q0))) for scale in (1.0, 0.5, 0.25)]
+        i, ok, b = self._verify_first(q0, v0, alts)
+        return ((alts[i], b), res.solver_status) if ok else (None, res.solver_status)
 
     def _continue_committed(self, q0: FloatArray, v0: FloatArray) -> tuple[FloatArray, str | None, float]:
         """The committed plan's rest (its verified stop), re-verified now; an evasive or a bare
