@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -14,14 +15,34 @@ CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
 
 class SB3Agent:
-    """Acts with ``model.predict(obs, deterministic=True)`` of a PPO or SAC model."""
+    r"""Acts with ``model.predict(obs, deterministic=True)`` of a PPO or SAC model.
 
-    def __init__(self, model: Any) -> None:
+    ``obs_norm`` (the ``observation_normalization`` block that :mod:`policies.rl.train` writes)
+    standardises the observation first, as VecNormalize did in training:
+    :math:`\mathrm{clip}((o - \mu) / \sqrt{\sigma^2 + \epsilon}, \pm c)` per normalised key.
+    """
+
+    def __init__(self, model: Any, obs_norm: dict[str, Any] | None = None) -> None:
         self.model = model
+        self._norm: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._clip = float("inf")
+        if obs_norm is not None:
+            eps = float(obs_norm["epsilon"])
+            self._clip = float(obs_norm["clip_obs"])
+            for k, st in obs_norm["keys"].items():
+                self._norm[k] = (np.asarray(st["mean"], dtype=np.float64), np.sqrt(np.asarray(st["var"]) + eps))
+
+    def normalize(self, obs: dict[str, NDArray[Any]]) -> dict[str, NDArray[Any]]:
+        """The observation the network saw in training (unchanged keys pass through)."""
+        out = dict(obs)
+        for k, (mu, sd) in self._norm.items():
+            out[k] = np.clip((np.asarray(obs[k], dtype=np.float64) - mu) / sd, -self._clip, self._clip)
+        return out
 
     @classmethod
     def load(cls, path: str | Path, algo: str = "ppo") -> SB3Agent:
-        """Load ``path`` (a stable-baselines3 ``.zip``); ``algo`` is ``"ppo"`` or ``"sac"``."""
+        """Load ``path`` (a stable-baselines3 ``.zip``; its ``.json`` next to it, if present, gives
+        the observation normalisation); ``algo`` is ``"ppo"`` or ``"sac"``."""
         from stable_baselines3 import PPO, SAC
 
         algos = {"ppo": PPO, "sac": SAC}
@@ -30,13 +51,15 @@ class SB3Agent:
         p = Path(path)
         if not p.is_file():
             raise FileNotFoundError(f"no stable-baselines3 checkpoint at {p}")
-        return cls(algos[algo].load(p, device="cpu"))
+        meta_file = p.with_suffix(".json")
+        norm = json.loads(meta_file.read_text()).get("observation_normalization") if meta_file.is_file() else None
+        return cls(algos[algo].load(p, device="cpu"), norm)
 
     def reset(self, obs: dict[str, NDArray[Any]], info: dict[str, Any]) -> None:
         return None
 
     def act(self, obs: dict[str, NDArray[Any]]) -> NDArray[np.float32]:
-        action, _ = self.model.predict(obs, deterministic=True)
+        action, _ = self.model.predict(self.normalize(obs), deterministic=True)
         return np.asarray(action, dtype=np.float32)
 
 

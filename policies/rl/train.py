@@ -2,7 +2,11 @@
 
 ``python -m policies.rl.train --env CADP-Cluttered-v0 --algo ppo --steps 300000 --seed 0
 --out policies/rl/checkpoints/ppo_cluttered.zip`` writes the model and, next to it, a JSON file
-with the command, the seed, the library versions and the mean episode return of the last rollouts.
+with the command, the seed, the library versions, the mean episode return and success rate of the
+last episodes and (with ``--normalize``, the default) the running mean and variance of the
+observations that :class:`~stable_baselines3.common.vec_env.VecNormalize` learned, so that
+:class:`policies.rl.agent.SB3Agent` normalises observations exactly as in training (stored as JSON,
+not as VecNormalize's pickle).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import torch
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 import cadp_gym
@@ -36,20 +41,40 @@ class _Progress(BaseCallback):
 
     def _on_step(self) -> bool:
         self.bar.update(self.training_env.num_envs)
+        if self.n_calls % 50 == 0 and self.model.ep_info_buffer:
+            eps = list(self.model.ep_info_buffer)
+            self.bar.set_postfix(
+                ret=f"{sum(e['r'] for e in eps) / len(eps):.2f}",
+                success=f"{sum(bool(e.get('is_success', False)) for e in eps) / len(eps):.2f}",
+            )
         return True
 
     def _on_training_end(self) -> None:
         self.bar.close()
 
 
+# The observation keys VecNormalize standardises (the binary obstacle mask stays as it is).
+NORMALIZED_KEYS = ("qpos", "qvel", "ee_pos", "goal", "obstacles")
+
+
 def train(
-    env_id: str, algo: str, steps: int, seed: int, out: Path, n_envs: int = 4, log_std_init: float = 0.0
+    env_id: str,
+    algo: str,
+    steps: int,
+    seed: int,
+    out: Path,
+    n_envs: int = 4,
+    log_std_init: float = 0.0,
+    normalize: bool = True,
 ) -> dict[str, object]:
     """Train and save; returns the metadata written next to the model."""
     torch.set_num_threads(1)
     t0 = time.time()
+    monitor = {"info_keywords": ("is_success",)}
     if algo == "ppo":
-        venv = make_vec_env(env_id, n_envs=n_envs, seed=seed)
+        venv = make_vec_env(env_id, n_envs=n_envs, seed=seed, monitor_kwargs=monitor)
+        if normalize:
+            venv = VecNormalize(venv, norm_obs=True, norm_reward=True, norm_obs_keys=list(NORMALIZED_KEYS))
         model = PPO(
             "MultiInputPolicy",
             venv,
@@ -61,7 +86,9 @@ def train(
             policy_kwargs={"log_std_init": log_std_init},
         )
     elif algo == "sac":
-        venv = make_vec_env(env_id, n_envs=1, seed=seed)
+        venv = make_vec_env(env_id, n_envs=1, seed=seed, monitor_kwargs=monitor)
+        if normalize:
+            venv = VecNormalize(venv, norm_obs=True, norm_reward=True, norm_obs_keys=list(NORMALIZED_KEYS))
         kwargs = {"log_std_init": log_std_init}
         model = SAC("MultiInputPolicy", venv, seed=seed, verbose=0, device="cpu", policy_kwargs=kwargs)
     else:
@@ -70,6 +97,16 @@ def train(
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     returns = [ep["r"] for ep in model.ep_info_buffer]
+    successes = [bool(ep.get("is_success", False)) for ep in model.ep_info_buffer]
+    obs_norm = None
+    if isinstance(venv, VecNormalize):
+        rms = venv.obs_rms
+        assert isinstance(rms, dict)
+        obs_norm = {
+            "clip_obs": float(venv.clip_obs),
+            "epsilon": float(venv.epsilon),
+            "keys": {k: {"mean": rms[k].mean.tolist(), "var": rms[k].var.tolist()} for k in NORMALIZED_KEYS},
+        }
     meta = {
         "command": "python -m policies.rl.train " + " ".join(sys.argv[1:]),
         "env": env_id,
@@ -80,6 +117,8 @@ def train(
         "log_std_init": log_std_init,
         "minutes": (time.time() - t0) / 60,
         "mean_return_last_episodes": float(sum(returns) / len(returns)) if returns else None,
+        "success_rate_last_episodes": float(sum(successes) / len(successes)) if successes else None,
+        "observation_normalization": obs_norm,
         "versions": {"cadp_gym": cadp_gym.__version__, "gymnasium": gym.__version__, "torch": torch.__version__},
     }
     out.with_suffix(".json").write_text(json.dumps(meta, indent=2))
@@ -95,9 +134,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--n-envs", type=int, default=4)
     parser.add_argument("--log-std-init", type=float, default=0.0, help="initial log std of the Gaussian policy")
+    parser.add_argument(
+        "--normalize", action=argparse.BooleanOptionalAction, default=True, help="VecNormalize observations/rewards"
+    )
     parser.add_argument("--out", type=Path, default=Path("policies/rl/checkpoints/ppo_cluttered.zip"))
     args = parser.parse_args(argv)
-    meta = train(args.env, args.algo, args.steps, args.seed, args.out, args.n_envs, args.log_std_init)
+    meta = train(args.env, args.algo, args.steps, args.seed, args.out, args.n_envs, args.log_std_init, args.normalize)
     print(json.dumps(meta, indent=2))
     return 0
 
