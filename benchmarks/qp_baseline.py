@@ -43,11 +43,13 @@ def _agent(name: str, seed: int) -> Any:
     raise ValueError(f"agent must be one of {AGENTS}, got {name!r}")
 
 
-def run(env_id: str, agent: str, episodes: int, seed: int = 0, progress: bool = False) -> dict[str, Any]:
+def run(
+    env_id: str, agent: str, episodes: int, seed: int = 0, progress: bool = False, max_steps: int | None = None
+) -> dict[str, Any]:
     """One row: the agent's episodes through the QP filter, with the QP's infeasibility."""
     env = CLFCBFQPFilter(gym.make(env_id))
-    res = evaluate(env, _agent(agent, seed), episodes, seed=seed, progress=progress)
-    env.close()
+    res = evaluate(env, _agent(agent, seed), episodes, seed=seed, progress=progress, max_steps=max_steps)
+    env.close()  # records the last episode if it was cut at max_steps
     ticks = sum(t for t, _ in env.episodes)
     bad = sum(i for _, i in env.episodes)
     any_bad = sum(i > 0 for _, i in env.episodes)
@@ -94,9 +96,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("out/qp_baseline"))
+    p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most (default: the env's)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
-    rows = [run(e, a, args.episodes, args.seed, not args.quiet) for e in args.env for a in args.agents]
+    rows = [run(e, a, args.episodes, args.seed, not args.quiet, args.max_steps) for e in args.env for a in args.agents]
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(rows, indent=1))
     md = _markdown(rows)

@@ -54,7 +54,22 @@ def test_qp_baseline_benchmark_short_run(tmp_path) -> None:
 
     out = tmp_path / "qp"
     assert (
-        main(["--env", "CADP-Cluttered-v0", "--agents", "greedy", "--episodes", "1", "--out", str(out), "--quiet"]) == 0
+        main(
+            [
+                "--env",
+                "CADP-Cluttered-v0",
+                "--agents",
+                "greedy",
+                "--episodes",
+                "1",
+                "--max-steps",
+                "5",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
     )
     rows = json.loads((out / "results.json").read_text())
     assert len(rows) == 1 and rows[0]["episodes"] == 1
