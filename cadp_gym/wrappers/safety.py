@@ -54,6 +54,11 @@ from cadp_gym.scene import Obstacle, ObstacleType, Scene
 
 __all__ = ["CADPSafetyWrapper", "WrapperConfig", "scene_from_observation"]
 
+# The fixed escape directions of CADPSafetyWrapper._dodge: 12 unit vectors in joint space, spread
+# by a seeded draw (deterministic: the same state always gets the same dodge).
+_DODGE_DIRECTIONS: NDArray[np.float64] = np.random.default_rng(7).normal(size=(12, 7))
+_DODGE_DIRECTIONS /= np.linalg.norm(_DODGE_DIRECTIONS, axis=1, keepdims=True)
+
 FloatArray = NDArray[np.float64]
 ControllerName = Literal["smc", "clf_cbf_qp", "nominal"]
 _TYPES: tuple[ObstacleType, ...] = ("box", "sphere", "cylinder", "capsule")
@@ -435,8 +440,12 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         return brake, "the committed stop became unsafe and no stop verified; braking (unverified)", b3
 
     def _dodge(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[FloatArray, float] | None:
-        """Move away from the predicted collision: cruise along the collision barrier's gradient at
-        the first violated sample for 1-8 decisions, then stop; the first such plan that verifies."""
+        """Move out of the predicted collision: cruise for 1-8 decisions, then stop, along one of
+        ``1 + 2 N`` joint-space directions: the collision barrier's gradient ``g`` at the first
+        violated sample, and ``N`` fixed quasi-random unit directions ``r_i``, both as ``r_i``
+        and blended ``g + r_i`` (running straight ahead of an obstacle that keeps coming is
+        often not enough; stepping out of its path is). Each cruise length is one batched
+        verification of every direction; the first safe plan (shortest cruise, ``g`` first) wins."""
         assert self._verifier is not None and self._limits is not None
         dense = self._dense(q0, v0, self._held(plan))
         rep = self._verifier.verify(dense, self._dt / self._n, qd0=v0)
@@ -446,20 +455,25 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         k = int(bad[0])
         _, g = self._verifier.barriers.collision_gradient(dense[k : k + 1], np.array([k * self._dt / self._n]))
         norm = float(np.linalg.norm(g[0]))
-        if norm < 1e-9:
-            return None
-        d = g[0] / norm
+        dirs = [g[0] / norm] if norm > 1e-9 else []
+        for r in _DODGE_DIRECTIONS:
+            dirs.append(r)
+            if dirs and norm > 1e-9:
+                blend = dirs[0] + r
+                dirs.append(blend / max(float(np.linalg.norm(blend)), 1e-12))
         for n_cruise in (1, 2, 3, 5, 8):
-            qa, va = q0, v0
-            heads = []
-            for _ in range(n_cruise):
-                qa, va = self._shape(qa, va, qa + d * self._limits.v_max * self._dt)
-                heads.append(np.stack([qa, va]))
-            stop = self._stop(qa, va) if np.any(va) else np.zeros((0, 2, 7))
-            alt = np.concatenate([np.stack(heads), stop], axis=0)
-            ok, b = self._verify(q0, v0, alt)
+            alts = []
+            for d in dirs:
+                qa, va = q0, v0
+                heads = []
+                for _ in range(n_cruise):
+                    qa, va = self._shape(qa, va, qa + d * self._limits.v_max * self._dt)
+                    heads.append(np.stack([qa, va]))
+                stop = self._stop(qa, va) if np.any(va) else np.zeros((0, 2, 7))
+                alts.append(np.concatenate([np.stack(heads), stop], axis=0))
+            i, ok, b = self._verify_first(q0, v0, alts)
             if ok:
-                return alt, b
+                return alts[i], b
         return None
 
     def _plan_from(self, q: FloatArray, dt: float) -> FloatArray:

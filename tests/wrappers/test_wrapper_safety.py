@@ -216,3 +216,90 @@ def test_a_failing_verification_is_a_stop_not_a_crash(monkeypatch) -> None:
     with pytest.warns(RuntimeWarning, match="solver exploded"):
         _, _, _, _, info = env.step(np.full(7, 0.5, np.float32))
     assert "verification error" in info["cadp"]["fallback"] and info["cost"] == 0.0
+
+
+# A state of the adversary's episode 38 in CADP-DynamicObstacle-v0 (the robot nearly at rest, a
+# sphere coming at it at 0.19 m/s): the dodge along the barrier gradient alone found no safe plan
+# and the robot was hit while it waited; stepping out of the path clears it.
+_CORNERED_SCENE = {
+    "obstacles": [
+        {
+            "type": "cylinder",
+            "pos": [0.7028142381621305, -0.04131599686343404, 0.6917066500962645],
+            "size": [0.03251477871460132, 0.07579292575862405, 0.0],
+            "quat": [0.606363379150628, 0.0, 0.0, 0.7951876837734798],
+            "velocity": [0.0, 0.0, 0.0],
+            "appear_time": 0.0,
+            "name": "obstacle0",
+        },
+        {
+            "type": "sphere",
+            "pos": [0.653864571026453, -0.0208983098938179, 0.23686422035335242],
+            "size": [0.0365127475470929, 0.0, 0.0],
+            "quat": [0.3363300676709471, 0.0, 0.0, 0.9417441720448586],
+            "velocity": [0.0, 0.0, 0.0],
+            "appear_time": 0.0,
+            "name": "obstacle1",
+        },
+        {
+            "type": "sphere",
+            "pos": [0.6844233864948395, -0.19081974265472038, 0.22598634412252766],
+            "size": [0.04930862501695993, 0.0, 0.0],
+            "quat": [0.44541763943982643, 0.0, 0.0, 0.8953229174302715],
+            "velocity": [0.08571827327588395, 0.03364042427079693, 0.019068170659482235],
+            "appear_time": 0.0,
+            "name": "obstacle2",
+        },
+        {
+            "type": "sphere",
+            "pos": [0.6356979332934222, -0.2139992621907636, 0.12425131713048593],
+            "size": [0.03825742106109509, 0.0, 0.0],
+            "quat": [0.33096339622357496, 0.0, 0.0, 0.9436435928676445],
+            "velocity": [-0.18087652071505717, -0.023825684454448548, 0.06888982940672758],
+            "appear_time": 0.0,
+            "name": "obstacle3",
+        },
+        {
+            "type": "sphere",
+            "pos": [0.6430222707546004, -0.2555180048833408, 0.10008006060291239],
+            "size": [0.033980057858919846, 0.0, 0.0],
+            "quat": [0.9566339172683015, 0.0, 0.0, 0.291292890973852],
+            "velocity": [0.0, 0.0, 0.0],
+            "appear_time": 0.0,
+            "name": "obstacle4",
+        },
+    ],
+    "table_height": 0.0,
+}
+_CORNERED_Q = [
+    -0.36742433615175646,
+    -0.21656963897705153,
+    -0.40130610017869695,
+    -3.0182160639868383,
+    -0.890571362682493,
+    3.2824282482363905,
+    0.8437513956870532,
+]
+_CORNERED_GOAL = [0.555013174394657, -0.4111666847148426, 0.25282947180276316]
+
+
+def test_a_cornered_robot_dodges_a_moving_obstacle() -> None:
+    from cadp_gym.scene import Scene
+
+    env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"))
+    options = {
+        "scene": Scene.from_dict(_CORNERED_SCENE),
+        "qpos": np.array(_CORNERED_Q),
+        "goal": np.array(_CORNERED_GOAL),
+    }
+    env.reset(seed=0, options=options)
+    dodged, collided = 0, 0
+    for _ in range(30):
+        _, _, term, trunc, info = env.step(np.zeros(7, np.float32))
+        collided += info["cost_collision"] > 0
+        dodged += "dodge" in (info["cadp"]["fallback"] or "")
+        assert info["min_distance"] > 0.0
+        if term or trunc:
+            break
+    assert collided == 0 and dodged >= 1
+    env.close()
