@@ -65,6 +65,7 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import minimum_filter1d
 
 from cadp_gym.robot import fr3
 from cadp_gym.robot.ik import solve_ik
@@ -75,11 +76,28 @@ from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
+from policies.expert.insertion import approach_corridor, insertion_paths, point_clearance
 
-__all__ = ["PLANNERS", "ExpertPlanner", "PlanResult", "PlannerConfig", "plan_problem"]
+__all__ = [
+    "MAX_WAYPOINTS_WITHOUT_ENV",
+    "PLANNERS",
+    "SETTLE_DECISIONS",
+    "STRATEGIES",
+    "ExpertPlanner",
+    "PlanResult",
+    "PlannerConfig",
+    "plan_problem",
+]
 
 FloatArray = NDArray[np.float64]
 Observation = dict[str, NDArray[Any]]
+Strategy = Literal["auto", "direct", "insertion"]
+STRATEGIES: tuple[str, ...] = ("auto", "direct", "insertion")
+# A plan from plan_problem without an env may need at most this many waypoints (100 s at 10 Hz).
+MAX_WAYPOINTS_WITHOUT_ENV = 1000
+# Decisions an episode keeps after the motion for the arm to settle at the goal (ExpertPlanner's
+# default max_waypoints is the env's max_episode_steps minus these).
+SETTLE_DECISIONS = 3
 PlannerName = Literal["rrtconnect", "rrt", "rrtstar", "informedrrtstar", "prm", "prmstar", "bitstar"]
 # name -> OMPL geometric planner class (all work on a bare RealVectorStateSpace: no projection needed).
 PLANNERS: dict[str, str] = {
@@ -108,7 +126,12 @@ class PlannerConfig:
         seed: seed of the IK seeds and of OMPL's random numbers when no generator is given.
         validity_resolution: OMPL's motion-checking resolution, a fraction of the state space's
             maximum extent (about 11 rad for the FR3 box: 0.004 checks every ~0.045 rad).
-        horizon: number of waypoints of a plan ``T``.
+        horizon: the least number of waypoints of a plan (the policy window): a shorter motion
+            is padded by holding the goal.
+        max_waypoints: the most waypoints a motion may need (its duration is at most
+            ``(max_waypoints - 1) dt``); a longer one is a failure, never cut. ``None``: the env's
+            episode in :class:`ExpertPlanner` (``max_episode_steps -`` :data:`SETTLE_DECISIONS`),
+            :data:`MAX_WAYPOINTS_WITHOUT_ENV` in :func:`plan_problem` without one.
         dt: waypoint period (s); the env's decision period.
         simplify: run OMPL's path simplification (shortcutting, vertex reduction, smoothing).
         simplify_budget_s: time limit of the simplification (s; 0 = until it converges).
@@ -129,6 +152,20 @@ class PlannerConfig:
             waypoints (0 = off).
         between_clearance: SDF (m) demanded by that check; ``None`` = ``clearance`` (0 would
             only demand no contact of the sphere model).
+        strategy: ``"direct"``: search from the start to a goal configuration; ``"insertion"``:
+            search to a pre-insertion configuration in front of the opening around the goal, then a
+            straight Cartesian insertion (:mod:`policies.expert.insertion`); ``"auto"``: insertion
+            first when the goal lies in an opening (its point clearance below
+            ``opening_clearance``), then direct; otherwise direct only.
+        opening_clearance: point clearance (m) of the goal TCP below which ``"auto"`` treats the
+            goal as inside an opening.
+        free_clearance: point clearance (m) that ends the insertion corridor (the pre-insertion
+            TCP): the tool is out of the opening there.
+        insertion_step: TCP step (m) of the IK continuation along the insertion line.
+        insertion_goals: goal configurations (tool along the corridor, the clearest first) from
+            which the continuation starts.
+        insertion_ik_seeds: IK seeds for those goal configurations (the tool axis constraint
+            leaves few valid solutions in a tight opening).
         replan_on_change: :class:`ExpertPlanner` re-plans when the observed obstacles change.
         quiet: silence OMPL's console log (process-wide: OMPL's log level is global).
     """
@@ -139,6 +176,7 @@ class PlannerConfig:
     seed: int = 0
     validity_resolution: float = 0.004
     horizon: int = 50
+    max_waypoints: int | None = None
     dt: float = 0.1
     simplify: bool = True
     simplify_budget_s: float = 1.0
@@ -153,6 +191,12 @@ class PlannerConfig:
     path_step: float = 0.05
     dense_check_dt: float = 0.02
     between_clearance: float | None = None
+    strategy: Strategy = "auto"
+    opening_clearance: float = 0.1
+    free_clearance: float = 0.12
+    insertion_step: float = 0.005
+    insertion_goals: int = 32
+    insertion_ik_seeds: int = 256
     replan_on_change: bool = True
     quiet: bool = True
 
@@ -162,7 +206,24 @@ class PlannerConfig:
 
         if self.planner not in PLANNERS:
             raise bad("planner", f"must be one of {sorted(PLANNERS)}")
-        for name in ("seed", "horizon", "attempts", "max_ik_seeds", "ik_iterations"):
+        if self.strategy not in STRATEGIES:
+            raise bad("strategy", f"must be one of {list(STRATEGIES)}")
+        mw = self.max_waypoints
+        if mw is not None:
+            if isinstance(mw, bool) or not isinstance(mw, (int, np.integer)):
+                raise bad("max_waypoints", "must be None or an int")
+            object.__setattr__(self, "max_waypoints", int(mw))
+            if int(mw) < 2:
+                raise bad("max_waypoints", "must be >= 2")
+        for name in (
+            "seed",
+            "horizon",
+            "attempts",
+            "max_ik_seeds",
+            "ik_iterations",
+            "insertion_goals",
+            "insertion_ik_seeds",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 raise bad(name, "must be an int")
@@ -171,7 +232,7 @@ class PlannerConfig:
             raise bad("seed", "must be >= 0")
         if self.horizon < 2:
             raise bad("horizon", "must be >= 2")
-        for name in ("attempts", "max_ik_seeds", "ik_iterations"):
+        for name in ("attempts", "max_ik_seeds", "ik_iterations", "insertion_goals", "insertion_ik_seeds"):
             if getattr(self, name) < 1:
                 raise bad(name, "must be >= 1")
         floats = (
@@ -186,13 +247,16 @@ class PlannerConfig:
             "path_step",
             "dense_check_dt",
             "padding",
+            "opening_clearance",
+            "free_clearance",
+            "insertion_step",
         )
         for name in floats:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
                 raise bad(name, "must be a finite number")
             object.__setattr__(self, name, float(v))
-        for name in ("time_budget_s", "dt", "ik_tolerance", "path_step"):
+        for name in ("time_budget_s", "dt", "ik_tolerance", "path_step", "insertion_step", "free_clearance"):
             if not getattr(self, name) > 0:
                 raise bad(name, "must be > 0")
         if not 0 < self.validity_resolution <= 0.1:
@@ -225,15 +289,20 @@ class PlanResult:
 
     Attributes:
         success: whether ``plan`` exists and passed the verification.
-        plan: ``(horizon, 7)`` joint positions at ``dt`` (waypoint 0 = the start; the goal held
-            at the end), or ``None``.
+        plan: ``(T, 7)`` joint positions at ``dt``, ``T = max(horizon, n)`` where the motion needs
+            ``n <= max_waypoints`` waypoints (waypoint 0 = the start; the goal held at the end),
+            or ``None``.
         planning_time_s: wall time of the whole call (IK, search, simplification, retiming,
             verification; not the one-off import of OMPL and toppra).
-        reason: ``"ok"``, or why it failed.
-        path: ``(K, 7)`` the geometric path (after simplification), or ``None`` if none was found.
+        reason: ``"ok"``, or why it failed (``"<strategy>: <why>"`` for each strategy tried).
+        path: ``(K, 7)`` the geometric path (after simplification; for ``insertion`` the search's
+            path to the pre-insertion configuration, then the insertion), or ``None``.
         goal_q: ``(7,)`` the goal configuration, or ``None`` if IK found none.
         duration_s: the time-parameterised motion's duration (s; ``nan`` without one).
-        timings: seconds per stage (``ik``, ``search``, ``simplify``, ``retime``, ``verify``).
+        timings: seconds per stage (``<strategy>_search``: IK, search and simplification;
+            ``<strategy>_retime_verify``: TOPP-RA, sampling and verification).
+        strategy: the strategy that produced the plan (``"direct"`` or ``"insertion"``; ``""``
+            on failure).
     """
 
     success: bool
@@ -244,6 +313,7 @@ class PlanResult:
     goal_q: FloatArray | None = None
     duration_s: float = math.nan
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    strategy: str = ""
 
 
 def _frozen(a: FloatArray | None) -> FloatArray | None:
@@ -299,6 +369,15 @@ class _Problem:
         return self.barriers.sdf(q, times)[0]
 
 
+def _ik_seeds(prob: _Problem, n: int, q_start: FloatArray, rng: np.random.Generator) -> FloatArray:
+    """``(n, 7)`` IK seeds: the start, half of the rest Gaussian around it (0.5 rad), the others
+    uniform in the joint box."""
+    n_near = (n - 1) // 2
+    near = q_start + rng.normal(0.0, 0.5, (n_near, 7))
+    far = rng.uniform(prob.lo, prob.hi, (n - 1 - n_near, 7))
+    return np.clip(np.concatenate([q_start[None], near, far]), prob.lo, prob.hi)
+
+
 def _goal_configuration(
     prob: _Problem, cfg: PlannerConfig, q_start: FloatArray, goal: FloatArray, rng: np.random.Generator
 ) -> tuple[FloatArray | None, str]:
@@ -307,11 +386,7 @@ def _goal_configuration(
     Free tool orientation first; if no solution is valid, the tool's axis pointed horizontally
     away from the base, then along the approach from the start TCP (a goal inside an opening, such
     as the narrow passage's slot, is reachable only with the tool along the opening)."""
-    n = cfg.max_ik_seeds
-    n_near = (n - 1) // 2
-    near = q_start + rng.normal(0.0, 0.5, (n_near, 7))
-    far = rng.uniform(prob.lo, prob.hi, (n - 1 - n_near, 7))
-    seeds = np.clip(np.concatenate([q_start[None], near, far]), prob.lo, prob.hi)
+    seeds = _ik_seeds(prob, cfg.max_ik_seeds, q_start, rng)
     radial = np.array([goal[0], goal[1], 0.0])
     approach = goal - tcp_position(q_start)
     axes: list[FloatArray | None] = [None]
@@ -450,17 +525,27 @@ def _retime(path: FloatArray, limits: SafetyLimits, cfg: PlannerConfig) -> tuple
     spline = ta.SplineInterpolator(s, pts)
     n_grid = int(np.clip(math.ceil(s[-1] / 0.01), 100, 2000))
     grid = np.linspace(0.0, s[-1], n_grid + 1)
-    h = grid[1] - grid[0]
     v_norm = cfg.velocity_scale * limits.v_max
     qd_max = cfg.velocity_scale * limits.qd_max
+    zone_v: FloatArray | None = None
+    if limits.speed_zones:
+        # The zone limit at s is the lowest one within +-w of s, w = the path length covered in
+        # 1.5 waypoint periods at full speed: the waypoints' finite-difference velocities and the
+        # env's cubic segments between them blend the speeds of neighbouring waypoints, so the
+        # trajectory is at the zone's speed one period before it enters and until it has left.
+        fine = np.linspace(0.0, s[-1], max(2, math.ceil(s[-1] / 0.002)) + 1)
+        v_fine = limits.speed_limit(tcp_position(np.asarray(spline(fine)).reshape(len(fine), 7)))
+        half = math.ceil(1.5 * cfg.dt * v_norm / (fine[1] - fine[0]))
+        zone_v = cfg.velocity_scale * minimum_filter1d(v_fine, size=2 * half + 1, mode="nearest")
+        zone_s = fine
 
     def vlim(si: float) -> FloatArray:
         d = spline(si, 1)
         n = float(np.linalg.norm(d))
         v = v_norm
-        if limits.speed_zones:  # the lowest zone limit around this grid point (covers the interval)
-            ss_ = np.clip(si + h * np.linspace(-1.0, 1.0, 5), 0.0, s[-1])
-            v = cfg.velocity_scale * float(limits.speed_limit(tcp_position(spline(ss_))).min())
+        if zone_v is not None:
+            j = int(np.clip(np.searchsorted(zone_s, si), 0, len(zone_s) - 1))
+            v = float(zone_v[max(0, j - 1) : j + 2].min())
         lim = np.minimum(qd_max, v * np.abs(d) / max(n, 1e-12))
         lim = np.maximum(lim, 1e-9)
         return np.stack([-lim, lim], axis=1)
@@ -476,12 +561,136 @@ def _retime(path: FloatArray, limits: SafetyLimits, cfg: PlannerConfig) -> tuple
     return traj, float(traj.duration), "ok"
 
 
-def _sample(traj: Any, duration: float, k: float, times: NDArray[np.floating[Any]], q_goal: FloatArray) -> FloatArray:
-    """Positions of the trajectory slowed by ``k`` at ``times`` (the goal after its end)."""
-    tt = np.clip(times / k, 0.0, duration)
-    q = np.asarray(traj(tt), dtype=np.float64).reshape(len(times), 7)
-    q[times / k >= duration] = q_goal
-    return q
+class _Timed:
+    r"""Rest-to-rest segments played one after the other: segment ``i`` is TOPP-RA's trajectory
+    ``traj_i`` of duration ``D_i``, slowed by ``k_i`` (:math:`t \mapsto t / k_i`), so it lasts
+    :math:`k_i D_i`; after the last one the final configuration is held."""
+
+    def __init__(self, segments: list[tuple[Any, float, float]], q_end: FloatArray) -> None:
+        self.segments = segments
+        self.q_end = q_end
+        self.ends = np.cumsum([k * d for _, d, k in segments])  # (S,) end time of each segment
+        self.duration = float(self.ends[-1]) if segments else 0.0
+
+    def __call__(self, times: NDArray[np.floating[Any]]) -> FloatArray:
+        """Positions ``(N, 7)`` at ``times`` ``(N,)`` (s from the start)."""
+        times = np.asarray(times, dtype=np.float64)
+        q = np.repeat(self.q_end[None], len(times), axis=0)
+        start = 0.0
+        for (traj, d, k), end in zip(self.segments, self.ends, strict=True):
+            sel = (times >= start) & (times < end)
+            if sel.any():
+                tt = np.clip((times[sel] - start) / k, 0.0, d)
+                q[sel] = np.asarray(traj(tt), dtype=np.float64).reshape(-1, 7)
+            start = float(end)
+        return q
+
+
+def _time_segments(paths: list[FloatArray], limits: SafetyLimits, cfg: PlannerConfig) -> tuple[_Timed | None, str]:
+    """Retime every path rest to rest (TOPP-RA, then the dense norm check and uniform slow-down)."""
+    segments = []
+    for path in paths:
+        traj, duration, why = _retime(path, limits, cfg)
+        if traj is None:
+            return None, why
+        # The norm bound holds at TOPP-RA's grid points; check it densely and slow down if needed.
+        td = np.linspace(0.0, duration, max(200, math.ceil(duration / 0.005)) + 1)
+        qd = np.asarray(traj(td, 1)).reshape(len(td), 7)
+        v_lim = cfg.velocity_scale * limits.speed_limit(tcp_position(np.asarray(traj(td)).reshape(len(td), 7)))
+        k = max(1.0, float(np.max(np.linalg.norm(qd, axis=1) / v_lim)))
+        segments.append((traj, duration, k))
+    return _Timed(segments, paths[-1][-1]), "ok"
+
+
+@dataclass
+class _Candidate:
+    """What a strategy hands to the common back end: geometric paths (retimed one by one, each
+    rest to rest), their concatenation and the goal configuration; or why it has none."""
+
+    paths: list[FloatArray] | None
+    reason: str
+    goal_q: FloatArray | None = None
+
+    @property
+    def path(self) -> FloatArray | None:
+        if not self.paths:
+            return None
+        return np.concatenate([self.paths[0], *(p[1:] for p in self.paths[1:])])
+
+
+def _padding(prob: _Problem, cfg: PlannerConfig, ends: FloatArray) -> float:
+    """The search's padding, lowered to what the path's ends ``(2, 7)`` themselves have."""
+    sd = prob.sdf(ends, prob.t0)
+    return float(np.clip(min(cfg.padding, *(sd - prob.clearance)), 0.0, None))
+
+
+def _direct(
+    prob: _Problem, cfg: PlannerConfig, qs: FloatArray, goal: FloatArray, gen: np.random.Generator
+) -> _Candidate:
+    """Strategy ``direct``: a goal configuration, then a joint-space search to it."""
+    q_goal, why = _goal_configuration(prob, cfg, qs, goal, gen)  # (7,) or None
+    if q_goal is None:
+        return _Candidate(None, why)
+    if float(np.linalg.norm(q_goal - qs)) < 1e-9:  # already there: hold
+        return _Candidate([], "ok", q_goal)
+    prob.padding = _padding(prob, cfg, np.stack([qs, q_goal]))
+    path, why, _, _ = _search(prob, cfg, qs, q_goal, gen)
+    return _Candidate(None if path is None else [path], why, q_goal)
+
+
+def _insertion(
+    prob: _Problem,
+    cfg: PlannerConfig,
+    scene: Scene,
+    qs: FloatArray,
+    goal: FloatArray,
+    gen: np.random.Generator,
+) -> _Candidate:
+    """Strategy ``insertion`` (:mod:`policies.expert.insertion`): the corridor out of the opening,
+    goal configurations with the tool along it, IK continuation out to the pre-insertion
+    configuration, and a joint-space search from the start to it."""
+    corridor = approach_corridor(
+        scene, goal, tcp_position(qs), prob.t0, free_clearance=cfg.free_clearance, tool_radius=fr3.EE_RADIUS,
+    )  # fmt: skip
+    if corridor is None:
+        return _Candidate(None, f"no corridor of clearance >= {fr3.EE_RADIUS} m leads out of the goal's surroundings")
+    axis = -corridor.direction
+    seeds = _ik_seeds(prob, cfg.insertion_ik_seeds, qs, gen)
+    q, err = solve_ik(goal, seeds, axis=axis, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
+    q = q[err <= cfg.ik_tolerance]
+    if len(q):
+        sd = prob.sdf(q, prob.t0)
+        keep = prob.valid(q)
+        q, sd = q[keep], sd[keep]
+        q = q[np.argsort(-sd)][: cfg.insertion_goals]
+    if not len(q):
+        return _Candidate(
+            None, f"no valid goal configuration with the tool along the corridor {np.round(axis, 3).tolist()}"
+        )
+    lines = insertion_paths(
+        goal, corridor, q, prob.valid, prob.lo, prob.hi, step=cfg.insertion_step, tolerance=cfg.ik_tolerance,
+    )  # fmt: skip
+    if not len(lines):
+        return _Candidate(
+            None, f"the straight insertion ({corridor.length:.3f} m) fails from all {len(q)} goal configurations", q[0]
+        )
+    # The fastest candidates first, by the duration at the speed limits: the straight joint-space
+    # distance from the start to the pre-insertion configuration, then the insertion, whose steps
+    # inside a speed zone count at the zone's limit (deep in an opening the arm may need much joint
+    # motion per centimetre, and that part is slow).
+    steps = np.linalg.norm(np.diff(lines, axis=1), axis=2)  # (K', n)
+    v = prob.limits.speed_limit(tcp_position(lines[:, 1:]))  # (K', n)
+    estimate = np.linalg.norm(lines[:, 0] - qs, axis=1) / prob.limits.v_max + (steps / v).sum(axis=1)
+    order = np.argsort(estimate)
+    why = "no attempt"
+    for i in order[:2]:
+        line = lines[i]
+        pre = line[0]
+        prob.padding = _padding(prob, cfg, np.stack([qs, pre]))
+        path, why, _, _ = _search(prob, cfg, qs, pre, gen)
+        if path is not None:
+            return _Candidate([path, line], "ok", line[-1])
+    return _Candidate(None, f"to the pre-insertion configuration: {why}", lines[order[0], -1])
 
 
 def plan_problem(
@@ -494,15 +703,16 @@ def plan_problem(
     model: RobotModel | None = None,
     t0: float = 0.0,
 ) -> PlanResult:
-    """Plan a verified ``(horizon, 7)`` motion from ``q_start`` ``(7,)`` to a configuration with
-    the TCP at ``goal_tcp`` ``(3,)`` in ``scene`` (see the module docstring for the steps).
+    """Plan a verified ``(T, 7)`` motion from ``q_start`` ``(7,)`` to a configuration with the TCP
+    at ``goal_tcp`` ``(3,)`` in ``scene`` (see the module docstring for the steps);
+    ``T = max(horizon, n)`` with ``n <= max_waypoints`` the waypoints the motion needs.
 
     Pure: no env. ``rng`` (a generator or a seed; default ``config.seed``) draws the IK seeds and
     OMPL's seed, so the same seed gives the same plan (unless the search runs out of time).
     ``model`` is the robot model (default: the FR3 with a 1 cm sphere cover, the env's);
     ``t0`` the time of waypoint 0 (moving obstacles are planned around as they are at ``t0``
     and verified as they move). Never raises for an unsolvable problem: ``success`` is False and
-    ``reason`` says why; malformed inputs raise ``ValueError``/``TypeError``.
+    ``reason`` says why (per strategy tried); malformed inputs raise ``ValueError``/``TypeError``.
     """
     _ompl(), _toppra()  # imported once per process (about 1 s): not counted as planning time
     tic = time.perf_counter()
@@ -523,71 +733,89 @@ def plan_problem(
     model = RobotModel.fr3() if model is None else model
     prob = _Problem(scene, limits, model, cfg, float(t0))
     timings: dict[str, float] = {}
+    max_wp = MAX_WAYPOINTS_WITHOUT_ENV if cfg.max_waypoints is None else cfg.max_waypoints
 
-    def fail(reason: str, **kw: Any) -> PlanResult:
+    def fail(reason: str, cand: _Candidate | None = None, duration: float = math.nan) -> PlanResult:
+        path = None if cand is None else cand.path
+        goal_q = None if cand is None else cand.goal_q
         return PlanResult(
-            False, None, time.perf_counter() - tic, reason, _frozen(kw.get("path")), _frozen(kw.get("goal_q")),
-            kw.get("duration", math.nan), timings,
-        )  # fmt: skip
+            False, None, time.perf_counter() - tic, reason, _frozen(path), _frozen(goal_q), duration, timings
+        )
 
     if not prob.valid(qs)[0]:
         sdf0 = float(prob.sdf(qs[None], prob.t0)[0])
         return fail(f"start configuration invalid: SDF {sdf0:.3f} m (clearance {prob.clearance:.3f}) or joint limits")
-    t = time.perf_counter()
-    q_goal, why = _goal_configuration(prob, cfg, qs, goal, gen)  # (7,) or None
-    timings["ik"] = time.perf_counter() - t
-    if q_goal is None:
-        return fail(why)
-    path: FloatArray | None
-    if float(np.linalg.norm(q_goal - qs)) < 1e-9:  # already there: hold
-        path = np.stack([qs, qs])
-        traj, duration, k = None, 0.0, 1.0
-        plan = np.repeat(qs[None], cfg.horizon, axis=0)
+    if cfg.strategy == "auto":
+        in_opening = float(point_clearance(scene, goal, prob.t0)) < cfg.opening_clearance
+        strategies = ["insertion", "direct"] if in_opening else ["direct"]
     else:
-        # The padding may not exclude the start or the goal themselves.
-        ends = prob.sdf(np.stack([qs, q_goal]), prob.t0)
-        prob.padding = float(np.clip(min(cfg.padding, *(ends - prob.clearance)), 0.0, None))
-        path, why, timings["search"], timings["simplify"] = _search(prob, cfg, qs, q_goal, gen)
-        if path is None:
-            return fail(why, goal_q=q_goal)
+        strategies = [cfg.strategy]
+    failures: list[str] = []
+    last: _Candidate | None = None  # the failed candidate that got furthest, for the result
+    last_duration = math.nan
+    for name in strategies:
         t = time.perf_counter()
-        traj, duration, why = _retime(path, limits, cfg)
-        timings["retime"] = time.perf_counter() - t
-        if traj is None:
-            return fail(why, path=path, goal_q=q_goal)
-        # The norm bound holds at TOPP-RA's grid points; check it densely and slow down if needed.
-        td = np.linspace(0.0, duration, max(200, math.ceil(duration / 0.005)) + 1)
-        qd = np.asarray(traj(td, 1)).reshape(len(td), 7)
-        v_lim = cfg.velocity_scale * limits.speed_limit(tcp_position(np.asarray(traj(td)).reshape(len(td), 7)))
-        k = max(1.0, float(np.max(np.linalg.norm(qd, axis=1) / v_lim)))
-        n_wp = math.ceil(k * duration / cfg.dt - 1e-9) + 1
-        if n_wp > cfg.horizon:
-            return fail(
-                f"motion needs {n_wp} waypoints ({k * duration:.2f} s) > horizon {cfg.horizon}",
-                path=path, goal_q=q_goal, duration=k * duration,
+        cand = _insertion(prob, cfg, scene, qs, goal, gen) if name == "insertion" else _direct(prob, cfg, qs, goal, gen)
+        timings[f"{name}_search"] = time.perf_counter() - t
+        if cand.paths is None:
+            failures.append(f"{name}: {cand.reason}")
+            if last is None or (last.goal_q is None and cand.goal_q is not None):
+                last = cand
+            continue
+        t = time.perf_counter()
+        out, why, duration = _finish(prob, cfg, scene, limits, model, qs, cand, max_wp)
+        timings[f"{name}_retime_verify"] = time.perf_counter() - t
+        if out is not None:
+            return PlanResult(
+                True, _frozen(out), time.perf_counter() - tic, "ok", _frozen(cand.path), _frozen(cand.goal_q),
+                duration, timings, name,
             )  # fmt: skip
-        plan = _sample(traj, duration, k, np.arange(cfg.horizon) * cfg.dt, q_goal)
+        failures.append(f"{name}: {why}")
+        last, last_duration = cand, duration
+    return fail("; ".join(failures), last, last_duration)
+
+
+def _finish(
+    prob: _Problem,
+    cfg: PlannerConfig,
+    scene: Scene,
+    limits: SafetyLimits,
+    model: RobotModel,
+    qs: FloatArray,
+    cand: _Candidate,
+    max_wp: int,
+) -> tuple[FloatArray | None, str, float]:
+    """Retime, sample and verify a strategy's paths: ``(plan (T, 7) or None, reason, duration)``."""
+    assert cand.paths is not None and cand.goal_q is not None
+    timed: _Timed | None = None
+    if not cand.paths:  # already at the goal: hold
+        plan = np.repeat(qs[None], cfg.horizon, axis=0)
+        duration = 0.0
+    else:
+        timed, why = _time_segments(cand.paths, limits, cfg)
+        if timed is None:
+            return None, why, math.nan
+        duration = timed.duration
+        n_wp = math.ceil(duration / cfg.dt - 1e-9) + 1
+        if n_wp > max_wp:
+            return None, f"motion needs {n_wp} waypoints ({duration:.2f} s) > max_waypoints {max_wp}", duration
+        plan = timed(np.arange(max(n_wp, cfg.horizon)) * cfg.dt)
         plan[0] = qs
-    t = time.perf_counter()
     verifier = BatchVerifier(scene, limits=limits, model=model, t0=prob.t0)
     rep = verifier.verify(plan, cfg.dt)
     reasons = list(rep.reasons[0])
     if float(rep.max_acceleration[0]) > limits.a_max * (1 + 1e-9):
         reasons.append(f"acceleration {float(rep.max_acceleration[0]):.3f} rad/s^2 above a_max {limits.a_max}")
-    if traj is not None and cfg.dense_check_dt > 0 and not reasons:
-        td = np.arange(0.0, k * duration + cfg.dense_check_dt, cfg.dense_check_dt)
-        sd = prob.sdf(_sample(traj, duration, k, td, q_goal), prob.t0 + td)
+    if timed is not None and cfg.dense_check_dt > 0 and not reasons:
+        td = np.arange(0.0, duration + cfg.dense_check_dt, cfg.dense_check_dt)
+        sd = prob.sdf(timed(td), prob.t0 + td)
         need = prob.clearance if cfg.between_clearance is None else cfg.between_clearance
         if float(sd.min()) < need:
             j = int(np.argmin(sd))
             reasons.append(f"between waypoints: SDF {float(sd[j]):.4f} m < {need:.4f} m at t = {td[j]:.2f} s")
-    timings["verify"] = time.perf_counter() - t
-    duration *= k
     if reasons:
-        return fail("verification failed: " + "; ".join(reasons), path=path, goal_q=q_goal, duration=duration)
-    return PlanResult(
-        True, _frozen(plan), time.perf_counter() - tic, "ok", _frozen(path), _frozen(q_goal), duration, timings
-    )
+        return None, "verification failed: " + "; ".join(reasons), duration
+    return plan, "ok", duration
 
 
 def _normalise(q: FloatArray) -> NDArray[np.float32]:
@@ -597,13 +825,18 @@ def _normalise(q: FloatArray) -> NDArray[np.float32]:
 
 
 class ExpertPlanner:
-    """The :class:`policies.base.Planner` of :func:`plan_problem` for a cadp_gym env.
+    r"""The :class:`policies.base.Planner` of :func:`plan_problem` for a cadp_gym env.
 
     ``ExpertPlanner(env, config)`` reads, at every (re-)plan, the env's documented attributes
     ``env.unwrapped.scene``, ``.safety_limits``, ``.config`` (``dt``, ``chunk_size``,
-    ``action_mode``, ``sphere_eps``) and ``.time``; start and goal come from the observation
-    (``qpos``, ``goal``). ``ExpertPlanner(config=...)`` without an env only offers
-    :meth:`plan_problem`.
+    ``action_mode``, ``sphere_eps``, ``max_episode_steps``) and ``.time``; start and goal come
+    from the observation (``qpos``, ``goal``). ``ExpertPlanner(config=...)`` without an env only
+    offers :meth:`plan_problem`.
+
+    Plans are as long as the motion needs: with ``max_waypoints=None`` a (re-)plan at episode
+    time :math:`t` may need up to :math:`N - \mathrm{round}(t / dt) -` :data:`SETTLE_DECISIONS`
+    waypoints (:math:`N` = ``max_episode_steps``), so that the motion ends inside the episode
+    with time to settle; a longer motion is a failure (:attr:`result`'s reason says so).
 
     * ``reset(obs, info)`` plans from ``obs["qpos"]`` to ``obs["goal"]``; the outcome is
       :attr:`result` (on failure the plan holds the observed configuration).
@@ -611,7 +844,8 @@ class ExpertPlanner:
       ``plan[k+1 : k+1+chunk_size]`` ``(chunk_size, 7)``, padded with the last waypoint (the env
       executes the first one; the second shapes its velocity); ``joint_delta`` mode,
       ``(plan[k+1] - plan[k]) / (max_joint_speed dt)``, clipped to [-1, 1].
-    * ``plan(obs)`` the remaining plan ``plan[k:]`` padded to ``(horizon, 7)``.
+    * ``plan(obs)`` the remaining plan ``plan[k:]``, ``(max(horizon, T - k), 7)`` (goal-padded
+      when fewer than ``horizon`` waypoints are left).
 
     Both re-plan first (from ``obs["qpos"]``, at the env's time) when ``replan_on_change`` and
     ``obs["obstacles"]`` or ``obs["obstacle_mask"]`` differ from those at planning time (never in
@@ -666,7 +900,11 @@ class ExpertPlanner:
         u = self._unwrapped()
         q = np.asarray(obs["qpos"], dtype=np.float64)
         # One generator per episode, seeded by the config: the same seed gives the same plans.
-        self.result = self.plan_problem(u.scene, u.safety_limits, q, obs["goal"], self._rng, float(u.time))
+        cfg = self.config
+        if cfg.max_waypoints is None:
+            elapsed = round(float(u.time) / float(u.config.dt))
+            cfg = cfg.replace(max_waypoints=max(2, int(u.config.max_episode_steps) - elapsed - SETTLE_DECISIONS))
+        self.result = plan_problem(u.scene, u.safety_limits, q, obs["goal"], self._rng, cfg, self.model, float(u.time))
         if self.result.success and self.result.plan is not None:
             self._plan = np.array(self.result.plan)
         else:
@@ -696,7 +934,8 @@ class ExpertPlanner:
         self._replan(obs)
 
     def plan(self, obs: Observation) -> FloatArray:
-        """The remaining plan from the current decision, ``(horizon, 7)`` (goal-padded)."""
+        """The remaining plan from the current decision, ``(max(horizon, remaining), 7)``
+        (goal-padded)."""
         p = self._ensure(obs)
         rest = p[min(self._k, len(p) - 1) :]
         pad = np.repeat(rest[-1:], max(0, self.config.horizon - len(rest)), axis=0)

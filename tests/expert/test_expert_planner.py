@@ -4,6 +4,7 @@ the Policy adapter executing its plans in CADP-Cluttered-v0 without a constraint
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -96,10 +97,22 @@ def test_start_in_collision_is_a_failure() -> None:
     assert "start configuration invalid" in r.reason
 
 
-def test_too_short_a_horizon_is_reported_not_cut() -> None:
+def test_a_motion_longer_than_the_horizon_is_planned_whole() -> None:
     r = plan_problem(SCENE, LIMITS, Q_A, GOAL, rng=SEED, config=PlannerConfig(horizon=5))
+    assert r.success, r.reason
+    assert r.plan is not None
+    n = len(r.plan)
+    assert n > 5  # as many waypoints as the motion needs, not cut at the horizon
+    assert n == math.ceil(r.duration_s / 0.1 - 1e-9) + 1
+    np.testing.assert_allclose(tcp_position(r.plan[-1]), GOAL, atol=2e-3)
+    rep = BatchVerifier(SCENE, limits=LIMITS).verify(r.plan, 0.1)
+    assert rep.safe[0], rep.reasons
+
+
+def test_a_motion_longer_than_max_waypoints_is_reported_not_cut() -> None:
+    r = plan_problem(SCENE, LIMITS, Q_A, GOAL, rng=SEED, config=PlannerConfig(horizon=5, max_waypoints=5))
     assert not r.success and r.plan is None
-    assert "horizon 5" in r.reason
+    assert "max_waypoints 5" in r.reason
     assert r.duration_s > 0.4 and r.path is not None
 
 
