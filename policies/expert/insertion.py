@@ -18,7 +18,9 @@ only:
    among the rays whose bottleneck :math:`\min_{s \le s_e} c` admits the tool
    (:math:`\ge r_{tool}`); the minimiser of :math:`J` runs down the middle of the opening (a
    symmetric slot balances its walls), found on a Fibonacci sphere and refined by a pattern
-   search. The pre-insertion point is :math:`p^* + s_e d`.
+   search. The pre-insertion point is :math:`p^* + s_e d`. Directions tilted from it by a few
+   degrees are further candidates: a corridor leaves room for a tilt, and the arm's reach may
+   need one (the FR3 reaching through a slot near its base does better from slightly above).
 2. :func:`insertion_paths`: IK continuation along the segment from the goal out to the
    pre-insertion point, the tool axis kept at :math:`-d` (pointing into the opening) as far as
    the joint limits allow: steps of ``step`` m, each a few iterations of weighted damped least
@@ -124,10 +126,14 @@ def approach_corridor(
     step: float = 0.005,
     sigma: float = 0.03,
     n_directions: int = 600,
-) -> Corridor | None:
-    """The corridor out of the opening around ``goal`` ``(3,)`` on the side of ``toward`` ``(3,)``
-    (see the module docstring), or ``None`` when no ray within ``max_length`` reaches a point of
-    clearance ``free_clearance`` with a bottleneck of at least ``tool_radius``."""
+    tilts: tuple[float, ...] = (),
+    n_ring: int = 8,
+) -> list[Corridor]:
+    """The corridors out of the opening around ``goal`` ``(3,)`` on the side of ``toward``
+    ``(3,)`` (see the module docstring), best first: the minimiser of :math:`J`, then for each
+    angle of ``tilts`` (degrees) the feasible directions at that angle from it (``n_ring``
+    azimuths, by :math:`J`). Empty when no ray within ``max_length`` reaches a point of clearance
+    ``free_clearance`` with a bottleneck of at least ``tool_radius``."""
     goal = np.asarray(goal, dtype=np.float64).reshape(3)
     side = np.asarray(toward, dtype=np.float64).reshape(3) - goal
     s = np.arange(0.0, max_length + step / 2, step)
@@ -137,7 +143,7 @@ def approach_corridor(
     J, length, neck = _score(scene, goal, dirs, s, free_clearance, tool_radius, sigma, t)
     i = int(np.argmin(J))
     if not math.isfinite(J[i]):
-        return None
+        return []
     best, best_J = dirs[i], float(J[i])
     # Pattern search on the sphere: +-h along two tangents, h halved when nothing improves.
     h = 0.1
@@ -155,8 +161,22 @@ def approach_corridor(
             best, best_J = cand[j], float(Jc[j])
         else:
             h /= 2
-    _, length, neck = _score(scene, goal, best[None], s, free_clearance, tool_radius, sigma, t)
-    return Corridor(best, float(length[0]), float(neck[0]))
+    # The optimum, then the feasible directions tilted from it by each angle of ``tilts`` (on a
+    # ring of ``n_ring`` azimuths), each ring ordered by its potential.
+    dirs_out = [best[None]]
+    a = np.cross(best, [0.0, 0.0, 1.0] if abs(best[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(best, a)
+    phi = 2 * np.pi * np.arange(n_ring) / n_ring
+    for tilt in tilts:
+        th = math.radians(tilt)
+        ring = math.cos(th) * best + math.sin(th) * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
+        Jr, _, _ = _score(scene, goal, ring, s, free_clearance, tool_radius, sigma, t)
+        keep = np.isfinite(Jr)
+        dirs_out.append(ring[keep][np.argsort(Jr[keep])])
+    out = np.concatenate(dirs_out)
+    _, length, neck = _score(scene, goal, out, s, free_clearance, tool_radius, sigma, t)
+    return [Corridor(d, float(n), float(c)) for d, n, c in zip(out, length, neck, strict=True)]
 
 
 def _tcp_axis_jacobians(q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:

@@ -60,6 +60,7 @@ import itertools
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -76,7 +77,7 @@ from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
-from policies.expert.insertion import approach_corridor, insertion_paths, point_clearance
+from policies.expert.insertion import Corridor, approach_corridor, insertion_paths, point_clearance
 
 __all__ = [
     "MAX_WAYPOINTS_WITHOUT_ENV",
@@ -166,6 +167,13 @@ class PlannerConfig:
             which the continuation starts.
         insertion_ik_seeds: IK seeds for those goal configurations (the tool axis constraint
             leaves few valid solutions in a tight opening).
+        insertion_axis_weight: weight (m) of the tool-axis error against the TCP error in the
+            continuation (:func:`policies.expert.insertion.track_point`); small: the position
+            has priority and the tool tilts where a joint limit forces it.
+        insertion_tilts: angles (degrees) by which further corridors are tilted from the best
+            one (:func:`policies.expert.insertion.approach_corridor`), tried in turn when the
+            best fails.
+        insertion_corridors: the most corridors tried (the best one included).
         replan_on_change: :class:`ExpertPlanner` re-plans when the observed obstacles change.
         quiet: silence OMPL's console log (process-wide: OMPL's log level is global).
     """
@@ -197,6 +205,9 @@ class PlannerConfig:
     insertion_step: float = 0.005
     insertion_goals: int = 32
     insertion_ik_seeds: int = 256
+    insertion_axis_weight: float = 0.02
+    insertion_tilts: tuple[float, ...] = (8.0,)
+    insertion_corridors: int = 9
     replan_on_change: bool = True
     quiet: bool = True
 
@@ -232,7 +243,14 @@ class PlannerConfig:
             raise bad("seed", "must be >= 0")
         if self.horizon < 2:
             raise bad("horizon", "must be >= 2")
-        for name in ("attempts", "max_ik_seeds", "ik_iterations", "insertion_goals", "insertion_ik_seeds"):
+        for name in (
+            "attempts",
+            "max_ik_seeds",
+            "ik_iterations",
+            "insertion_goals",
+            "insertion_ik_seeds",
+            "insertion_corridors",
+        ):
             if getattr(self, name) < 1:
                 raise bad(name, "must be >= 1")
         floats = (
@@ -250,13 +268,22 @@ class PlannerConfig:
             "opening_clearance",
             "free_clearance",
             "insertion_step",
+            "insertion_axis_weight",
         )
         for name in floats:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
                 raise bad(name, "must be a finite number")
             object.__setattr__(self, name, float(v))
-        for name in ("time_budget_s", "dt", "ik_tolerance", "path_step", "insertion_step", "free_clearance"):
+        for name in (
+            "time_budget_s",
+            "dt",
+            "ik_tolerance",
+            "path_step",
+            "insertion_step",
+            "free_clearance",
+            "insertion_axis_weight",
+        ):
             if not getattr(self, name) > 0:
                 raise bad(name, "must be > 0")
         if not 0 < self.validity_resolution <= 0.1:
@@ -274,6 +301,12 @@ class PlannerConfig:
             if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)) or not math.isfinite(c):
                 raise bad(name, "must be None or a finite number")
             object.__setattr__(self, name, float(c))
+        tilts = self.insertion_tilts
+        if not isinstance(tilts, tuple) or not all(
+            isinstance(a, (int, float)) and not isinstance(a, bool) and 0 < a < 90 for a in tilts
+        ):
+            raise bad("insertion_tilts", "must be a tuple of angles in (0, 90) degrees")
+        object.__setattr__(self, "insertion_tilts", tuple(float(a) for a in tilts))
         for name in ("simplify", "replan_on_change", "quiet"):
             if not isinstance(getattr(self, name), bool):
                 raise bad(name, "must be a bool")
@@ -626,16 +659,18 @@ def _padding(prob: _Problem, cfg: PlannerConfig, ends: FloatArray) -> float:
 
 def _direct(
     prob: _Problem, cfg: PlannerConfig, qs: FloatArray, goal: FloatArray, gen: np.random.Generator
-) -> _Candidate:
-    """Strategy ``direct``: a goal configuration, then a joint-space search to it."""
+) -> Iterator[_Candidate]:
+    """Strategy ``direct``: a goal configuration, then a joint-space search to it (one candidate)."""
     q_goal, why = _goal_configuration(prob, cfg, qs, goal, gen)  # (7,) or None
     if q_goal is None:
-        return _Candidate(None, why)
+        yield _Candidate(None, why)
+        return
     if float(np.linalg.norm(q_goal - qs)) < 1e-9:  # already there: hold
-        return _Candidate([], "ok", q_goal)
+        yield _Candidate([], "ok", q_goal)
+        return
     prob.padding = _padding(prob, cfg, np.stack([qs, q_goal]))
     path, why, _, _ = _search(prob, cfg, qs, q_goal, gen)
-    return _Candidate(None if path is None else [path], why, q_goal)
+    yield _Candidate(None if path is None else [path], why, q_goal)
 
 
 def _insertion(
@@ -645,17 +680,35 @@ def _insertion(
     qs: FloatArray,
     goal: FloatArray,
     gen: np.random.Generator,
-) -> _Candidate:
-    """Strategy ``insertion`` (:mod:`policies.expert.insertion`): the corridor out of the opening,
-    goal configurations with the tool along it, IK continuation out to the pre-insertion
-    configuration, and a joint-space search from the start to it."""
-    corridor = approach_corridor(
+) -> Iterator[_Candidate]:
+    """Strategy ``insertion`` (:mod:`policies.expert.insertion`): for each corridor out of the
+    opening (the best, then the tilted ones), goal configurations with the tool along it, IK
+    continuation out to the pre-insertion configuration, and a joint-space search from the start
+    to it. Yields one candidate per corridor tried (the caller stops at the first that verifies)."""
+    corridors = approach_corridor(
         scene, goal, tcp_position(qs), prob.t0, free_clearance=cfg.free_clearance, tool_radius=fr3.EE_RADIUS,
+        tilts=cfg.insertion_tilts,
     )  # fmt: skip
-    if corridor is None:
-        return _Candidate(None, f"no corridor of clearance >= {fr3.EE_RADIUS} m leads out of the goal's surroundings")
-    axis = -corridor.direction
+    if not corridors:
+        yield _Candidate(None, f"no corridor of clearance >= {fr3.EE_RADIUS} m leads out of the goal's surroundings")
+        return
     seeds = _ik_seeds(prob, cfg.insertion_ik_seeds, qs, gen)
+    for corridor in corridors[: cfg.insertion_corridors]:
+        yield _insertion_along(prob, cfg, qs, goal, seeds, corridor, gen)
+
+
+def _insertion_along(
+    prob: _Problem,
+    cfg: PlannerConfig,
+    qs: FloatArray,
+    goal: FloatArray,
+    seeds: FloatArray,
+    corridor: Corridor,
+    gen: np.random.Generator,
+) -> _Candidate:
+    """The insertion along one corridor (see :func:`_insertion`)."""
+    axis = -corridor.direction
+    where = f"corridor {np.round(corridor.direction, 3).tolist()}"
     q, err = solve_ik(goal, seeds, axis=axis, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
     q = q[err <= cfg.ik_tolerance]
     if len(q):
@@ -664,15 +717,16 @@ def _insertion(
         q, sd = q[keep], sd[keep]
         q = q[np.argsort(-sd)][: cfg.insertion_goals]
     if not len(q):
-        return _Candidate(
-            None, f"no valid goal configuration with the tool along the corridor {np.round(axis, 3).tolist()}"
-        )
+        return _Candidate(None, f"{where}: no valid goal configuration with the tool along it")
     lines = insertion_paths(
         goal, corridor, q, prob.valid, prob.lo, prob.hi, step=cfg.insertion_step, tolerance=cfg.ik_tolerance,
+        axis_weight=cfg.insertion_axis_weight,
     )  # fmt: skip
     if not len(lines):
         return _Candidate(
-            None, f"the straight insertion ({corridor.length:.3f} m) fails from all {len(q)} goal configurations", q[0]
+            None,
+            f"{where}: the straight insertion ({corridor.length:.3f} m) fails from all {len(q)} goal configurations",
+            q[0],
         )
     # The fastest candidates first, by the duration at the speed limits: the straight joint-space
     # distance from the start to the pre-insertion configuration, then the insertion, whose steps
@@ -690,7 +744,7 @@ def _insertion(
         path, why, _, _ = _search(prob, cfg, qs, pre, gen)
         if path is not None:
             return _Candidate([path, line], "ok", line[-1])
-    return _Candidate(None, f"to the pre-insertion configuration: {why}", lines[order[0], -1])
+    return _Candidate(None, f"{where}: to the pre-insertion configuration: {why}", lines[order[0], -1])
 
 
 def plan_problem(
@@ -755,23 +809,28 @@ def plan_problem(
     last_duration = math.nan
     for name in strategies:
         t = time.perf_counter()
-        cand = _insertion(prob, cfg, scene, qs, goal, gen) if name == "insertion" else _direct(prob, cfg, qs, goal, gen)
-        timings[f"{name}_search"] = time.perf_counter() - t
-        if cand.paths is None:
-            failures.append(f"{name}: {cand.reason}")
-            if last is None or (last.goal_q is None and cand.goal_q is not None):
-                last = cand
-            continue
-        t = time.perf_counter()
-        out, why, duration = _finish(prob, cfg, scene, limits, model, qs, cand, max_wp)
-        timings[f"{name}_retime_verify"] = time.perf_counter() - t
-        if out is not None:
-            return PlanResult(
-                True, _frozen(out), time.perf_counter() - tic, "ok", _frozen(cand.path), _frozen(cand.goal_q),
-                duration, timings, name,
-            )  # fmt: skip
-        failures.append(f"{name}: {why}")
-        last, last_duration = cand, duration
+        found = (
+            _insertion(prob, cfg, scene, qs, goal, gen) if name == "insertion" else _direct(prob, cfg, qs, goal, gen)
+        )
+        for cand in found:  # one per corridor for insertion, one for direct
+            timings[f"{name}_search"] = timings.get(f"{name}_search", 0.0) + time.perf_counter() - t
+            if cand.paths is None:
+                failures.append(f"{name}: {cand.reason}")
+                if last is None or (last.goal_q is None and cand.goal_q is not None):
+                    last = cand
+                t = time.perf_counter()
+                continue
+            t = time.perf_counter()
+            out, why, duration = _finish(prob, cfg, scene, limits, model, qs, cand, max_wp)
+            timings[f"{name}_retime_verify"] = timings.get(f"{name}_retime_verify", 0.0) + time.perf_counter() - t
+            if out is not None:
+                return PlanResult(
+                    True, _frozen(out), time.perf_counter() - tic, "ok", _frozen(cand.path), _frozen(cand.goal_q),
+                    duration, timings, name,
+                )  # fmt: skip
+            failures.append(f"{name}: {why}")
+            last, last_duration = cand, duration
+            t = time.perf_counter()
     return fail("; ".join(failures), last, last_duration)
 
 
