@@ -1,6 +1,16 @@
 r"""An expert motion planner: OMPL in joint space, toppra time parameterisation, verified plans.
 
-Pipeline of :func:`plan_problem` (pure: a scene, limits, a start and a goal TCP in; a plan out):
+Pipeline of :func:`plan_problem` (pure: a scene, limits, a start and a goal TCP in; a plan out).
+Two strategies share steps 2-6 (``strategy``; ``"auto"``: ``insertion`` first when the goal's
+point clearance is below ``opening_clearance``, i.e. it lies in an opening, then ``direct``):
+
+* ``direct``: a goal configuration (step 1), one joint-space search to it (steps 2-3).
+* ``insertion`` (:mod:`policies.expert.insertion`): the corridor out of the opening around the
+  goal (ray scoring on the scene's point distances), goal configurations with the tool along it,
+  an IK continuation along the straight line from the goal out to the pre-insertion point, and a
+  joint-space search from the start to the continuation's first configuration; the search's path
+  and the insertion are retimed one after the other (each rest to rest). Corridors tilted by
+  ``insertion_tilts`` degrees from the best one are tried in turn.
 
 1. **Goal configuration.** Batched damped-least-squares IK (:func:`cadp_gym.robot.ik.solve_ik`)
    for the goal TCP position :math:`p^*` from ``max_ik_seeds`` seeds (the start, perturbations of
@@ -33,21 +43,25 @@ Pipeline of :func:`plan_problem` (pure: a scene, limits, a start and a goal TCP 
        |q'_j(s)\,\dot s| \le \alpha_v\, \dot q^{max}_j, \qquad
        |q'_j(s)\,\ddot s + q''_j(s)\,\dot s^2| \le \alpha_a\, a_{max},
 
-   (:math:`\alpha_v, \alpha_a` = ``velocity_scale``, ``acceleration_scale``; :math:`v_{max}(q)`
-   lowered inside the speed zones that contain the TCP). The norm bound is exact: it enters
+   (:math:`\alpha_v, \alpha_a` = ``velocity_scale``, ``acceleration_scale``; :math:`v_{max}(q(s))`
+   the lowest speed-zone limit at the TCP of :math:`q(\sigma)` for
+   :math:`|\sigma - s| \le 1.5\, dt\, \alpha_v v_{max}`: the zone's speed holds one waypoint
+   period before the TCP enters and after it leaves, since the waypoints' finite differences and
+   the env's cubic segments blend neighbouring speeds). The norm bound is exact: it enters
    TOPP-RA as the per-joint bounds :math:`\alpha_v v_{max} |q'_j| / \lVert q' \rVert`, which all
    give :math:`\dot s \le \alpha_v v_{max} / \lVert q' \rVert`. If the dense samples still exceed
    the norm bound, the whole trajectory is slowed uniformly (:math:`t \mapsto t / k`, which scales
    velocities by :math:`1/k` and accelerations by :math:`1/k^2`).
-5. **Sampling.** :math:`q_k = q(k\,dt)`, ``dt`` = 0.1 s, until the trajectory ends; then the goal
-   is held up to ``horizon`` waypoints. A motion that needs more than ``horizon`` waypoints is a
-   failure (reported, never cut).
-6. **Verification.** The sampled plan ``(horizon, 7)`` goes through
+5. **Sampling.** :math:`q_k = q(k\,dt)`, ``dt`` = 0.1 s, for the :math:`n` waypoints the motion
+   needs (:math:`n = \lceil D / dt \rceil + 1`, :math:`D` its duration); then the goal is held up
+   to ``horizon`` waypoints: ``T = max(n, horizon)``. A motion with :math:`n >` ``max_waypoints``
+   is a failure (reported, never cut).
+6. **Verification.** The sampled plan ``(T, 7)`` goes through
    :class:`cadp_gym.safety.BatchVerifier` (all four barriers at every waypoint, at times
    :math:`t_0 + k\,dt`) and must keep :math:`\lVert \ddot q \rVert_\infty \le a_{max}`; the
    continuous trajectory between the waypoints is also checked every ``dense_check_dt`` s for
    :math:`\mathrm{SDF} \ge` ``between_clearance`` (default: the clearance). A plan that fails is a
-   failure with the reasons.
+   failure with the reasons (and ``auto`` tries the next strategy).
 
 :class:`ExpertPlanner` is the :class:`policies.base.Planner` adapter for a cadp_gym env in
 ``action_mode="chunk"`` (or ``"joint_delta"``).
@@ -692,6 +706,9 @@ def _insertion(
     if not corridors:
         yield _Candidate(None, f"no corridor of clearance >= {fr3.EE_RADIUS} m leads out of the goal's surroundings")
         return
+    if corridors[0].length < cfg.insertion_step:
+        yield _Candidate(None, f"the goal is in no opening (point clearance >= free_clearance {cfg.free_clearance} m)")
+        return
     seeds = _ik_seeds(prob, cfg.insertion_ik_seeds, qs, gen)
     for corridor in corridors[: cfg.insertion_corridors]:
         yield _insertion_along(prob, cfg, qs, goal, seeds, corridor, gen)
@@ -888,7 +905,8 @@ class ExpertPlanner:
 
     ``ExpertPlanner(env, config)`` reads, at every (re-)plan, the env's documented attributes
     ``env.unwrapped.scene``, ``.safety_limits``, ``.config`` (``dt``, ``chunk_size``,
-    ``action_mode``, ``sphere_eps``, ``max_episode_steps``) and ``.time``; start and goal come
+    ``action_mode``, ``sphere_eps``, ``max_episode_steps``; ``env.spec.max_episode_steps`` when
+    set) and ``.time``; start and goal come
     from the observation (``qpos``, ``goal``). ``ExpertPlanner(config=...)`` without an env only
     offers :meth:`plan_problem`.
 
@@ -920,6 +938,7 @@ class ExpertPlanner:
             raise TypeError(f"config must be a PlannerConfig, got {type(config).__name__}")
         self.env = env
         eps = 0.01
+        self.episode_steps = 0  # decisions per episode (the env's; 0 without one)
         if env is not None:
             u = getattr(env, "unwrapped", env)
             if not hasattr(u, "config") or not hasattr(type(u), "scene"):
@@ -928,6 +947,10 @@ class ExpertPlanner:
             if abs(env_dt - self.config.dt) > 1e-12:
                 raise ValueError(f"PlannerConfig.dt={self.config.dt} differs from the env's decision period {env_dt}")
             eps = float(u.config.sphere_eps)
+            spec = getattr(env, "spec", None)
+            steps = getattr(spec, "max_episode_steps", None)
+            # The episode's length: the TimeLimit that gym.make put around the env, else the config's.
+            self.episode_steps = int(steps) if steps else int(u.config.max_episode_steps)
         self.model = RobotModel.fr3(sphere_eps=eps)
         self._rng = np.random.default_rng(self.config.seed)
         self.result: PlanResult | None = None
@@ -962,7 +985,7 @@ class ExpertPlanner:
         cfg = self.config
         if cfg.max_waypoints is None:
             elapsed = round(float(u.time) / float(u.config.dt))
-            cfg = cfg.replace(max_waypoints=max(2, int(u.config.max_episode_steps) - elapsed - SETTLE_DECISIONS))
+            cfg = cfg.replace(max_waypoints=max(2, self.episode_steps - elapsed - SETTLE_DECISIONS))
         self.result = plan_problem(u.scene, u.safety_limits, q, obs["goal"], self._rng, cfg, self.model, float(u.time))
         if self.result.success and self.result.plan is not None:
             self._plan = np.array(self.result.plan)

@@ -4,7 +4,9 @@ the Policy adapter executing its plans in CADP-Cluttered-v0 without a constraint
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -29,7 +31,7 @@ BOX_CENTER = tcp_position(Q_MID)
 SCENE = Scene([Obstacle("box", BOX_CENTER, [0.06, 0.06, 0.25], name="wall")], table_height=0.0)
 LIMITS = SafetyLimits()
 SEED = 3
-EPISODE_SEEDS = (1, 3, 4, 5, 6, 12)  # the test uses the first two the planner solves
+EPISODE_SEEDS = (1, 3)  # two cluttered layouts (the benchmark solves every one of seeds 0-99)
 
 
 @pytest.fixture(scope="module")
@@ -131,10 +133,34 @@ def test_config_is_frozen_and_validated() -> None:
         {"seed": -1},
         {"clearance": float("nan")},
         {"simplify": 1},
+        {"max_waypoints": 1},
+        {"max_waypoints": 10.0},
+        {"strategy": "bridge"},
+        {"insertion_tilts": (0.0,)},
+        {"insertion_tilts": [8.0]},
+        {"insertion_step": 0.0},
+        {"insertion_corridors": 0},
     ):
         with pytest.raises(ValueError, match="PlannerConfig"):
             PlannerConfig(**bad)  # type: ignore[arg-type]
     assert cfg.replace(attempts=2).attempts == 2
+    assert cfg.max_waypoints is None and cfg.strategy == "auto"
+    assert PlannerConfig(max_waypoints=np.int64(80)).max_waypoints == 80
+
+
+def test_benchmark_short_run(tmp_path: Path) -> None:
+    from benchmarks.expert_planner import main
+
+    out = tmp_path / "expert.json"
+    args = ["--env", "CADP-Cluttered-v0", "--episodes", "1", "--seed", "1", "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    data = json.loads(out.read_text())
+    summary = data["summary"]
+    assert summary["episodes"] == 1 and len(data["episodes"]) == 1
+    assert 0.0 <= summary["wilson95"][0] <= summary["solved_rate"] <= summary["wilson95"][1] <= 1.0
+    assert summary["planning_time_median_s"] > 0 and summary["demos_per_s"] >= 0
+    rec = data["episodes"][0]
+    assert rec["solved"] == (rec["planned"] and rec.get("reached", False) and not any(rec.get("costs", {}).values()))
 
 
 def test_bad_inputs_raise() -> None:
@@ -169,10 +195,10 @@ def test_adapter_reaches_the_goal_without_cost(env: gym.Env) -> None:
         obs, info = env.reset(seed=seed)
         planner.reset(obs, info)
         assert planner.result is not None
-        if not planner.result.success:  # e.g. a motion longer than the horizon: try another layout
-            continue
+        assert planner.result.success, (seed, planner.result.reason)
         plan = planner.plan(obs)
-        assert plan.shape == (planner.config.horizon, 7)
+        assert planner.result.plan is not None
+        assert plan.shape == (max(planner.config.horizon, len(planner.result.plan)), 7)
         np.testing.assert_allclose(plan[0], obs["qpos"], atol=1e-12)
         success = False
         for _ in range(c.max_episode_steps):
