@@ -16,7 +16,9 @@ point clearance is below ``opening_clearance``, i.e. it lies in an opening, then
    for the goal TCP position :math:`p^*` from ``max_ik_seeds`` seeds (the start, perturbations of
    it, uniform draws in the joint box). A solution :math:`q_g` is kept if
    :math:`\lVert p(q_g) - p^* \rVert \le` ``ik_tolerance`` and it is valid (step 2); the kept one
-   nearest the start, :math:`\arg\min \lVert q_g - q_s \rVert_2`, is the goal.
+   nearest the start, :math:`\arg\min \lVert q_g - q_s \rVert_2`, is the goal. Free tool
+   orientation first, then the tool axis horizontal and radial, along the approach, straight down;
+   then all of them again from four times the seeds.
 2. **Joint-space problem.** The state space is the box
    :math:`[q^{min} + m, q^{max} - m] \subset \mathbb{R}^7` (``m`` = ``joint_margin`` plus the
    limits' own margin; widened to contain the start). A state is valid iff it satisfies the
@@ -156,7 +158,8 @@ class PlannerConfig:
             spline's deviation from the checked polyline (IK goals need only ``clearance``).
         joint_margin: distance (rad) the planner keeps from the joint limits, on top of the
             limits' own ``joint_margin``.
-        max_ik_seeds: IK seeds for the goal configuration.
+        max_ik_seeds: IK seeds for the goal configuration (four times as many in a second round
+            when none of the first gives a valid one).
         ik_iterations: damped-least-squares iterations per IK solve.
         ik_tolerance: largest TCP error (m) of an accepted goal configuration.
         velocity_scale, acceleration_scale: fractions of ``v_max`` (norm), ``qd_max`` (per joint)
@@ -432,19 +435,22 @@ def _goal_configuration(
 
     Free tool orientation first; if no solution is valid, the tool's axis pointed horizontally
     away from the base, then along the approach from the start TCP (a goal inside an opening, such
-    as the narrow passage's slot, is reachable only with the tool along the opening)."""
-    seeds = _ik_seeds(prob, cfg.max_ik_seeds, q_start, rng)
+    as the narrow passage's slot, is reachable only with the tool along the opening), then
+    straight down (a goal just above the table); if none of these gives one, all of them once more
+    from four times as many seeds."""
     radial = np.array([goal[0], goal[1], 0.0])
     approach = goal - tcp_position(q_start)
     axes: list[FloatArray | None] = [None]
-    for v in (radial, approach):
+    for v in (radial, approach, np.array([0.0, 0.0, -1.0])):
         if np.linalg.norm(v) > 1e-6:
             axes.append(v / np.linalg.norm(v))
     why = "no IK solution"
-    for axis in axes:
-        q_goal, why = _ik_valid(prob, cfg, q_start, goal, seeds, axis)
-        if q_goal is not None:
-            return q_goal, why
+    for n in (cfg.max_ik_seeds, 4 * cfg.max_ik_seeds):
+        seeds = _ik_seeds(prob, n, q_start, rng)
+        for axis in axes:
+            q_goal, why = _ik_valid(prob, cfg, q_start, goal, seeds, axis)
+            if q_goal is not None:
+                return q_goal, why
     return None, why
 
 
