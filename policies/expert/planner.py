@@ -191,6 +191,10 @@ class PlannerConfig:
             one (:func:`policies.expert.insertion.approach_corridor`), tried in turn when the
             best fails.
         insertion_corridors: the most corridors tried (the best one included).
+        long_motion: a verified motion longer than this fraction of ``max_waypoints`` does not
+            end the strategy's search: its remaining candidates (corridors) are tried too and the
+            shortest verified plan is kept, a margin against the length limit (1 = the first
+            verified plan always ends it).
         replan_on_change: :class:`ExpertPlanner` re-plans when the observed obstacles change.
         quiet: silence OMPL's console log (process-wide: OMPL's log level is global).
     """
@@ -225,6 +229,7 @@ class PlannerConfig:
     insertion_axis_weight: float = 0.02
     insertion_tilts: tuple[float, ...] = (8.0,)
     insertion_corridors: int = 9
+    long_motion: float = 0.9
     replan_on_change: bool = True
     quiet: bool = True
 
@@ -286,6 +291,7 @@ class PlannerConfig:
             "free_clearance",
             "insertion_step",
             "insertion_axis_weight",
+            "long_motion",
         )
         for name in floats:
             v = getattr(self, name)
@@ -300,12 +306,13 @@ class PlannerConfig:
             "insertion_step",
             "free_clearance",
             "insertion_axis_weight",
+            "long_motion",
         ):
             if not getattr(self, name) > 0:
                 raise bad(name, "must be > 0")
         if not 0 < self.validity_resolution <= 0.1:
             raise bad("validity_resolution", "must lie in (0, 0.1]")
-        for name in ("velocity_scale", "acceleration_scale"):
+        for name in ("velocity_scale", "acceleration_scale", "long_motion"):
             if not 0 < getattr(self, name) <= 1:
                 raise bad(name, "must lie in (0, 1]")
         for name in ("simplify_budget_s", "joint_margin", "dense_check_dt", "padding"):
@@ -830,6 +837,7 @@ def plan_problem(
     failures: list[str] = []
     last: _Candidate | None = None  # the failed candidate that got furthest, for the result
     last_duration = math.nan
+    best: tuple[FloatArray, _Candidate, float, str] | None = None  # the shortest verified plan
     for name in strategies:
         t = time.perf_counter()
         found = (
@@ -847,13 +855,21 @@ def plan_problem(
             out, why, duration = _finish(prob, cfg, scene, limits, model, qs, cand, max_wp)
             timings[f"{name}_retime_verify"] = timings.get(f"{name}_retime_verify", 0.0) + time.perf_counter() - t
             if out is not None:
-                return PlanResult(
-                    True, _frozen(out), time.perf_counter() - tic, "ok", _frozen(cand.path), _frozen(cand.goal_q),
-                    duration, timings, name,
-                )  # fmt: skip
+                if best is None or duration < best[2]:
+                    best = (out, cand, duration, name)
+                if duration <= cfg.long_motion * (max_wp - 1) * cfg.dt:
+                    break
+                t = time.perf_counter()  # near the length limit: look for a shorter one
+                continue
             failures.append(f"{name}: {why}")
             last, last_duration = cand, duration
             t = time.perf_counter()
+        if best is not None:
+            out, cand, duration, name = best
+            return PlanResult(
+                True, _frozen(out), time.perf_counter() - tic, "ok", _frozen(cand.path), _frozen(cand.goal_q),
+                duration, timings, name,
+            )  # fmt: skip
     return fail("; ".join(failures), last, last_duration)
 
 

@@ -140,6 +140,8 @@ def test_config_is_frozen_and_validated() -> None:
         {"insertion_tilts": [8.0]},
         {"insertion_step": 0.0},
         {"insertion_corridors": 0},
+        {"long_motion": 0.0},
+        {"long_motion": 1.5},
     ):
         with pytest.raises(ValueError, match="PlannerConfig"):
             PlannerConfig(**bad)  # type: ignore[arg-type]

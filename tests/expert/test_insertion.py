@@ -21,7 +21,7 @@ from policies.expert.planner import _normalise
 # A slot 15 cm wide and 20 cm high through a 12 cm wall whose front face is at x = 0.32.
 SLOT = Scene(wall_with_slot(0.32, 0.12, 0.9, 0.75, 0.02, 0.44, 0.15, 0.20))
 GOAL = np.array([0.32 + 0.12 + 0.02, 0.02, 0.44])
-NP_SEED = 100  # a narrow-passage layout (any seed: the benchmark solves 100 of 100)
+NP_SEED = 100  # a narrow-passage layout (the benchmark solved all of seeds 0-99 and 1000-1299)
 
 
 def test_fibonacci_sphere_is_unit_and_spread() -> None:
