@@ -76,6 +76,14 @@ class Corridor:
     bottleneck: float
 
 
+def _point(value: object, name: str) -> FloatArray:
+    """A finite ``(3,)`` vector, or ``ValueError`` naming ``name``."""
+    p = np.asarray(value, dtype=np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be a finite (3,) vector, got {value!r}")
+    return p
+
+
 def point_clearance(scene: Scene, points: FloatArray, t: float = 0.0) -> FloatArray:
     """Distance of points ``(..., 3)`` to the nearest obstacle present at ``t`` or the table: ``(...)``."""
     p = np.asarray(points, dtype=np.float64)
@@ -134,8 +142,12 @@ def approach_corridor(
     angle of ``tilts`` (degrees) the feasible directions at that angle from it (``n_ring``
     azimuths, by :math:`J`). Empty when no ray within ``max_length`` reaches a point of clearance
     ``free_clearance`` with a bottleneck of at least ``tool_radius``."""
-    goal = np.asarray(goal, dtype=np.float64).reshape(3)
-    side = np.asarray(toward, dtype=np.float64).reshape(3) - goal
+    goal = _point(goal, "goal")
+    side = _point(toward, "toward") - goal
+    if not (free_clearance > 0 and max_length > 0 and step > 0 and sigma > 0 and n_ring >= 1):
+        raise ValueError("approach_corridor needs free_clearance, max_length, step, sigma > 0 and n_ring >= 1")
+    if not all(0 < a < 90 for a in tilts):
+        raise ValueError(f"approach_corridor: tilts must lie in (0, 90) degrees, got {tilts!r}")
     s = np.arange(0.0, max_length + step / 2, step)
     dirs = fibonacci_sphere(n_directions)
     if np.linalg.norm(side) > 1e-9:
@@ -205,7 +217,12 @@ def track_point(
 
     Returns ``(q, position error (B,) m, axis angle (B,) rad)``."""
     q = np.array(q, dtype=np.float64, copy=True)
-    zs = np.asarray(axis, dtype=np.float64).reshape(3)
+    if q.ndim != 2 or q.shape[1] != 7:
+        raise ValueError(f"track_point: q must have shape (B, 7), got {q.shape}")
+    target = _point(target, "target")
+    zs = _point(axis, "axis")
+    if not np.linalg.norm(zs) > 0:
+        raise ValueError("track_point: axis must be non-zero")
     zs = zs / np.linalg.norm(zs)
     eye = damping**2 * np.eye(6)
     for _ in range(iterations):
@@ -248,8 +265,12 @@ def insertion_paths(
     Returns ``(K', n + 1, 7)``: the surviving candidates' paths, ordered from the pre-insertion
     configuration (index 0) to the goal configuration (index ``n``); ``K'`` may be 0.
     """
-    goal = np.asarray(goal, dtype=np.float64).reshape(3)
-    q = np.array(q_goals, dtype=np.float64, copy=True).reshape(-1, 7)
+    goal = _point(goal, "goal")
+    q = np.array(q_goals, dtype=np.float64, copy=True)
+    if q.ndim != 2 or q.shape[1] != 7:
+        raise ValueError(f"insertion_paths: q_goals must have shape (K, 7), got {q.shape}")
+    if not step > 0:
+        raise ValueError(f"insertion_paths: step must be > 0, got {step}")
     d = corridor.direction
     n = max(1, math.ceil(corridor.length / step))
     out = [q]

@@ -54,6 +54,19 @@ def test_no_corridor_through_a_wall() -> None:
     assert approach_corridor(blocked, inside, toward=np.zeros(3)) == []
 
 
+def test_bad_inputs_raise() -> None:
+    with pytest.raises(ValueError, match="goal"):
+        approach_corridor(SLOT, np.zeros(2), toward=np.zeros(3))
+    with pytest.raises(ValueError, match="toward"):
+        approach_corridor(SLOT, GOAL, toward=[np.nan, 0.0, 0.0])
+    with pytest.raises(ValueError, match="tilts"):
+        approach_corridor(SLOT, GOAL, toward=np.zeros(3), tilts=(90.0,))
+    with pytest.raises(ValueError, match=r"\(B, 7\)"):
+        track_point(np.zeros(7), GOAL, [1.0, 0.0, 0.0], fr3.Q_MIN, fr3.Q_MAX)
+    with pytest.raises(ValueError, match="non-zero"):
+        track_point(np.zeros((1, 7)), GOAL, np.zeros(3), fr3.Q_MIN, fr3.Q_MAX)
+
+
 def test_track_point_reaches_the_target_inside_the_limits() -> None:
     q0 = np.array([[0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.785]])
     z0 = link_frames(q0)[0, -1, :3, 2]
