@@ -17,6 +17,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import torch
@@ -66,8 +67,14 @@ def train(
     n_envs: int = 4,
     log_std_init: float = 0.0,
     normalize: bool = True,
+    bc_dataset: str | None = None,
+    bc_root: str | None = None,
+    bc_epochs: int = 30,
+    net_arch: Sequence[int] = (64, 64),
 ) -> dict[str, object]:
-    """Train and save; returns the metadata written next to the model."""
+    """Train and save; returns the metadata written next to the model. With ``bc_dataset`` (a
+    training dataset of :mod:`policies.expert.collect`, PPO only) the policy is first fitted to
+    the expert's decisions by :func:`policies.rl.bc.pretrain`, then PPO runs ``steps`` steps."""
     torch.set_num_threads(1)
     t0 = time.time()
     monitor = {"info_keywords": ("is_success",)}
@@ -83,21 +90,28 @@ def train(
             batch_size=256,
             verbose=0,
             device="cpu",
-            policy_kwargs={"log_std_init": log_std_init},
+            policy_kwargs={"log_std_init": log_std_init, "net_arch": list(net_arch)},
         )
     elif algo == "sac":
         venv = make_vec_env(env_id, n_envs=1, seed=seed, monitor_kwargs=monitor)
         if normalize:
             venv = VecNormalize(venv, norm_obs=True, norm_reward=True, norm_obs_keys=list(NORMALIZED_KEYS))
-        kwargs = {"log_std_init": log_std_init}
+        kwargs = {"log_std_init": log_std_init, "net_arch": list(net_arch)}
         model = SAC("MultiInputPolicy", venv, seed=seed, verbose=0, device="cpu", policy_kwargs=kwargs)
     else:
         raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
-    model.learn(total_timesteps=steps, callback=_Progress(steps))
+    bc: dict[str, object] | None = None
+    if bc_dataset is not None:
+        if algo != "ppo":
+            raise ValueError("behaviour cloning initialises the PPO policy only")
+        bc = _behaviour_cloning(model, venv, env_id, bc_dataset, bc_root, bc_epochs, seed)
+    if steps > 0:
+        model.learn(total_timesteps=steps, callback=_Progress(steps))
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
-    returns = [ep["r"] for ep in model.ep_info_buffer]
-    successes = [bool(ep.get("is_success", False)) for ep in model.ep_info_buffer]
+    episodes = list(model.ep_info_buffer or [])  # None when no step was taken (behaviour cloning only)
+    returns = [ep["r"] for ep in episodes]
+    successes = [bool(ep.get("is_success", False)) for ep in episodes]
     obs_norm = None
     if isinstance(venv, VecNormalize):
         rms = venv.obs_rms
@@ -115,15 +129,46 @@ def train(
         "seed": seed,
         "n_envs": n_envs,
         "log_std_init": log_std_init,
+        "net_arch": list(net_arch),
         "minutes": (time.time() - t0) / 60,
         "mean_return_last_episodes": float(sum(returns) / len(returns)) if returns else None,
         "success_rate_last_episodes": float(sum(successes) / len(successes)) if successes else None,
         "observation_normalization": obs_norm,
+        "behaviour_cloning": bc,
         "versions": {"cadp_gym": cadp_gym.__version__, "gymnasium": gym.__version__, "torch": torch.__version__},
     }
     out.with_suffix(".json").write_text(json.dumps(meta, indent=2))
     venv.close()
     return meta
+
+
+def _behaviour_cloning(
+    model: Any, venv: Any, env_id: str, dataset: str, root: str | None, epochs: int, seed: int
+) -> dict[str, object]:
+    """Fit the PPO policy to the expert (see :mod:`policies.rl.bc`); VecNormalize starts from the
+    demonstrations' observation statistics, and the pairs are standardised with them."""
+    import numpy as np
+
+    from policies.expert import load_demonstrations
+    from policies.rl.bc import expert_pairs, observation_statistics, pretrain
+
+    demos = load_demonstrations(dataset, root=root, env_id=env_id)
+    cfg = gym.make(env_id).unwrapped.config  # type: ignore[attr-defined]
+    obs, actions = expert_pairs(demos, cfg.max_joint_speed, cfg.dt)
+    if isinstance(venv, VecNormalize):
+        rms = venv.obs_rms
+        assert isinstance(rms, dict)
+        for k, (mean, var) in observation_statistics(obs, NORMALIZED_KEYS).items():
+            rms[k].mean, rms[k].var, rms[k].count = mean, var, float(len(actions))
+            obs[k] = np.clip((obs[k] - mean) / np.sqrt(var + venv.epsilon), -venv.clip_obs, venv.clip_obs)
+    losses = pretrain(model, obs, actions, epochs=epochs, seed=seed)
+    return {
+        "dataset": demos.identity,
+        "demonstrations": len(demos),
+        "pairs": len(actions),
+        "epochs": epochs,
+        "loss_first_last": [losses[0], losses[-1]],
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -137,9 +182,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--normalize", action=argparse.BooleanOptionalAction, default=True, help="VecNormalize observations/rewards"
     )
+    parser.add_argument("--bc-dataset", default=None, help="expert dataset id/path: behaviour cloning first (PPO)")
+    parser.add_argument("--bc-root", default=None, help="datasets root of --bc-dataset")
+    parser.add_argument("--bc-epochs", type=int, default=30)
+    parser.add_argument("--net-arch", type=int, nargs="+", default=[64, 64], help="hidden layer sizes")
     parser.add_argument("--out", type=Path, default=Path("policies/rl/checkpoints/ppo_cluttered.zip"))
     args = parser.parse_args(argv)
-    meta = train(args.env, args.algo, args.steps, args.seed, args.out, args.n_envs, args.log_std_init, args.normalize)
+    meta = train(
+        args.env, args.algo, args.steps, args.seed, args.out, args.n_envs, args.log_std_init, args.normalize,
+        args.bc_dataset, args.bc_root, args.bc_epochs, args.net_arch,
+    )  # fmt: skip
     print(json.dumps(meta, indent=2))
     return 0
 
