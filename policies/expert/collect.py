@@ -28,6 +28,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -349,8 +350,9 @@ def collect(
         )
     kept = [a for a in used if a.kept]
     reasons: dict[str, int] = {}
-    for a in used:
-        reasons[a.reason] = reasons.get(a.reason, 0) + 1
+    for a in used:  # grouped by kind: the figures in a reason ("needs 65 waypoints") vary
+        kind = re.sub(r"\d+(\.\d+)?", "#", a.reason)
+        reasons[kind] = reasons.get(kind, 0) + 1
     _write_dataset(root, target, dataset_id, env_id, env_kwargs, cfg, seed, used, kept, command)
     wall = time.perf_counter() - tic
     plan_times = np.array([a.planning_time_s for a in used])
