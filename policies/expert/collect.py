@@ -15,6 +15,9 @@ settings are refused: ``--restart`` discards them). The search of the planner en
 budget, so a layout solved close to the budget may flip on a machine that is much slower; within a
 run and on one machine the result is a function of the seeds.
 
+Seeds start at :data:`TRAINING_SEED` (100000) by default: the benchmarks evaluate on seeds
+``0, 1, ...``, so the layouts a policy is trained on are never the layouts it is tested on.
+
 The dataset is written once all episodes exist (Minari HDF5, gzip-compressed in place; see
 :mod:`policies.expert.dataset` for the fields and the split). Only training scenarios
 (:data:`~policies.expert.dataset.TRAINING_ENV_IDS`) can be collected.
@@ -54,7 +57,11 @@ from policies.expert.dataset import (
 )
 from policies.expert.planner import ExpertPlanner, PlannerConfig
 
-__all__ = ["Attempt", "CollectionSummary", "collect", "default_dataset_id", "main", "run_attempt"]
+# Training layouts come from seeds >= TRAINING_SEED; the benchmarks evaluate on seeds 0, 1, ...
+# (far below it), so no evaluation layout is a training layout.
+TRAINING_SEED = 100_000
+
+__all__ = ["TRAINING_SEED", "Attempt", "CollectionSummary", "collect", "default_dataset_id", "main", "run_attempt"]
 
 
 @dataclass(frozen=True)
@@ -247,7 +254,7 @@ def collect(
     out: str | os.PathLike[str],
     *,
     dataset_id: str | None = None,
-    seed: int = 0,
+    seed: int = TRAINING_SEED,
     workers: int = 1,
     planner_config: PlannerConfig | None = None,
     env_kwargs: dict[str, Any] | None = None,
@@ -456,7 +463,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, required=True, help="kept demonstrations to collect")
     p.add_argument("--out", required=True, help="datasets root (MINARI_DATASETS_PATH layout)")
     p.add_argument("--dataset-id", default=None, help="Minari id (default cadp/<scenario>-expert-v0)")
-    p.add_argument("--seed", type=int, default=0, help="first episode seed")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=TRAINING_SEED,
+        help=f"first episode seed (default {TRAINING_SEED}: see the module doc)",
+    )
     p.add_argument("--workers", type=int, default=1, help="parallel processes")
     p.add_argument("--max-attempts", type=int, default=None, help="seeds tried at most (default 2N + 20)")
     p.add_argument("--time-budget", type=float, default=None, help="planner search budget per attempt (s)")
