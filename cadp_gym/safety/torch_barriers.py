@@ -443,10 +443,11 @@ class TorchBarriers:
         return v
 
     def evaluate(
-        self, q: Tensor, dt: float | Tensor, t0: float = 0.0, qd0: Tensor | None = None, start: int = 0
+        self, q: Tensor, dt: float | Tensor, t0: float | Tensor = 0.0, qd0: Tensor | None = None, start: int = 0
     ) -> dict[str, Tensor]:
-        r"""The four barriers of ``q`` ``(B, T, 7)`` with period ``dt`` (scalar or ``(B,)``): name ->
-        ``(B, T)``, equal to numpy :meth:`~cadp_gym.safety.barriers.Barriers.evaluate`'s ``values``.
+        r"""The four barriers of ``q`` ``(B, T, 7)`` with period ``dt`` and start time ``t0`` (each a
+        scalar or one per trajectory, ``(B,)``): name -> ``(B, T)``, equal to numpy
+        :meth:`~cadp_gym.safety.barriers.Barriers.evaluate`'s ``values``.
 
         .. math::
             B_{col} = \mathrm{SDF}(q_k, t_0 + k\,dt) - \delta_{safe}, \quad
@@ -474,7 +475,8 @@ class TorchBarriers:
         n_t = T - start
         dtb = self._as(dt).reshape(-1).expand(b)  # (B,)
         k = torch.arange(start, T, dtype=self.dtype, device=self.device)
-        times = (t0 + dtb[:, None] * k[None, :]).reshape(-1)  # (B * n_t,)
+        t0b = self._as(t0).reshape(-1, 1)  # (B or 1, 1)
+        times = (t0b + dtb[:, None] * k[None, :]).reshape(-1)  # (B * n_t,)
         qq = qs[:, start:].reshape(-1, fr3.NUM_JOINTS)
         v = qd[:, start:].reshape(-1, fr3.NUM_JOINTS)
         a = qdd[:, start:].reshape(-1, fr3.NUM_JOINTS)
