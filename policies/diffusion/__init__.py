@@ -1,0 +1,41 @@
+"""The CADP diffusion policy (Sections IV-A, IV-B, V-A, V-B): config, network, normalisation,
+training windows, losses, sampling, checkpoints and training.
+
+Module layout: ``config`` (DiffusionConfig), ``model`` (the FiLM U-Net), ``processing``
+(normalisers), ``data`` (DemonstrationLike, windows, key-configuration candidates), ``demos``
+(synthetic and planner demonstration sets), ``losses`` (Eq. 3, 6-8, 20), ``policy``
+(DiffusionPolicy, DiffusionAgent), ``checkpoint``, ``train`` (the two stages, CLI), ``errors``.
+"""
+
+from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
+from policies.diffusion.config import DiffusionConfig
+from policies.diffusion.data import DemonstrationLike, TrainingWindows, build_windows, fingerprint, key_candidates
+from policies.diffusion.errors import (
+    CheckpointCorruptError,
+    CheckpointError,
+    CheckpointMismatchError,
+    DiffusionPolicyError,
+)
+from policies.diffusion.model import ConditionalUnet1D
+from policies.diffusion.policy import DiffusionAgent, DiffusionPolicy
+from policies.diffusion.processing import DiffusionProcessor, RangeNormalizer
+
+__all__ = [
+    "CheckpointCorruptError",
+    "CheckpointError",
+    "CheckpointMismatchError",
+    "ConditionalUnet1D",
+    "DemonstrationLike",
+    "DiffusionAgent",
+    "DiffusionConfig",
+    "DiffusionPolicy",
+    "DiffusionPolicyError",
+    "DiffusionProcessor",
+    "RangeNormalizer",
+    "TrainingWindows",
+    "build_windows",
+    "fingerprint",
+    "key_candidates",
+    "load_checkpoint",
+    "save_checkpoint",
+]

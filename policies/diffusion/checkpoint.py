@@ -1,0 +1,161 @@
+"""Checkpoints: a directory with the weights (safetensors) and everything else (JSON).
+
+Layout of ``DIR``:
+
+* ``policy.json``: format tag and version, the :class:`DiffusionConfig`, the normalisers, the
+  dataset identity, the key configurations, the training state (stage, epoch, step, weights
+  :math:`\\lambda_1, \\lambda_2`, loss history) and the SHA-256 of every other file;
+* ``model.safetensors``: the network's parameters; ``ema.safetensors``: the EMA copy's;
+* ``optimizer.pt`` (optional, for resuming): the optimiser and learning-rate scheduler states,
+  read back with ``torch.load(weights_only=True)``.
+
+Loading checks the hashes first (:class:`CheckpointCorruptError`), then that the weights fit the
+config (:class:`CheckpointMismatchError`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from cadp_gym.safety.keyconfig import KeyConfigurations
+from policies.diffusion.config import DiffusionConfig
+from policies.diffusion.errors import CheckpointCorruptError, CheckpointError, CheckpointMismatchError
+from policies.diffusion.model import ConditionalUnet1D
+from policies.diffusion.policy import DiffusionPolicy, make_ema
+from policies.diffusion.processing import DiffusionProcessor
+
+__all__ = ["FORMAT", "VERSION", "load_checkpoint", "save_checkpoint"]
+
+FORMAT = "cadp-diffusion-policy"
+VERSION = 1
+_META = "policy.json"
+_MODEL = "model.safetensors"
+_EMA = "ema.safetensors"
+_OPTIM = "optimizer.pt"
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _tensors(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().contiguous().clone() for k, v in module.state_dict().items()}
+
+
+def save_checkpoint(
+    directory: str | Path,
+    policy: DiffusionPolicy,
+    training: dict[str, Any] | None = None,
+    optimizer_state: dict[str, Any] | None = None,
+) -> Path:
+    """Write ``policy`` (and optionally the training and optimiser state) to ``directory``
+    (created; files in it are replaced). Returns the directory."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    save_file(_tensors(policy.net), str(d / _MODEL))
+    save_file(_tensors(policy.ema), str(d / _EMA))
+    files = [_MODEL, _EMA]
+    if optimizer_state is not None:
+        torch.save(optimizer_state, d / _OPTIM)
+        files.append(_OPTIM)
+    elif (d / _OPTIM).exists():
+        (d / _OPTIM).unlink()
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": policy.config.to_dict(),
+        "processor": policy.processor.to_dict(),
+        "dataset_id": policy.dataset_id,
+        "key_configurations": None if policy.keys is None else policy.keys.to_dict(),
+        "training": training or {},
+        "sha256": {f: _sha256(d / f) for f in files},
+    }
+    tmp = d / (_META + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.replace(d / _META)
+    return d
+
+
+def _read_meta(d: Path) -> dict[str, Any]:
+    if not d.is_dir():
+        raise CheckpointError(f"no checkpoint directory at {d}")
+    p = d / _META
+    if not p.is_file():
+        raise CheckpointError(f"{d} is not a CADP diffusion checkpoint (no {_META})")
+    try:
+        meta = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointCorruptError(f"{p}: not valid JSON: {e}") from e
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"{p}: not a {FORMAT!r} record")
+    if meta.get("version") != VERSION:
+        raise CheckpointMismatchError(f"{p}: checkpoint version {meta.get('version')!r}, this code reads {VERSION}")
+    hashes = meta.get("sha256")
+    if not isinstance(hashes, dict) or _MODEL not in hashes or _EMA not in hashes:
+        raise CheckpointCorruptError(f"{p}: no content hashes of the weight files")
+    for name, digest in hashes.items():
+        f = d / name
+        if not f.is_file():
+            raise CheckpointError(f"{d}: {name} is missing")
+        if _sha256(f) != digest:
+            raise CheckpointCorruptError(f"{f}: content hash differs from the one recorded (corrupted or edited)")
+    return meta
+
+
+def _load_weights(module: torch.nn.Module, path: Path) -> None:
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise CheckpointCorruptError(f"{path}: unreadable safetensors file: {e}") from e
+    own = module.state_dict()
+    if set(state) != set(own):
+        missing, extra = sorted(set(own) - set(state))[:3], sorted(set(state) - set(own))[:3]
+        raise CheckpointMismatchError(f"{path}: weights do not fit the config (missing {missing}, unexpected {extra})")
+    bad = [k for k in own if tuple(own[k].shape) != tuple(state[k].shape)]
+    if bad:
+        raise CheckpointMismatchError(f"{path}: shapes differ from the config's network at {bad[:3]}")
+    module.load_state_dict(state)
+
+
+def load_checkpoint(
+    directory: str | Path, with_optimizer: bool = False
+) -> tuple[DiffusionPolicy, dict[str, Any], dict[str, Any] | None]:
+    """Read a checkpoint written by :func:`save_checkpoint`: ``(policy, training, optimizer_state)``
+    (``optimizer_state`` only when ``with_optimizer`` and present).
+
+    Raises :class:`CheckpointError` (missing or not a checkpoint), :class:`CheckpointCorruptError`
+    (unparsable, or a hash differs), :class:`CheckpointMismatchError` (version, or weights that do
+    not fit the recorded config).
+    """
+    d = Path(directory)
+    meta = _read_meta(d)
+    try:
+        config = DiffusionConfig.from_dict(meta["config"])
+        processor = DiffusionProcessor.from_dict(meta["processor"])
+        kc = meta.get("key_configurations")
+        keys = None if kc is None else KeyConfigurations.from_dict(kc)
+        dataset_id = str(meta["dataset_id"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointMismatchError(f"{d / _META}: invalid record: {e}") from e
+    net = ConditionalUnet1D(config)
+    _load_weights(net, d / _MODEL)
+    ema = make_ema(ConditionalUnet1D(config), config.ema_decay)
+    _load_weights(ema, d / _EMA)
+    try:
+        policy = DiffusionPolicy(config, processor, keys, dataset_id, net=net, ema=ema)
+    except ValueError as e:
+        raise CheckpointMismatchError(f"{d}: {e}") from e
+    opt = None
+    if with_optimizer and (d / _OPTIM).is_file():
+        try:
+            opt = torch.load(d / _OPTIM, weights_only=True)
+        except Exception as e:  # torch raises several types for a bad pickle
+            raise CheckpointCorruptError(f"{d / _OPTIM}: unreadable: {e}") from e
+    return policy, dict(meta.get("training") or {}), opt

@@ -1,0 +1,279 @@
+r"""The CADP diffusion policy: DDIM sampling of 50-waypoint plans, and its Policy adapter.
+
+:class:`DiffusionPolicy` bundles the noise network (and its EMA copy, used for sampling), the
+normalisers, the key configurations and the config. A plan is sampled by diffusers'
+``DDIMScheduler`` (deterministic, :math:`\eta = 0`) from :math:`\xi^{(T)} \sim \mathcal{N}(0, I)`
+``(T_{pad}, 7)``:
+
+.. math::
+    \xi^{(t_{i+1})} = \sqrt{\bar\alpha_{t_{i+1}}}\,\hat\xi^{(0)}_i + \sqrt{1 - \bar\alpha_{t_{i+1}}}\,
+    \epsilon_\theta(\xi^{(t_i)}, t_i, c), \qquad
+    \hat\xi^{(0)}_i = \frac{\xi^{(t_i)} - \sqrt{1 - \bar\alpha_{t_i}}\,\epsilon_\theta}{\sqrt{\bar\alpha_{t_i}}},
+
+over ``num_inference_steps`` steps; the first ``H`` waypoints, unnormalised, are the plan
+``(H, 7)``. The same initial noise gives the same plan (pass ``noise``).
+
+:class:`DiffusionAgent` is the :class:`policies.base.Planner` for a cadp_gym env: at reset (and
+whenever the observed obstacles change) it encodes ``env.unwrapped.scene`` at the env's time by
+the key configurations and samples a plan from ``obs["qpos"]``, ``obs["qvel"]``, ``obs["goal"]``;
+``act`` then returns the plan's next waypoints like :class:`policies.expert.ExpertPlanner`.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+from numpy.typing import ArrayLike, NDArray
+from torch import Tensor
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+from cadp_gym.robot import fr3
+from cadp_gym.safety.barriers import Barriers
+from cadp_gym.safety.field import ObstacleField
+from cadp_gym.safety.keyconfig import KeyConfigurations, encode_scene
+from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.model import RobotModel
+from policies.diffusion.config import DiffusionConfig
+from policies.diffusion.model import ConditionalUnet1D
+from policies.diffusion.processing import DiffusionProcessor, condition_vector
+
+__all__ = ["DiffusionAgent", "DiffusionPolicy", "make_schedulers"]
+
+FloatArray = NDArray[np.float64]
+Observation = Mapping[str, Any]
+
+
+def make_schedulers(config: DiffusionConfig) -> tuple[Any, Any]:
+    """diffusers' ``DDPMScheduler``/``DDIMScheduler`` (typed ``Any``: diffusers' lazy module has no
+    stubs). DDPM (training: ``add_noise``, ``alphas_cumprod``) and DDIM (sampling) schedulers
+    of one beta schedule; the DDIM one has its ``num_inference_steps`` set."""
+    ddpm: Any = DDPMScheduler(
+        num_train_timesteps=config.num_train_timesteps,
+        beta_schedule=config.beta_schedule,
+        prediction_type=config.prediction_type,
+        clip_sample=config.clip_sample,
+    )
+    ddim: Any = DDIMScheduler.from_config(ddpm.config)
+    ddim.set_timesteps(config.num_inference_steps)
+    return ddpm, ddim
+
+
+def make_ema(net: ConditionalUnet1D, decay: float) -> AveragedModel:
+    """torch's EMA of ``net``: :math:`\\bar\\theta \\leftarrow d\\,\\bar\\theta + (1 - d)\\,\\theta` per update."""
+    return AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
+
+class DiffusionPolicy:
+    """A trained (or untrained) CADP diffusion policy.
+
+    Args:
+        config: the policy's :class:`DiffusionConfig`.
+        processor: the fitted normalisers.
+        keys: the key configurations (``config.n_key_configurations`` of them; ``None`` only when
+            ``config.use_key_configurations`` is False).
+        dataset_id: identity of the training data.
+        net: the noise network (a fresh one if ``None``); ``ema`` its EMA copy (made from ``net``
+            if ``None``). Sampling uses ``ema.module``.
+        seed: seed of the generator that draws the initial noise when none is passed.
+    """
+
+    def __init__(
+        self,
+        config: DiffusionConfig,
+        processor: DiffusionProcessor,
+        keys: KeyConfigurations | None,
+        dataset_id: str,
+        net: ConditionalUnet1D | None = None,
+        ema: AveragedModel | None = None,
+        seed: int = 0,
+    ) -> None:
+        if not isinstance(config, DiffusionConfig):
+            raise TypeError(f"config must be a DiffusionConfig, got {type(config).__name__}")
+        if not isinstance(processor, DiffusionProcessor):
+            raise TypeError(f"processor must be a DiffusionProcessor, got {type(processor).__name__}")
+        if processor.condition.dim != config.condition_dim or processor.trajectory.dim != 7:
+            raise ValueError(
+                f"processor fits conditions of {processor.condition.dim} features, config needs {config.condition_dim}"
+            )
+        if config.use_key_configurations:
+            if not isinstance(keys, KeyConfigurations) or len(keys) != config.n_key_configurations:
+                raise ValueError(f"config needs {config.n_key_configurations} KeyConfigurations, got {keys!r}")
+        self.config = config
+        self.processor = processor
+        self.keys = keys if config.use_key_configurations else None
+        self.dataset_id = dataset_id
+        self.net = ConditionalUnet1D(config) if net is None else net
+        self.ema = make_ema(self.net, config.ema_decay) if ema is None else ema
+        self.ddpm: Any
+        self.ddim: Any
+        self.ddpm, self.ddim = make_schedulers(config)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    # ------------------------------------------------------------------ conditions
+    def condition(self, qpos: ArrayLike, qvel: ArrayLike, goal: ArrayLike, key_sdf: ArrayLike | None) -> FloatArray:
+        """The raw condition vector ``(D,)`` of one decision (see :mod:`policies.diffusion.processing`)."""
+        if self.config.use_key_configurations and key_sdf is None:
+            raise ValueError("this policy conditions on the key-configuration encoding: pass key_sdf (K,)")
+        enc = key_sdf if self.config.use_key_configurations else None
+        if enc is not None and np.asarray(enc).size != self.config.n_key_configurations:
+            raise ValueError(
+                f"key_sdf must have {self.config.n_key_configurations} entries, got {np.asarray(enc).size}"
+            )
+        return condition_vector(qpos, qvel, goal, enc, self.config.encoding_clip)
+
+    def encode(self, barriers: Barriers, t: float = 0.0) -> FloatArray | None:
+        """The key-configuration encoding ``(K,)`` of the scene of ``barriers`` at time ``t``
+        (``None`` for a policy without key configurations)."""
+        if self.keys is None:
+            return None
+        return encode_scene(self.keys, barriers, t).sdf
+
+    # ------------------------------------------------------------------ sampling
+    def _noise(self, noise: ArrayLike | Tensor | None, batch: int) -> Tensor:
+        shape = (batch, int(self.config.padded_horizon), 7)  # type: ignore[arg-type]
+        if noise is None:
+            return torch.randn(shape, generator=self.generator)
+        x = torch.as_tensor(noise, dtype=torch.float32)
+        if x.ndim == 2:
+            x = x[None]
+        if tuple(x.shape) != shape or not bool(torch.isfinite(x).all()):
+            raise ValueError(f"noise must be finite {shape[1:]} (or {shape}), got {tuple(x.shape)}")
+        return x
+
+    @torch.inference_mode()
+    def sample(self, condition: Tensor, noise: Tensor, use_ema: bool = True) -> Tensor:
+        """DDIM from ``noise`` ``(B, T, 7)`` given normalised ``condition`` ``(B, D)`` -> the
+        normalised clean plans ``(B, T, 7)``."""
+        net = self.ema.module if use_ema else self.net
+        was_training = net.training
+        net.eval()
+        x = noise
+        for t in self.ddim.timesteps:
+            eps = net(x, t, condition)
+            x = self.ddim.step(eps, t, x).prev_sample
+        net.train(was_training)
+        return x
+
+    def predict_action_chunk(self, obs: Observation, noise: ArrayLike | Tensor | None = None) -> FloatArray:
+        """The plan ``(H, 7)`` (joint positions, rad; waypoint 0 = now) for one decision.
+
+        ``obs`` holds ``qpos`` (7,), ``qvel`` (7,), ``goal`` (3,) and, for a policy with key
+        configurations, ``key_sdf`` (K,) (:meth:`encode`). ``noise`` ``(T, 7)`` is the initial
+        :math:`\\xi^{(T)}` (``T`` = ``config.padded_horizon``); ``None`` draws it from the
+        policy's generator.
+        """
+        for key in ("qpos", "qvel", "goal"):
+            if key not in obs:
+                raise KeyError(f"obs needs {key!r}")
+        c = self.condition(obs["qpos"], obs["qvel"], obs["goal"], obs.get("key_sdf"))
+        cond = torch.as_tensor(self.processor.condition.normalize(c), dtype=torch.float32)[None]
+        x = self.sample(cond, self._noise(noise, 1))
+        plan = self.processor.trajectory.unnormalize(x[0, : self.config.horizon].double().numpy())
+        return plan
+
+    def copy(self) -> DiffusionPolicy:
+        """An independent copy (weights and the noise generator's state included)."""
+        out = DiffusionPolicy(
+            self.config, self.processor, self.keys, self.dataset_id, copy.deepcopy(self.net), copy.deepcopy(self.ema)
+        )
+        out.generator.set_state(self.generator.get_state())
+        return out
+
+
+def _normalise(q: FloatArray) -> NDArray[np.float32]:
+    """Joint positions ``(..., 7)`` -> the chunk action ``2 (q - Q_MIN) / (Q_MAX - Q_MIN) - 1``, clipped."""
+    a = 2.0 * (q - fr3.Q_MIN) / (fr3.Q_MAX - fr3.Q_MIN) - 1.0
+    return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+
+class DiffusionAgent:
+    """The :class:`policies.base.Planner` of a :class:`DiffusionPolicy` in a cadp_gym env.
+
+    Reads ``env.unwrapped.scene``, ``.time`` and ``.config`` (``dt``, ``chunk_size``,
+    ``action_mode``, ``sphere_eps``, ``max_joint_speed``). ``act`` at decision ``k`` of the current
+    plan: ``chunk`` mode, the normalised ``plan[k+1 : k+1+chunk_size]`` padded with its last
+    waypoint; ``joint_delta`` mode, ``(plan[k+1] - plan[k]) / (max_joint_speed dt)`` clipped. It
+    re-plans when ``obs["obstacles"]`` or ``obs["obstacle_mask"]`` change (``replan_on_change``),
+    and every ``replan_every`` decisions if that is set (receding horizon). ``seed`` reseeds the
+    policy's noise generator at every reset, so episodes are reproducible.
+    """
+
+    def __init__(
+        self,
+        policy: DiffusionPolicy,
+        env: Any,
+        replan_on_change: bool = True,
+        replan_every: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        if not isinstance(policy, DiffusionPolicy):
+            raise TypeError(f"policy must be a DiffusionPolicy, got {type(policy).__name__}")
+        u = getattr(env, "unwrapped", env)
+        if not hasattr(u, "config") or not hasattr(type(u), "scene"):
+            raise TypeError(f"DiffusionAgent needs a cadp_gym FR3 env, got {type(env).__name__}")
+        if abs(float(u.config.dt) - policy.config.dt) > 1e-12:
+            raise ValueError(f"policy dt {policy.config.dt} differs from the env's decision period {u.config.dt}")
+        if replan_every is not None and (isinstance(replan_every, bool) or int(replan_every) < 1):
+            raise ValueError(f"replan_every must be None or an int >= 1, got {replan_every!r}")
+        self.policy = policy
+        self.env = env
+        self.replan_on_change = replan_on_change
+        self.replan_every = replan_every
+        self.seed = seed
+        self.model = RobotModel.fr3(sphere_eps=float(u.config.sphere_eps))
+        self.limits = SafetyLimits()
+        self._plan: FloatArray | None = None
+        self._k = 0
+        self._obstacles: tuple[FloatArray, FloatArray] | None = None
+        self.replans = 0
+
+    def _replan(self, obs: Observation) -> None:
+        u = getattr(self.env, "unwrapped", self.env)
+        bar = Barriers(self.model, ObstacleField(u.scene), self.limits)
+        o = {"qpos": obs["qpos"], "qvel": obs["qvel"], "goal": obs["goal"], "key_sdf": self.policy.encode(bar, u.time)}
+        self._plan = self.policy.predict_action_chunk(o)
+        self._k = 0
+        self._obstacles = (np.array(obs["obstacles"], copy=True), np.array(obs["obstacle_mask"], copy=True))
+
+    def _ensure(self, obs: Observation) -> FloatArray:
+        if self._plan is None or self._obstacles is None:
+            raise RuntimeError("call reset(obs, info) before act/plan")
+        rows, mask = self._obstacles
+        changed = not (np.array_equal(rows, obs["obstacles"]) and np.array_equal(mask, obs["obstacle_mask"]))
+        due = self.replan_every is not None and self._k >= self.replan_every
+        if (self.replan_on_change and changed) or due:
+            self.replans += 1
+            self._replan(obs)
+        assert self._plan is not None
+        return self._plan
+
+    def reset(self, obs: Observation, info: dict[str, Any] | None = None) -> None:
+        """Reseed the noise and plan the episode's first chunk."""
+        self.policy.generator.manual_seed(self.seed)
+        self.replans = 0
+        self._replan(obs)
+
+    def plan(self, obs: Observation) -> FloatArray:
+        """The remaining plan from the current decision, ``(H, 7)`` (padded with its last waypoint)."""
+        p = self._ensure(obs)
+        rest = p[min(self._k, len(p) - 1) :]
+        return np.concatenate([rest, np.repeat(rest[-1:], len(p) - len(rest), axis=0)])
+
+    def act(self, obs: Observation) -> NDArray[np.float32]:
+        """The env action of the current decision (then the decision counter advances)."""
+        p = self._ensure(obs)
+        c = getattr(self.env, "unwrapped", self.env).config
+        k = self._k
+        self._k += 1
+        if c.action_mode == "joint_delta":
+            nxt, cur = p[min(k + 1, len(p) - 1)], p[min(k, len(p) - 1)]
+            return np.clip((nxt - cur) / (c.max_joint_speed * c.dt), -1.0, 1.0).astype(np.float32)
+        rest = p[k + 1 : k + 1 + c.chunk_size]
+        if len(rest) == 0:
+            rest = p[-1:]
+        return _normalise(np.concatenate([rest, np.repeat(rest[-1:], c.chunk_size - len(rest), axis=0)]))

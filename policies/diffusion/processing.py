@@ -1,0 +1,145 @@
+r"""Normalisation outside the network: min-max to ``[-1, 1]``, fitted on the training data.
+
+A :class:`RangeNormalizer` maps each feature :math:`x_j` with fitted range
+:math:`[l_j, u_j]` to
+
+.. math::
+    \hat x_j = 2 \frac{x_j - l_j}{s_j} - 1, \qquad s_j = \max(u_j - l_j, \epsilon),
+
+and back by :math:`x_j = (\hat x_j + 1) s_j / 2 + l_j` (numpy and, differentiably, torch). A
+constant feature (``u = l``) maps to ``-1`` and back exactly. :class:`DiffusionProcessor` holds
+one for the trajectories (7 joints; all waypoints pooled) and one for the condition vector; it
+is saved with the checkpoint (:meth:`DiffusionProcessor.to_dict`).
+
+The condition vector of a decision is ``[q (7), qd (7), goal (3), e (K)]`` with ``e`` the
+key-configuration encoding clipped to ``encoding_clip`` (m) (:func:`condition_vector`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+from torch import Tensor
+
+__all__ = ["DiffusionProcessor", "RangeNormalizer", "condition_vector"]
+
+FloatArray = NDArray[np.float64]
+_EPS = 1e-6
+
+
+def condition_vector(
+    q: ArrayLike, qd: ArrayLike, goal: ArrayLike, encoding: ArrayLike | None, encoding_clip: float
+) -> FloatArray:
+    """``[q (7), qd (7), goal (3), min(e, clip) (K)]`` -> ``(17 + K,)`` (``encoding`` ``None``: 17)."""
+    parts = [np.asarray(q, np.float64).reshape(7), np.asarray(qd, np.float64).reshape(7)]
+    parts.append(np.asarray(goal, np.float64).reshape(3))
+    if encoding is not None:
+        parts.append(np.minimum(np.asarray(encoding, np.float64).reshape(-1), encoding_clip))
+    out = np.concatenate(parts)
+    if not np.all(np.isfinite(out)):
+        raise ValueError("condition vector has non-finite entries (q, qd, goal or the encoding)")
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class RangeNormalizer:
+    """Per-feature min-max normalisation to ``[-1, 1]``: ``low``, ``high`` ``(F,)``."""
+
+    low: FloatArray
+    high: FloatArray
+
+    def __post_init__(self) -> None:
+        lo = np.array(self.low, dtype=np.float64).reshape(-1)
+        hi = np.array(self.high, dtype=np.float64).reshape(-1)
+        if lo.shape != hi.shape or lo.size == 0 or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError(f"RangeNormalizer needs finite low/high of one shape (F,), got {lo.shape}, {hi.shape}")
+        if np.any(hi < lo):
+            raise ValueError("RangeNormalizer: high < low")
+        lo.setflags(write=False)
+        hi.setflags(write=False)
+        object.__setattr__(self, "low", lo)
+        object.__setattr__(self, "high", hi)
+
+    @classmethod
+    def fit(cls, x: ArrayLike) -> RangeNormalizer:
+        """Fit the range of ``x`` ``(..., F)`` over all leading axes."""
+        a = np.asarray(x, dtype=np.float64)
+        a = a.reshape(-1, a.shape[-1])
+        if a.shape[0] == 0 or not np.all(np.isfinite(a)):
+            raise ValueError("RangeNormalizer.fit needs a non-empty finite array")
+        return cls(a.min(axis=0), a.max(axis=0))
+
+    @property
+    def dim(self) -> int:
+        return int(self.low.size)
+
+    @property
+    def scale(self) -> FloatArray:
+        """:math:`s = \\max(u - l, \\epsilon)` ``(F,)``."""
+        return np.maximum(self.high - self.low, _EPS)
+
+    def _check(self, shape: tuple[int, ...]) -> None:
+        if not shape or shape[-1] != self.dim:
+            raise ValueError(f"expected (..., {self.dim}) features, got shape {shape}")
+
+    def normalize(self, x: ArrayLike) -> FloatArray:
+        """``(..., F)`` -> ``(..., F)`` in ``[-1, 1]`` on the fitted range."""
+        a = np.asarray(x, dtype=np.float64)
+        self._check(a.shape)
+        return 2.0 * (a - self.low) / self.scale - 1.0
+
+    def unnormalize(self, x: ArrayLike) -> FloatArray:
+        """Inverse of :meth:`normalize`."""
+        a = np.asarray(x, dtype=np.float64)
+        self._check(a.shape)
+        return (a + 1.0) * 0.5 * self.scale + self.low
+
+    def normalize_torch(self, x: Tensor) -> Tensor:
+        """:meth:`normalize` in torch (differentiable, ``x``'s dtype and device)."""
+        self._check(tuple(x.shape))
+        lo, s = (torch.tensor(np.array(v), dtype=x.dtype, device=x.device) for v in (self.low, self.scale))
+        return 2.0 * (x - lo) / s - 1.0
+
+    def unnormalize_torch(self, x: Tensor) -> Tensor:
+        """:meth:`unnormalize` in torch (differentiable)."""
+        self._check(tuple(x.shape))
+        lo, s = (torch.tensor(np.array(v), dtype=x.dtype, device=x.device) for v in (self.low, self.scale))
+        return (x + 1.0) * 0.5 * s + lo
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"low": self.low.tolist(), "high": self.high.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: Any) -> RangeNormalizer:
+        if not isinstance(d, dict) or "low" not in d or "high" not in d:
+            raise ValueError("a RangeNormalizer record needs 'low' and 'high'")
+        return cls(np.asarray(d["low"], dtype=np.float64), np.asarray(d["high"], dtype=np.float64))
+
+
+@dataclass(frozen=True, eq=False)
+class DiffusionProcessor:
+    """The two normalisers of a policy: ``trajectory`` (7 joints) and ``condition`` (``D``)."""
+
+    trajectory: RangeNormalizer
+    condition: RangeNormalizer
+
+    @classmethod
+    def fit(cls, targets: ArrayLike, conditions: ArrayLike) -> DiffusionProcessor:
+        """Fit on the training windows: ``targets`` ``(W, H, 7)``, ``conditions`` ``(W, D)``."""
+        t = np.asarray(targets, dtype=np.float64)
+        if t.ndim != 3 or t.shape[-1] != 7:
+            raise ValueError(f"targets must be (W, H, 7), got shape {t.shape}")
+        return cls(RangeNormalizer.fit(t), RangeNormalizer.fit(conditions))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"trajectory": self.trajectory.to_dict(), "condition": self.condition.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: Any) -> DiffusionProcessor:
+        if not isinstance(d, dict):
+            raise ValueError("a DiffusionProcessor record must be a dict")
+        return cls(RangeNormalizer.from_dict(d.get("trajectory")), RangeNormalizer.from_dict(d.get("condition")))

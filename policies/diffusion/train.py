@@ -1,0 +1,357 @@
+r"""Two-stage training of the CADP diffusion policy (Section V-B), and its command line.
+
+Stage 1, ``stage1_epochs`` epochs of the standard loss (Eq. 3); stage 2, ``stage2_epochs`` epochs
+of the CADP loss (Eq. 7, :mod:`policies.diffusion.losses`) with the weights adapted after each
+epoch by Eq. 20. AdamW, cosine annealing of the learning rate over each stage, gradient clipping,
+EMA of the weights after every step. A batch: windows drawn without replacement by a seeded
+generator, diffusion steps :math:`t \sim U\{0, N-1\}`, noise :math:`\epsilon \sim \mathcal{N}(0, I)`,
+:math:`\xi^{(t)}` = diffusers' ``DDPMScheduler.add_noise``.
+
+Command line (``python -m policies.diffusion.train --help``)::
+
+    python -m policies.diffusion.train --out out/dp --dataset synthetic --demos 64 \
+        --stage1-epochs 20 --stage2-epochs 5 --seed 0
+    python -m policies.diffusion.train --out out/dp --resume        # continue where it stopped
+
+A checkpoint (:mod:`policies.diffusion.checkpoint`) is written after every ``--save-every``
+epochs and at the end; ``--resume`` reads it back (weights, optimiser, learning-rate schedule,
+generator, weights :math:`\lambda`, history) and refuses a different dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from cadp_gym.safety.keyconfig import KeyConfigurations, KeySelectionSettings, select_key_configurations
+from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
+from policies.diffusion.config import DiffusionConfig
+from policies.diffusion.data import DemonstrationLike, TrainingWindows, build_windows, fingerprint, key_candidates
+from policies.diffusion.errors import CheckpointMismatchError
+from policies.diffusion.losses import (
+    BarrierBank,
+    LossTerms,
+    adapt_weights,
+    cadp_loss,
+    epsilon_mse,
+    predicted_clean,
+    violation_rates,
+)
+from policies.diffusion.policy import DiffusionPolicy
+from policies.diffusion.processing import DiffusionProcessor
+
+__all__ = ["Batch", "TrainState", "Trainer", "compute_loss", "main", "prepare"]
+
+_FAR = 1e6  # barrier value of the samples that the CADP terms skip (weight and penalty 0)
+
+
+@dataclass
+class TrainState:
+    """Where training stands: ``stage`` (1 or 2), epochs done in it, optimiser steps in all,
+    the weights :math:`(\\lambda_1, \\lambda_2)` and one history record per epoch."""
+
+    stage: int = 1
+    epoch: int = 0
+    step: int = 0
+    lambdas: tuple[float, float] = (0.0, 0.0)
+    history: list[dict[str, float]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "stage": self.stage,
+            "epoch": self.epoch,
+            "step": self.step,
+            "lambdas": list(self.lambdas),
+            "history": self.history,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainState:
+        lam = d.get("lambdas", (0.0, 0.0))
+        return cls(
+            int(d["stage"]), int(d["epoch"]), int(d["step"]), (float(lam[0]), float(lam[1])), list(d.get("history", []))
+        )
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Training tensors of ``W`` windows: normalised ``targets`` ``(W, T, 7)`` (padded with the last
+    waypoint), normalised ``conditions`` ``(W, D)``, start velocities ``qd0`` ``(W, 7)`` (rad/s),
+    start times ``t0`` ``(W,)`` (s), ``demo`` ``(W,)`` (numpy: indexes the scenes)."""
+
+    targets: Tensor
+    conditions: Tensor
+    qd0: Tensor
+    t0: Tensor
+    demo: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.targets.shape[0])
+
+    def select(self, idx: Tensor) -> Batch:
+        return Batch(self.targets[idx], self.conditions[idx], self.qd0[idx], self.t0[idx], self.demo[idx.numpy()])
+
+
+def to_batch(windows: TrainingWindows, processor: DiffusionProcessor, config: DiffusionConfig) -> Batch:
+    """The normalised, padded tensors of all windows."""
+    x = processor.trajectory.normalize(windows.targets)  # (W, H, 7)
+    pad = int(config.padded_horizon) - config.horizon  # type: ignore[arg-type]
+    x = np.concatenate([x, np.repeat(x[:, -1:], pad, axis=1)], axis=1)
+    c = processor.condition.normalize(windows.conditions)
+    f32 = torch.float32
+    return Batch(
+        torch.as_tensor(x, dtype=f32),
+        torch.as_tensor(c, dtype=f32),
+        torch.as_tensor(windows.conditions[:, 7:14], dtype=f32),
+        torch.as_tensor(windows.decision * config.dt, dtype=f32),
+        windows.demo,
+    )
+
+
+def compute_loss(
+    policy: DiffusionPolicy,
+    batch: Batch,
+    stage: int,
+    lambdas: tuple[float, float],
+    bank: BarrierBank | None,
+    generator: torch.Generator,
+) -> LossTerms:
+    """One batch's loss: Eq. 3 in stage 1 (or without the CBF loss), Eq. 7 in stage 2 (module
+    docstring of :mod:`policies.diffusion.losses`). Draws ``t`` and the noise from ``generator``."""
+    cfg = policy.config
+    b = len(batch)
+    noise = torch.randn(batch.targets.shape, generator=generator)
+    t = torch.randint(0, cfg.num_train_timesteps, (b,), generator=generator)
+    xt = policy.ddpm.add_noise(batch.targets, noise, t)
+    eps = policy.net(xt, t, batch.conditions)
+    mse = epsilon_mse(eps, noise, cfg.horizon)
+    cbf = stage == 2 and cfg.use_cbf_loss and (lambdas[0] > 0 or lambdas[1] > 0)
+    if not cbf:
+        zeros = torch.zeros_like(mse, dtype=torch.bool)
+        return cadp_loss(mse, torch.full_like(mse, _FAR), zeros, 0.0, 0.0, cfg.gamma, cfg.max_weight)
+    if bank is None:
+        raise ValueError("stage 2 with the CBF loss needs a BarrierBank")
+    mask = t < (cfg.num_train_timesteps if cfg.cbf_max_timestep is None else cfg.cbf_max_timestep)
+    barrier = torch.full_like(mse, _FAR)
+    if bool(mask.any()):
+        sel = torch.nonzero(mask).reshape(-1)
+        x0 = predicted_clean(xt[sel], eps[sel], policy.ddpm.alphas_cumprod, t[sel])
+        q = policy.processor.trajectory.unnormalize_torch(x0[:, : cfg.horizon])
+        vals = bank.composite(q, batch.demo[sel.numpy()], batch.t0[sel], batch.qd0[sel])
+        barrier = barrier.index_put((sel,), vals)
+    return cadp_loss(mse, barrier, mask, lambdas[0], lambdas[1], cfg.gamma, cfg.max_weight)
+
+
+class Trainer:
+    """Runs the two stages on one batch set; :meth:`run` trains to the config's epoch counts.
+
+    ``state`` and ``optimizer_state`` (from a checkpoint) resume a run.
+    """
+
+    def __init__(
+        self,
+        policy: DiffusionPolicy,
+        data: Batch,
+        bank: BarrierBank | None,
+        seed: int = 0,
+        state: TrainState | None = None,
+        optimizer_state: dict[str, Any] | None = None,
+    ) -> None:
+        self.policy = policy
+        self.data = data
+        self.bank = bank
+        cfg = policy.config
+        self.state = state or TrainState(lambdas=(cfg.lambda1, cfg.lambda2))
+        self.generator = torch.Generator().manual_seed(seed)
+        self.steps_per_epoch = max(1, math.ceil(len(data) / cfg.batch_size))
+        self.optimizer = torch.optim.AdamW(policy.net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+        self.scheduler = self._cosine(self.state.stage)
+        if optimizer_state is not None:
+            self.optimizer.load_state_dict(optimizer_state["optimizer"])
+            self.scheduler.load_state_dict(optimizer_state["scheduler"])
+            self.generator.set_state(optimizer_state["generator"])
+
+    def _cosine(self, stage: int) -> torch.optim.lr_scheduler.LRScheduler:
+        cfg = self.policy.config
+        for g in self.optimizer.param_groups:
+            g["lr"] = cfg.learning_rate
+            g["initial_lr"] = cfg.learning_rate
+        epochs = cfg.stage1_epochs if stage == 1 else cfg.stage2_epochs
+        return torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=max(1, epochs * self.steps_per_epoch))
+
+    def optimizer_state(self) -> dict[str, Any]:
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "generator": self.generator.get_state(),
+        }
+
+    def epoch(self) -> dict[str, float]:
+        """One epoch of the current stage; returns its record (means over the steps)."""
+        cfg, st = self.policy.config, self.state
+        self.policy.net.train()
+        perm = torch.randperm(len(self.data), generator=self.generator)
+        sums: dict[str, float] = {"loss": 0.0, "standard": 0.0, "weighted": 0.0, "penalty": 0.0}
+        barriers, masks = [], []
+        for i in range(self.steps_per_epoch):
+            idx = perm[i * cfg.batch_size : (i + 1) * cfg.batch_size]
+            terms = compute_loss(self.policy, self.data.select(idx), st.stage, st.lambdas, self.bank, self.generator)
+            self.optimizer.zero_grad(set_to_none=True)
+            terms.loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.policy.net.parameters(), cfg.grad_clip)
+            self.optimizer.step()
+            self.scheduler.step()
+            self.policy.ema.update_parameters(self.policy.net)
+            st.step += 1
+            for k in sums:
+                sums[k] += float(getattr(terms, k).detach())
+            barriers.append(terms.barrier)
+            masks.append(terms.mask)
+        rec = {k: v / self.steps_per_epoch for k, v in sums.items()}
+        rec.update(stage=float(st.stage), epoch=float(st.epoch), lambda1=st.lambdas[0], lambda2=st.lambdas[1])
+        if st.stage == 2 and cfg.use_cbf_loss:
+            v1, v2 = violation_rates(torch.cat(barriers), torch.cat(masks), cfg.gamma)
+            rec.update(near_rate=v1, violation_rate=v2)
+            if cfg.adapt_rate > 0:
+                st.lambdas = adapt_weights(
+                    st.lambdas, (v1, v2), cfg.violation_target, cfg.adapt_rate, cfg.lambda_bounds
+                )
+        st.epoch += 1
+        st.history.append(rec)
+        return rec
+
+    def done(self) -> bool:
+        cfg, st = self.policy.config, self.state
+        return st.stage == 2 and st.epoch >= cfg.stage2_epochs
+
+    def run(self, on_epoch: Callable[[TrainState], None] | None = None, progress: bool = True) -> TrainState:
+        """Train until both stages are done; ``on_epoch`` after every epoch (e.g. a checkpoint)."""
+        cfg, st = self.policy.config, self.state
+        total = cfg.stage1_epochs + cfg.stage2_epochs
+        done = st.epoch if st.stage == 1 else cfg.stage1_epochs + st.epoch
+        bar = tqdm(total=total, initial=done, disable=not progress, desc="train", unit="epoch", file=sys.stderr)
+        while not self.done():
+            if st.stage == 1 and st.epoch >= cfg.stage1_epochs:
+                st.stage, st.epoch = 2, 0
+                self.scheduler = self._cosine(2)
+                continue
+            rec = self.epoch()
+            bar.set_postfix(stage=st.stage, loss=f"{rec['loss']:.4f}")
+            bar.update(1)
+            if on_epoch is not None:
+                on_epoch(st)
+        bar.close()
+        return st
+
+
+def prepare(
+    demos: Sequence[DemonstrationLike], config: DiffusionConfig, dataset_id: str, seed: int = 0
+) -> tuple[DiffusionPolicy, TrainingWindows]:
+    """A fresh policy for ``demos``: key configurations selected from them (Eq. 4-5), windows
+    built, normalisers fitted, network initialised from ``seed``."""
+    keys: KeyConfigurations | None = None
+    if config.use_key_configurations:
+        q, sdf, idx = key_candidates(demos)
+        keys = select_key_configurations(
+            q, sdf, idx, dataset_id, KeySelectionSettings(k=config.n_key_configurations, seed=seed)
+        )
+        if len(keys) < config.n_key_configurations:
+            raise ValueError(
+                f"only {len(keys)} distinct key configurations in the data, config wants {config.n_key_configurations}"
+            )
+    windows = build_windows(demos, config, keys)
+    processor = DiffusionProcessor.fit(windows.targets, windows.conditions)
+    torch.manual_seed(seed)
+    return DiffusionPolicy(config, processor, keys, dataset_id, seed=seed), windows
+
+
+def _demos(args: argparse.Namespace) -> tuple[list[Any], str]:
+    from policies.diffusion.demos import planner_demonstrations, synthetic_demonstrations
+
+    if args.dataset == "synthetic":
+        demos: list[Any] = synthetic_demonstrations(args.demos, seed=args.data_seed)
+    else:
+        demos = planner_demonstrations(args.demos, seed=args.data_seed, env_id=args.env_id)
+    return demos, f"{args.dataset}:{args.demos}:{args.data_seed}:{fingerprint(demos)}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m policies.diffusion.train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, type=Path, help="checkpoint directory")
+    p.add_argument("--dataset", choices=("synthetic", "planner"), default="synthetic", help="demonstration source")
+    p.add_argument("--demos", type=int, default=64, help="number of demonstrations")
+    p.add_argument("--data-seed", type=int, default=0, help="seed of the demonstrations")
+    p.add_argument("--env-id", default="CADP-Cluttered-v0", help="env of the planner dataset")
+    p.add_argument(
+        "--config", choices=("cpu", "paper"), default="cpu", help="DiffusionConfig() or DiffusionConfig.paper()"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=JSON",
+        help="override a config field, e.g. hidden_dims=[16,32]",
+    )
+    p.add_argument("--stage1-epochs", type=int, help="override stage1_epochs")
+    p.add_argument("--stage2-epochs", type=int, help="override stage2_epochs")
+    p.add_argument("--no-key-configurations", action="store_true", help="ablation: no key-configuration encoding")
+    p.add_argument("--no-cbf-loss", action="store_true", help="ablation: stage 2 with the standard loss")
+    p.add_argument("--seed", type=int, default=0, help="seed of the network, batches, noise and key selection")
+    p.add_argument("--save-every", type=int, default=1, help="epochs between checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    demos, dataset_id = _demos(a)
+    if a.resume:
+        policy, training, opt = load_checkpoint(a.out, with_optimizer=True)
+        if policy.dataset_id != dataset_id:
+            raise CheckpointMismatchError(
+                f"checkpoint was trained on {policy.dataset_id!r}, this run's data is {dataset_id!r}"
+            )
+        windows = build_windows(demos, policy.config, policy.keys)
+        state = TrainState.from_dict(training)
+    else:
+        changes: dict[str, Any] = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
+        for name, val in (("stage1_epochs", a.stage1_epochs), ("stage2_epochs", a.stage2_epochs)):
+            if val is not None:
+                changes[name] = val
+        if a.no_key_configurations:
+            changes["use_key_configurations"] = False
+        if a.no_cbf_loss:
+            changes["use_cbf_loss"] = False
+        tuples = {"hidden_dims", "attention_resolutions", "cbf_barriers", "lambda_bounds"}
+        changes = {k: tuple(v) if k in tuples else v for k, v in changes.items()}
+        config = DiffusionConfig.paper(**changes) if a.config == "paper" else DiffusionConfig(**changes)
+        policy, windows = prepare(demos, config, dataset_id, seed=a.seed)
+        state, opt = None, None
+    data = to_batch(windows, policy.processor, policy.config)
+    bank = BarrierBank(windows.scenes, policy.config)
+    trainer = Trainer(policy, data, bank, seed=a.seed, state=state, optimizer_state=opt)
+
+    def save(st: TrainState) -> None:
+        n = len(st.history)
+        if n % a.save_every == 0 or trainer.done():
+            save_checkpoint(a.out, policy, st.to_dict(), trainer.optimizer_state())
+
+    st = trainer.run(on_epoch=save, progress=not a.no_progress)
+    save_checkpoint(a.out, policy, st.to_dict(), trainer.optimizer_state())
+    last = st.history[-1] if st.history else {}
+    print(json.dumps({"out": str(a.out), "epochs": len(st.history), "steps": st.step, "last": last}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,243 @@
+"""Sampling (shapes, determinism with injected noise), the losses (a few steps lower the loss;
+Eq. 7 = Eq. 3 with the barrier terms off; the differentiable barrier = the numpy one), training
+and its resume, checkpoints (round trip, typed errors), the env adapter and the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import cadp_gym  # noqa: F401  (registers the ids)
+from cadp_gym.safety.barriers import Barriers
+from cadp_gym.safety.field import ObstacleField
+from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.model import RobotModel
+from cadp_gym.scene import Obstacle, Scene
+from policies.base import Planner, Policy
+from policies.diffusion import (
+    CheckpointCorruptError,
+    CheckpointError,
+    CheckpointMismatchError,
+    DiffusionAgent,
+    DiffusionPolicy,
+    TrainingWindows,
+    load_checkpoint,
+    save_checkpoint,
+)
+from policies.diffusion.losses import BarrierBank, adapt_weights, cadp_loss
+from policies.diffusion.train import Trainer, TrainState, compute_loss, main, prepare, to_batch
+
+from .conftest import TINY
+
+
+def _obs(policy: DiffusionPolicy, windows: TrainingWindows, i: int = 0) -> dict[str, np.ndarray]:
+    c = windows.conditions[i]
+    return {"qpos": c[:7], "qvel": c[7:14], "goal": c[14:17], "key_sdf": c[17:]}
+
+
+def test_predict_shapes_and_determinism_with_fixed_noise(policy: DiffusionPolicy, windows: TrainingWindows) -> None:
+    noise = torch.randn(TINY.padded_horizon, 7, generator=torch.Generator().manual_seed(1))
+    a = policy.predict_action_chunk(_obs(policy, windows), noise=noise)
+    b = policy.predict_action_chunk(_obs(policy, windows), noise=noise.clone())
+    assert a.shape == (50, 7) and a.dtype == np.float64 and np.all(np.isfinite(a))
+    np.testing.assert_array_equal(a, b)
+    c = policy.predict_action_chunk(_obs(policy, windows), noise=noise + 1.0)
+    assert not np.array_equal(a, c)
+    lo, hi = policy.processor.trajectory.low, policy.processor.trajectory.high
+    span = hi - lo
+    assert np.all(a >= lo - 1e-6 * span - 1e-9) and np.all(a <= hi + 1e-6 * span + 1e-9)  # DDIM clips to [-1, 1]
+    with pytest.raises(ValueError, match="noise"):
+        policy.predict_action_chunk(_obs(policy, windows), noise=torch.zeros(TINY.padded_horizon + 2, 7))
+    with pytest.raises(ValueError, match="key_sdf"):
+        policy.predict_action_chunk({k: v for k, v in _obs(policy, windows).items() if k != "key_sdf"})
+
+
+def test_generator_seed_reproduces_plans(policy: DiffusionPolicy, windows: TrainingWindows) -> None:
+    policy.generator.manual_seed(5)
+    a = policy.predict_action_chunk(_obs(policy, windows, 3))
+    policy.generator.manual_seed(5)
+    np.testing.assert_array_equal(a, policy.predict_action_chunk(_obs(policy, windows, 3)))
+
+
+def test_a_few_steps_lower_the_loss(policy: DiffusionPolicy, windows: TrainingWindows) -> None:
+    data = to_batch(windows, policy.processor, TINY)
+    fixed = data.select(torch.arange(0, len(data), 3))
+
+    def loss() -> float:
+        with torch.no_grad():
+            return float(compute_loss(policy, fixed, 1, (0.0, 0.0), None, torch.Generator().manual_seed(0)).loss)
+
+    before = loss()
+    tr = Trainer(policy, data, None, seed=0)
+    for _ in range(3):
+        tr.epoch()
+    assert loss() < 0.7 * before
+    assert tr.state.step == 3 * tr.steps_per_epoch and len(tr.state.history) == 3
+
+
+def test_cadp_loss_is_the_standard_loss_with_the_barrier_terms_off(
+    policy: DiffusionPolicy, windows: TrainingWindows
+) -> None:
+    data = to_batch(windows, policy.processor, TINY)
+    batch = data.select(torch.arange(16))
+    bank = BarrierBank(windows.scenes, TINY)
+    std = compute_loss(policy, batch, 1, (0.1, 0.05), bank, torch.Generator().manual_seed(3))
+    off = compute_loss(policy, batch, 2, (0.0, 0.0), bank, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(std.loss, off.loss, rtol=0, atol=0)
+    on = compute_loss(policy, batch, 2, (0.1, 0.05), bank, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(on.standard, std.standard, rtol=0, atol=0)
+    assert on.loss.item() > std.loss.item()  # e^{-B/gamma} > 0 on the masked samples
+    assert bool(on.mask.any()) and torch.isfinite(on.barrier[on.mask]).all()
+    on.loss.backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in policy.net.parameters())
+    ablated = compute_loss(
+        DiffusionPolicy(
+            TINY.replace(use_cbf_loss=False), policy.processor, policy.keys, "x", policy.net, policy.ema
+        ),
+        batch, 2, (0.1, 0.05), bank, torch.Generator().manual_seed(3),
+    )  # fmt: skip
+    torch.testing.assert_close(ablated.loss, std.loss, rtol=0, atol=0)
+    mse = torch.rand(5)
+    terms = cadp_loss(mse, torch.randn(5), torch.ones(5, dtype=torch.bool), 0.0, 0.0, 0.05, 100.0)
+    torch.testing.assert_close(terms.loss, mse.mean())
+
+
+def test_weighting_and_penalty_follow_eq7() -> None:
+    mse = torch.tensor([1.0, 1.0, 1.0])
+    b = torch.tensor([0.5, 0.0, -0.1])
+    t = cadp_loss(mse, b, torch.ones(3, dtype=torch.bool), 0.1, 0.05, 0.05, 1e9)
+    w = torch.exp(-b / 0.05)
+    torch.testing.assert_close(t.weighted, w.mean())
+    torch.testing.assert_close(t.penalty, torch.tensor(0.01 / 3))
+    assert float(cadp_loss(mse, b, torch.ones(3, dtype=torch.bool), 0.1, 0.0, 0.05, 2.0).weighted) <= 2.0
+    up = adapt_weights((0.1, 0.05), (0.5, 0.0), 0.05, 0.5, (1e-3, 1.0))
+    assert up[0] > 0.1 and up[1] < 0.05  # Eq. 20: above the target grows, below shrinks
+    assert adapt_weights((0.0, 0.05), (1.0, 1.0), 0.05, 0.5, (1e-3, 1.0))[0] == 0.0
+
+
+def test_differentiable_barrier_equals_the_numpy_barriers() -> None:
+    scene = Scene([Obstacle("sphere", [0.45, 0.1, 0.4], [0.06, 0, 0], velocity=[0.0, -0.1, 0.0])])
+    cfg = TINY
+    rng = np.random.default_rng(0)
+    q = (
+        np.array([0.0, 0.0, 0.0, -1.57, 0.0, 1.57, 0.78])
+        + rng.normal(scale=0.2, size=(3, 1, 7)) * np.linspace(0, 1, cfg.horizon)[None, :, None]
+    )
+    t0 = np.array([0.0, 0.7, 2.0])
+    bank = BarrierBank([scene], cfg, dtype=torch.float64)
+    got = bank.composite(torch.tensor(q), np.zeros(3, dtype=np.intp), torch.tensor(t0), torch.zeros(3, 7))
+    bar = Barriers(RobotModel.fr3(), ObstacleField(scene), SafetyLimits())
+    want = []
+    for i in range(3):
+        vals = bar.evaluate(q[i : i + 1], cfg.dt, t0=float(t0[i]), qd0=np.zeros((1, 7))).values
+        want.append(min(vals[n].min() for n in cfg.cbf_barriers))
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-9, atol=1e-9)
+
+
+def test_checkpoint_round_trip(policy: DiffusionPolicy, windows: TrainingWindows, tmp_path: Path) -> None:
+    data = to_batch(windows, policy.processor, TINY)
+    tr = Trainer(policy, data, None, seed=0)
+    tr.epoch()
+    save_checkpoint(tmp_path / "ck", policy, tr.state.to_dict(), tr.optimizer_state())
+    back, training, opt = load_checkpoint(tmp_path / "ck", with_optimizer=True)
+    assert back.config == policy.config and back.dataset_id == policy.dataset_id
+    assert back.keys is not None and policy.keys is not None
+    np.testing.assert_array_equal(back.keys.q, policy.keys.q)
+    assert TrainState.from_dict(training).step == tr.state.step and opt is not None
+    noise = torch.randn(TINY.padded_horizon, 7)
+    np.testing.assert_array_equal(
+        back.predict_action_chunk(_obs(policy, windows), noise),
+        policy.predict_action_chunk(_obs(policy, windows), noise),
+    )
+
+
+def test_corrupted_or_mismatched_checkpoints_raise_typed_errors(policy: DiffusionPolicy, tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "nothing")
+    d = save_checkpoint(tmp_path / "a", policy)
+    raw = bytearray((d / "model.safetensors").read_bytes())
+    raw[-5] ^= 0xFF
+    (d / "model.safetensors").write_bytes(bytes(raw))
+    with pytest.raises(CheckpointCorruptError, match="hash"):
+        load_checkpoint(d)
+    d = save_checkpoint(tmp_path / "b", policy)
+    (d / "policy.json").write_text("{truncated")
+    with pytest.raises(CheckpointCorruptError, match="JSON"):
+        load_checkpoint(d)
+    d = save_checkpoint(tmp_path / "c", policy)
+    meta = json.loads((d / "policy.json").read_text())
+    meta["config"]["hidden_dims"] = [8, 24]
+    (d / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointMismatchError, match=r"shapes|fit"):
+        load_checkpoint(d)
+    meta["config"]["hidden_dims"] = [8, 16]
+    meta["version"] = 99
+    (d / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointMismatchError, match="version"):
+        load_checkpoint(d)
+    d = save_checkpoint(tmp_path / "e", policy)
+    (d / "ema.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="missing"):
+        load_checkpoint(d)
+
+
+def test_resume_continues_the_same_run(demos: list, dataset_id: str) -> None:
+    cfg = TINY.replace(stage1_epochs=1, stage2_epochs=1)
+    p1, w = prepare(demos[:3], cfg, dataset_id, seed=0)
+    p2 = p1.copy()
+    data = to_batch(w, p1.processor, cfg)
+    bank = BarrierBank(w.scenes, cfg)
+    Trainer(p1, data, bank, seed=4).run(progress=False)
+    t2 = Trainer(p2, data, bank, seed=4)
+    t2.epoch()  # the whole of stage 1, then "stop"
+    t3 = Trainer(
+        p2, data, bank, seed=4, state=TrainState.from_dict(t2.state.to_dict()), optimizer_state=t2.optimizer_state()
+    )
+    t3.run(progress=False)
+    for a, b in zip(p1.net.parameters(), p2.net.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert t3.state.stage == 2 and len(t3.state.history) == 2
+    assert "violation_rate" in t3.state.history[-1]
+
+
+def test_agent_acts_in_the_env(policy: DiffusionPolicy) -> None:
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    try:
+        agent = DiffusionAgent(policy, env, seed=0)
+        assert isinstance(agent, Policy) and isinstance(agent, Planner)
+        obs, info = env.reset(seed=0)
+        agent.reset(obs, info)
+        a = agent.act(obs)
+        assert a.shape == env.action_space.shape and env.action_space.contains(a)
+        obs, *_ = env.step(a)
+        assert agent.plan(obs).shape == (50, 7)
+        agent.reset(obs, info)
+        first = agent.plan(obs)
+        agent.reset(obs, info)
+        np.testing.assert_array_equal(first, agent.plan(obs))  # reseeded at reset
+    finally:
+        env.close()
+
+
+def test_cli_trains_resumes_and_refuses_other_data(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tiny = [
+        "--set=hidden_dims=[8,16]", "--set=n_groups=4", "--set=kernel_size=3", "--set=step_embed_dim=8",
+        "--set=cond_embed_dim=16", "--set=n_key_configurations=4", "--set=num_train_timesteps=20",
+        "--set=num_inference_steps=4", "--set=batch_size=32",
+    ]  # fmt: skip
+    out = tmp_path / "run"
+    base = ["--out", str(out), "--demos", "2", "--no-progress"]
+    assert main([*base, *tiny, "--stage1-epochs", "1", "--stage2-epochs", "1"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["epochs"] == 2
+    assert main([*base, "--resume"]) == 0  # already done: nothing more, same checkpoint
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["epochs"] == 2
+    with pytest.raises(CheckpointMismatchError, match="trained on"):
+        main(["--out", str(out), "--demos", "3", "--no-progress", "--resume"])
+    with pytest.raises(SystemExit):
+        main(["--help"])
