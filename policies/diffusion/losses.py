@@ -29,9 +29,10 @@ with :math:`m_b = \mathbb{I}[t_b < t_{max}]` (``cbf_max_timestep``): at large ``
 :math:`\frac{1}{\gamma} \frac{\partial B}{\partial q} \frac{\partial q}{\partial \theta} e^{-B/\gamma}` term.
 
 Eq. 20 (per epoch): :math:`\lambda_i \leftarrow \mathrm{clip}(\lambda_i \exp(\alpha (\mathcal{V}_i -
-\mathcal{V}_{target}) / \mathcal{V}_{target}))` with :math:`\mathcal{V}_1` the fraction of masked
-samples whose :math:`\hat\xi^{(0)}` comes within :math:`\gamma` of a constraint (:math:`B < \gamma`)
-and :math:`\mathcal{V}_2` the fraction that violates one (:math:`B < 0`).
+\mathcal{V}_{target}) / \mathcal{V}_{target}))` with :math:`\mathcal{V}_1 = \mathcal{V}_2` the
+epoch's fraction of masked samples whose :math:`\hat\xi^{(0)}` violates the composite barrier
+(:math:`B < 0`): Eq. 6 is one barrier, so there is one violation rate. The fraction within
+:math:`\gamma` of it (:math:`B < \gamma`) is logged as well.
 """
 
 from __future__ import annotations

@@ -126,31 +126,36 @@ def compute_loss(
     lambdas: tuple[float, float],
     bank: BarrierBank | None,
     generator: torch.Generator,
+    t_max: int | None = None,
 ) -> LossTerms:
-    """One batch's loss: Eq. 3 in stage 1 (or without the CBF loss), Eq. 7 in stage 2 (module
-    docstring of :mod:`policies.diffusion.losses`). Draws ``t`` and the noise from ``generator``."""
+    r"""One batch's loss: Eq. 3 in stage 1 (or without the CBF loss), Eq. 7 in stage 2 (module
+    docstring of :mod:`policies.diffusion.losses`). Draws the noise and
+    :math:`t \sim U\{0, t_{max} - 1\}` (default: all steps) from ``generator``."""
     cfg = policy.config
     b = len(batch)
     noise = torch.randn(batch.targets.shape, generator=generator)
-    t = torch.randint(0, cfg.num_train_timesteps, (b,), generator=generator)
+    t = torch.randint(0, cfg.num_train_timesteps if t_max is None else t_max, (b,), generator=generator)
     xt = policy.ddpm.add_noise(batch.targets, noise, t)
     eps = policy.net(xt, t, batch.conditions)
     mse = epsilon_mse(eps, noise, cfg.horizon)
     cbf = stage == 2 and cfg.use_cbf_loss and (lambdas[0] > 0 or lambdas[1] > 0)
-    if not cbf:
+    if not cbf and (stage != 2 or bank is None):
         zeros = torch.zeros_like(mse, dtype=torch.bool)
         return cadp_loss(mse, torch.full_like(mse, _FAR), zeros, 0.0, 0.0, cfg.gamma, cfg.max_weight)
     if bank is None:
         raise ValueError("stage 2 with the CBF loss needs a BarrierBank")
+    # Stage 2 evaluates the barrier even without the CBF loss (detached, for the violation rates).
     mask = t < (cfg.num_train_timesteps if cfg.cbf_max_timestep is None else cfg.cbf_max_timestep)
     barrier = torch.full_like(mse, _FAR)
     if bool(mask.any()):
-        sel = torch.nonzero(mask).reshape(-1)
-        x0 = predicted_clean(xt[sel], eps[sel], policy.ddpm.alphas_cumprod, t[sel])
-        q = policy.processor.trajectory.unnormalize_torch(x0[:, : cfg.horizon])
-        vals = bank.composite(q, batch.demo[sel.numpy()], batch.t0[sel], batch.qd0[sel])
-        barrier = barrier.index_put((sel,), vals)
-    return cadp_loss(mse, barrier, mask, lambdas[0], lambdas[1], cfg.gamma, cfg.max_weight)
+        with torch.set_grad_enabled(cbf and torch.is_grad_enabled()):
+            sel = torch.nonzero(mask).reshape(-1)
+            x0 = predicted_clean(xt[sel], eps[sel], policy.ddpm.alphas_cumprod, t[sel])
+            q = policy.processor.trajectory.unnormalize_torch(x0[:, : cfg.horizon])
+            vals = bank.composite(q, batch.demo[sel.numpy()], batch.t0[sel], batch.qd0[sel])
+            barrier = barrier.index_put((sel,), vals)
+    lam = lambdas if cbf else (0.0, 0.0)
+    return cadp_loss(mse, barrier, mask, lam[0], lam[1], cfg.gamma, cfg.max_weight)
 
 
 class Trainer:
@@ -220,13 +225,12 @@ class Trainer:
             masks.append(terms.mask)
         rec = {k: v / self.steps_per_epoch for k, v in sums.items()}
         rec.update(stage=float(st.stage), epoch=float(st.epoch), lambda1=st.lambdas[0], lambda2=st.lambdas[1])
-        if st.stage == 2 and cfg.use_cbf_loss:
-            v1, v2 = violation_rates(torch.cat(barriers), torch.cat(masks), cfg.gamma)
-            rec.update(near_rate=v1, violation_rate=v2)
-            if cfg.adapt_rate > 0:
-                st.lambdas = adapt_weights(
-                    st.lambdas, (v1, v2), cfg.violation_target, cfg.adapt_rate, cfg.lambda_bounds
-                )
+        if st.stage == 2:
+            near, violation = violation_rates(torch.cat(barriers), torch.cat(masks), cfg.gamma)
+            rec.update(near_rate=near, violation_rate=violation)
+            if cfg.use_cbf_loss and cfg.adapt_rate > 0:
+                rates = (violation, violation)  # one composite barrier (Eq. 6): one violation rate
+                st.lambdas = adapt_weights(st.lambdas, rates, cfg.violation_target, cfg.adapt_rate, cfg.lambda_bounds)
         st.epoch += 1
         st.history.append(rec)
         return rec

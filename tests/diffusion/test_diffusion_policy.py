@@ -241,3 +241,14 @@ def test_cli_trains_resumes_and_refuses_other_data(tmp_path: Path, capsys: pytes
         main(["--out", str(out), "--demos", "3", "--no-progress", "--resume"])
     with pytest.raises(SystemExit):
         main(["--help"])
+
+
+def test_stage2_without_the_cbf_loss_logs_rates_and_keeps_the_weights(demos: list, dataset_id: str) -> None:
+    cfg = TINY.replace(stage1_epochs=0, stage2_epochs=1, use_cbf_loss=False)
+    p, w = prepare(demos[:2], cfg, dataset_id, seed=0)
+    tr = Trainer(p, to_batch(w, p.processor, cfg), BarrierBank(w.scenes, cfg), seed=0)
+    st = tr.run(progress=False)
+    rec = st.history[-1]
+    assert rec["loss"] == rec["standard"]  # the terms are evaluated (logged) but weigh 0
+    assert 0.0 <= rec["violation_rate"] <= 1.0
+    assert st.lambdas == (cfg.lambda1, cfg.lambda2)

@@ -1,0 +1,140 @@
+r"""Table VI: gradient norms of the standard (Eq. 3) and the CBF-informed (Eq. 7) loss by distance bin.
+
+``python -m benchmarks.gradient_norms`` builds a demonstration set (synthetic by default, or the
+expert planner's with ``--dataset planner``), trains a policy of the default config with the
+standard loss for ``--epochs`` epochs (so the gradients are those of a network in training, not
+of a random one), then, for each bin of the *distance to the constraint* of a window,
+
+.. math::
+    d = \min_{k < H} \mathrm{SDF}(q_k, t_k) - \delta_{safe} \quad \text{(the clean target plan; m)},
+
+with the bins of Table VI (``> 0.1``, ``0.05-0.1``, ``< 0.05`` m), draws ``--batches`` batches
+of ``--batch-size`` windows of that bin and measures, on the same diffusion steps and noise,
+
+.. math::
+    \lVert \nabla_\theta \mathcal{L}_{standard} \rVert_2 \quad\text{and}\quad
+    \lVert \nabla_\theta \mathcal{L}_{CADP} \rVert_2
+
+(all parameters, before clipping), with :math:`\lambda_1, \lambda_2` the config's initial
+weights (``--lambda1``, ``--lambda2`` override them). ``--t-max`` restricts the diffusion steps
+to :math:`t < t_{max}` (default: the config's ``cbf_max_timestep``, where the barrier terms are
+on; ``0`` = all steps as in training). Prints a table (mean +- std per bin, the ratio) and, with
+``--json``, writes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["BINS", "bin_windows", "gradient_norm", "main"]
+
+BINS = (("> 0.1 m (safe)", 0.1, np.inf), ("0.05-0.1 m (caution)", 0.05, 0.1), ("< 0.05 m (danger)", -np.inf, 0.05))
+
+
+def bin_windows(distance: np.ndarray) -> list[np.ndarray]:
+    """Window indices per bin of :data:`BINS` (``lo <= d < hi``)."""
+    return [np.flatnonzero((distance >= lo) & (distance < hi)) for _, lo, hi in BINS]
+
+
+def gradient_norm(loss: torch.Tensor, params: list[torch.nn.Parameter]) -> float:
+    r""":math:`\lVert \nabla_\theta \mathcal{L} \rVert_2` over ``params``."""
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    return float(torch.sqrt(sum((g.detach() ** 2).sum() for g in grads if g is not None)))  # type: ignore[arg-type]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.gradient_norms", description=__doc__.split("\n\n")[0])
+    p.add_argument("--dataset", choices=("synthetic", "planner"), default="synthetic")
+    p.add_argument("--demos", type=int, default=32, help="demonstrations")
+    p.add_argument("--data-seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, default=10, help="standard-loss epochs before measuring")
+    p.add_argument("--batches", type=int, default=20, help="batches per bin")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lambda1", type=float, help="override the config's lambda1")
+    p.add_argument("--lambda2", type=float, help="override the config's lambda2")
+    p.add_argument("--t-max", type=int, help="diffusion steps t < t_max (default cbf_max_timestep; 0 = all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, help="write the table as JSON")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+
+    from cadp_gym.safety.barriers import Barriers
+    from cadp_gym.safety.field import ObstacleField
+    from cadp_gym.safety.limits import SafetyLimits
+    from cadp_gym.safety.model import RobotModel
+    from policies.diffusion.config import DiffusionConfig
+    from policies.diffusion.data import fingerprint
+    from policies.diffusion.demos import planner_demonstrations, synthetic_demonstrations
+    from policies.diffusion.losses import BarrierBank
+    from policies.diffusion.train import Trainer, compute_loss, prepare, to_batch
+
+    if a.dataset == "synthetic":
+        demos: list[Any] = synthetic_demonstrations(a.demos, seed=a.data_seed)
+    else:
+        demos = planner_demonstrations(a.demos, seed=a.data_seed)
+    cfg = DiffusionConfig(stage1_epochs=max(a.epochs, 0), stage2_epochs=0)
+    policy, windows = prepare(demos, cfg, fingerprint(demos), seed=a.seed)
+    data = to_batch(windows, policy.processor, cfg)
+    trainer = Trainer(policy, data, None, seed=a.seed)
+    trainer.run(progress=not a.no_progress)
+
+    model, limits = RobotModel.fr3(), SafetyLimits()
+    distance = np.empty(len(windows))
+    for i in range(len(demos)):
+        rows = np.flatnonzero(windows.demo == i)
+        bar = Barriers(model, ObstacleField(windows.scenes[i]), limits)
+        q = windows.targets[rows].reshape(-1, 7)
+        t = (windows.decision[rows, None] + np.arange(cfg.horizon)[None]) * cfg.dt
+        sdf = bar.sdf(q, t.reshape(-1))[0].reshape(len(rows), cfg.horizon)
+        distance[rows] = sdf.min(axis=1) - limits.delta_safe
+    lambdas = (cfg.lambda1 if a.lambda1 is None else a.lambda1, cfg.lambda2 if a.lambda2 is None else a.lambda2)
+    t_max = cfg.cbf_max_timestep if a.t_max is None else (a.t_max or None)
+    bank = BarrierBank(windows.scenes, cfg)
+    params = [q for q in policy.net.parameters() if q.requires_grad]
+    rng = np.random.default_rng(a.seed)
+    rows_out = []
+    for (name, _, _), idx in zip(BINS, bin_windows(distance), strict=True):
+        std_norms, cbf_norms = [], []
+        for j in range(a.batches if idx.size else 0):
+            pick = torch.as_tensor(rng.choice(idx, size=min(a.batch_size, idx.size), replace=False))
+            batch = data.select(pick)
+            std = compute_loss(policy, batch, 1, lambdas, bank, torch.Generator().manual_seed(j), t_max)
+            cbf = compute_loss(policy, batch, 2, lambdas, bank, torch.Generator().manual_seed(j), t_max)
+            std_norms.append(gradient_norm(std.loss, params))
+            cbf_norms.append(gradient_norm(cbf.loss, params))
+        s, c = np.asarray(std_norms), np.asarray(cbf_norms)
+        rows_out.append(
+            {
+                "bin": name,
+                "windows": int(idx.size),
+                "standard_mean": float(s.mean()) if s.size else float("nan"),
+                "standard_std": float(s.std()) if s.size else float("nan"),
+                "cbf_mean": float(c.mean()) if c.size else float("nan"),
+                "cbf_std": float(c.std()) if c.size else float("nan"),
+                "ratio": float(c.mean() / s.mean()) if s.size else float("nan"),
+            }
+        )
+    print(f"lambda1={lambdas[0]} lambda2={lambdas[1]} t_max={t_max} epochs={a.epochs} demos={len(demos)} ({a.dataset})")
+    print(f"{'distance to constraint':24s} {'windows':>7s} {'standard':>15s} {'CBF-informed':>15s} {'ratio':>6s}")
+    for r in rows_out:
+        print(
+            f"{r['bin']:24s} {r['windows']:7d} {r['standard_mean']:7.3f} +- {r['standard_std']:5.3f}"
+            f" {r['cbf_mean']:7.3f} +- {r['cbf_std']:5.3f} {r['ratio']:6.2f}"
+        )
+    if a.json:
+        a.json.write_text(
+            json.dumps({"lambdas": lambdas, "t_max": t_max, "epochs": a.epochs, "rows": rows_out}, indent=1)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

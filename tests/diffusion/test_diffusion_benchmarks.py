@@ -1,0 +1,36 @@
+"""Short versions of the diffusion benchmarks run (their main(argv))."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import diffusion_inference, gradient_norms
+
+
+def test_gradient_norms_short_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "g.json"
+    args = ["--demos", "3", "--epochs", "0", "--batches", "1", "--batch-size", "4", "--no-progress", "--json", str(out)]
+    assert gradient_norms.main(args) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["bin"] for r in rows] == [b[0] for b in gradient_norms.BINS]
+    assert sum(r["windows"] for r in rows) == 3 * 60
+    for r in rows:
+        if r["windows"]:
+            assert r["standard_mean"] > 0 and r["cbf_mean"] > 0
+    assert "CBF-informed" in capsys.readouterr().out
+
+
+def test_bins_partition_the_distances() -> None:
+    d = np.array([-0.01, 0.0, 0.049, 0.05, 0.099, 0.1, 0.5])
+    bins = gradient_norms.bin_windows(d)
+    assert [b.tolist() for b in bins] == [[5, 6], [3, 4], [0, 1, 2]]
+
+
+def test_inference_benchmark_short_run(capsys: pytest.CaptureFixture[str]) -> None:
+    assert diffusion_inference.main(["--calls", "2", "--warmup", "0"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["steps"] == 10 and rec["wall_median_ms"] > 0
