@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import cadp_gym  # noqa: F401  (registers the ids)
+from benchmarks import diffusion_quality
 from cadp_gym.safety.barriers import Barriers
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
@@ -239,6 +240,9 @@ def test_cli_trains_resumes_and_refuses_other_data(tmp_path: Path, capsys: pytes
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["epochs"] == 2
     with pytest.raises(CheckpointMismatchError, match="trained on"):
         main(["--out", str(out), "--demos", "3", "--no-progress", "--resume"])
+    assert diffusion_quality.main([str(out), "--demos", "2", "--windows", "3"]) == 0
+    q = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert q["windows"] == 3 and 0.0 <= q["safe_fraction"] <= 1.0 and q["rms_to_demo_rad"] > 0
     with pytest.raises(SystemExit):
         main(["--help"])
 
