@@ -18,8 +18,11 @@ of ``--batch-size`` windows of that bin and measures, on the same diffusion step
 (all parameters, before clipping), with :math:`\lambda_1, \lambda_2` the config's initial
 weights (``--lambda1``, ``--lambda2`` override them). ``--t-max`` restricts the diffusion steps
 to :math:`t < t_{max}` (default: the config's ``cbf_max_timestep``, where the barrier terms are
-on; ``0`` = all steps as in training). Prints a table (mean +- std per bin, the ratio) and, with
-``--json``, writes it.
+on; ``0`` = all steps as in training). ``--barrier-sets`` gives the barriers whose minimum is
+``B`` (default: Eq. 6's, and the collision barrier alone, whose distance the bins are). Prints a
+table per set (mean +- std per bin, the ratio, and the norms of the two added terms
+:math:`\lambda_1 e^{-B/\gamma}\ell` and :math:`\lambda_2 \max(0, -B)^2` alone) and, with
+``--json``, writes them.
 """
 
 from __future__ import annotations
@@ -43,9 +46,11 @@ def bin_windows(distance: np.ndarray) -> list[np.ndarray]:
     return [np.flatnonzero((distance >= lo) & (distance < hi)) for _, lo, hi in BINS]
 
 
-def gradient_norm(loss: torch.Tensor, params: list[torch.nn.Parameter]) -> float:
-    r""":math:`\lVert \nabla_\theta \mathcal{L} \rVert_2` over ``params``."""
-    grads = torch.autograd.grad(loss, params, allow_unused=True)
+def gradient_norm(loss: torch.Tensor, params: list[torch.nn.Parameter], retain_graph: bool = False) -> float:
+    r""":math:`\lVert \nabla_\theta \mathcal{L} \rVert_2` over ``params`` (0 for a constant)."""
+    if not loss.requires_grad:
+        return 0.0
+    grads = torch.autograd.grad(loss, params, allow_unused=True, retain_graph=retain_graph)
     return float(torch.sqrt(sum((g.detach() ** 2).sum() for g in grads if g is not None)))  # type: ignore[arg-type]
 
 
@@ -60,6 +65,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--lambda1", type=float, help="override the config's lambda1")
     p.add_argument("--lambda2", type=float, help="override the config's lambda2")
     p.add_argument("--t-max", type=int, help="diffusion steps t < t_max (default cbf_max_timestep; 0 = all)")
+    p.add_argument(
+        "--barrier-sets",
+        nargs="+",
+        default=["collision,joint,velocity", "collision"],
+        help="comma-separated barriers whose minimum is B (one table per set; Eq. 6 = collision,joint,velocity)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, help="write the table as JSON")
     p.add_argument("--no-progress", action="store_true")
@@ -97,41 +108,51 @@ def main(argv: Sequence[str] | None = None) -> int:
         distance[rows] = sdf.min(axis=1) - limits.delta_safe
     lambdas = (cfg.lambda1 if a.lambda1 is None else a.lambda1, cfg.lambda2 if a.lambda2 is None else a.lambda2)
     t_max = cfg.cbf_max_timestep if a.t_max is None else (a.t_max or None)
-    bank = BarrierBank(windows.scenes, cfg)
     params = [q for q in policy.net.parameters() if q.requires_grad]
-    rng = np.random.default_rng(a.seed)
-    rows_out = []
-    for (name, _, _), idx in zip(BINS, bin_windows(distance), strict=True):
-        std_norms, cbf_norms = [], []
-        for j in range(a.batches if idx.size else 0):
-            pick = torch.as_tensor(rng.choice(idx, size=min(a.batch_size, idx.size), replace=False))
-            batch = data.select(pick)
-            std = compute_loss(policy, batch, 1, lambdas, bank, torch.Generator().manual_seed(j), t_max)
-            cbf = compute_loss(policy, batch, 2, lambdas, bank, torch.Generator().manual_seed(j), t_max)
-            std_norms.append(gradient_norm(std.loss, params))
-            cbf_norms.append(gradient_norm(cbf.loss, params))
-        s, c = np.asarray(std_norms), np.asarray(cbf_norms)
-        rows_out.append(
-            {
-                "bin": name,
-                "windows": int(idx.size),
-                "standard_mean": float(s.mean()) if s.size else float("nan"),
-                "standard_std": float(s.std()) if s.size else float("nan"),
-                "cbf_mean": float(c.mean()) if c.size else float("nan"),
-                "cbf_std": float(c.std()) if c.size else float("nan"),
-                "ratio": float(c.mean() / s.mean()) if s.size else float("nan"),
-            }
-        )
-    print(f"lambda1={lambdas[0]} lambda2={lambdas[1]} t_max={t_max} epochs={a.epochs} demos={len(demos)} ({a.dataset})")
-    print(f"{'distance to constraint':24s} {'windows':>7s} {'standard':>15s} {'CBF-informed':>15s} {'ratio':>6s}")
-    for r in rows_out:
+    bins = bin_windows(distance)
+    tables = []
+    for spec in a.barrier_sets:
+        names = tuple(n.strip() for n in spec.split(",") if n.strip())
+        policy.config = cfg.replace(cbf_barriers=names)
+        bank = BarrierBank(windows.scenes, policy.config)
+        rng = np.random.default_rng(a.seed)
+        rows_out = []
+        for (name, _, _), idx in zip(BINS, bins, strict=True):
+            norms: dict[str, list[float]] = {"standard": [], "cbf": [], "weighted": [], "penalty": []}
+            for j in range(a.batches if idx.size else 0):
+                pick = torch.as_tensor(rng.choice(idx, size=min(a.batch_size, idx.size), replace=False))
+                batch = data.select(pick)
+                std = compute_loss(policy, batch, 1, lambdas, bank, torch.Generator().manual_seed(j), t_max)
+                cbf = compute_loss(policy, batch, 2, lambdas, bank, torch.Generator().manual_seed(j), t_max)
+                norms["standard"].append(gradient_norm(std.loss, params))
+                norms["cbf"].append(gradient_norm(cbf.loss, params, retain_graph=True))
+                norms["weighted"].append(gradient_norm(lambdas[0] * cbf.weighted, params, retain_graph=True))
+                norms["penalty"].append(gradient_norm(lambdas[1] * cbf.penalty, params))
+            row: dict[str, Any] = {"bin": name, "windows": int(idx.size)}
+            for k, v in norms.items():
+                arr = np.asarray(v)
+                row[f"{k}_mean"] = float(arr.mean()) if arr.size else float("nan")
+                row[f"{k}_std"] = float(arr.std()) if arr.size else float("nan")
+            row["ratio"] = row["cbf_mean"] / row["standard_mean"] if norms["standard"] else float("nan")
+            rows_out.append(row)
+        tables.append({"barriers": list(names), "rows": rows_out})
         print(
-            f"{r['bin']:24s} {r['windows']:7d} {r['standard_mean']:7.3f} +- {r['standard_std']:5.3f}"
-            f" {r['cbf_mean']:7.3f} +- {r['cbf_std']:5.3f} {r['ratio']:6.2f}"
+            f"B = min({', '.join(names)}); lambda1={lambdas[0]} lambda2={lambdas[1]} t < {t_max}; "
+            f"{a.epochs} standard epochs on {len(demos)} {a.dataset} demonstrations"
         )
+        print(
+            f"{'distance to constraint':24s} {'windows':>7s} {'standard':>15s} {'CBF-informed':>17s} {'ratio':>6s}"
+            f" {'|grad l1 w l|':>13s} {'|grad l2 pen|':>13s}"
+        )
+        for r in rows_out:
+            print(
+                f"{r['bin']:24s} {r['windows']:7d} {r['standard_mean']:7.3f} +- {r['standard_std']:5.3f}"
+                f" {r['cbf_mean']:8.3f} +- {r['cbf_std']:6.3f} {r['ratio']:6.2f}"
+                f" {r['weighted_mean']:13.3f} {r['penalty_mean']:13.3f}"
+            )
     if a.json:
         a.json.write_text(
-            json.dumps({"lambdas": lambdas, "t_max": t_max, "epochs": a.epochs, "rows": rows_out}, indent=1)
+            json.dumps({"lambdas": lambdas, "t_max": t_max, "epochs": a.epochs, "tables": tables}, indent=1)
         )
     return 0
 

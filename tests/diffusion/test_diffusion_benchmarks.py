@@ -15,7 +15,9 @@ def test_gradient_norms_short_run(tmp_path: Path, capsys: pytest.CaptureFixture[
     out = tmp_path / "g.json"
     args = ["--demos", "3", "--epochs", "0", "--batches", "1", "--batch-size", "4", "--no-progress", "--json", str(out)]
     assert gradient_norms.main(args) == 0
-    rows = json.loads(out.read_text())["rows"]
+    tables = json.loads(out.read_text())["tables"]
+    assert [t["barriers"] for t in tables] == [["collision", "joint", "velocity"], ["collision"]]
+    rows = tables[0]["rows"]
     assert [r["bin"] for r in rows] == [b[0] for b in gradient_norms.BINS]
     assert sum(r["windows"] for r in rows) == 3 * 60
     for r in rows:
