@@ -61,7 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "goal": c[14:17],
                 "key_sdf": c[17:] if cfg.use_key_configurations else None,
             }
-            noise = torch.randn(int(cfg.padded_horizon), 7, generator=noise_gen)  # type: ignore[arg-type]
+            noise = torch.randn(cfg.sequence_length, 7, generator=noise_gen)
             plan = policy.predict_action_chunk(obs, noise)
             rms.append(float(np.sqrt(((plan - w.targets[i]) ** 2).sum(-1).mean())))
             start.append(float(np.linalg.norm(plan[0] - c[:7])))

@@ -145,9 +145,9 @@ class DiffusionConfig:
         _int(self.cond_embed_dim, "cond_embed_dim", 1)
         _int(self.attention_heads, "attention_heads", 1)
         factor = 2 ** (len(dims) - 1)
-        if self.padded_horizon is None:
-            object.__setattr__(self, "padded_horizon", -(-self.horizon // factor) * factor)
-        T = _int(self.padded_horizon, "padded_horizon", self.horizon)
+        if self.padded_horizon is not None:
+            _int(self.padded_horizon, "padded_horizon", self.horizon)
+        T = self.sequence_length
         if T % factor:
             raise ValueError(f"DiffusionConfig.padded_horizon={T} must be a multiple of 2**(levels-1) = {factor}")
         res = tuple(self.attention_resolutions)
@@ -198,9 +198,18 @@ class DiffusionConfig:
 
     # ------------------------------------------------------------------ derived
     @property
+    def sequence_length(self) -> int:
+        """The U-Net's sequence length ``T``: ``padded_horizon``, or the smallest multiple of
+        ``2**(levels-1)`` that holds ``horizon``."""
+        if self.padded_horizon is not None:
+            return int(self.padded_horizon)
+        factor = 2 ** (len(self.hidden_dims) - 1)
+        return -(-self.horizon // factor) * factor
+
+    @property
     def level_lengths(self) -> tuple[int, ...]:
         """Sequence length at each U-Net level, ``T, T/2, ...``."""
-        T = int(self.padded_horizon)  # type: ignore[arg-type]
+        T = self.sequence_length
         return tuple(T // 2**i for i in range(len(self.hidden_dims)))
 
     @property

@@ -101,7 +101,7 @@ class _Level(nn.Module):
 
 class ConditionalUnet1D(nn.Module):
     r""":math:`\epsilon_\theta`: ``sample`` ``(B, T, 7)``, ``timestep`` ``(B,)`` or a scalar,
-    ``condition`` ``(B, D)`` -> ``(B, T, 7)`` (``T`` = ``config.padded_horizon``,
+    ``condition`` ``(B, D)`` -> ``(B, T, 7)`` (``T`` = ``config.sequence_length``,
     ``D`` = ``config.condition_dim``)."""
 
     def __init__(self, config: DiffusionConfig, action_dim: int = 7) -> None:
@@ -140,8 +140,8 @@ class ConditionalUnet1D(nn.Module):
 
     def forward(self, sample: Tensor, timestep: Tensor | int, condition: Tensor) -> Tensor:
         cfg = self.config
-        if sample.ndim != 3 or sample.shape[1:] != (cfg.padded_horizon, self.action_dim):
-            raise ValueError(f"sample must be (B, {cfg.padded_horizon}, {self.action_dim}), got {tuple(sample.shape)}")
+        if sample.ndim != 3 or sample.shape[1:] != (cfg.sequence_length, self.action_dim):
+            raise ValueError(f"sample must be (B, {cfg.sequence_length}, {self.action_dim}), got {tuple(sample.shape)}")
         b = sample.shape[0]
         if condition.shape != (b, cfg.condition_dim):
             raise ValueError(f"condition must be ({b}, {cfg.condition_dim}), got {tuple(condition.shape)}")

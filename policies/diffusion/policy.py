@@ -135,7 +135,7 @@ class DiffusionPolicy:
 
     # ------------------------------------------------------------------ sampling
     def _noise(self, noise: ArrayLike | Tensor | None, batch: int) -> Tensor:
-        shape = (batch, int(self.config.padded_horizon), 7)  # type: ignore[arg-type]
+        shape = (batch, self.config.sequence_length, 7)
         if noise is None:
             return torch.randn(shape, generator=self.generator)
         x = torch.as_tensor(noise, dtype=torch.float32)
@@ -164,7 +164,7 @@ class DiffusionPolicy:
 
         ``obs`` holds ``qpos`` (7,), ``qvel`` (7,), ``goal`` (3,) and, for a policy with key
         configurations, ``key_sdf`` (K,) (:meth:`encode`). ``noise`` ``(T, 7)`` is the initial
-        :math:`\\xi^{(T)}` (``T`` = ``config.padded_horizon``); ``None`` draws it from the
+        :math:`\\xi^{(T)}` (``T`` = ``config.sequence_length``); ``None`` draws it from the
         policy's generator.
         """
         for key in ("qpos", "qvel", "goal"):
@@ -234,7 +234,7 @@ class DiffusionAgent:
 
     def _replan(self, obs: Observation) -> None:
         u = getattr(self.env, "unwrapped", self.env)
-        bar = Barriers(self.model, ObstacleField(u.scene), self.limits)
+        bar = Barriers(self.model, ObstacleField(u.scene), getattr(u, "safety_limits", self.limits))
         o = {"qpos": obs["qpos"], "qvel": obs["qvel"], "goal": obs["goal"], "key_sdf": self.policy.encode(bar, u.time)}
         self._plan = self.policy.predict_action_chunk(o)
         self._k = 0

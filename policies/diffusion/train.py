@@ -106,7 +106,7 @@ class Batch:
 def to_batch(windows: TrainingWindows, processor: DiffusionProcessor, config: DiffusionConfig) -> Batch:
     """The normalised, padded tensors of all windows."""
     x = processor.trajectory.normalize(windows.targets)  # (W, H, 7)
-    pad = int(config.padded_horizon) - config.horizon  # type: ignore[arg-type]
+    pad = config.sequence_length - config.horizon
     x = np.concatenate([x, np.repeat(x[:, -1:], pad, axis=1)], axis=1)
     c = processor.condition.normalize(windows.conditions)
     f32 = torch.float32

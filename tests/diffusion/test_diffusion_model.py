@@ -24,9 +24,10 @@ from .conftest import TINY
 
 def test_default_config_pads_to_the_levels() -> None:
     cfg = DiffusionConfig()
-    assert cfg.horizon == 50 and cfg.padded_horizon == 52 and cfg.level_lengths == (52, 26, 13)
+    assert cfg.horizon == 50 and cfg.sequence_length == 52 and cfg.level_lengths == (52, 26, 13)
     assert cfg.condition_dim == 17 + cfg.n_key_configurations
     assert DiffusionConfig(use_key_configurations=False).condition_dim == 17
+    assert cfg.replace(hidden_dims=(32, 64, 128, 256)).sequence_length == 56  # derived, not stored
     assert DiffusionConfig.from_dict(cfg.to_dict()) == cfg
 
 
@@ -37,7 +38,7 @@ def test_paper_config_and_network_shapes_on_the_meta_device() -> None:
     with torch.device("meta"):
         net = ConditionalUnet1D(cfg)
         out = net(
-            torch.zeros(2, cfg.padded_horizon, 7), torch.zeros(2, dtype=torch.long), torch.zeros(2, cfg.condition_dim)
+            torch.zeros(2, cfg.sequence_length, 7), torch.zeros(2, dtype=torch.long), torch.zeros(2, cfg.condition_dim)
         )
     assert out.shape == (2, 64, 7)
     assert sum(type(m).__name__ == "SelfAttention1D" for m in net.modules()) == 2  # down and up at length 16
@@ -65,7 +66,7 @@ def test_bad_config_raises(kwargs: dict) -> None:
 def test_network_shapes_and_conditioning() -> None:
     torch.manual_seed(0)
     net = ConditionalUnet1D(TINY)
-    x = torch.randn(3, TINY.padded_horizon, 7)
+    x = torch.randn(3, TINY.sequence_length, 7)
     c = torch.randn(3, TINY.condition_dim)
     y = net(x, torch.tensor([0, 5, 19]), c)
     assert y.shape == x.shape and torch.isfinite(y).all()

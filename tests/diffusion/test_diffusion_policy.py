@@ -42,7 +42,7 @@ def _obs(policy: DiffusionPolicy, windows: TrainingWindows, i: int = 0) -> dict[
 
 
 def test_predict_shapes_and_determinism_with_fixed_noise(policy: DiffusionPolicy, windows: TrainingWindows) -> None:
-    noise = torch.randn(TINY.padded_horizon, 7, generator=torch.Generator().manual_seed(1))
+    noise = torch.randn(TINY.sequence_length, 7, generator=torch.Generator().manual_seed(1))
     a = policy.predict_action_chunk(_obs(policy, windows), noise=noise)
     b = policy.predict_action_chunk(_obs(policy, windows), noise=noise.clone())
     assert a.shape == (50, 7) and a.dtype == np.float64 and np.all(np.isfinite(a))
@@ -53,7 +53,7 @@ def test_predict_shapes_and_determinism_with_fixed_noise(policy: DiffusionPolicy
     span = hi - lo
     assert np.all(a >= lo - 1e-6 * span - 1e-9) and np.all(a <= hi + 1e-6 * span + 1e-9)  # DDIM clips to [-1, 1]
     with pytest.raises(ValueError, match="noise"):
-        policy.predict_action_chunk(_obs(policy, windows), noise=torch.zeros(TINY.padded_horizon + 2, 7))
+        policy.predict_action_chunk(_obs(policy, windows), noise=torch.zeros(TINY.sequence_length + 2, 7))
     with pytest.raises(ValueError, match="key_sdf"):
         policy.predict_action_chunk({k: v for k, v in _obs(policy, windows).items() if k != "key_sdf"})
 
@@ -150,7 +150,7 @@ def test_checkpoint_round_trip(policy: DiffusionPolicy, windows: TrainingWindows
     assert back.keys is not None and policy.keys is not None
     np.testing.assert_array_equal(back.keys.q, policy.keys.q)
     assert TrainState.from_dict(training).step == tr.state.step and opt is not None
-    noise = torch.randn(TINY.padded_horizon, 7)
+    noise = torch.randn(TINY.sequence_length, 7)
     np.testing.assert_array_equal(
         back.predict_action_chunk(_obs(policy, windows), noise),
         policy.predict_action_chunk(_obs(policy, windows), noise),
