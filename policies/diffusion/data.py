@@ -111,15 +111,15 @@ def key_candidates(
     model: RobotModel | None = None,
     limits: SafetyLimits | None = None,
     stride: int = 1,
+    dt: float = 0.1,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
     """Candidates of :func:`cadp_gym.safety.keyconfig.select_key_configurations`: every
-    ``stride``-th waypoint ``(M, 7)``, its SDF ``(M,)`` in its own scene at its own time, and its
-    demonstration ``(M,)``."""
+    ``stride``-th waypoint ``(M, 7)``, its SDF ``(M,)`` in its own scene at its own time
+    (waypoint ``k`` at ``k dt``), and its demonstration ``(M,)``."""
     model = RobotModel.fr3() if model is None else model
     limits = SafetyLimits() if limits is None else limits
     plans = _check(demos, 1)
     qs, ds, idx = [], [], []
-    dt = 0.1
     for i, (d, p) in enumerate(zip(demos, plans, strict=True)):
         k = np.arange(0, p.shape[0], stride)
         value, _, _ = _barriers(d.scene, model, limits).sdf(p[k], k * dt)

@@ -152,7 +152,7 @@ class DiffusionPolicy:
         net = self.ema.module if use_ema else self.net
         was_training = net.training
         net.eval()
-        x = noise
+        x = noise.to(next(net.parameters()).device)
         for t in self.ddim.timesteps:
             eps = net(x, t, condition)
             x = self.ddim.step(eps, t, x).prev_sample
@@ -171,9 +171,10 @@ class DiffusionPolicy:
             if key not in obs:
                 raise KeyError(f"obs needs {key!r}")
         c = self.condition(obs["qpos"], obs["qvel"], obs["goal"], obs.get("key_sdf"))
-        cond = torch.as_tensor(self.processor.condition.normalize(c), dtype=torch.float32)[None]
+        dev = next(self.ema.module.parameters()).device
+        cond = torch.as_tensor(self.processor.condition.normalize(c), dtype=torch.float32, device=dev)[None]
         x = self.sample(cond, self._noise(noise, 1))
-        plan = self.processor.trajectory.unnormalize(x[0, : self.config.horizon].double().numpy())
+        plan = self.processor.trajectory.unnormalize(x[0, : self.config.horizon].double().cpu().numpy())
         return plan
 
     def copy(self) -> DiffusionPolicy:

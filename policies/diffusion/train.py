@@ -100,7 +100,12 @@ class Batch:
         return int(self.targets.shape[0])
 
     def select(self, idx: Tensor) -> Batch:
-        return Batch(self.targets[idx], self.conditions[idx], self.qd0[idx], self.t0[idx], self.demo[idx.numpy()])
+        return Batch(self.targets[idx], self.conditions[idx], self.qd0[idx], self.t0[idx], self.demo[idx.cpu().numpy()])
+
+    def to(self, device: torch.device | str) -> Batch:
+        """The tensors on ``device`` (``demo`` stays numpy)."""
+        d = torch.device(device)
+        return Batch(self.targets.to(d), self.conditions.to(d), self.qd0.to(d), self.t0.to(d), self.demo)
 
 
 def to_batch(windows: TrainingWindows, processor: DiffusionProcessor, config: DiffusionConfig) -> Batch:
@@ -133,8 +138,9 @@ def compute_loss(
     :math:`t \sim U\{0, t_{max} - 1\}` (default: all steps) from ``generator``."""
     cfg = policy.config
     b = len(batch)
-    noise = torch.randn(batch.targets.shape, generator=generator)
-    t = torch.randint(0, cfg.num_train_timesteps if t_max is None else t_max, (b,), generator=generator)
+    dev = batch.targets.device  # the generator is a CPU one: draws are the same on any device
+    noise = torch.randn(batch.targets.shape, generator=generator).to(dev)
+    t = torch.randint(0, cfg.num_train_timesteps if t_max is None else t_max, (b,), generator=generator).to(dev)
     xt = policy.ddpm.add_noise(batch.targets, noise, t)
     eps = policy.net(xt, t, batch.conditions)
     mse = epsilon_mse(eps, noise, cfg.horizon)
@@ -152,7 +158,7 @@ def compute_loss(
             sel = torch.nonzero(mask).reshape(-1)
             x0 = predicted_clean(xt[sel], eps[sel], policy.ddpm.alphas_cumprod, t[sel])
             q = policy.processor.trajectory.unnormalize_torch(x0[:, : cfg.horizon])
-            vals = bank.composite(q, batch.demo[sel.numpy()], batch.t0[sel], batch.qd0[sel])
+            vals = bank.composite(q, batch.demo[sel.cpu().numpy()], batch.t0[sel], batch.qd0[sel])
             barrier = barrier.index_put((sel,), vals)
     lam = lambdas if cbf else (0.0, 0.0)
     return cadp_loss(mse, barrier, mask, lam[0], lam[1], cfg.gamma, cfg.max_weight)
@@ -161,7 +167,9 @@ def compute_loss(
 class Trainer:
     """Runs the two stages on one batch set; :meth:`run` trains to the config's epoch counts.
 
-    ``state`` and ``optimizer_state`` (from a checkpoint) resume a run.
+    ``state`` and ``optimizer_state`` (from a checkpoint) resume a run. ``device`` holds the
+    network and the batches (the random draws stay on a CPU generator; the GPU path is untested
+    here, this machine has none).
     """
 
     def __init__(
@@ -172,9 +180,13 @@ class Trainer:
         seed: int = 0,
         state: TrainState | None = None,
         optimizer_state: dict[str, Any] | None = None,
+        device: torch.device | str = "cpu",
     ) -> None:
         self.policy = policy
-        self.data = data
+        self.device = torch.device(device)
+        policy.net.to(self.device)
+        policy.ema.to(self.device)
+        self.data = data.to(self.device)
         self.bank = bank
         cfg = policy.config
         self.state = state or TrainState(lambdas=(cfg.lambda1, cfg.lambda2))
@@ -266,7 +278,7 @@ def prepare(
     built, normalisers fitted, network initialised from ``seed``."""
     keys: KeyConfigurations | None = None
     if config.use_key_configurations:
-        q, sdf, idx = key_candidates(demos)
+        q, sdf, idx = key_candidates(demos, dt=config.dt)
         keys = select_key_configurations(
             q, sdf, idx, dataset_id, KeySelectionSettings(k=config.n_key_configurations, seed=seed)
         )
@@ -315,6 +327,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--save-every", type=int, default=1, help="epochs between checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--device", default="cpu", help="torch device of the network and batches (e.g. cuda)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -342,8 +355,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy, windows = prepare(demos, config, dataset_id, seed=a.seed)
         state, opt = None, None
     data = to_batch(windows, policy.processor, policy.config)
-    bank = BarrierBank(windows.scenes, policy.config)
-    trainer = Trainer(policy, data, bank, seed=a.seed, state=state, optimizer_state=opt)
+    bank = BarrierBank(windows.scenes, policy.config, device=a.device)
+    trainer = Trainer(policy, data, bank, seed=a.seed, state=state, optimizer_state=opt, device=a.device)
 
     def save(st: TrainState) -> None:
         n = len(st.history)
