@@ -295,18 +295,35 @@ def prepare(
 def _demos(args: argparse.Namespace) -> tuple[list[Any], str]:
     from policies.diffusion.demos import planner_demonstrations, synthetic_demonstrations
 
+    demos: list[Any] = []
+    if args.dataset == "minari":
+        from policies.expert.dataset import load_demonstrations
+
+        if not args.minari:
+            raise SystemExit("--dataset minari needs --minari ID_OR_PATH (repeatable)")
+        ids: list[str] = []
+        for name in args.minari:  # training datasets only: load_demonstrations refuses held-out ones
+            ds = load_demonstrations(name, root=args.minari_root, split="train")
+            take = list(ds)[: args.demos] if args.demos else list(ds)
+            demos.extend(take)
+            ids.append(f"{ds.identity}[:{len(take)}]")
+        return demos, "+".join(ids)
     if args.dataset == "synthetic":
-        demos: list[Any] = synthetic_demonstrations(args.demos, seed=args.data_seed)
+        demos.extend(synthetic_demonstrations(args.demos, seed=args.data_seed))
     else:
-        demos = planner_demonstrations(args.demos, seed=args.data_seed, env_id=args.env_id)
+        demos.extend(planner_demonstrations(args.demos, seed=args.data_seed, env_id=args.env_id))
     return demos, f"{args.dataset}:{args.demos}:{args.data_seed}:{fingerprint(demos)}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m policies.diffusion.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, type=Path, help="checkpoint directory")
-    p.add_argument("--dataset", choices=("synthetic", "planner"), default="synthetic", help="demonstration source")
-    p.add_argument("--demos", type=int, default=64, help="number of demonstrations")
+    p.add_argument(
+        "--dataset", choices=("synthetic", "planner", "minari"), default="synthetic", help="demonstration source"
+    )
+    p.add_argument("--minari", action="append", default=[], help="expert dataset id or path (with --dataset minari)")
+    p.add_argument("--minari-root", default=None, help="datasets root of --minari ids (default $MINARI_DATASETS_PATH)")
+    p.add_argument("--demos", type=int, default=64, help="number of demonstrations (per --minari dataset; 0 = all)")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the demonstrations")
     p.add_argument("--env-id", default="CADP-Cluttered-v0", help="env of the planner dataset")
     p.add_argument(

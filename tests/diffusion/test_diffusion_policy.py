@@ -256,3 +256,33 @@ def test_stage2_without_the_cbf_loss_logs_rates_and_keeps_the_weights(demos: lis
     assert rec["loss"] == rec["standard"]  # the terms are evaluated (logged) but weigh 0
     assert 0.0 <= rec["violation_rate"] <= 1.0
     assert st.lambdas == (cfg.lambda1, cfg.lambda2)
+
+
+def test_cli_trains_on_a_minari_expert_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("minari")
+    from policies.expert.collect import collect
+
+    root = tmp_path / "datasets"
+    collect("CADP-Cluttered-v0", 2, root, progress=False)
+    tiny = [
+        "--set=hidden_dims=[8,16]", "--set=n_groups=4", "--set=kernel_size=3", "--set=step_embed_dim=8",
+        "--set=cond_embed_dim=16", "--set=n_key_configurations=4", "--set=num_train_timesteps=20",
+        "--set=num_inference_steps=4", "--set=batch_size=32",
+    ]  # fmt: skip
+    out = tmp_path / "run"
+    args = ["--out", str(out), "--dataset", "minari", "--minari", "cadp/cluttered-expert-v0"]
+    args += [
+        "--minari-root",
+        str(root),
+        "--demos",
+        "0",
+        "--no-progress",
+        "--stage1-epochs",
+        "1",
+        "--stage2-epochs",
+        "0",
+    ]
+    assert main([*args, *tiny]) == 0
+    policy, _, _ = load_checkpoint(out)
+    assert policy.dataset_id.startswith("cadp/cluttered-expert-v0@") and policy.dataset_id.endswith("[:2]")
+    capsys.readouterr()
