@@ -159,3 +159,22 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "1 kept of" in capsys.readouterr().out
     assert main(["--env", ENV, "--episodes", "1", "--out", str(tmp_path), "--quiet"]) == 2  # exists
     assert "exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("dataset_id", "env_id", "n"),
+    [("cadp/cluttered-expert-small-v0", ENV, 40), ("cadp/narrowpassage-expert-small-v0", "CADP-NarrowPassage-v0", 10)],
+)
+def test_the_bundled_datasets_load_and_replay(dataset_id: str, env_id: str, n: int) -> None:
+    from policies.expert.collect import TRAINING_SEED
+    from policies.expert.dataset import BUNDLED_ROOT
+
+    demos = load_demonstrations(dataset_id, root=BUNDLED_ROOT, env_id=env_id)
+    assert len(demos) == n and demos.metadata["command"][:3] == ["python", "-m", "policies.expert.collect"]
+    assert min(d.seed for d in demos) >= TRAINING_SEED  # never an evaluation layout
+    env = gym.make(env_id)
+    d = demos[0]
+    obs, _ = env.reset(seed=d.seed)
+    assert d.scene == env.unwrapped.scene
+    np.testing.assert_allclose(d.start, obs["qpos"])
+    env.close()
