@@ -225,15 +225,18 @@ def test_agent_acts_in_the_env(policy: DiffusionPolicy) -> None:
         env.close()
 
 
+# The CLI's overrides for a network small enough to train in a test.
+_TINY_CLI = [
+    "--set=hidden_dims=[8,16]", "--set=n_groups=4", "--set=kernel_size=3", "--set=step_embed_dim=8",
+    "--set=cond_embed_dim=16", "--set=n_key_configurations=4", "--set=num_train_timesteps=20",
+    "--set=num_inference_steps=4", "--set=batch_size=32",
+]  # fmt: skip
+
+
 def test_cli_trains_resumes_and_refuses_other_data(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    tiny = [
-        "--set=hidden_dims=[8,16]", "--set=n_groups=4", "--set=kernel_size=3", "--set=step_embed_dim=8",
-        "--set=cond_embed_dim=16", "--set=n_key_configurations=4", "--set=num_train_timesteps=20",
-        "--set=num_inference_steps=4", "--set=batch_size=32",
-    ]  # fmt: skip
     out = tmp_path / "run"
     base = ["--out", str(out), "--demos", "2", "--no-progress"]
-    assert main([*base, *tiny, "--stage1-epochs", "1", "--stage2-epochs", "1"]) == 0
+    assert main([*base, *_TINY_CLI, "--stage1-epochs", "1", "--stage2-epochs", "1"]) == 0
     rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rec["epochs"] == 2
     assert main([*base, "--resume"]) == 0  # already done: nothing more, same checkpoint
@@ -258,17 +261,10 @@ def test_stage2_without_the_cbf_loss_logs_rates_and_keeps_the_weights(demos: lis
     assert st.lambdas == (cfg.lambda1, cfg.lambda2)
 
 
-def test_cli_trains_on_a_minari_expert_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip("minari")
-    from policies.expert.collect import collect
-
-    root = tmp_path / "datasets"
-    collect("CADP-Cluttered-v0", 2, root, progress=False)
-    tiny = [
-        "--set=hidden_dims=[8,16]", "--set=n_groups=4", "--set=kernel_size=3", "--set=step_embed_dim=8",
-        "--set=cond_embed_dim=16", "--set=n_key_configurations=4", "--set=num_train_timesteps=20",
-        "--set=num_inference_steps=4", "--set=batch_size=32",
-    ]  # fmt: skip
+def test_cli_trains_on_a_minari_expert_dataset(
+    expert_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = expert_root
     out = tmp_path / "run"
     args = ["--out", str(out), "--dataset", "minari", "--minari", "cadp/cluttered-expert-v0"]
     args += [
@@ -282,7 +278,7 @@ def test_cli_trains_on_a_minari_expert_dataset(tmp_path: Path, capsys: pytest.Ca
         "--stage2-epochs",
         "0",
     ]
-    assert main([*args, *tiny]) == 0
+    assert main([*args, *_TINY_CLI]) == 0
     policy, _, _ = load_checkpoint(out)
     assert policy.dataset_id.startswith("cadp/cluttered-expert-v0@") and policy.dataset_id.endswith("[:2]")
     capsys.readouterr()

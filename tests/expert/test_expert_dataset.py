@@ -23,11 +23,9 @@ pytest.importorskip("h5py")
 ENV = "CADP-Cluttered-v0"
 
 
-@pytest.fixture(scope="module")
-def collected(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("datasets")
-    collect(ENV, 2, root, progress=False, command=["pytest"])
-    return root
+@pytest.fixture
+def collected(expert_root: Path) -> Path:
+    return expert_root
 
 
 def _copy(collected: Path, tmp_path: Path) -> Path:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import cadp_gym  # noqa: F401
-from policies.expert.collect import collect, default_dataset_id
+from policies.expert.collect import default_dataset_id
 from policies.expert.dataset import load_demonstrations
 
 pytest.importorskip("stable_baselines3")
@@ -19,11 +19,9 @@ pytest.importorskip("minari")
 ENV = "CADP-Cluttered-v0"
 
 
-@pytest.fixture(scope="module")
-def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    r = tmp_path_factory.mktemp("bc")
-    collect(ENV, 2, r, progress=False)
-    return r
+@pytest.fixture
+def root(expert_root: Path) -> Path:
+    return expert_root
 
 
 def test_expert_pairs_are_the_plans_steps(root: Path) -> None:
