@@ -47,7 +47,7 @@ from cadp_gym.safety.control import ComputedTorque, Controller
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings
-from cadp_gym.safety.smc import SlidingModeController
+from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick
 from cadp_gym.safety.timing import braking_trajectory, resample
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Obstacle, ObstacleType, Scene
@@ -57,6 +57,7 @@ __all__ = ["CADPSafetyWrapper", "WrapperConfig", "scene_from_observation"]
 FloatArray = NDArray[np.float64]
 ControllerName = Literal["smc", "clf_cbf_qp", "nominal"]
 _TYPES: tuple[ObstacleType, ...] = ("box", "sphere", "cylinder", "capsule")
+_V_FLOOR = 1e-3  # rad/s: a planned speed limit the disturbance's kick has used up (the plans stop)
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,15 @@ class WrapperConfig:
     narrow passage uses 0); ``joint_margin`` (rad) keeps the plan off the joint limits;
     ``torque_headroom`` and ``velocity_headroom`` scale the limits the plan is verified against,
     leaving the rest to the controller's feedback and to the tracking error.
+
+    ``disturbance_bound`` (N m, per joint and control tick) is the torque disturbance the wrapper
+    is designed for: the ``"smc"`` controller sizes its switching gain and its velocity barrier
+    from it (:mod:`cadp_gym.safety.smc`), and the plan is verified against limits lowered by what
+    such a disturbance can do within one control tick: the velocity limits by the FR3's velocity
+    kick ``kappa = dt || |M^-1| d_max 1 ||_2`` (rad/s)
+    (:func:`~cadp_gym.safety.smc.fr3_velocity_kick`; ``v_max -> headroom (v_max - kappa)``, the
+    speed zones and ``qd_max`` alike) and the torque limits by ``d_max`` itself
+    (``tau_max -> headroom tau_max - d_max``), the torque the controller needs to reject it.
     """
 
     controller: ControllerName = "smc"
@@ -81,6 +91,7 @@ class WrapperConfig:
     # seed give equal infos (what gymnasium's check_env demands)
     report_timings: bool = True
     controller_kwargs: dict[str, Any] = field(default_factory=dict)
+    disturbance_bound: float = 0.0  # N m per joint and control tick (0: the fault-free design)
 
     def __post_init__(self) -> None:
         if self.controller not in ("smc", "clf_cbf_qp", "nominal"):
@@ -91,6 +102,22 @@ class WrapperConfig:
             raise ValueError("WrapperConfig.torque_headroom and velocity_headroom must lie in (0, 1]")
         if self.min_clearance < 0 or self.joint_margin < 0 or self.substeps < 1:
             raise ValueError("WrapperConfig: min_clearance, joint_margin >= 0 and substeps >= 1")
+        if not self.disturbance_bound >= 0:
+            raise ValueError(f"WrapperConfig.disturbance_bound must be >= 0, got {self.disturbance_bound!r}")
+
+    def planned_limits(self, base: SafetyLimits, dt_control: float) -> SafetyLimits:
+        """``base`` with the velocity and torque limits the plans are verified against (see the
+        class docstring); the margins and zones as ``base``'s otherwise."""
+        kick = fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
+        h = self.velocity_headroom
+        return base.replace(
+            v_max=max(h * (base.v_max - kick), _V_FLOOR),
+            qd_max=np.maximum(h * (base.qd_max - kick), _V_FLOOR),
+            tau_max=np.maximum(self.torque_headroom * base.tau_max - self.disturbance_bound, 1e-3),
+            speed_zones=tuple(
+                z.__class__(z.center, z.half_extents, max(h * (z.v_max - kick), _V_FLOOR)) for z in base.speed_zones
+            ),
+        )
 
 
 def scene_from_observation(obs: dict[str, NDArray[Any]], table_height: float | None) -> Scene:
@@ -138,7 +165,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._dt = c.dt
         self._step = c.max_joint_speed * c.dt
         self._n = self.config.substeps
-        self.controller: Controller = self._make_controller()
+        self.controller: Controller = self._make_controller(1.0 / c.control_freq)
         u.controller = self.controller
         self._plan = np.zeros((0, 2, 7))  # committed waypoints after the reference state: (q, qd)
         self._verifier: BatchVerifier | None = None
@@ -149,11 +176,13 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         """The batch verifier of the current episode (its scene: the last observation's obstacles)."""
         return self._verifier
 
-    def _make_controller(self) -> Controller:
+    def _make_controller(self, dt: float) -> Controller:
         kw = self.config.controller_kwargs
         name = self.config.controller
         if name == "smc":
-            return SlidingModeController(**kw)
+            smc = dict(kw)
+            smc.setdefault("config", SMCConfig(disturbance_bound=self.config.disturbance_bound, dt=dt))
+            return SlidingModeController(**smc)
         if name == "nominal":
             return ComputedTorque(**kw)
         return CLFCBFQP(**kw)
@@ -164,15 +193,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         u: Any = self.env.unwrapped
         base: SafetyLimits = u.safety_limits
         cfg = self.config
-        self._limits = base.replace(
-            delta_safe=max(base.delta_safe, cfg.min_clearance),
-            joint_margin=cfg.joint_margin,
-            v_max=base.v_max * cfg.velocity_headroom,
-            qd_max=base.qd_max * cfg.velocity_headroom,
-            tau_max=base.tau_max * cfg.torque_headroom,
-            speed_zones=tuple(
-                z.__class__(z.center, z.half_extents, z.v_max * cfg.velocity_headroom) for z in base.speed_zones
-            ),
+        self._limits = cfg.planned_limits(base, 1.0 / u.config.control_freq).replace(
+            delta_safe=max(base.delta_safe, cfg.min_clearance), joint_margin=cfg.joint_margin
         )
         self._table = u.scene.table_height
         model = RobotModel.fr3(sphere_eps=float(u.config.sphere_eps))
@@ -184,6 +206,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             projection=ProjectionSettings(dynamics=True),  # keep the timing that moving obstacles were checked at
         )
         self.controller.reset()
+        if isinstance(self.controller, SlidingModeController):
+            self.controller.set_limits(base)
         if isinstance(self.controller, CLFCBFQP):
             self.controller.set_scene(self._verifier.barriers, u.time)
         self._plan = np.zeros((0, 2, 7))
