@@ -107,6 +107,12 @@ class SMCConfig:
     disturbance_bound: float = 0.0
     dt: float = 0.004  # s, the control period (the env's 1 / control_freq)
     velocity_barrier: bool = True  # the per-tick clamp of the commanded velocity
+    # the barrier keeps (1 - barrier_margin) of the limits: the one-tick prediction error of the
+    # nominal model (Coriolis and inertia changing within the tick, the integrator)
+    barrier_margin: float = 0.02
+    # weight of the predicted position in the position estimate (0: the measurement as is; see
+    # SlidingModeController.estimate)
+    position_filter: float = 0.9
 
     def __post_init__(self) -> None:
         for name in ("K", "Phi", "lam", "window", "dt"):
@@ -114,6 +120,8 @@ class SMCConfig:
                 raise ValueError(f"SMCConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if self.k_sigma < 0 or self.K_adapt < 0:
             raise ValueError("SMCConfig.k_sigma and K_adapt must be >= 0")
+        if not (0 <= self.barrier_margin < 1 and 0 <= self.position_filter < 1):
+            raise ValueError("SMCConfig.barrier_margin and position_filter must lie in [0, 1)")
         if not self.disturbance_bound >= 0:
             raise ValueError(f"SMCConfig.disturbance_bound must be >= 0, got {self.disturbance_bound!r}")
 
@@ -156,6 +164,8 @@ class SlidingModeController:
         self.gain = np.full(7, self.config.K)  # (7,) rad/s^2, the switching gain of the last tick
         self.saturated = 0
         self.barrier_active = 0
+        self._q_hat: FloatArray | None = None  # the position estimate of the last tick
+        self._qd_prev = np.zeros(7)
         self.set_limits(SafetyLimits() if limits is None else limits)
 
     def set_limits(self, limits: SafetyLimits) -> None:
@@ -167,6 +177,8 @@ class SlidingModeController:
         self._zone_v = np.array([zz.v_max for zz in z], dtype=np.float64)
 
     def reset(self) -> None:
+        self._q_hat: FloatArray | None = None
+        self._qd_prev = np.zeros(7)
         self.saturated = 0
         self.barrier_active = 0
         self._tau_ref.clear()
@@ -189,6 +201,8 @@ class SlidingModeController:
         self, t: float, q: FloatArray, qd: FloatArray, q_ref: FloatArray, qd_ref: FloatArray, qdd_ref: FloatArray
     ) -> FloatArray:
         c = self.config
+        if c.position_filter:
+            q = self.estimate(q, qd)
         e, ed = q - q_ref, qd - qd_ref
         sigma = ed + c.lam * e
         self.sigma = sigma
@@ -220,17 +234,39 @@ class SlidingModeController:
             tau = np.clip(tau, -fr3.TAU_MAX, fr3.TAU_MAX)
         return tau
 
+    def estimate(self, q_meas: FloatArray, qd: FloatArray) -> FloatArray:
+        r"""The position estimate ``(7,)`` from the measured position and velocity, a complementary
+        filter: the last estimate moved on by the trapezoidal integral of the measured velocity,
+        blended with the measurement,
+
+        .. math:: \hat q_k = \alpha\,(\hat q_{k-1} + \tfrac{\Delta t}{2}(\dot q_{k-1} + \dot q_k))
+            + (1 - \alpha)\, q_k, \qquad \alpha = \texttt{position\_filter},
+
+        so white position noise of std :math:`s` leaves :math:`s\sqrt{(1-\alpha)/(1+\alpha)}`
+        (0.23 s at 0.9) while the velocity, which the env measures without that noise, carries the
+        motion (no lag beyond the integration error, :math:`O(\Delta t^3)` per tick). The first
+        tick after :meth:`reset` takes the measurement as is."""
+        a = self.config.position_filter
+        if self._q_hat is None:
+            q_hat = np.array(q_meas, dtype=np.float64)
+        else:
+            q_hat = a * (self._q_hat + 0.5 * self.config.dt * (self._qd_prev + qd)) + (1.0 - a) * q_meas
+        self._q_hat = q_hat
+        self._qd_prev = np.array(qd, dtype=np.float64)
+        return q_hat
+
     def _velocity_barrier(self, q: FloatArray, qd: FloatArray, a: FloatArray, acc_d: FloatArray | None) -> FloatArray:
         """The commanded acceleration ``a`` ``(7,)`` with the next tick's velocity kept inside the
         limits less the disturbance's kick (module docstring); ``a`` itself where it already is."""
         dt = self.config.dt
         v = qd + dt * a
+        keep = 1.0 - self.config.barrier_margin
         if acc_d is None:
-            box, radius = self.limits.qd_max, self.speed_limit(q)
+            box, radius = keep * self.limits.qd_max, keep * self.speed_limit(q)
         else:
             kick = dt * acc_d
-            box = np.maximum(self.limits.qd_max - kick, 0.0)
-            radius = max(self.speed_limit(q) - float(np.sqrt(kick @ kick)), 0.0)
+            box = np.maximum(keep * self.limits.qd_max - kick, 0.0)
+            radius = max(keep * self.speed_limit(q) - float(np.sqrt(kick @ kick)), 0.0)
         changed = False
         if np.any(np.abs(v) > box):
             v = np.clip(v, -box, box)

@@ -35,3 +35,158 @@ def test_unified_smc_runs_and_reports_its_sliding_variable() -> None:
     ctrl = UnifiedSlidingMode()
     r = simulate(ctrl, duration=0.2)
     assert np.all(np.isfinite(r["s"])) and np.all(np.isfinite(r["tau"]))
+
+
+# ---------------------------------------------------------------- robustness to the issue's faults
+D_MAX = 3.0  # N m, the benchmark's torque disturbance
+DT = 0.004  # s, 250 Hz
+
+
+def _vertices() -> np.ndarray:
+    """The 128 sign patterns of a box in R^7, ``(128, 7)``."""
+    return np.array(np.meshgrid(*[[-1.0, 1.0]] * 7)).T.reshape(-1, 7)
+
+
+def test_disturbance_acceleration_is_the_tight_per_joint_bound() -> None:
+    """``(|M^-1| d_max 1)_i`` bounds ``|(M^-1 d)_i|`` for every ``|d_j| <= d_max`` and is attained."""
+    from cadp_gym.robot import fr3
+    from cadp_gym.safety.control import RobotTerms
+    from cadp_gym.safety.smc import disturbance_acceleration
+
+    terms, rng = RobotTerms(), np.random.default_rng(1)
+    for q in rng.uniform(fr3.Q_MIN, fr3.Q_MAX, (5, 7)):
+        Mi = np.linalg.inv(terms.mass(q))
+        bound = disturbance_acceleration(Mi, D_MAX)
+        acc = np.abs(D_MAX * _vertices() @ Mi.T)  # (128, 7): the extreme disturbances
+        inner = np.abs(rng.uniform(-D_MAX, D_MAX, (1000, 7)) @ Mi.T)
+        assert np.all(acc <= bound + 1e-9) and np.all(inner <= bound + 1e-9)
+        np.testing.assert_allclose(acc.max(axis=0), bound, rtol=1e-12)
+
+
+def test_switching_gain_exceeds_the_disturbance_it_is_sized_for() -> None:
+    """The robustness condition: with ``disturbance_bound = d_max`` the gain exceeds, per joint,
+    what any such disturbance does to the sliding variable, by the model-error part ``K``; and the
+    boundary layer keeps the sampled loop at most dead-beat (``K_i dt / Phi_i <= 1``)."""
+    from cadp_gym.robot import fr3
+
+    ctrl = SlidingModeController(SMCConfig(disturbance_bound=D_MAX, dt=DT))
+    rng = np.random.default_rng(2)
+    for q in rng.uniform(fr3.Q_MIN, fr3.Q_MAX, (5, 7)):
+        ctrl.reset()
+        ctrl(0.0, q, np.zeros(7), q + 0.01, np.zeros(7), np.zeros(7))
+        Mi = np.linalg.inv(ctrl.terms.mass(q))
+        worst = np.abs(D_MAX * _vertices() @ Mi.T).max(axis=0)
+        assert np.all(ctrl.gain - worst >= ctrl.config.K - 1e-9)
+        assert np.all(ctrl.gain * DT / np.maximum(ctrl.config.Phi, ctrl.gain * DT) <= 1.0 + 1e-12)
+    assert SlidingModeController().gain.tolist() == [10.0] * 7  # no bound: the scalar default
+
+
+def test_velocity_barrier_leaves_room_for_the_worst_kick() -> None:
+    """A command that would speed the arm past ``v_max``: the predicted next velocity plus the
+    worst one-tick kick of the bounded disturbance stays within the norm and per-joint limits
+    (from a velocity inside them: braking harder than the torque limits allow is not claimed)."""
+    from cadp_gym.robot import fr3
+    from cadp_gym.safety.smc import disturbance_acceleration
+
+    ctrl = SlidingModeController(SMCConfig(disturbance_bound=D_MAX, dt=DT, position_filter=0.0))
+    q = np.array(fr3.Q_HOME)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        qd = rng.normal(size=7)
+        qd *= 0.7 / np.linalg.norm(qd)  # near the limit, and the reference runs away from the arm
+        tau = ctrl(0.0, q, qd, q + 0.3 * qd, 3.0 * qd, 20.0 * qd)
+        M, h = ctrl.terms.mass(q), ctrl.terms.bias(q, qd)
+        a = np.linalg.solve(M, tau - h)
+        kick = DT * disturbance_acceleration(np.linalg.inv(M), D_MAX)
+        v_next = qd + DT * a
+        assert np.linalg.norm(v_next) + np.linalg.norm(kick) <= 1.0 + 1e-9
+        assert np.all(np.abs(v_next) + kick <= fr3.QD_MAX + 1e-9)
+    assert ctrl.barrier_active == 20 and ctrl.saturated == 0
+
+
+def test_position_estimate_removes_noise_and_follows_motion() -> None:
+    """The complementary filter: exact on a noise-free motion (trapezoidal integration error only),
+    and white position noise reduced to about ``sqrt((1 - a) / (1 + a))`` of its std."""
+    ctrl = SlidingModeController(SMCConfig(dt=DT))
+    t = DT * np.arange(500)[:, None]
+    w = np.linspace(0.5, 2.0, 7)
+    q, qd = 0.3 * np.sin(w * t), 0.3 * w * np.cos(w * t)  # (500, 7)
+    est = np.array([ctrl.estimate(q[k], qd[k]) for k in range(500)])
+    assert np.max(np.abs(est - q)) < 1e-5
+    ctrl.reset()
+    noise = np.random.default_rng(4).normal(0.0, 0.002, q.shape)
+    est = np.array([ctrl.estimate(q[k] + noise[k], qd[k]) for k in range(500)])
+    a = ctrl.config.position_filter
+    assert np.std(est[50:] - q[50:]) < 1.2 * 0.002 * np.sqrt((1 - a) / (1 + a))
+
+
+def test_fr3_velocity_kick_bounds_the_sampled_kicks() -> None:
+    """The plan's velocity margin: at least the exact kick at ``Q_HOME``, 0.2-0.3 rad/s at 3 N m."""
+    from cadp_gym.robot import fr3
+    from cadp_gym.safety.control import RobotTerms
+    from cadp_gym.safety.smc import disturbance_acceleration, fr3_velocity_kick
+
+    kick = fr3_velocity_kick(D_MAX, DT)
+    at_home = DT * np.linalg.norm(disturbance_acceleration(np.linalg.inv(RobotTerms().mass(fr3.Q_HOME)), D_MAX))
+    assert at_home <= kick and 0.2 < kick < 0.3
+    assert fr3_velocity_kick(0.0, DT) == 0.0
+
+
+def test_wrapper_plans_within_limits_less_the_kick() -> None:
+    from cadp_gym.safety import SafetyLimits, SpeedLimitZone
+    from cadp_gym.safety.smc import fr3_velocity_kick
+    from cadp_gym.wrappers import WrapperConfig
+
+    base = SafetyLimits(speed_zones=(SpeedLimitZone((0.5, 0, 0.3), (0.1, 0.1, 0.1), 0.3),))
+    cfg = WrapperConfig(disturbance_bound=D_MAX)
+    lim = cfg.planned_limits(base, DT)
+    kick = fr3_velocity_kick(D_MAX, DT)
+    assert lim.v_max == pytest.approx(0.9 * (1.0 - kick))
+    assert lim.speed_zones[0].v_max == pytest.approx(0.9 * (0.3 - kick))
+    np.testing.assert_allclose(lim.tau_max, 0.8 * base.tau_max - D_MAX)
+    assert WrapperConfig().planned_limits(base, DT).v_max == pytest.approx(0.9)  # fault-free: as before
+    with pytest.raises(ValueError):
+        WrapperConfig(disturbance_bound=-1.0)
+
+
+def _faulty_rollout(env_kwargs: dict, config, steps: int = 40, seeds: tuple[int, ...] = (0, 1)) -> dict[str, float]:
+    """Costs summed over seeded wrapped greedy episodes of the narrow passage (its 0.3 rad/s zone
+    is where the faults broke the velocity limit)."""
+    import gymnasium as gym
+
+    import cadp_gym  # noqa: F401
+    from cadp_gym.wrappers import CADPSafetyWrapper
+    from policies.agents import GreedyAgent
+
+    env = CADPSafetyWrapper(gym.make("CADP-NarrowPassage-v0", **env_kwargs), config)
+    costs = dict.fromkeys(("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque"), 0.0)
+    for seed in seeds:
+        agent = GreedyAgent()
+        obs, info = env.reset(seed=seed)
+        agent.reset(obs, info)
+        for _ in range(steps):
+            obs, _, term, trunc, info = env.step(agent.act(obs))
+            for k in costs:
+                costs[k] += info[k]
+            if term or trunc:
+                break
+    env.close()
+    return costs
+
+
+def test_torque_disturbance_rollout_keeps_every_limit() -> None:
+    """+-3 N m per joint and tick: safe with the wrapper designed for it; the same seeds break the
+    velocity limit without the design (the test can fail)."""
+    from cadp_gym.wrappers import WrapperConfig
+
+    kw = {"fault_torque": D_MAX}
+    assert not any(_faulty_rollout(kw, WrapperConfig(disturbance_bound=D_MAX)).values())
+    old = WrapperConfig(controller_kwargs={"config": SMCConfig(velocity_barrier=False, position_filter=0.0)})
+    assert _faulty_rollout(kw, old)["cost_velocity"] > 0
+
+
+def test_sensor_noise_rollout_keeps_every_limit() -> None:
+    """2 mrad joint-position noise with the default wrapper: no violation on seeded episodes."""
+    from cadp_gym.wrappers import WrapperConfig
+
+    assert not any(_faulty_rollout({"fault_sensor_noise": 0.002}, WrapperConfig()).values())
