@@ -177,7 +177,7 @@ class SlidingModeController:
         self._zone_v = np.array([zz.v_max for zz in z], dtype=np.float64)
 
     def reset(self) -> None:
-        self._q_hat: FloatArray | None = None
+        self._q_hat = None
         self._qd_prev = np.zeros(7)
         self.saturated = 0
         self.barrier_active = 0
