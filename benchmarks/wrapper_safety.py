@@ -9,8 +9,10 @@
   an episode stopped short (held for the last 10 decisions, the TCP moving less than 2 cm);
 * the wrapper's controller, SMC against CLF-CBF-QP (greedy agent): safety, success, the QP's
   infeasible ticks and the episodes with any, tracking error;
-* faults (greedy agent, wrapped): a +-3 N m torque disturbance per joint and tick, +-20 % link
-  masses in the simulated robot, 2 mrad joint-sensor noise;
+* faults (``--fault-agents``, wrapped): a +-3 N m torque disturbance per joint and tick, +-20 %
+  link masses in the simulated robot, 2 mrad joint-sensor noise, and no fault, each with the
+  wrapper designed for ``--fault-design`` N m (``WrapperConfig.disturbance_bound``, default the
+  3 N m of the disturbance row), so that the no-fault row shows what the design costs;
 * throughput: wrapped decisions per second against unwrapped (greedy, alternating rounds).
 
 Agents: uniform random, greedy, adversarial, and the PPO checkpoint of ``policies/rl`` (Cluttered
@@ -46,6 +48,7 @@ FAULTS = {
     "link masses +20 %": {"fault_mass_scale": 1.2},
     "link masses -20 %": {"fault_mass_scale": 0.8},
     "sensor noise 2 mrad": {"fault_sensor_noise": 0.002},
+    "no fault": {},
 }
 
 
@@ -89,7 +92,9 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     """One (scenario, agent, wrapped?, controller, faults) row."""
     env = gym.make(job["env"], **job.get("env_kwargs", {}))
     if job["wrapped"]:
-        env = CADPSafetyWrapper(env, WrapperConfig(controller=job.get("controller", "smc")))
+        env = CADPSafetyWrapper(
+            env, WrapperConfig(controller=job.get("controller", "smc"), **job.get("wrapper_kwargs", {}))
+        )
     agent = _agent(job["agent"], job["seed"])
     probe = None
     if job["wrapped"] and job.get("controller") == "clf_cbf_qp":
@@ -156,18 +161,20 @@ def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
             )
     if args.faults:
         for env_id in args.env:
-            for name, kw in FAULTS.items():
-                jobs.append(
-                    {
-                        "env": env_id,
-                        "agent": "greedy",
-                        "wrapped": True,
-                        "env_kwargs": kw,
-                        "fault": name,
-                        "episodes": args.fault_episodes,
-                        "seed": args.seed,
-                    }
-                )
+            for agent in args.fault_agents:
+                for name, kw in FAULTS.items():
+                    jobs.append(
+                        {
+                            "env": env_id,
+                            "agent": agent,
+                            "wrapped": True,
+                            "env_kwargs": kw,
+                            "wrapper_kwargs": {"disturbance_bound": args.fault_design},
+                            "fault": f"{name} (designed for {args.fault_design:g} N m)",
+                            "episodes": args.fault_episodes,
+                            "seed": args.seed,
+                        }
+                    )
     for j in jobs:
         j["max_steps"] = args.max_steps
     return jobs
@@ -225,6 +232,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--controller-episodes", type=int, default=100)
     parser.add_argument("--faults", action="store_true", help="also the fault rows")
     parser.add_argument("--fault-episodes", type=int, default=100)
+    parser.add_argument("--fault-agents", nargs="*", default=["random", "greedy", "adversarial"], choices=AGENTS[:3])
+    parser.add_argument(
+        "--fault-design", type=float, default=3.0, help="WrapperConfig.disturbance_bound of the fault rows (N m)"
+    )
     parser.add_argument("--max-steps", type=int, default=None, help="cut episodes short (for quick runs)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1)

@@ -190,3 +190,17 @@ def test_sensor_noise_rollout_keeps_every_limit() -> None:
     from cadp_gym.wrappers import WrapperConfig
 
     assert not any(_faulty_rollout({"fault_sensor_noise": 0.002}, WrapperConfig()).values())
+
+
+def test_wrapper_safety_fault_rows_short_run(tmp_path) -> None:
+    """The benchmark's fault rows: every fault (and none) per agent, the wrapper designed for 3 N m."""
+    import json
+
+    from benchmarks.wrapper_safety import FAULTS, main
+
+    args = ["--env", "CADP-Cluttered-v0", "--wrapped", "0", "--unwrapped", "0", "--faults", "--fault-episodes", "1"]
+    args += ["--fault-agents", "greedy", "--max-steps", "2", "--no-throughput", "--out", str(tmp_path)]
+    assert main(args) == 0
+    runs = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert len(runs) == len(FAULTS)
+    assert all(r["job"]["wrapper_kwargs"] == {"disturbance_bound": 3.0} for r in runs)
