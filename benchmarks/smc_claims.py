@@ -8,6 +8,10 @@ without and with faults (a uniform torque disturbance of +-3 N m per joint and t
 masses in the simulated robot), next to a sphere that the reference passes at 8 cm. It prints,
 per claim, the measured figure and whether the claim holds:
 
+The vector tracker runs twice: with its defaults (``disturbance_bound`` 0, so the +-3 N m is
+outside its stated condition on the wrist) and designed for the 3 N m (switching gain per joint
+``K + (|M^-1| d_max 1)_i``, which makes the condition hold).
+
 1. finite-time reaching within the bound (Eq. 14; for the vector surface, per joint);
 2. ``B >= 0`` after reaching (Eq. 15; here the collision distance minus ``delta_safe``);
 3. exponential tracking (Eq. 16; for the vector surface with its ultimate bound ``Phi / lambda``);
@@ -32,13 +36,14 @@ from cadp_gym.robot import fr3
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.safety import Barriers, ObstacleField, RobotModel, SafetyLimits
 from cadp_gym.safety.control import Controller
-from cadp_gym.safety.smc import SlidingModeController
+from cadp_gym.safety.smc import SlidingModeController, SMCConfig
 from cadp_gym.safety.unified_smc import UnifiedSlidingMode
 from cadp_gym.scene import Obstacle, Scene
 
 __all__ = ["simulate", "check_claims", "main"]
 
 Q0 = np.array(fr3.Q_HOME)
+DESIGN_BOUND = 3.0  # N m: SMCConfig.disturbance_bound of the third controller, the faults' disturbance
 AMP = np.array([0.3, 0.2, 0.2, 0.2, 0.3, 0.2, 0.3])  # rad
 W = 1.0  # rad/s
 
@@ -153,6 +158,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     for faults in (False, True):
         rows.append(check_claims("paper (unified scalar)", UnifiedSlidingMode(), faults))
         rows.append(check_claims("vector SMC (default)", SlidingModeController(), faults))
+        rows.append(
+            check_claims(
+                f"vector SMC (designed for {DESIGN_BOUND:g} N m)",
+                SlidingModeController(SMCConfig(disturbance_bound=DESIGN_BOUND)),
+                faults,
+            )
+        )
     print(
         "| controller | faults | reach time (s) | bound (s) | 1 reaching | min B after (m) | 2 safety | "
         "final error (rad) | 3 tracking |"

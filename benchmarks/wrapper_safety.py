@@ -241,7 +241,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--no-throughput", action="store_true")
     parser.add_argument("--out", type=Path, help="directory for results.json and results.md")
+    parser.add_argument(
+        "--merge", nargs="+", type=Path, help="no runs: one report from these results.json files (split runs)"
+    )
     args = parser.parse_args(argv)
+    if args.merge:
+        outs = [o for path in args.merge for o in json.loads(path.read_text())["runs"]]
+        text = render(outs, None)
+        print(text)
+        if args.out:
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / "results.md").write_text(text)
+        return 0
     jobs = _jobs(args)
     from tqdm import tqdm
 
