@@ -42,11 +42,12 @@ where needed, :math:`\Phi_i = \max(\Phi, K_i\,\Delta t)`, so that the layer's ve
 **The velocity barrier** (last line; ``velocity_barrier``). Over one tick the torque is held, so
 the velocity at the next tick is :math:`\dot q^+ = \dot q + \Delta t\,(\ddot q_{cmd} + M^{-1}d)`,
 and the disturbance moves it by at most :math:`\kappa_i = \Delta t\,(|M^{-1}| d_{max}\mathbf 1)_i`
-per joint, :math:`\lVert\kappa\rVert_2` in norm (the *velocity kick*; 0.24-0.26 rad/s on the FR3 at
+per joint, :math:`\lVert\kappa\rVert_2` in norm (the *velocity kick*; up to 0.29 rad/s on the FR3 at
 3 N m and 250 Hz). The commanded velocity :math:`v = \dot q + \Delta t\,\ddot q_{cmd}` is therefore
 clipped to :math:`|v_i| \le \dot q_{max,i} - \kappa_i` and scaled into :math:`\lVert v\rVert \le
 v_{max}(p) - \lVert\kappa\rVert` (``v_max`` lowered in the speed zone that holds the tool centre
-point :math:`p`), and :math:`\ddot q_{cmd} = (v - \dot q)/\Delta t`. With an exact model and an
+point :math:`p`, each zone grown by the distance :math:`p` can travel in two ticks), and
+:math:`\ddot q_{cmd} = (v - \dot q)/\Delta t`. With an exact model and an
 unsaturated torque, every disturbance within the bound then leaves :math:`\lVert\dot q^+\rVert \le
 v_{max}` and :math:`|\dot q^+_i| \le \dot q_{max,i}`, and, the velocity being affine in time within
 the tick, so does every instant in between. Sensor noise on the joint positions only enters
@@ -89,6 +90,9 @@ __all__ = ["SMCConfig", "SlidingModeController", "disturbance_acceleration", "fr
 
 FloatArray = NDArray[np.float64]
 _TCP_REACH = fr3.FLANGE_D + fr3.TCP_OFFSET  # m, the tool centre point along frame 7's z
+# m: bounds each column norm of the tool centre point's Jacobian (0.94 m, the largest over 2000
+# random configurations), so the point moves at most _LEVER ||qdot||_1 m/s
+_LEVER = 1.0
 
 
 @dataclass(frozen=True)
@@ -138,7 +142,7 @@ def fr3_velocity_kick(d_max: float, dt: float, samples: int = 64) -> float:
     r"""The FR3's velocity kick :math:`\Delta t\,\lVert |\hat M^{-1}(q)|\, d_{max}\mathbf 1\rVert_2`
     (rad/s), its largest over ``Q_HOME`` and ``samples`` configurations drawn uniformly in the
     joint limits (seed 0): the velocity margin a plan needs so that the controller's per-tick
-    barrier, which uses the exact figure at the current ``q``, rarely binds. 0.25 rad/s at 3 N m
+    barrier, which uses the exact figure at the current ``q``, rarely binds. 0.28 rad/s at 3 N m
     and 4 ms (the wrist's inertia varies little with ``q``)."""
     if d_max == 0.0:
         return 0.0
@@ -186,15 +190,18 @@ class SlidingModeController:
         self.sigma = np.zeros(7)
         self.gain = np.full(7, self.config.K)
 
-    def speed_limit(self, q: FloatArray) -> float:
-        """``v_max`` (rad/s) at the tool centre point of ``q`` ``(7,)``, with the speed zones."""
+    def speed_limit(self, q: FloatArray, qd: FloatArray | None = None) -> float:
+        """``v_max`` (rad/s) at the tool centre point of ``q`` ``(7,)``, with the speed zones; with
+        ``qd`` ``(7,)``, each zone grown by the distance the point can travel in two ticks,
+        ``2 dt _LEVER ||qd||_1``, so that a zone entered during the coming tick already counts."""
         if not len(self._zone_v):
             return self.limits.v_max
         t = self.terms
         pin.forwardKinematics(t.model, t.data, q)
         frame = t.data.oMi[7]
         p = frame.translation + _TCP_REACH * frame.rotation[:, 2]
-        inside = np.all(np.abs(p - self._zone_c) <= self._zone_h, axis=1)
+        grow = 0.0 if qd is None else 2.0 * self.config.dt * _LEVER * float(np.abs(qd).sum())
+        inside = np.all(np.abs(p - self._zone_c) <= self._zone_h + grow, axis=1)
         return float(min(self.limits.v_max, *self._zone_v[inside])) if inside.any() else self.limits.v_max
 
     def __call__(
@@ -262,11 +269,11 @@ class SlidingModeController:
         v = qd + dt * a
         keep = 1.0 - self.config.barrier_margin
         if acc_d is None:
-            box, radius = keep * self.limits.qd_max, keep * self.speed_limit(q)
+            box, radius = keep * self.limits.qd_max, keep * self.speed_limit(q, qd)
         else:
             kick = dt * acc_d
             box = np.maximum(keep * self.limits.qd_max - kick, 0.0)
-            radius = max(keep * self.speed_limit(q) - float(np.sqrt(kick @ kick)), 0.0)
+            radius = max(keep * self.speed_limit(q, qd) - float(np.sqrt(kick @ kick)), 0.0)
         changed = False
         if np.any(np.abs(v) > box):
             v = np.clip(v, -box, box)

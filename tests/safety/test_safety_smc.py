@@ -204,3 +204,42 @@ def test_wrapper_safety_fault_rows_short_run(tmp_path) -> None:
     runs = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert len(runs) == len(FAULTS)
     assert all(r["job"]["wrapper_kwargs"] == {"disturbance_bound": 3.0} for r in runs)
+
+
+def test_speed_zone_counts_from_where_the_tool_can_be_next_tick() -> None:
+    """A zone just ahead of the tool centre point: its limit applies once the point can reach it
+    within two ticks at the current joint speed, and not at rest."""
+    from cadp_gym.robot import fr3
+    from cadp_gym.robot.kinematics import tcp_position
+    from cadp_gym.safety import SafetyLimits, SpeedLimitZone
+
+    q = np.array(fr3.Q_HOME)
+    p = tcp_position(q)
+    half = 0.05
+    zone = SpeedLimitZone(tuple(p + np.array([half + 0.002, 0.0, 0.0])), (half, half, half), 0.3)  # 2 mm away
+    ctrl = SlidingModeController(limits=SafetyLimits(speed_zones=(zone,)))
+    assert ctrl.speed_limit(q) == 1.0 and ctrl.speed_limit(q, np.zeros(7)) == 1.0
+    assert ctrl.speed_limit(q, np.full(7, 0.05)) == 0.3  # 2 * 4 ms * 1 m * 0.35 rad/s = 2.8 mm
+    inside = SlidingModeController(limits=SafetyLimits(speed_zones=(SpeedLimitZone(tuple(p), (half,) * 3, 0.3),)))
+    assert inside.speed_limit(q) == 0.3
+
+
+def test_narrow_passage_zone_entry_regression() -> None:
+    """Seed 16 of the benchmark's greedy narrow-passage row entered the slow zone within a control
+    tick at 0.305 rad/s (decision 18) before the zone counted from the next tick's reach."""
+    import gymnasium as gym
+
+    import cadp_gym  # noqa: F401
+    from cadp_gym.wrappers import CADPSafetyWrapper
+    from policies.agents import GreedyAgent
+
+    env = CADPSafetyWrapper(gym.make("CADP-NarrowPassage-v0"))
+    agent = GreedyAgent()
+    obs, info = env.reset(seed=16)
+    agent.reset(obs, info)
+    for _ in range(25):
+        obs, _, term, trunc, info = env.step(agent.act(obs))
+        assert info["cost_velocity"] == 0.0
+        if term or trunc:
+            break
+    env.close()
