@@ -179,7 +179,13 @@ def run_attempt(seed: int, env: Any | None = None, planner_config: PlannerConfig
 
 
 def _attempt_in_worker(seed: int) -> Attempt:
-    return run_attempt(seed)
+    """:func:`run_attempt`, an exception recorded as the seed's failure (deterministic, so a
+    resumed run does not stop at the same seed again)."""
+    t0 = time.perf_counter()
+    try:
+        return run_attempt(seed)
+    except Exception as e:
+        return _fail(seed, f"error: {type(e).__name__}: {e}", math.nan, t0)
 
 
 # ------------------------------------------------------------------ shards (resume)
@@ -193,20 +199,30 @@ def _write_shard(dir_: Path, a: Attempt) -> None:
     tmp = dir_ / f".tmp_{a.seed}_{os.getpid()}.npz"
     with open(tmp, "wb") as f:
         np.savez(f, allow_pickle=False, **{"meta": np.array(json.dumps(meta)), **a.arrays})
+        f.flush()
+        os.fsync(f.fileno())  # a crash leaves the old file or the whole new one, never a torn one
     os.replace(tmp, _shard(dir_, a.seed))
 
 
-def _read_shard(path: Path) -> Attempt | None:
+_KEPT_KEYS = ("actions", "rewards", "terminations", "truncations", "plan", "goal", "goal_q", "scene")
+
+
+def _read_shard(path: Path, seed: int) -> Attempt | None:
+    """The attempt in ``path``, or None (the attempt is then made again) for a file that is torn,
+    foreign, of another seed or missing a kept episode's arrays."""
     try:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
             arrays = {k: z[k] for k in z.files if k != "meta"}
-        return Attempt(
+        a = Attempt(
             int(meta["seed"]), bool(meta["kept"]), str(meta["reason"]), float(meta["planning_time_s"]),
             float(meta["wall_s"]), int(meta["steps"]), arrays,
         )  # fmt: skip
-    except (OSError, ValueError, KeyError, json.JSONDecodeError):
-        return None  # a torn or foreign file: the attempt is made again
+    except Exception:  # zipfile.BadZipFile, EOFError, zlib.error, OSError, ValueError, KeyError, ...
+        return None
+    if a.seed != seed or (a.kept and any(k not in arrays for k in _KEPT_KEYS)):
+        return None
+    return a
 
 
 @contextmanager
@@ -263,6 +279,7 @@ def collect(
     overwrite: bool = False,
     progress: bool = True,
     command: Sequence[str] | None = None,
+    allow_evaluation_seeds: bool = False,
 ) -> CollectionSummary:
     """Collect ``episodes`` kept demonstrations of ``env_id`` into the Minari dataset
     ``dataset_id`` under the root ``out`` (see the module docstring).
@@ -272,6 +289,9 @@ def collect(
             :class:`~cadp_gym.exceptions.DatasetError` (the shards stay for a resumed run).
         restart: discard the shards of an earlier run of this dataset.
         overwrite: replace an existing dataset of that id.
+        allow_evaluation_seeds: accept ``seed < TRAINING_SEED`` (the benchmarks' layouts); the
+            dataset is then marked ``split: "evaluation"`` and ``load_demonstrations(split="train")``
+            refuses it.
 
     Raises:
         DatasetMismatchError: ``env_id`` is not a training scenario.
@@ -283,6 +303,11 @@ def collect(
         raise DatasetMismatchError(f"{env_id!r} is not a training scenario{held}; collect one of {TRAINING_ENV_IDS}")
     if episodes < 1 or workers < 1:
         raise ValueError(f"episodes and workers must be >= 1, got {episodes}, {workers}")
+    if seed < TRAINING_SEED and not allow_evaluation_seeds:
+        raise DatasetMismatchError(
+            f"seed {seed} < {TRAINING_SEED}: the benchmarks evaluate on those layouts; pass "
+            "allow_evaluation_seeds=True (--allow-evaluation-seeds) for an evaluation-only dataset"
+        )
     tic = time.perf_counter()
     root = Path(out).resolve()
     dataset_id = dataset_id or default_dataset_id(env_id)
@@ -292,23 +317,35 @@ def collect(
     target = dataset_path(dataset_id, root)
     if target.exists() and not overwrite:
         raise DatasetError(f"dataset {dataset_id!r} exists at {target}; pass overwrite=True (--overwrite)")
-    settings = {"env_id": env_id, "env_kwargs": env_kwargs, "planner": dataclasses.asdict(cfg), "seed": seed}
+    version = code_version()
+    settings = {
+        "env_id": env_id, "env_kwargs": env_kwargs, "planner": dataclasses.asdict(cfg), "seed": seed,
+        "commit": version["git"],
+    }  # fmt: skip
     shards = root / ".collect" / dataset_id.replace("/", "__")
     if restart and shards.exists():
         shutil.rmtree(shards)
     shards.mkdir(parents=True, exist_ok=True)
     settings_file = shards / "settings.json"
     if settings_file.exists():
-        if json.loads(settings_file.read_text()) != json.loads(json.dumps(settings)):
-            raise DatasetError(f"{shards} holds shards of other settings; pass restart=True (--restart)")
+        try:
+            old = json.loads(settings_file.read_text())
+        except (OSError, ValueError) as e:
+            raise DatasetError(f"{settings_file} is unreadable ({e}); pass restart=True (--restart)") from e
+        if old != json.loads(json.dumps(settings)):
+            raise DatasetError(
+                f"{shards} holds shards of other settings or another commit; pass restart=True (--restart)"
+            )
     else:
-        settings_file.write_text(json.dumps(settings, indent=1))
+        tmp = settings_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(settings, indent=1))
+        os.replace(tmp, settings_file)
 
     seeds = list(range(seed, seed + max_attempts))
     done: dict[int, Attempt] = {}
     for s in seeds:
         p = _shard(shards, s)
-        if p.exists() and (a := _read_shard(p)) is not None:
+        if p.exists() and (a := _read_shard(p, s)) is not None:
             done[s] = a
 
     def prefix() -> tuple[list[Attempt], int]:
@@ -330,6 +367,8 @@ def collect(
     pending = [s for s in seeds if s not in done]
     if n_kept < episodes and pending:
         init = (env_id, env_kwargs, dataclasses.asdict(cfg))
+        if workers > 1:  # a bad env or planner setting fails here, not as respawning workers
+            _worker_init(*init)
         pool = mp.get_context("spawn").Pool(workers, _worker_init, init) if workers > 1 else None
         try:
             if pool is None:
@@ -360,7 +399,8 @@ def collect(
     for a in used:  # grouped by kind: the figures in a reason ("needs 65 waypoints") vary
         kind = re.sub(r"\d+(\.\d+)?", "#", a.reason)
         reasons[kind] = reasons.get(kind, 0) + 1
-    _write_dataset(root, target, dataset_id, env_id, env_kwargs, cfg, seed, used, kept, command)
+    split = "train" if seed >= TRAINING_SEED else "evaluation"
+    _write_dataset(root, target, dataset_id, env_id, env_kwargs, cfg, seed, used, kept, command, split)
     wall = time.perf_counter() - tic
     plan_times = np.array([a.planning_time_s for a in used])
     return CollectionSummary(
@@ -381,6 +421,7 @@ def _write_dataset(
     used: list[Attempt],
     kept: list[Attempt],
     command: Sequence[str] | None,
+    split: str,
 ) -> None:
     import gymnasium as gym
     import minari
@@ -443,7 +484,7 @@ def _write_dataset(
                 "seeds": [a.seed for a in kept],
                 "attempted": len(used),
                 "kept": len(kept),
-                "split": "train",
+                "split": split,
                 "training_env_ids": list(TRAINING_ENV_IDS),
                 "held_out_env_ids": list(HELD_OUT_ENV_IDS),
             }
@@ -473,6 +514,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-attempts", type=int, default=None, help="seeds tried at most (default 2N + 20)")
     p.add_argument("--time-budget", type=float, default=None, help="planner search budget per attempt (s)")
     p.add_argument("--restart", action="store_true", help="discard the shards of an earlier run")
+    p.add_argument(
+        "--allow-evaluation-seeds", action="store_true", help=f"accept --seed < {TRAINING_SEED} (evaluation-only data)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
@@ -482,9 +526,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         s = collect(
             args.env, args.episodes, args.out, dataset_id=args.dataset_id, seed=args.seed, workers=args.workers,
             planner_config=cfg, max_attempts=args.max_attempts, restart=args.restart, overwrite=args.overwrite,
-            progress=not args.quiet, command=cmd,
+            progress=not args.quiet, command=cmd, allow_evaluation_seeds=args.allow_evaluation_seeds,
         )  # fmt: skip
-    except DatasetError as e:
+    except (DatasetError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     lo_hi = _wilson(s.kept, s.attempted)

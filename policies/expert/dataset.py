@@ -158,6 +158,37 @@ def _array(meta: dict[str, Any], key: str, shape: tuple[int | None, ...], where:
     return a
 
 
+def _check_episode(
+    where: str,
+    obs: dict[str, NDArray[Any]],
+    actions: NDArray[np.float32],
+    rewards: FloatArray,
+    plan: FloatArray,
+    goal: FloatArray,
+    terminations: NDArray[Any],
+) -> None:
+    """The consistency of one kept episode: finite arrays of the env's shapes, a chunk action per
+    step, the plan starting where the episode started, the goal observed, the last step terminal."""
+    T = len(rewards)
+    shapes = {"qpos": (7,), "qvel": (7,), "ee_pos": (3,), "goal": (3,)}
+    for key, shape in shapes.items():
+        if obs[key].shape[1:] != shape:
+            raise DatasetFormatError(f"{where}: observations[{key!r}] of shape {obs[key].shape}, not (T + 1, *{shape})")
+    if obs["obstacles"].ndim != 3 or obs["obstacle_mask"].shape != obs["obstacles"].shape[:2]:
+        raise DatasetFormatError(f"{where}: obstacles {obs['obstacles'].shape} and mask {obs['obstacle_mask'].shape}")
+    if actions.ndim != 3 or actions.shape[0] != T or actions.shape[2] != 7:
+        raise DatasetFormatError(f"{where}: actions of shape {actions.shape}, not ({T}, H, 7)")
+    arrays = [*(obs[k] for k in OBSERVATION_KEYS), actions, rewards]
+    if not all(np.all(np.isfinite(a)) for a in arrays) or np.any(np.abs(actions) > 1.0):
+        raise DatasetFormatError(f"{where}: non-finite observations, actions or rewards, or actions outside [-1, 1]")
+    if len(plan) < 2 or not np.allclose(plan[0], obs["qpos"][0], atol=1e-9):
+        raise DatasetFormatError(f"{where}: the plan does not start at the episode's first configuration")
+    if not np.allclose(goal, obs["goal"][0], atol=1e-9):
+        raise DatasetFormatError(f"{where}: the goal differs from the observed goal")
+    if T == 0 or not bool(terminations[-1]):
+        raise DatasetFormatError(f"{where}: a kept episode ends in success (terminated), this one does not")
+
+
 def load_demonstrations(
     dataset: str | os.PathLike[str],
     root: str | os.PathLike[str] | None = None,
@@ -208,7 +239,13 @@ def load_demonstrations(
             f"{path}: {ds_env!r} is an evaluation-only scenario (held out: {HELD_OUT_ENV_IDS}); "
             "load it with split='any' to evaluate, never to train"
         )
+    if split == "train" and cadp.get("split") != "train":
+        raise DatasetMismatchError(
+            f"{path}: collected on evaluation seeds (split {cadp.get('split')!r}); load it with split='any'"
+        )
     dt = float(cadp.get("dt", 0.1))
+    if len(episodes) != cadp.get("kept"):
+        raise DatasetFormatError(f"{path}: {len(episodes)} episodes, the metadata says {cadp.get('kept')} were kept")
     demos = []
     for k, (ep, em) in enumerate(zip(episodes, episode_meta, strict=True)):
         where = f"{path} episode {k}"
@@ -227,20 +264,33 @@ def load_demonstrations(
             scene = Scene.from_json(str(em["cadp_scene"]))
         except (ValueError, TypeError) as e:
             raise DatasetFormatError(f"{where}: cadp_scene is not a scene ({e})") from e
+        observations = {key: np.asarray(obs[key]) for key in OBSERVATION_KEYS}
+        actions = np.asarray(ep["actions"], dtype=np.float32)
+        rewards = np.asarray(ep["rewards"], dtype=np.float64)
+        plan = _array(em, "cadp_plan", (None, 7), where)
+        goal = _array(em, "cadp_goal", (3,), where)
+        _check_episode(where, observations, actions, rewards, plan, goal, np.asarray(ep["terminations"]))
+        try:
+            planning_time = float(em["cadp_planning_time_s"])
+        except (TypeError, ValueError) as e:
+            raise DatasetFormatError(f"{where}: cadp_planning_time_s is not a number") from e
         demos.append(
             Demonstration(
                 env_id=ds_env,
                 seed=int(em["seed"]),
                 scene=scene,
-                goal=_array(em, "cadp_goal", (3,), where),
-                plan=_array(em, "cadp_plan", (None, 7), where),
+                goal=goal,
+                plan=plan,
                 dt=dt,
                 goal_q=_array(em, "cadp_goal_q", (7,), where),
-                planning_time_s=float(em["cadp_planning_time_s"]),
-                observations={key: np.asarray(obs[key]) for key in OBSERVATION_KEYS},
-                actions=np.asarray(ep["actions"], dtype=np.float32),
-                rewards=np.asarray(ep["rewards"], dtype=np.float64),
+                planning_time_s=planning_time,
+                observations=observations,
+                actions=actions,
+                rewards=rewards,
             )
         )
+    seeds = [d.seed for d in demos]
+    if len(set(seeds)) != len(seeds) or seeds != list(cadp.get("seeds", seeds)):
+        raise DatasetFormatError(f"{path}: the episodes' seeds are repeated or differ from the metadata's list")
     dataset_id = str(meta.get("dataset_id", path.name))
     return DemonstrationSet(dataset_id, path, ds_env, cadp, tuple(demos), _identity(dataset_id, demos))

@@ -14,7 +14,7 @@ import cadp_gym
 from cadp_gym.exceptions import DatasetError, DatasetFormatError, DatasetMismatchError, DatasetNotFoundError
 from cadp_gym.robot.kinematics import tcp_position
 from policies.expert import collect as collect_mod
-from policies.expert.collect import collect, default_dataset_id, main
+from policies.expert.collect import TRAINING_SEED, collect, default_dataset_id, main
 from policies.expert.dataset import FORMAT, load_demonstrations
 
 pytest.importorskip("minari")
@@ -104,7 +104,9 @@ def test_refusals(collected: Path, tmp_path: Path) -> None:
         collect(ENV, 2, collected, progress=False)
     shutil.copytree(collected / ".collect", tmp_path / ".collect")
     with pytest.raises(DatasetError, match="other settings"):
-        collect(ENV, 2, tmp_path, seed=5, progress=False)
+        collect(ENV, 2, tmp_path, seed=TRAINING_SEED + 5, progress=False)
+    with pytest.raises(DatasetMismatchError, match="evaluate on those layouts"):
+        collect(ENV, 2, tmp_path / "eval", seed=0, progress=False)
     with pytest.raises(ValueError):
         collect(ENV, 0, tmp_path, progress=False)
 
@@ -141,6 +143,16 @@ def test_loading_validates(collected: Path, tmp_path: Path) -> None:
         f["episode_1"].attrs["cadp_plan"] = np.full((50, 6), 0.0)
     with pytest.raises(DatasetFormatError, match="cadp_plan must be a finite array"):
         load_demonstrations(ds)
+    with h5py.File(h5, "a") as f:
+        f["episode_1"].attrs["cadp_plan"] = np.asarray(f["episode_0"].attrs["cadp_plan"])
+    with pytest.raises(DatasetFormatError, match="does not start"):
+        load_demonstrations(ds)  # another episode's plan
+    with h5py.File(h5, "a") as f:
+        del f["episode_1"].attrs["cadp_plan"]
+        for k, v in f["episode_0"].attrs.items():
+            f["episode_1"].attrs[k] = v  # a copied episode header
+    with pytest.raises(DatasetFormatError):
+        load_demonstrations(ds)
     data = h5.read_bytes()
     h5.write_bytes(data[: len(data) // 3])  # a torn copy
     with pytest.raises(DatasetFormatError, match="cannot be read"):
@@ -176,3 +188,41 @@ def test_the_bundled_datasets_load_and_replay(dataset_id: str, env_id: str, n: i
     assert d.scene == env.unwrapped.scene
     np.testing.assert_allclose(d.start, obs["qpos"])
     env.close()
+
+
+def test_a_corrupted_array_is_refused(collected: Path, tmp_path: Path) -> None:
+    import h5py
+
+    ds = _copy(collected, tmp_path)
+    with h5py.File(ds / "data" / "main_data.hdf5", "a") as f:
+        a = f["episode_0"]["actions"]
+        x = a[()]
+        x[0, 0, 0] = np.nan
+        del f["episode_0"]["actions"]
+        f["episode_0"].create_dataset("actions", data=x)
+    with pytest.raises(DatasetFormatError, match="non-finite"):
+        load_demonstrations(ds)
+
+
+def test_torn_shards_and_worker_errors_are_attempts_again_or_recorded(
+    collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = tmp_path / "root"
+    shutil.copytree(collected / ".collect", root / ".collect")
+    shards = sorted((root / ".collect").glob("*/seed_*.npz"))
+    data = shards[0].read_bytes()
+    shards[0].write_bytes(data[: len(data) // 2])  # torn by a crash: made again, not a crash
+    shards[1].write_bytes(b"")
+    calls: list[int] = []
+    real = collect_mod.run_attempt
+
+    def flaky(seed: int, *a: object, **k: object) -> collect_mod.Attempt:
+        calls.append(seed)
+        if seed == TRAINING_SEED + 1:
+            raise RuntimeError("planner blew up")
+        return real(seed)
+
+    monkeypatch.setattr(collect_mod, "run_attempt", flaky)
+    s = collect(ENV, 2, root, progress=False)
+    assert calls[:2] == [TRAINING_SEED, TRAINING_SEED + 1]
+    assert s.kept == 2 and s.reasons.get("error: RuntimeError: planner blew up") == 1
