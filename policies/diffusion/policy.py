@@ -58,7 +58,9 @@ def make_schedulers(config: DiffusionConfig) -> tuple[Any, Any]:
         prediction_type=config.prediction_type,
         clip_sample=config.clip_sample,
     )
-    ddim: Any = DDIMScheduler.from_config(ddpm.config)
+    # "trailing" spacing: the first DDIM step is at t = T - 1 (pure noise, as sampled), not at the
+    # "leading" default's T - T/n (there sqrt(abar) = 0.14 for T = 100, n = 10).
+    ddim: Any = DDIMScheduler.from_config(ddpm.config, timestep_spacing="trailing")
     ddim.set_timesteps(config.num_inference_steps)
     return ddpm, ddim
 

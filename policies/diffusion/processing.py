@@ -79,8 +79,11 @@ class RangeNormalizer:
 
     @property
     def scale(self) -> FloatArray:
-        """:math:`s = \\max(u - l, \\epsilon)` ``(F,)``."""
-        return np.maximum(self.high - self.low, _EPS)
+        """:math:`s = u - l`, or 2 where the range is below :math:`\\epsilon` ``(F,)``: a feature
+        that was constant in training keeps its value ``-1`` and moves one for one away from it
+        (a scale of :math:`\\epsilon` would turn a 1 cm change at test time into 20,000)."""
+        r = self.high - self.low
+        return np.where(r < _EPS, 2.0, r)
 
     def _check(self, shape: tuple[int, ...]) -> None:
         if not shape or shape[-1] != self.dim:

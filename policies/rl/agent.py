@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,12 @@ class SB3Agent:
         if not p.is_file():
             raise FileNotFoundError(f"no stable-baselines3 checkpoint at {p}")
         meta_file = p.with_suffix(".json")
+        if not meta_file.is_file():
+            warnings.warn(
+                f"SB3Agent: no {meta_file.name} next to the model; observations are not normalised",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         norm = json.loads(meta_file.read_text()).get("observation_normalization") if meta_file.is_file() else None
         return cls(algos[algo].load(p, device="cpu"), norm)
 

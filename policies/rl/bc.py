@@ -70,15 +70,18 @@ def pretrain(
     seed: int = 0,
     progress: bool = True,
 ) -> list[float]:
-    """Fit ``model.policy`` (an SB3 actor-critic) to the pairs by negative log-likelihood; the
-    observations must already be standardised as the policy will see them. Returns the mean loss
-    of each epoch."""
+    """Fit ``model.policy`` (an SB3 actor-critic) to the pairs by negative log-likelihood (every
+    parameter but the action distribution's ``log_std``); the observations must already be
+    standardised as the policy will see them. Returns the mean loss of each epoch."""
     policy = model.policy
     gen = torch.Generator().manual_seed(seed)
     n = len(actions)
     t_obs = {k: torch.as_tensor(np.asarray(v), dtype=torch.float32) for k, v in obs.items()}
     t_act = torch.as_tensor(actions, dtype=torch.float32)
-    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    # The Gaussian's log_std stays as configured: fitted to a deterministic expert it would fall
+    # without bound and leave PPO nothing to explore with.
+    params = [p for name, p in policy.named_parameters() if name != "log_std"]
+    opt = torch.optim.Adam(params, lr=lr)
     losses = []
     policy.set_training_mode(True)
     for _ in tqdm(range(epochs), desc="behaviour cloning", unit="epoch", disable=not progress):

@@ -40,6 +40,8 @@ def test_expert_pairs_are_the_plans_steps(root: Path) -> None:
 
 
 def test_cloning_lowers_the_loss_and_the_checkpoint_normalises(root: Path, tmp_path: Path) -> None:
+    from stable_baselines3 import PPO
+
     from policies.rl.agent import SB3Agent
     from policies.rl.train import train
 
@@ -49,6 +51,8 @@ def test_cloning_lowers_the_loss_and_the_checkpoint_normalises(root: Path, tmp_p
     assert isinstance(bc, dict)
     first, last = bc["loss_first_last"]
     assert last < first
+    model = PPO.load(out, device="cpu")
+    np.testing.assert_allclose(model.policy.log_std.detach().numpy(), 0.0)  # train()'s log_std_init
     saved = json.loads(out.with_suffix(".json").read_text())
     norm = saved["observation_normalization"]
     agent = SB3Agent.load(out, "ppo")
