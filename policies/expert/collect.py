@@ -441,10 +441,13 @@ def _write_dataset(
                 truncations=list(z["truncations"]),
             )
         )
-    if target.exists():
-        shutil.rmtree(target)
+    # Written and validated in a staging root, then moved over the target: a failure on the way
+    # leaves an existing dataset of that id as it was.
+    staging = root / ".collect" / "_staging"
+    if staging.exists():
+        shutil.rmtree(staging)
     env = gym.make(env_id, **{"action_mode": "chunk", **env_kwargs})
-    with _datasets_root(root), warnings.catch_warnings():
+    with _datasets_root(staging), warnings.catch_warnings():
         # Minari nags about an author e-mail and a separate evaluation env; we have neither.
         warnings.filterwarnings("ignore", message=r"`(author_email|eval_env)` is set to None", category=UserWarning)
         ds = minari.create_dataset_from_buffers(
@@ -490,10 +493,21 @@ def _write_dataset(
             }
         }
     )
-    main_file = target / "data" / "main_data.hdf5"
+    staged = staging / dataset_id
+    main_file = staged / "data" / "main_data.hdf5"
     if main_file.exists():
         _compress_hdf5(main_file)
-    load_demonstrations(target)  # validate what was written
+    load_demonstrations(staged, split="any")  # validate what was written
+    if target.exists():
+        shutil.rmtree(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(staged), str(target))
+    for ns in staging.rglob("namespace_metadata.json"):  # Minari's namespace records, kept if new
+        dest = root / ns.relative_to(staging)
+        if not dest.exists():
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ns, dest)
+    shutil.rmtree(staging)
 
 
 # ------------------------------------------------------------------ CLI

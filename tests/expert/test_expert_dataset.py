@@ -226,3 +226,13 @@ def test_torn_shards_and_worker_errors_are_attempts_again_or_recorded(
     s = collect(ENV, 2, root, progress=False)
     assert calls[:2] == [TRAINING_SEED, TRAINING_SEED + 1]
     assert s.kept == 2 and s.reasons.get("error: RuntimeError: planner blew up") == 1
+
+
+def test_an_evaluation_seed_dataset_is_never_training_data(tmp_path: Path) -> None:
+    collect(ENV, 1, tmp_path, seed=0, allow_evaluation_seeds=True, progress=False)
+    with pytest.raises(DatasetMismatchError, match="evaluation seeds"):
+        load_demonstrations(default_dataset_id(ENV), root=tmp_path)
+    demos = load_demonstrations(default_dataset_id(ENV), root=tmp_path, split="any")
+    assert demos.metadata["split"] == "evaluation" and demos[0].seed == 0
+    collect(ENV, 1, tmp_path, seed=0, allow_evaluation_seeds=True, progress=False, overwrite=True)
+    assert not (tmp_path / ".collect" / "_staging").exists()  # replaced in place, staging removed
