@@ -235,6 +235,11 @@ class DiffusionAgent:
         self._obstacles: tuple[FloatArray, FloatArray] | None = None
         self.replans = 0
 
+    @property
+    def sampled_plan(self) -> FloatArray | None:
+        """The plan ``(H, 7)`` of the last sampling (a new array object at every re-plan), or None."""
+        return self._plan
+
     def _replan(self, obs: Observation) -> None:
         u = getattr(self.env, "unwrapped", self.env)
         bar = Barriers(self.model, ObstacleField(u.scene), getattr(u, "safety_limits", self.limits))

@@ -282,3 +282,12 @@ def test_cli_trains_on_a_minari_expert_dataset(
     policy, _, _ = load_checkpoint(out)
     assert policy.dataset_id.startswith("cadp/cluttered-expert-v0@") and policy.dataset_id.endswith("[:2]")
     capsys.readouterr()
+
+    from benchmarks import diffusion_policy
+
+    bench = tmp_path / "bench"
+    argv = [str(out), "--env", "CADP-Cluttered-v0", "--episodes", "1", "--max-steps", "3", "--out", str(bench)]
+    assert diffusion_policy.main(argv) == 0
+    rows = json.loads((bench / "results.json").read_text())
+    assert [r["mode"] for r in rows] == ["nominal", "wrapped"]
+    assert all(r["raw_plans"] >= 1 and 0.0 <= r["raw_plans_unsafe"] <= 1.0 for r in rows)

@@ -1,0 +1,161 @@
+"""Trained diffusion policies in the envs: success, safety, the raw plans' violations, inference.
+
+``python -m benchmarks.diffusion_policy CKPT [CKPT ...] --episodes 100 --out out/diffusion_policy``
+runs, for each checkpoint, scenario (``--env``, default Cluttered and narrow passage) and
+execution mode, ``--episodes`` episodes (seeds ``seed + i``, far below the training seeds of
+:mod:`policies.expert.collect`) of :class:`policies.diffusion.DiffusionAgent` in
+``action_mode="chunk"`` (a new plan every ``--replan-every`` decisions and when the scene changes):
+
+* ``nominal``: the plan goes to the env's computed-torque controller as it is;
+* ``wrapped``: through :class:`cadp_gym.wrappers.CADPSafetyWrapper`.
+
+Each raw plan the policy samples is also checked by :class:`cadp_gym.safety.BatchVerifier`
+against the env's limits at the env time it was sampled: ``raw plans unsafe`` is the fraction
+that violates any barrier somewhere (the paper's claim that CBF-informed training makes the
+raw plans safer is this column, vanilla against CADP). Writes ``results.json`` and ``results.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+
+import cadp_gym  # noqa: F401
+from cadp_gym.evaluation import evaluate, wilson_interval
+from cadp_gym.safety.verify import BatchVerifier
+from cadp_gym.wrappers import CADPSafetyWrapper
+
+__all__ = ["main", "run"]
+
+ENVS = ("CADP-Cluttered-v0", "CADP-NarrowPassage-v0")
+MODES = ("nominal", "wrapped")
+
+
+class _CheckedAgent:
+    """A :class:`DiffusionAgent` whose every sampled plan is verified on the side (counted, not
+    changed)."""
+
+    def __init__(self, agent: Any, env: gym.Env[Any, Any]) -> None:
+        self.agent = agent
+        self.env = env
+        self.plans = 0
+        self.unsafe = 0
+        self._last: int | None = None
+
+    def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
+        self.agent.reset(obs, info)
+        self._check()
+
+    def act(self, obs: dict[str, Any]) -> Any:
+        a = self.agent.act(obs)
+        self._check()
+        return a
+
+    def _check(self) -> None:
+        plan = self.agent.sampled_plan
+        if plan is None or id(plan) == self._last:
+            return
+        self._last = id(plan)
+        u: Any = self.env.unwrapped
+        v = BatchVerifier(u.scene, limits=u.safety_limits, t0=float(u.time))
+        self.plans += 1
+        self.unsafe += not bool(v.verify(np.asarray(plan), u.config.dt).safe[0])
+
+
+def run(
+    ckpt: str,
+    env_id: str,
+    mode: str,
+    episodes: int,
+    seed: int = 0,
+    replan_every: int = 25,
+    max_steps: int | None = None,
+) -> dict[str, Any]:
+    """One row: the checkpoint's agent in ``env_id`` executed ``mode``-ly."""
+    from policies.diffusion import DiffusionAgent, load_checkpoint
+
+    policy, _, _ = load_checkpoint(ckpt)
+    env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
+    if mode == "wrapped":
+        env = CADPSafetyWrapper(env)
+    agent = _CheckedAgent(DiffusionAgent(policy, env, replan_every=replan_every, seed=seed), env)
+    res = evaluate(env, agent, episodes, seed=seed, max_steps=max_steps)
+    env.close()
+    n = len(res.episodes)
+    ok = sum(not e.any_violation for e in res.episodes)
+    won = sum(e.success for e in res.episodes)
+    return {
+        "checkpoint": ckpt,
+        "env": env_id,
+        "mode": mode,
+        "episodes": n,
+        "success": won / n,
+        "success_ci": wilson_interval(won, n),
+        "safety": ok / n,
+        "safety_ci": wilson_interval(ok, n),
+        "collision_episodes": sum(e.collisions > 0 for e in res.episodes) / n,
+        "stopped_short": sum(e.stopped_short for e in res.episodes) / n,
+        "raw_plans": agent.plans,
+        "raw_plans_unsafe": agent.unsafe / max(agent.plans, 1),
+        "inference_ms_mean": float(np.mean([e.inference_ms_mean for e in res.episodes])),
+        "inference_ms_max": float(np.max([e.inference_ms_max for e in res.episodes])),
+    }
+
+
+def _markdown(rows: list[dict[str, Any]]) -> str:
+    def pct(x: float) -> str:
+        return f"{100 * x:.1f}"
+
+    out = [
+        "| checkpoint | env | execution | episodes | success % [95% CI] | safety % [95% CI] | collision % | "
+        "stopped short % | raw plans | raw plans unsafe % | inference ms (mean / max per decision) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {Path(r['checkpoint']).name} | {r['env']} | {r['mode']} | {r['episodes']} | {pct(r['success'])} "
+            f"[{pct(r['success_ci'][0])}-{pct(r['success_ci'][1])}] | {pct(r['safety'])} "
+            f"[{pct(r['safety_ci'][0])}-{pct(r['safety_ci'][1])}] | {pct(r['collision_episodes'])} | "
+            f"{pct(r['stopped_short'])} | {r['raw_plans']} | {pct(r['raw_plans_unsafe'])} | "
+            f"{r['inference_ms_mean']:.1f} / {r['inference_ms_max']:.1f} |"
+        )
+    return "\n".join(out) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line entry point (``--help``)."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks.diffusion_policy", description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoints", nargs="+", help="checkpoint directories (policies.diffusion.train --out)")
+    p.add_argument("--env", nargs="+", default=list(ENVS), choices=ENVS)
+    p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--replan-every", type=int, default=25, help="decisions between plans (receding horizon)")
+    p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most (default: the env's)")
+    p.add_argument("--out", type=Path, default=Path("out/diffusion_policy"))
+    args = p.parse_args(argv)
+    rows = [
+        run(c, e, m, args.episodes, args.seed, args.replan_every, args.max_steps)
+        for c in args.checkpoints
+        for e in args.env
+        for m in args.modes
+    ]
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(json.dumps(rows, indent=1))
+    md = _markdown(rows)
+    (args.out / "results.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
