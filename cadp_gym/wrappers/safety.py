@@ -48,7 +48,7 @@ from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick
-from cadp_gym.safety.timing import braking_trajectory, resample
+from cadp_gym.safety.timing import braking_trajectory, hermite_path, resample
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Obstacle, ObstacleType, Scene
 
@@ -135,15 +135,6 @@ def scene_from_observation(obs: dict[str, NDArray[Any]], table_height: float | N
         kind = _TYPES[int(np.argmax(r[:4]))]
         obstacles.append(Obstacle(kind, r[4:7], r[11:14], r[7:11], r[14:17], name=f"obstacle{k}"))
     return Scene(obstacles, table_height=table_height)
-
-
-def _hermite_samples(q0: FloatArray, v0: FloatArray, q1: FloatArray, v1: FloatArray, dt: float, n: int) -> FloatArray:
-    """``n`` samples ``(n, 7)`` of the cubic from ``(q0, v0)`` to ``(q1, v1)`` over ``dt`` at
-    ``s = 1/n, 2/n, ..., 1`` (the segment the env executes)."""
-    s = (np.arange(1, n + 1) / n)[:, None]
-    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
-    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
-    return h00 * q0 + h10 * dt * v0 + h01 * q1 + h11 * dt * v1
 
 
 class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
@@ -376,12 +367,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
 
     def _dense(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> FloatArray:
         """The executed reference of ``plan`` sampled ``substeps`` times a period: ``(1 + K n, 7)``."""
-        pts = [q0[None]]
-        qa, va = q0, v0
-        for qb, vb in plan:
-            pts.append(_hermite_samples(qa, va, qb, vb, self._dt, self._n))
-            qa, va = qb, vb
-        return np.concatenate(pts, axis=0)
+        return hermite_path(
+            np.concatenate([q0[None], plan[:, 0]]), np.concatenate([v0[None], plan[:, 1]]), self._dt, self._n
+        )
 
     def _held(self, plan: FloatArray) -> FloatArray:
         """``plan`` with its last waypoint held at rest until it spans ``horizon`` seconds, so that

@@ -62,7 +62,9 @@ point clearance is below ``opening_clearance``, i.e. it lies in an opening, then
    :class:`cadp_gym.safety.BatchVerifier` (all four barriers at every waypoint, at times
    :math:`t_0 + k\,dt`) and must keep :math:`\lVert \ddot q \rVert_\infty \le a_{max}`; the
    continuous trajectory between the waypoints is also checked every ``dense_check_dt`` s for
-   :math:`\mathrm{SDF} \ge` ``between_clearance`` (default: the clearance). A plan that fails is a
+   :math:`\mathrm{SDF} \ge` ``between_clearance`` (default: the clearance), both the retimed
+   spline and the reference the env executes from the waypoints (cubic Hermite segments with
+   central-difference velocities, :func:`cadp_gym.safety.timing.hermite_path`). A plan that fails is a
    failure with the reasons (and ``auto`` tries the next strategy).
 
 :class:`ExpertPlanner` is the :class:`policies.base.Planner` adapter for a cadp_gym env in
@@ -91,6 +93,7 @@ from cadp_gym.safety.barriers import Barriers
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
+from cadp_gym.safety.timing import hermite_path
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
 from policies.expert.insertion import Corridor, approach_corridor, insertion_paths, point_clearance
@@ -911,6 +914,18 @@ def _finish(
         if float(sd.min()) < need:
             j = int(np.argmin(sd))
             reasons.append(f"between waypoints: SDF {float(sd[j]):.4f} m < {need:.4f} m at t = {td[j]:.2f} s")
+        # and the reference the env executes: cubic Hermite segments through the waypoints with
+        # the chunk mode's central-difference velocities (at rest at both ends), a millimetre or
+        # so off the retimed spline, which matters where the clearance is zero
+        v = np.zeros_like(plan)
+        v[1:-1] = (plan[2:] - plan[:-2]) / (2 * cfg.dt)
+        n_sub = max(1, math.ceil(cfg.dt / cfg.dense_check_dt - 1e-9))
+        qe = hermite_path(plan, v, cfg.dt, n_sub)
+        te = np.arange(len(qe), dtype=np.float64) * (cfg.dt / n_sub)
+        se = prob.sdf(qe, prob.t0 + te)
+        if not reasons and float(se.min()) < need:
+            j = int(np.argmin(se))
+            reasons.append(f"executed reference: SDF {float(se[j]):.4f} m < {need:.4f} m at t = {te[j]:.2f} s")
     if reasons:
         return None, "verification failed: " + "; ".join(reasons), duration
     return plan, "ok", duration

@@ -267,3 +267,19 @@ def test_verification_benchmark_short_run(tmp_path: Path) -> None:
     assert r["verify_1_ms"] > 0 and r["speedup_single"] > 0
     assert 0.0 <= r["agreement_64"] <= 1.0
     assert "Table VII" in (tmp_path / "verification.md").read_text()
+
+
+def test_hermite_path_interpolates_the_waypoints_with_their_velocities() -> None:
+    from cadp_gym.safety.timing import hermite_path
+
+    rng = np.random.default_rng(3)
+    q, v = rng.normal(size=(4, 7)), rng.normal(size=(4, 7))
+    dt, n = 0.1, 8
+    path = hermite_path(q, v, dt, n)
+    assert path.shape == (1 + 3 * n, 7)
+    np.testing.assert_allclose(path[::n], q, atol=1e-12)  # through every waypoint
+    h = 1e-6 * dt  # the slope at a waypoint is its velocity (one-sided, inside the next segment)
+    fine = hermite_path(q[1:3], v[1:3], dt, 10**6)
+    np.testing.assert_allclose((fine[1] - fine[0]) / h, v[1], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError):
+        hermite_path(q, v[:3], dt, n)
