@@ -98,16 +98,24 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
-    """The greedy agent with and without ``CADPSafetyWrapper`` in every scenario: a Markdown table
-    (also written to ``OUT/compare.md``; the full benchmark is ``benchmarks.wrapper_safety``)."""
+    """The greedy agent with and without ``CADPSafetyWrapper`` in every scenario (at most ``steps``
+    decisions an episode), and the expert planner (whole episodes) in the two training scenarios:
+    a Markdown table (also written to ``OUT/compare.md``; the full benchmarks are
+    ``benchmarks.wrapper_safety`` and ``benchmarks.expert_planner``)."""
     from cadp_gym.evaluation import evaluate, table
     from cadp_gym.wrappers import CADPSafetyWrapper
     from policies.agents import GreedyAgent
+    from policies.expert import ExpertPlanner
 
     results = []
     for env_id in tqdm(ENV_IDS, desc="greedy, wrapped and not"):
         for wrapper in (None, CADPSafetyWrapper):
             results.append(evaluate(env_id, GreedyAgent(), episodes, seed=seed, wrapper=wrapper, max_steps=steps))
+    for env_id in tqdm(("CADP-Cluttered-v0", "CADP-NarrowPassage-v0"), desc="expert planner, wrapped and not"):
+        for wrapper in (None, CADPSafetyWrapper):
+            env = gym.make(env_id, action_mode="chunk")  # the planner reads env.unwrapped only
+            results.append(evaluate(env, ExpertPlanner(env), episodes, seed=seed, wrapper=wrapper))
+            env.close()
     text = table(results)
     (out / "compare.md").write_text(text + "\n")
     return text

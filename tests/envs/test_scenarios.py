@@ -84,7 +84,8 @@ def test_quick_benchmark_runs(tmp_path) -> None:
     assert main(["--out", str(tmp_path), "--episodes", "1", "--steps", "3", "--no-render"]) == 0
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results) >= {"CADP-Cluttered-v0"} and all(0 <= r["cost_collision"] <= 1 for r in results.values())
-    assert (tmp_path / "compare.md").read_text().count("CADPSafetyWrapper") == 4
+    text = (tmp_path / "compare.md").read_text()
+    assert text.count("CADPSafetyWrapper") == 6 and text.count("ExpertPlanner") == 4
 
 
 def test_throughput_benchmark_measures(tmp_path) -> None:
