@@ -10,10 +10,10 @@ dataset holds the kept episodes of the shortest prefix of seeds with ``--episode
 it does not depend on the number of workers or on interruptions.
 
 Every attempt is written to a shard file (``DIR/.collect/<dataset>/seed_<n>.npz``, written
-atomically) before it counts; a re-run with the same settings resumes from the shards (different
-settings are refused: ``--restart`` discards them). The search of the planner ends by a time
-budget, so a layout solved close to the budget may flip on a machine that is much slower; within a
-run and on one machine the result is a function of the seeds.
+atomically) before it counts; a re-run with the same settings and at the same git commit resumes
+from the shards (other settings or another commit are refused: ``--restart`` discards them). The
+search of the planner ends by a time budget, so a layout solved close to the budget may flip on a
+machine that is much slower; within a run and on one machine the result is a function of the seeds.
 
 Seeds start at :data:`TRAINING_SEED` (100000) by default: the benchmarks evaluate on seeds
 ``0, 1, ...``, so the layouts a policy is trained on are never the layouts it is tested on.
@@ -406,7 +406,8 @@ def collect(
     return CollectionSummary(
         dataset_id, target, len(kept), len(used), len(kept) / len(used), reasons, wall,
         sum(a.kept for a in used) / max(sum(a.wall_s for a in used), 1e-9),
-        float(np.median(plan_times)), float(np.percentile(plan_times, 95)),
+        float(np.nanmedian(plan_times)) if np.isfinite(plan_times).any() else math.nan,
+        float(np.nanpercentile(plan_times, 95)) if np.isfinite(plan_times).any() else math.nan,
     )  # fmt: skip
 
 
