@@ -28,13 +28,12 @@ import numpy as np
 from tqdm import tqdm
 
 import cadp_gym  # noqa: F401  (registers the ids)
+from cadp_gym.envs.fr3_env import COST_KEYS
 from cadp_gym.evaluation import wilson_interval
 from cadp_gym.registration import ENV_IDS
 from policies.expert import ExpertPlanner, PlannerConfig
 
 __all__ = ["failure_kind", "main", "run_episode", "summarise"]
-
-COSTS = ("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque")
 
 
 def failure_kind(reason: str) -> str:
@@ -68,7 +67,7 @@ def run_episode(env: gym.Env, planner: ExpertPlanner, seed: int) -> dict[str, An
     while True:
         obs, _, terminated, truncated, info = env.step(planner.act(obs))
         steps += 1
-        for k in COSTS:
+        for k in COST_KEYS:
             costs[k] += int(info[k] > 0)
         if terminated or truncated:
             success = bool(info["is_success"])

@@ -22,19 +22,18 @@ import numpy as np
 from tqdm import tqdm
 
 import cadp_gym  # noqa: F401
+from cadp_gym.envs.fr3_env import COST_KEYS
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.show import save_png
 
 __all__ = ["rollout_summary", "main"]
-
-COSTS = ("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque")
 
 
 def rollout_summary(env_id: str, episodes: int, steps: int, seed: int) -> dict[str, float]:
     """Fractions of decision steps with each cost, success rate and min distance of random roll-outs."""
     env = gym.make(env_id)
     env.action_space.seed(seed)
-    totals = dict.fromkeys(COSTS, 0.0)
+    totals = dict.fromkeys(COST_KEYS, 0.0)
     n, successes, min_dist = 0, 0, np.inf
     for ep in range(episodes):
         env.reset(seed=seed + ep)
@@ -42,7 +41,7 @@ def rollout_summary(env_id: str, episodes: int, steps: int, seed: int) -> dict[s
         for _ in range(steps):
             _, _, terminated, truncated, info = env.step(env.action_space.sample())
             n += 1
-            for k in COSTS:
+            for k in COST_KEYS:
                 totals[k] += info[k]
             min_dist = min(min_dist, info["min_distance"])
             if terminated or truncated:

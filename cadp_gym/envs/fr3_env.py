@@ -48,12 +48,14 @@ from cadp_gym.safety.control import Controller
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.scene import PackedScene, Scene
 
-__all__ = ["FR3Env", "OBSTACLE_FEATURES", "OBSTACLE_TYPES"]
+__all__ = ["COST_KEYS", "FR3Env", "OBSTACLE_FEATURES", "OBSTACLE_TYPES"]
 
 FloatArray = NDArray[np.float64]
 OBSTACLE_TYPES = ("box", "sphere", "cylinder", "capsule")
 # Per obstacle row: one-hot type (4), position (3), quaternion wxyz (4), size (3), velocity (3).
 OBSTACLE_FEATURES = 17
+# The per-step cost terms of info (each 0 or 1; info["cost"] is their sum).
+COST_KEYS: tuple[str, ...] = ("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque")
 _RESET_KEYS = {"scene", "qpos", "goal"}
 _Q_LO = fr3.Q_MIN - MECHANICAL_STOP_MARGIN
 _Q_HI = fr3.Q_MAX + MECHANICAL_STOP_MARGIN
@@ -553,7 +555,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         c = self.config
         d = self.data
         if costs is None:
-            costs = dict.fromkeys(("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque"), 0.0)
+            costs = dict.fromkeys(COST_KEYS, 0.0)
         obstacle_d, table_d = self.distances()
         q, qd = d.qpos[:7], d.qvel[:7]
         tau = d.ctrl[:7]

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 import cadp_gym
+from cadp_gym.envs.fr3_env import COST_KEYS
 from cadp_gym.exceptions import DatasetError, DatasetMismatchError
 from policies.expert.dataset import (
     FORMAT,
@@ -155,7 +156,7 @@ def run_attempt(seed: int, env: Any | None = None, planner_config: PlannerConfig
         terms.append(bool(term))
         truncs.append(bool(trunc))
         if info["cost"] > 0:
-            which = [k for k in ("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque") if info[k] > 0]
+            which = [k for k in COST_KEYS if info[k] > 0]
             return _fail(seed, f"execution: {'+'.join(which)}", res.planning_time_s, t0, len(rewards))
         if expert.replans:
             return _fail(seed, "execution: re-planned", res.planning_time_s, t0, len(rewards))

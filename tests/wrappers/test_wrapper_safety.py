@@ -9,21 +9,21 @@ import numpy as np
 import pytest
 
 import cadp_gym  # noqa: F401
+from cadp_gym.envs.fr3_env import COST_KEYS
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig, scene_from_observation
 from policies.agents import AdversarialAgent, GreedyAgent, RandomAgent
 
 STATIC = ("CADP-Cluttered-v0", "CADP-NarrowPassage-v0", "CADP-NovelObstacle-v0")
-COSTS = ("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque")
 
 
 def _run(env: gym.Env, agent, seed: int, steps: int) -> tuple[dict[str, float], list[dict]]:
     obs, info = env.reset(seed=seed)
     agent.reset(obs, info)
-    totals = dict.fromkeys(COSTS, 0.0)
+    totals = dict.fromkeys(COST_KEYS, 0.0)
     infos = []
     for _ in range(steps):
         obs, _, term, trunc, info = env.step(agent.act(obs))
-        for k in COSTS:
+        for k in COST_KEYS:
             totals[k] += info[k]
         infos.append(info)
         if term or trunc:
@@ -58,7 +58,7 @@ def test_no_violation_on_seeded_episodes(env_id: str, agent: str) -> None:
     }
     env = CADPSafetyWrapper(gym.make(env_id))
     totals, infos = _run(env, make[agent](), seed=5, steps=30)
-    assert totals == dict.fromkeys(COSTS, 0.0), totals
+    assert totals == dict.fromkeys(COST_KEYS, 0.0), totals
     assert all(i["min_distance"] > 0 for i in infos)
     if agent == "adversarial":
         assert any(i["cadp"]["intervened"] for i in infos)  # the adversary is stopped, not obeyed
