@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -32,13 +31,9 @@ from cadp_gym.envs.fr3_env import COST_KEYS
 from cadp_gym.evaluation import wilson_interval
 from cadp_gym.registration import ENV_IDS
 from policies.expert import ExpertPlanner, PlannerConfig
+from policies.expert.planner import failure_kind
 
-__all__ = ["failure_kind", "main", "run_episode", "summarise"]
-
-
-def failure_kind(reason: str) -> str:
-    """A planner failure reason without its numbers (so that equal causes count together)."""
-    return re.sub(r"-?\d+(\.\d+)?(e-?\d+)?", "#", reason)[:160]
+__all__ = ["main", "run_episode", "summarise"]
 
 
 def run_episode(env: gym.Env, planner: ExpertPlanner, seed: int) -> dict[str, Any]:
@@ -60,7 +55,7 @@ def run_episode(env: gym.Env, planner: ExpertPlanner, seed: int) -> dict[str, An
         "reason": r.reason,
     }
     if not r.success:
-        rec.update(solved=False, failure=f"plan: {failure_kind(r.reason)}", steps=0)
+        rec.update(solved=False, failure=f"plan: {failure_kind(r.reason)[:160]}", steps=0)
         return rec
     costs: Counter[str] = Counter()
     steps, success = 0, False

@@ -31,7 +31,6 @@ import json
 import math
 import multiprocessing as mp
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -56,7 +55,7 @@ from policies.expert.dataset import (
     dataset_path,
     load_demonstrations,
 )
-from policies.expert.planner import ExpertPlanner, PlannerConfig
+from policies.expert.planner import ExpertPlanner, PlannerConfig, failure_kind
 
 # Training layouts come from seeds >= TRAINING_SEED; the benchmarks evaluate on seeds 0, 1, ...
 # (far below it), so no evaluation layout is a training layout.
@@ -398,7 +397,7 @@ def collect(
     kept = [a for a in used if a.kept]
     reasons: dict[str, int] = {}
     for a in used:  # grouped by kind: the figures in a reason ("needs 65 waypoints") vary
-        kind = re.sub(r"\d+(\.\d+)?", "#", a.reason)
+        kind = failure_kind(a.reason)
         reasons[kind] = reasons.get(kind, 0) + 1
     split = "train" if seed >= TRAINING_SEED else "evaluation"
     _write_dataset(root, target, dataset_id, env_id, env_kwargs, cfg, seed, used, kept, command, split)

@@ -77,6 +77,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -106,6 +107,7 @@ __all__ = [
     "ExpertPlanner",
     "PlanResult",
     "PlannerConfig",
+    "failure_kind",
     "plan_problem",
 ]
 
@@ -929,6 +931,12 @@ def _finish(
     if reasons:
         return None, "verification failed: " + "; ".join(reasons), duration
     return plan, "ok", duration
+
+
+def failure_kind(reason: str) -> str:
+    """A failure reason without its numbers (``"needs 65 waypoints (6.3 s)"`` ->
+    ``"needs # waypoints (# s)"``), so that equal causes count together."""
+    return re.sub(r"-?\d+(\.\d+)?(e-?\d+)?", "#", reason)
 
 
 def _normalise(q: FloatArray) -> NDArray[np.float32]:
