@@ -910,24 +910,26 @@ def _finish(
     if float(rep.max_acceleration[0]) > limits.a_max * (1 + 1e-9):
         reasons.append(f"acceleration {float(rep.max_acceleration[0]):.3f} rad/s^2 above a_max {limits.a_max}")
     if timed is not None and cfg.dense_check_dt > 0 and not reasons:
-        td = np.arange(0.0, duration + cfg.dense_check_dt, cfg.dense_check_dt)
-        sd = prob.sdf(timed(td), prob.t0 + td)
         need = prob.clearance if cfg.between_clearance is None else cfg.between_clearance
-        if float(sd.min()) < need:
+
+        def clash(label: str, q: FloatArray, t: FloatArray) -> str | None:
+            sd = prob.sdf(q, prob.t0 + t)
             j = int(np.argmin(sd))
-            reasons.append(f"between waypoints: SDF {float(sd[j]):.4f} m < {need:.4f} m at t = {td[j]:.2f} s")
-        # and the reference the env executes: cubic Hermite segments through the waypoints with
-        # the chunk mode's central-difference velocities (at rest at both ends), a millimetre or
-        # so off the retimed spline, which matters where the clearance is zero
-        v = np.zeros_like(plan)
-        v[1:-1] = (plan[2:] - plan[:-2]) / (2 * cfg.dt)
-        n_sub = max(1, math.ceil(cfg.dt / cfg.dense_check_dt - 1e-9))
-        qe = hermite_path(plan, v, cfg.dt, n_sub)
-        te = np.arange(len(qe), dtype=np.float64) * (cfg.dt / n_sub)
-        se = prob.sdf(qe, prob.t0 + te)
-        if not reasons and float(se.min()) < need:
-            j = int(np.argmin(se))
-            reasons.append(f"executed reference: SDF {float(se[j]):.4f} m < {need:.4f} m at t = {te[j]:.2f} s")
+            return f"{label}: SDF {float(sd[j]):.4f} m < {need:.4f} m at t = {t[j]:.2f} s" if sd[j] < need else None
+
+        td = np.arange(0.0, duration + cfg.dense_check_dt, cfg.dense_check_dt)
+        clashes = clash("between waypoints", timed(td), td)
+        if clashes is None:
+            # the reference the env executes: cubic Hermite segments through the waypoints with the
+            # chunk mode's central-difference velocities (at rest at both ends), a millimetre or so
+            # off the retimed spline, which matters where the clearance is zero
+            v = np.zeros_like(plan)
+            v[1:-1] = (plan[2:] - plan[:-2]) / (2 * cfg.dt)
+            n_sub = max(1, math.ceil(cfg.dt / cfg.dense_check_dt - 1e-9))
+            qe = hermite_path(plan, v, cfg.dt, n_sub)
+            clashes = clash("executed reference", qe, np.arange(len(qe), dtype=np.float64) * (cfg.dt / n_sub))
+        if clashes is not None:
+            reasons.append(clashes)
     if reasons:
         return None, "verification failed: " + "; ".join(reasons), duration
     return plan, "ok", duration
