@@ -18,7 +18,6 @@ raw plans safer is this column, vanilla against CADP). Writes ``results.json`` a
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,6 +29,7 @@ import gymnasium as gym
 import numpy as np
 
 import cadp_gym  # noqa: F401
+from benchmarks.report import write_report
 from cadp_gym.evaluation import evaluate, wilson_interval
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.wrappers import CADPSafetyWrapper
@@ -149,10 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for e in args.env
         for m in args.modes
     ]
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(rows, indent=1))
     md = _markdown(rows)
-    (args.out / "results.md").write_text(md)
+    write_report(args.out, rows, md)
     print(md)
     return 0
 

@@ -13,7 +13,6 @@ verified references, are in ``benchmarks.wrapper_safety``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,6 +23,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import gymnasium as gym
 
 import cadp_gym  # noqa: F401
+from benchmarks.report import write_report
 from cadp_gym.evaluation import evaluate, wilson_interval
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.wrappers import CLFCBFQPFilter
@@ -100,10 +100,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
     rows = [run(e, a, args.episodes, args.seed, not args.quiet, args.max_steps) for e in args.env for a in args.agents]
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(rows, indent=1))
     md = _markdown(rows)
-    (args.out / "results.md").write_text(md)
+    write_report(args.out, rows, md)
     print(md)
     return 0
 

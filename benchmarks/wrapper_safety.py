@@ -36,6 +36,7 @@ import gymnasium as gym
 import numpy as np
 
 import cadp_gym  # noqa: F401
+from benchmarks.report import write_report
 from cadp_gym.evaluation import evaluate, table, wilson_interval
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
@@ -250,8 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         text = render(outs, None)
         print(text)
         if args.out:
-            args.out.mkdir(parents=True, exist_ok=True)
-            (args.out / "results.md").write_text(text)
+            write_report(args.out, None, text)
         return 0
     jobs = _jobs(args)
     from tqdm import tqdm
@@ -265,9 +265,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = render(outs, tp)
     print(text)
     if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "results.json").write_text(json.dumps({"runs": outs, "throughput": tp}, indent=1, default=str))
-        (args.out / "results.md").write_text(text)
+        write_report(args.out, {"runs": outs, "throughput": tp}, text)
     return 0
 
 
