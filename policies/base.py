@@ -6,7 +6,8 @@ A policy sees what the environment returns and nothing else (no env internals):
 * ``act(obs) -> action``, an element of the env's action space (a joint step ``(7,)`` in
   ``[-1, 1]`` for the default ``joint_delta`` mode).
 
-A planner also offers ``plan(obs) -> (T, 7)`` joint waypoints at the env's policy period.
+A planner also offers ``plan(obs) -> (T, 7)`` joint waypoints at the env's policy period;
+:func:`plan_action` turns such a plan into the env's action at a decision.
 """
 
 from __future__ import annotations
@@ -16,7 +17,9 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Policy", "Planner"]
+from cadp_gym.robot import fr3
+
+__all__ = ["Policy", "Planner", "chunk_action", "plan_action"]
 
 Observation = dict[str, NDArray[Any]]
 
@@ -35,3 +38,28 @@ class Planner(Policy, Protocol):
     """A policy that can also return its whole plan: ``(T, 7)`` joint positions, one per decision."""
 
     def plan(self, obs: Observation) -> NDArray[np.float64]: ...
+
+
+def chunk_action(q: NDArray[np.float64]) -> NDArray[np.float32]:
+    """Joint positions ``(..., 7)`` -> the ``"chunk"`` action
+    :math:`a = 2 (q - q_{min}) / (q_{max} - q_{min}) - 1`, clipped to ``[-1, 1]`` (the inverse of
+    the env's decoding)."""
+    a = 2.0 * (q - fr3.Q_MIN) / (fr3.Q_MAX - fr3.Q_MIN) - 1.0
+    return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+
+def plan_action(plan: NDArray[np.float64], k: int, config: Any) -> NDArray[np.float32]:
+    """The env action at decision ``k`` of ``plan`` ``(T, 7)`` (``plan[k]`` the reference now), for
+    an env ``config`` (``action_mode``, ``chunk_size``, ``max_joint_speed``, ``dt``).
+
+    ``"joint_delta"``: ``(plan[k+1] - plan[k]) / (max_joint_speed dt)``, clipped to ``[-1, 1]``
+    (indices held at the last waypoint); ``"chunk"``: :func:`chunk_action` of
+    ``plan[k+1 : k+1+chunk_size]``, padded with its last waypoint (the env executes the first, the
+    second shapes its velocity)."""
+    if config.action_mode == "joint_delta":
+        nxt, cur = plan[min(k + 1, len(plan) - 1)], plan[min(k, len(plan) - 1)]
+        return np.clip((nxt - cur) / (config.max_joint_speed * config.dt), -1.0, 1.0).astype(np.float32)
+    rest = plan[k + 1 : k + 1 + config.chunk_size]
+    if len(rest) == 0:
+        rest = plan[-1:]
+    return chunk_action(np.concatenate([rest, np.repeat(rest[-1:], config.chunk_size - len(rest), axis=0)]))

@@ -32,12 +32,12 @@ from numpy.typing import ArrayLike, NDArray
 from torch import Tensor
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from cadp_gym.robot import fr3
 from cadp_gym.safety.barriers import Barriers
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import KeyConfigurations, encode_scene
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
+from policies.base import plan_action
 from policies.diffusion.config import DiffusionConfig
 from policies.diffusion.model import ConditionalUnet1D
 from policies.diffusion.processing import DiffusionProcessor, condition_vector
@@ -188,12 +188,6 @@ class DiffusionPolicy:
         return out
 
 
-def _normalise(q: FloatArray) -> NDArray[np.float32]:
-    """Joint positions ``(..., 7)`` -> the chunk action ``2 (q - Q_MIN) / (Q_MAX - Q_MIN) - 1``, clipped."""
-    a = 2.0 * (q - fr3.Q_MIN) / (fr3.Q_MAX - fr3.Q_MIN) - 1.0
-    return np.clip(a, -1.0, 1.0).astype(np.float32)
-
-
 class DiffusionAgent:
     """The :class:`policies.base.Planner` of a :class:`DiffusionPolicy` in a cadp_gym env.
 
@@ -275,13 +269,5 @@ class DiffusionAgent:
     def act(self, obs: Observation) -> NDArray[np.float32]:
         """The env action of the current decision (then the decision counter advances)."""
         p = self._ensure(obs)
-        c = getattr(self.env, "unwrapped", self.env).config
-        k = self._k
         self._k += 1
-        if c.action_mode == "joint_delta":
-            nxt, cur = p[min(k + 1, len(p) - 1)], p[min(k, len(p) - 1)]
-            return np.clip((nxt - cur) / (c.max_joint_speed * c.dt), -1.0, 1.0).astype(np.float32)
-        rest = p[k + 1 : k + 1 + c.chunk_size]
-        if len(rest) == 0:
-            rest = p[-1:]
-        return _normalise(np.concatenate([rest, np.repeat(rest[-1:], c.chunk_size - len(rest), axis=0)]))
+        return plan_action(p, self._k - 1, getattr(self.env, "unwrapped", self.env).config)

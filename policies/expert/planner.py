@@ -97,6 +97,7 @@ from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.timing import hermite_path
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
+from policies.base import plan_action
 from policies.expert.insertion import Corridor, approach_corridor, insertion_paths, point_clearance
 
 __all__ = [
@@ -941,12 +942,6 @@ def failure_kind(reason: str) -> str:
     return re.sub(r"-?\d+(\.\d+)?(e-?\d+)?", "#", reason)
 
 
-def _normalise(q: FloatArray) -> NDArray[np.float32]:
-    """Joint positions ``(..., 7)`` -> the chunk action ``a = 2 (q - Q_MIN) / (Q_MAX - Q_MIN) - 1``."""
-    a = 2.0 * (q - fr3.Q_MIN) / (fr3.Q_MAX - fr3.Q_MIN) - 1.0
-    return np.clip(a, -1.0, 1.0).astype(np.float32)
-
-
 class ExpertPlanner:
     r"""The :class:`policies.base.Planner` of :func:`plan_problem` for a cadp_gym env.
 
@@ -1073,14 +1068,5 @@ class ExpertPlanner:
     def act(self, obs: Observation) -> NDArray[np.float32]:
         """The env action of the current decision (then the decision counter advances)."""
         p = self._ensure(obs)
-        c = self._unwrapped().config
-        k = self._k
         self._k += 1
-        if c.action_mode == "joint_delta":
-            nxt = p[min(k + 1, len(p) - 1)]
-            return np.clip((nxt - p[min(k, len(p) - 1)]) / (c.max_joint_speed * c.dt), -1.0, 1.0).astype(np.float32)
-        rest = p[k + 1 : k + 1 + c.chunk_size]
-        if len(rest) == 0:
-            rest = p[-1:]
-        chunk = np.concatenate([rest, np.repeat(rest[-1:], c.chunk_size - len(rest), axis=0)])
-        return _normalise(chunk)
+        return plan_action(p, self._k - 1, self._unwrapped().config)

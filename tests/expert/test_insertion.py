@@ -14,9 +14,9 @@ from cadp_gym.robot.kinematics import link_frames, tcp_position
 from cadp_gym.safety import BatchVerifier
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.scene import Scene
+from policies.base import chunk_action
 from policies.expert import ExpertPlanner, PlannerConfig, plan_problem
 from policies.expert.insertion import approach_corridor, fibonacci_sphere, point_clearance, track_point
-from policies.expert.planner import _normalise
 
 # A slot 15 cm wide and 20 cm high through a 12 cm wall whose front face is at x = 0.32.
 SLOT = Scene(wall_with_slot(0.32, 0.12, 0.9, 0.75, 0.02, 0.44, 0.15, 0.20))
@@ -112,8 +112,8 @@ def test_insertion_plan_verifies_is_longer_than_a_window_and_executes_without_co
         action = planner.act(obs)
         window = plan[k + 1 : k + 1 + chunk]
         if len(window):  # the next chunk_size waypoints, the last one repeated at the end
-            np.testing.assert_array_equal(action[: len(window)], _normalise(window))
-        assert np.all(action[len(window) :] == _normalise(plan[-1]))
+            np.testing.assert_array_equal(action[: len(window)], chunk_action(window))
+        assert np.all(action[len(window) :] == chunk_action(plan[-1]))
         obs, _, terminated, truncated, info = narrow.step(action)
         assert info["cost"] == 0, (k, {n: v for n, v in info.items() if n.startswith("cost")})
         if terminated or truncated:
