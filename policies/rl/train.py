@@ -153,7 +153,7 @@ def _behaviour_cloning(
     from policies.rl.bc import expert_pairs, observation_statistics, pretrain
 
     demos = load_demonstrations(dataset, root=root, env_id=env_id)
-    cfg = gym.make(env_id).unwrapped.config  # type: ignore[attr-defined]
+    cfg = venv.get_attr("unwrapped", [0])[0].config  # the training env's own config
     obs, actions = expert_pairs(demos, cfg.max_joint_speed, cfg.dt)
     if isinstance(venv, VecNormalize):
         rms = venv.obs_rms
