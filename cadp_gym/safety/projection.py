@@ -62,8 +62,9 @@ class ProjectionSettings:
     # the waypoints in time against moving obstacles); off by default: the paper's stage 4 scales
     # time instead, and the rows make the QP slower and harder for OSQP. The wrapper turns them on.
     dynamics: bool = False
-    osqp_eps: float = 1e-6
+    osqp_eps: float = 1e-6  # eps_abs = eps_rel
     osqp_max_iter: int = 10000
+    osqp_rho: float = 0.1  # OSQP's initial ADMM step (its default); adapted by OSQP as it runs
 
 
 @dataclass(frozen=True, eq=False)
@@ -285,6 +286,7 @@ def osqp_settings(settings: ProjectionSettings) -> dict[str, Any]:
         "eps_abs": settings.osqp_eps,
         "eps_rel": settings.osqp_eps,
         "max_iter": settings.osqp_max_iter,
+        "rho": settings.osqp_rho,
         "polishing": True,
         "warm_starting": True,
     }

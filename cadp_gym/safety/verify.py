@@ -17,7 +17,9 @@ from __future__ import annotations
 import abc
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property, partial
 from typing import Any
 
 import numpy as np
@@ -48,7 +50,8 @@ class VerificationReport:
         min_barrier: ``(B, T)`` the composite ``B = min_i B_i`` (Eq. 6).
         unsafe: ``(B, T)`` the unsafe waypoints (stage 2).
         first_violation: ``(B,)`` index of the first unsafe waypoint, or -1.
-        reasons: one tuple of messages per trajectory (empty when safe).
+        reasons: one tuple of messages per trajectory (empty when safe); written on first access
+            (the wrapper's hot loop only needs ``safe`` and the barriers).
         max_acceleration: ``(B,)`` largest ``|qdd|_inf`` from ``start`` on (rad/s^2).
         dt: ``(B,)`` the waypoint periods verified (s).
         start: first waypoint checked.
@@ -61,12 +64,17 @@ class VerificationReport:
     min_barrier: FloatArray
     unsafe: NDArray[np.bool_]
     first_violation: NDArray[np.intp]
-    reasons: tuple[tuple[str, ...], ...]
     max_acceleration: FloatArray
     dt: FloatArray
     start: int
     elapsed_ms: float
     details: BarrierValues = field(repr=False)
+    _explain: Callable[[int], tuple[str, ...]] = field(repr=False)
+
+    @cached_property
+    def reasons(self) -> tuple[tuple[str, ...], ...]:
+        """Per trajectory, what is unsafe where (empty tuples for the safe ones)."""
+        return tuple(self._explain(b) for b in range(len(self.safe)))
 
     @property
     def all_safe(self) -> bool:
@@ -245,22 +253,21 @@ class Verifier(abc.ABC):
         safe = np.asarray(~unsafe.any(axis=1))
         first = np.where(safe, -1, np.argmax(unsafe, axis=1)).astype(np.intp)
         acc = np.abs(vals.qdd[:, k:]).max(axis=(1, 2), initial=0.0) if T else np.zeros(B)
-        reasons = tuple(self._reasons(vals, unsafe, b) for b in range(B))
         return VerificationReport(
             safe=safe,
             barriers=vals.values,
             min_barrier=mb,
             unsafe=unsafe,
             first_violation=first,
-            reasons=reasons,
             max_acceleration=acc,
             dt=dt,
             start=k,
             elapsed_ms=(time.perf_counter() - tic) * 1e3,
             details=vals,
+            _explain=partial(self._reasons, vals, unsafe, scene=self.scene),  # the scene verified, not a later one
         )
 
-    def _reasons(self, vals: BarrierValues, unsafe: NDArray[np.bool_], b: int) -> tuple[str, ...]:
+    def _reasons(self, vals: BarrierValues, unsafe: NDArray[np.bool_], b: int, *, scene: Scene) -> tuple[str, ...]:
         if not unsafe[b].any():
             return ()
         out = []
@@ -275,13 +282,14 @@ class Verifier(abc.ABC):
             worst = int(idx[np.argmin(v[idx])])
             msg = f"{name}: {idx.size} waypoint(s) from {int(idx[0])}, worst {v[worst]:.4g} {_UNITS[name]} at {worst}"
             if name == "collision":
-                msg += f" ({self._describe_pair(vals, b, worst)})"
+                msg += f" ({self._describe_pair(vals, b, worst, scene)})"
             out.append(msg)
         return tuple(out)
 
-    def _describe_pair(self, vals: BarrierValues, b: int, k: int) -> str:
+    @staticmethod
+    def _describe_pair(vals: BarrierValues, b: int, k: int, scene: Scene) -> str:
         o = int(vals.closest_obstacle[b, k])
-        what = "the table" if o == TABLE else f"obstacle {o} {self.scene.obstacles[o].name!r}".replace(" ''", "")
+        what = "the table" if o == TABLE else f"obstacle {o} {scene.obstacles[o].name!r}".replace(" ''", "")
         return f"body {int(vals.closest_sphere[b, k])} vs {what}"
 
     # ------------------------------------------------------------------ stages 3-4

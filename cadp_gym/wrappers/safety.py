@@ -62,6 +62,11 @@ _DODGE_DIRECTIONS /= np.linalg.norm(_DODGE_DIRECTIONS, axis=1, keepdims=True)
 FloatArray = NDArray[np.float64]
 ControllerName = Literal["smc", "clf_cbf_qp", "nominal"]
 _TYPES: tuple[ObstacleType, ...] = ("box", "sphere", "cylinder", "capsule")
+# The wrapper's projection QPs: velocity and acceleration rows (dynamics=True) keep the timing that
+# moving obstacles were checked at; a looser OSQP tolerance with a stiffer initial rho takes a
+# quarter of the default's ADMM iterations (975 -> 300 median, greedy agent, Cluttered). Accuracy
+# costs no safety here: every projected plan is verified densely before it is used.
+_PROJECTION = ProjectionSettings(dynamics=True, osqp_eps=1e-4, osqp_rho=1.0)
 _V_FLOOR = 1e-3  # rad/s: a planned speed limit the disturbance's kick has used up (the plans stop)
 
 
@@ -200,7 +205,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             self._limits,
             model=model,
             t0=0.0,
-            projection=ProjectionSettings(dynamics=True),  # keep the timing that moving obstacles were checked at
+            projection=_PROJECTION,
         )
         self.controller.reset()
         if isinstance(self.controller, SlidingModeController):

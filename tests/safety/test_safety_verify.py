@@ -56,6 +56,14 @@ def test_collision_is_found_where_it_happens() -> None:
     np.testing.assert_array_equal(r.unsafe[0], r.min_barrier[0] < 0)
 
 
+def test_reasons_are_written_later_but_describe_the_scene_verified() -> None:
+    v = BatchVerifier(_blocking_scene())
+    r = v.verify(SWEEP, 0.1)
+    v.update_scene(Scene([Obstacle("sphere", (0.55, 0.0, 0.45), (0.06, 0, 0), name="other")]))
+    assert "block" in r.reasons[0][0] and "other" not in r.reasons[0][0]
+    assert r.reasons is r.reasons  # written once
+
+
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_waypoints_are_never_safe(bad: float) -> None:
     v = BatchVerifier(Scene([]))
