@@ -18,7 +18,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["closest_pairs", "link_frames_batch", "rnea_batch"]
+__all__ = ["closest_pairs", "link_frames_batch", "rnea_batch", "smc_tick"]
 
 FloatArray = NDArray[np.float64]
 
@@ -220,3 +220,87 @@ def rnea_batch(
             zx, zy, zz = frames[b, i + 1, 0, 2], frames[b, i + 1, 1, 2], frames[b, i + 1, 2, 2]
             tau[b, i] = zx * mx + zy * my + zz * mz + armature[i] * qdd[b, i]
     return tau
+
+
+@numba.njit(cache=True)
+def smc_tick(
+    e: FloatArray,
+    ed: FloatArray,
+    qd: FloatArray,
+    qdd_ref: FloatArray,
+    M: FloatArray,
+    h: FloatArray,
+    prm: FloatArray,
+    qd_max: FloatArray,
+    tau_max: FloatArray,
+    radius: float,
+    tau: FloatArray,
+    sigma: FloatArray,
+    gain: FloatArray,
+) -> int:
+    """One tick of :class:`cadp_gym.safety.smc.SlidingModeController` without the adaptive gain
+    (the same formulas as its ``_tick``, tested equal): ``e = q - q_ref``, ``ed = qd - qd_ref``,
+    ``M`` ``(7, 7)`` with its upper triangle filled (Pinocchio's ``crba``; the lower one is
+    mirrored here), ``h`` ``(7,)`` the full bias ``C qd + g + D qd``, ``prm`` = ``(lam, k_sigma,
+    K, Phi, dt, d_max, keep, barrier)``, ``radius`` the speed limit at the tool (rad/s, zones
+    applied). Writes ``tau``, ``sigma`` and ``gain``; returns ``1`` if the torque saturated plus
+    ``2`` if the velocity barrier changed the command."""
+    lam, k_sigma, K, phi0, dt, d_max, keep, barrier = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7]
+    Mf = np.empty((7, 7))
+    for i in range(7):
+        for j in range(7):
+            Mf[i, j] = M[i, j] if j >= i else M[j, i]
+    acc_d = np.zeros(7)
+    if d_max > 0.0:
+        Minv = np.linalg.inv(Mf)
+        for i in range(7):
+            s = 0.0
+            for j in range(7):
+                s += abs(Minv[i, j])
+            acc_d[i] = d_max * s
+    a = np.empty(7)
+    for i in range(7):
+        sigma[i] = ed[i] + lam * e[i]
+        g = K + acc_d[i]
+        phi = max(phi0, g * dt) if d_max > 0.0 else phi0
+        gain[i] = g
+        a[i] = qdd_ref[i] - lam * ed[i] - k_sigma * sigma[i] - g * min(1.0, max(-1.0, sigma[i] / phi))
+    flags = 0
+    if barrier > 0.0:
+        v = np.empty(7)
+        changed = False
+        kick2 = 0.0
+        for i in range(7):
+            kick = dt * acc_d[i]
+            kick2 += kick * kick
+            box = max(keep * qd_max[i] - kick, 0.0)
+            v[i] = qd[i] + dt * a[i]
+            if abs(v[i]) > box:
+                v[i] = min(box, max(-box, v[i]))
+                changed = True
+        r = max(keep * radius - math.sqrt(kick2), 0.0)
+        n = 0.0
+        for i in range(7):
+            n += v[i] * v[i]
+        n = math.sqrt(n)
+        if n > r:
+            for i in range(7):
+                v[i] *= r / n
+            changed = True
+        if changed:
+            flags += 2
+            for i in range(7):
+                a[i] = (v[i] - qd[i]) / dt
+    sat = False
+    for i in range(7):
+        t = h[i]
+        for j in range(7):
+            t += Mf[i, j] * a[j]
+        if abs(t) > tau_max[i]:
+            sat = True
+        tau[i] = t
+    if sat:
+        flags += 1
+        for i in range(7):
+            tau[i] = min(tau_max[i], max(-tau_max[i], tau[i]))
+    return flags

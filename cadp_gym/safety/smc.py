@@ -83,6 +83,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from cadp_gym.robot import fr3
+from cadp_gym.safety._jit import smc_tick
 from cadp_gym.safety.control import RobotTerms
 from cadp_gym.safety.limits import SafetyLimits
 
@@ -170,6 +171,9 @@ class SlidingModeController:
         self.barrier_active = 0
         self._q_hat: FloatArray | None = None  # the position estimate of the last tick
         self._qd_prev = np.zeros(7)
+        c = self.config
+        barrier = 1.0 if c.velocity_barrier else 0.0
+        self._prm = np.array([c.lam, c.k_sigma, c.K, c.Phi, c.dt, c.disturbance_bound, 1.0 - c.barrier_margin, barrier])
         self.set_limits(SafetyLimits() if limits is None else limits)
 
     def set_limits(self, limits: SafetyLimits) -> None:
@@ -207,6 +211,34 @@ class SlidingModeController:
     def __call__(
         self, t: float, q: FloatArray, qd: FloatArray, q_ref: FloatArray, qd_ref: FloatArray, qdd_ref: FloatArray
     ) -> FloatArray:
+        """The torque ``(7,)`` for the measured state and the reference at this tick (N m).
+
+        Without the adaptive gain, the law runs as one compiled kernel
+        (:func:`cadp_gym.safety._jit.smc_tick`, the formulas of :meth:`tick_reference`, tested
+        equal) around Pinocchio's ``crba`` and ``nonLinearEffects``."""
+        c = self.config
+        if c.adapt_gain:
+            return self.tick_reference(t, q, qd, q_ref, qd_ref, qdd_ref)
+        if c.position_filter:
+            q = self.estimate(q, qd)
+        terms = self.terms
+        M = pin.crba(terms.model, terms.data, q)  # upper triangle
+        h = pin.nonLinearEffects(terms.model, terms.data, q, qd) + terms.damping * qd
+        radius = self.speed_limit(q, qd) if c.velocity_barrier else 0.0
+        tau, sigma, gain = np.empty(7), np.empty(7), np.empty(7)
+        flags = smc_tick(
+            q - q_ref, qd - qd_ref, qd, qdd_ref, M, h, self._prm, self.limits.qd_max, fr3.TAU_MAX, radius, tau, sigma, gain
+        )
+        self.sigma, self.gain = sigma, gain
+        self.saturated += flags & 1
+        self.barrier_active += flags >> 1
+        return tau
+
+    def tick_reference(
+        self, t: float, q: FloatArray, qd: FloatArray, q_ref: FloatArray, qd_ref: FloatArray, qdd_ref: FloatArray
+    ) -> FloatArray:
+        """The law of the module docstring in numpy, line by line: the reference of the compiled
+        tick, and the path of the adaptive gain (``adapt_gain``)."""
         c = self.config
         if c.position_filter:
             q = self.estimate(q, qd)

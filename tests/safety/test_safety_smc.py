@@ -243,3 +243,37 @@ def test_narrow_passage_zone_entry_regression() -> None:
         if term or trunc:
             break
     env.close()
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [SMCConfig(), SMCConfig(disturbance_bound=3.0), SMCConfig(velocity_barrier=False), SMCConfig(position_filter=0.0)],
+    ids=["default", "disturbance", "no-barrier", "no-filter"],
+)
+def test_compiled_tick_equals_the_numpy_law(cfg: SMCConfig) -> None:
+    """The compiled kernel and tick_reference: the same torque, sliding variable, gain and counters,
+    tick by tick along a sequence of states (the position filter carries state across ticks), near
+    the reference (unsaturated) and far from it (saturated), with a speed zone around the tool."""
+    from cadp_gym.robot import fr3
+    from cadp_gym.safety.limits import SafetyLimits, SpeedLimitZone
+
+    zone = SpeedLimitZone(center=np.array([0.5, 0.0, 0.4]), half_extents=np.array([0.3, 0.4, 0.3]), v_max=0.3)
+    limits = SafetyLimits(speed_zones=(zone,))
+    compiled, reference = SlidingModeController(cfg, limits), SlidingModeController(cfg, limits)
+    rng = np.random.default_rng(3)
+    q = np.array(fr3.Q_HOME, dtype=np.float64)
+    for k in range(400):
+        far = k % 4 == 0
+        q = np.clip(q + rng.normal(0, 0.01, 7), fr3.Q_MIN, fr3.Q_MAX)
+        qd = rng.normal(0, 1.0 if far else 0.1, 7)
+        q_ref = q + rng.normal(0, 0.1 if far else 0.002, 7)
+        qd_ref, qdd_ref = rng.normal(0, 0.1, 7), rng.normal(0, 5.0 if far else 0.5, 7)
+        t1 = compiled(0.0, q, qd, q_ref, qd_ref, qdd_ref)
+        t2 = reference.tick_reference(0.0, q, qd, q_ref, qd_ref, qdd_ref)
+        np.testing.assert_allclose(t1, t2, rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(compiled.sigma, reference.sigma, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(compiled.gain, reference.gain, rtol=1e-12)
+    assert compiled.saturated == reference.saturated and 0 < compiled.saturated < 400
+    assert compiled.barrier_active == reference.barrier_active
+    if cfg.velocity_barrier:
+        assert compiled.barrier_active > 0
