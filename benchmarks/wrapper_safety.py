@@ -120,7 +120,12 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def throughput(env_id: str = "CADP-Cluttered-v0", decisions: int = 100, rounds: int = 3) -> dict[str, float]:
-    """Greedy decisions per second, wrapped and unwrapped, in alternating rounds; their ratio."""
+    """Greedy decisions per second, wrapped and unwrapped, in alternating rounds; their ratio.
+
+    Only ``step`` is timed (the agent and the resets are not): an episode that ends early (the
+    unwrapped greedy agent reaches most goals sooner) would otherwise charge its reset to the
+    decision rate. The clock is this process's CPU time (the machine is shared: wall time would
+    count other processes' work), and the ratio is the median of the rounds' ratios."""
     from policies.agents import GreedyAgent
 
     rates: dict[str, list[float]] = {"wrapped": [], "unwrapped": []}
@@ -129,14 +134,18 @@ def throughput(env_id: str = "CADP-Cluttered-v0", decisions: int = 100, rounds: 
         for name, env in envs.items():
             agent = GreedyAgent()
             obs, _ = env.reset(seed=r)
-            t0 = time.perf_counter()
+            spent = 0.0
             for _ in range(decisions):
-                obs, _, term, trunc, _ = env.step(agent.act(obs))
+                action = agent.act(obs)
+                t0 = time.process_time()
+                obs, _, term, trunc, _ = env.step(action)
+                spent += time.process_time() - t0
                 if term or trunc:
                     obs, _ = env.reset(seed=r + 100)
-            rates[name].append(decisions / (time.perf_counter() - t0))
+            rates[name].append(decisions / spent)
     w, u = float(np.median(rates["wrapped"])), float(np.median(rates["unwrapped"]))
-    return {"wrapped_per_s": w, "unwrapped_per_s": u, "ratio": w / u}
+    ratio = float(np.median(np.array(rates["wrapped"]) / np.array(rates["unwrapped"])))
+    return {"wrapped_per_s": w, "unwrapped_per_s": u, "ratio": ratio}
 
 
 def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:

@@ -18,7 +18,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["closest_pairs", "link_frames_batch", "rnea_batch", "smc_tick"]
+__all__ = ["closest_pairs", "link_frames_batch", "rnea_batch", "smc_tick", "zone_speed_limit"]
 
 FloatArray = NDArray[np.float64]
 
@@ -304,3 +304,32 @@ def smc_tick(
         for i in range(7):
             tau[i] = min(tau_max[i], max(-tau_max[i], tau[i]))
     return flags
+
+
+@numba.njit(cache=True)
+def zone_speed_limit(
+    q: FloatArray,
+    grow: float,
+    zone_c: FloatArray,
+    zone_h: FloatArray,
+    zone_v: FloatArray,
+    v_max: float,
+    ca: FloatArray,
+    sa: FloatArray,
+    a: FloatArray,
+    d: FloatArray,
+    reach: float,
+) -> float:
+    """``v_max`` lowered to the smallest ``zone_v`` of the zones (centres ``zone_c`` ``(Z, 3)``,
+    half extents ``zone_h`` ``(Z, 3)``, each grown by ``grow`` m) that hold the tool centre point
+    of ``q`` ``(7,)``: ``reach`` m along frame 7's z (:func:`link_frames_batch` for the frames)."""
+    f = link_frames_batch(q.reshape(1, 7), ca, sa, a, d)[0, 7]
+    out = v_max
+    for z in range(zone_v.shape[0]):
+        inside = True
+        for r in range(3):
+            if abs(f[r, 3] + reach * f[r, 2] - zone_c[z, r]) > zone_h[z, r] + grow:
+                inside = False
+        if inside and zone_v[z] < out:
+            out = zone_v[z]
+    return out

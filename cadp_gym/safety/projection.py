@@ -295,7 +295,7 @@ def osqp_settings(settings: ProjectionSettings) -> dict[str, Any]:
 def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSettings) -> tuple[FloatArray, str]:
     """Solve with OSQP, warm-started at ``x0`` ``(B, T, 7)``: the waypoints (same shape) and
     OSQP's status text (``"solved"`` on success; anything else means the result is unusable)."""
-    solver = osqp.OSQP()
+    solver = osqp.OSQP(algebra="builtin")  # named: OSQP probes for its other algebras at every construction (0.1 ms)
     solver.setup(qp.P, qp.c, qp.A, qp.l, qp.u, **osqp_settings(settings))
     n = int(np.prod(qp.shape))
     solver.warm_start(x=np.concatenate([x0.reshape(-1), np.zeros(qp.n_collision)]))

@@ -83,9 +83,10 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from cadp_gym.robot import fr3
-from cadp_gym.safety._jit import smc_tick
+from cadp_gym.safety._jit import smc_tick, zone_speed_limit
 from cadp_gym.safety.control import RobotTerms
 from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.model import _CA, _SA
 
 __all__ = ["SMCConfig", "SlidingModeController", "disturbance_acceleration", "fr3_velocity_kick"]
 
@@ -200,13 +201,10 @@ class SlidingModeController:
         ``2 dt _LEVER ||qd||_1``, so that a zone entered during the coming tick already counts."""
         if not len(self._zone_v):
             return self.limits.v_max
-        t = self.terms
-        pin.forwardKinematics(t.model, t.data, q)
-        frame = t.data.oMi[7]
-        p = frame.translation + _TCP_REACH * frame.rotation[:, 2]
         grow = 0.0 if qd is None else 2.0 * self.config.dt * _LEVER * float(np.abs(qd).sum())
-        inside = np.all(np.abs(p - self._zone_c) <= self._zone_h + grow, axis=1)
-        return float(min(self.limits.v_max, *self._zone_v[inside])) if inside.any() else self.limits.v_max
+        q = np.asarray(q, dtype=np.float64)
+        zones = (self._zone_c, self._zone_h, self._zone_v, self.limits.v_max)
+        return float(zone_speed_limit(q, grow, *zones, _CA, _SA, fr3.DH_A, fr3.DH_D, _TCP_REACH))
 
     def __call__(
         self, t: float, q: FloatArray, qd: FloatArray, q_ref: FloatArray, qd_ref: FloatArray, qdd_ref: FloatArray
@@ -226,9 +224,8 @@ class SlidingModeController:
         h = pin.nonLinearEffects(terms.model, terms.data, q, qd) + terms.damping * qd
         radius = self.speed_limit(q, qd) if c.velocity_barrier else 0.0
         tau, sigma, gain = np.empty(7), np.empty(7), np.empty(7)
-        flags = smc_tick(
-            q - q_ref, qd - qd_ref, qd, qdd_ref, M, h, self._prm, self.limits.qd_max, fr3.TAU_MAX, radius, tau, sigma, gain
-        )
+        e, ed = q - q_ref, qd - qd_ref
+        flags = smc_tick(e, ed, qd, qdd_ref, M, h, self._prm, self.limits.qd_max, fr3.TAU_MAX, radius, tau, sigma, gain)
         self.sigma, self.gain = sigma, gain
         self.saturated += flags & 1
         self.barrier_active += flags >> 1

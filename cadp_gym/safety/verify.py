@@ -98,6 +98,7 @@ class EnforceResult:
         report: the final :class:`VerificationReport` of ``q`` at ``dt``.
         fallback: ``(B, T, 7)`` braking trajectories from each start state (period: the input
             ``dt``), to execute where ``ok`` is False; ``fallback_safe`` ``(B,)`` their verdicts.
+            Both None from ``enforce(..., fallback=False)`` (a caller with its own stop).
         iterations: projection re-linearisations used; ``solver_status``: OSQP's last status.
         elapsed_ms: wall time of the call.
     """
@@ -110,8 +111,8 @@ class EnforceResult:
     correction: FloatArray
     reasons: tuple[tuple[str, ...], ...]
     report: VerificationReport
-    fallback: FloatArray
-    fallback_safe: NDArray[np.bool_]
+    fallback: FloatArray | None
+    fallback_safe: NDArray[np.bool_] | None
     iterations: int
     solver_status: str
     elapsed_ms: float
@@ -299,10 +300,12 @@ class Verifier(abc.ABC):
         dt: ArrayLike,
         t0: float | None = None,
         qd0: ArrayLike | None = None,
+        fallback: bool = True,
     ) -> EnforceResult:
         """Algorithm 1 in full: verify; project the unsafe plans (start waypoint fixed) until the
         configuration barriers hold or the iterations run out; stretch the time where velocity,
-        acceleration or torque limits are exceeded; verify the result."""
+        acceleration or torque limits are exceeded; verify the result. ``fallback`` (default) also
+        builds and verifies a braking trajectory from each start (``EnforceResult.fallback``)."""
         tic = time.perf_counter()
         a, d, v0, _ = self._check(q, dt, qd0, 0)
         t = self.t0 if t0 is None else float(t0)
@@ -372,13 +375,16 @@ class Verifier(abc.ABC):
                 reasons[b].extend(f"still unsafe: {r}" for r in final.reasons[b])
             if not acc_ok[b]:
                 reasons[b].append(f"acceleration {final.max_acceleration[b]:.3g} rad/s^2 above a_max")
-        fallback = np.empty_like(out)
-        for i in range(B):
-            vb = np.zeros(7) if v0 is None else np.where(np.isfinite(v0[i]), v0[i], 0.0)
-            fallback[i] = braking_trajectory(
-                start_q[i], vb, float(d[i]), T, self.limits.a_max, self.limits.q_min, self.limits.q_max
-            )
-        fb_safe = self.verify(fallback, d, 0, t, v0).safe if B else np.zeros(0, bool)
+        brake: FloatArray | None = None
+        fb_safe: NDArray[np.bool_] | None = None
+        if fallback:
+            brake = np.empty_like(out)
+            for i in range(B):
+                vb = np.zeros(7) if v0 is None else np.where(np.isfinite(v0[i]), v0[i], 0.0)
+                brake[i] = braking_trajectory(
+                    start_q[i], vb, float(d[i]), T, self.limits.a_max, self.limits.q_min, self.limits.q_max
+                )
+            fb_safe = self.verify(brake, d, 0, t, v0).safe if B else np.zeros(0, bool)
         return EnforceResult(
             q=out,
             dt=dt_new,
@@ -388,7 +394,7 @@ class Verifier(abc.ABC):
             correction=correction,
             reasons=tuple(tuple(r) for r in reasons),
             report=final,
-            fallback=fallback,
+            fallback=brake,
             fallback_safe=fb_safe,
             iterations=iterations,
             solver_status=status,

@@ -344,9 +344,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         v_des = (q1 - q0) / self._dt
         v_lim = lim.v_max
         if lim.speed_zones:
-            from cadp_gym.robot.kinematics import tcp_position
-
-            v_lim = float(np.min(lim.speed_limit(tcp_position(np.stack([q0, q1])))))
+            v_lim = float(np.min(lim.speed_limit(RobotModel.tcp(RobotModel.frames(np.stack([q0, q1]))))))
         v_lim *= 1.0 - 1e-6  # strictly inside: the next decision re-checks this velocity as its start
         k = max(float(np.linalg.norm(v_des)) / v_lim, float(np.max(np.abs(v_des) / (lim.qd_max * (1.0 - 1e-6)))), 1.0)
         dv = v_des / k - v0
@@ -412,7 +410,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         assert self._verifier is not None
         cand = self._held(self._candidate(q1, v1))
         coarse = np.concatenate([q0[None], cand[:, 0]], axis=0)
-        res = self._verifier.enforce(coarse, self._dt, qd0=v0)
+        res = self._verifier.enforce(coarse, self._dt, qd0=v0, fallback=False)
         if res.ok[0]:  # the whole projected plan, e.g. a dodge of a moving obstacle
             alt = self._plan_from(res.q[0], float(res.dt[0]))
             ok, b = self._verify(q0, v0, alt)
@@ -443,7 +441,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             if self.config.project:
                 assert self._verifier is not None
                 coarse = np.concatenate([q0[None], self._held(plan)[:, 0]], axis=0)
-                res = self._verifier.enforce(coarse, self._dt, qd0=v0)
+                res = self._verifier.enforce(coarse, self._dt, qd0=v0, fallback=False)
                 if res.ok[0]:
                     alt = self._plan_from(res.q[0], float(res.dt[0]))
                     ok2, b2 = self._verify(q0, v0, alt)

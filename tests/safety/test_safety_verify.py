@@ -76,8 +76,13 @@ def test_non_finite_waypoints_are_never_safe(bad: float) -> None:
     assert (r.min_barrier[1, 6:9] == -np.inf).all() and np.isfinite(r.min_barrier[1, 9:]).all()
     e = v.enforce(q, 0.1)
     assert e.ok.tolist() == [True, False]
+    assert e.fallback is not None and e.fallback_safe is not None
     assert np.isfinite(e.fallback).all() and e.fallback_safe[1]
     np.testing.assert_allclose(e.fallback[1, 0], q[1, 0])
+    lean = v.enforce(q, 0.1, fallback=False)  # the same result without the braking trajectories
+    assert lean.fallback is None and lean.fallback_safe is None
+    np.testing.assert_array_equal(lean.ok, e.ok)
+    np.testing.assert_array_equal(lean.q, e.q)
 
 
 def test_non_finite_start_velocity_is_unsafe() -> None:
