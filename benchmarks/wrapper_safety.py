@@ -15,8 +15,9 @@
   3 N m of the disturbance row), so that the no-fault row shows what the design costs;
 * throughput: wrapped decisions per second against unwrapped (greedy, alternating rounds).
 
-Agents: uniform random, greedy, adversarial, and the PPO checkpoint of ``policies/rl`` (Cluttered
-only: it was trained there). ``--workers`` runs the jobs in parallel processes.
+Agents: uniform random, greedy, adversarial, and the PPO checkpoint of ``policies/rl`` (trained in
+Cluttered; elsewhere it shows how the wrapper holds a policy outside its training distribution).
+``--workers`` runs the jobs in parallel processes.
 """
 
 from __future__ import annotations
@@ -152,8 +153,6 @@ def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
     jobs = []
     for env_id in args.env:
         for agent in args.agents:
-            if agent == "ppo" and env_id != "CADP-Cluttered-v0":
-                continue
             for wrapped, n in ((True, args.wrapped), (False, args.unwrapped)):
                 if n:
                     jobs.append({"env": env_id, "agent": agent, "wrapped": wrapped, "episodes": n, "seed": args.seed})
@@ -199,8 +198,9 @@ def _row_label(job: dict[str, Any]) -> str:
     return " / ".join(parts)
 
 
-def render(outs: Sequence[dict[str, Any]], tp: dict[str, float] | None) -> str:
-    """The Markdown report: one table row per job (header once), the QP rows, the throughput."""
+def render(outs: Sequence[dict[str, Any]], tp: dict[str, dict[str, float]] | None) -> str:
+    """The Markdown report: one table row per job (header once), the QP rows, the throughput per
+    scenario (``tp``: env id -> :func:`throughput`'s result)."""
     lines: list[str] = []
     blocks = []
     for o in outs:
@@ -220,10 +220,10 @@ def render(outs: Sequence[dict[str, Any]], tp: dict[str, float] | None) -> str:
                 f"{r['episodes_with_infeasible']} / {r['episodes']} [{100 * lo:.0f}-{100 * hi:.0f} %] |"
             )
         blocks.append("CLF-CBF-QP as the wrapper's controller (greedy agent):\n\n" + "\n".join(q_lines))
-    if tp:
+    for env_id, r in (tp or {}).items():
         blocks.append(
-            f"Throughput (greedy, CADP-Cluttered-v0): wrapped {tp['wrapped_per_s']:.0f} decisions/s, "
-            f"unwrapped {tp['unwrapped_per_s']:.0f}/s, ratio {100 * tp['ratio']:.0f} %."
+            f"Throughput (greedy, {env_id}): wrapped {r['wrapped_per_s']:.0f} decisions/s, "
+            f"unwrapped {r['unwrapped_per_s']:.0f}/s, ratio {100 * r['ratio']:.0f} %."
         )
     return "\n\n".join(blocks) + "\n"
 
@@ -242,7 +242,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--controller-episodes", type=int, default=100)
     parser.add_argument("--faults", action="store_true", help="also the fault rows")
     parser.add_argument("--fault-episodes", type=int, default=100)
-    parser.add_argument("--fault-agents", nargs="*", default=["random", "greedy", "adversarial"], choices=AGENTS[:3])
+    parser.add_argument("--fault-agents", nargs="*", default=["random", "greedy", "adversarial"], choices=AGENTS)
     parser.add_argument(
         "--fault-design", type=float, default=3.0, help="WrapperConfig.disturbance_bound of the fault rows (N m)"
     )
@@ -270,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             outs = list(tqdm(pool.map(run_job, jobs), total=len(jobs), desc="runs"))
     else:
         outs = [run_job(j) for j in tqdm(jobs, desc="runs")]
-    tp = None if args.no_throughput else throughput()
+    tp = None if args.no_throughput else {env_id: throughput(env_id, rounds=5) for env_id in args.env}
     text = render(outs, tp)
     print(text)
     if args.out:

@@ -71,33 +71,52 @@ def train(
     bc_root: str | None = None,
     bc_epochs: int = 30,
     net_arch: Sequence[int] = (64, 64),
+    dagger_teacher: str | None = None,
+    dagger_iterations: int = 6,
+    dagger_steps: int = 20_000,
+    learning_rate: float = 3e-4,
+    policy_keys: Sequence[str] | None = None,
 ) -> dict[str, object]:
     """Train and save; returns the metadata written next to the model. With ``bc_dataset`` (a
     training dataset of :mod:`policies.expert.collect`, PPO only) the policy is first fitted to
-    the expert's decisions by :func:`policies.rl.bc.pretrain`, then PPO runs ``steps`` steps."""
+    the expert's decisions by :func:`policies.rl.bc.pretrain`; with ``dagger_teacher``
+    (``"greedy"``, PPO only) it is first trained by DAgger from that teacher
+    (:mod:`policies.rl.dagger`), and the observation statistics of the teacher's rollout are then
+    held fixed (VecNormalize stops updating; no reward normalisation), so that PPO fine-tunes the
+    policy on the inputs it was fitted to. ``policy_keys`` restricts the networks' inputs to
+    those observation keys (:class:`policies.rl.features.KeysExtractor`). Then PPO runs ``steps``
+    steps."""
     torch.set_num_threads(1)
     t0 = time.time()
     monitor = {"info_keywords": ("is_success",)}
+    if dagger_teacher is not None and (algo != "ppo" or bc_dataset is not None):
+        raise ValueError("DAgger initialises the PPO policy, and replaces behaviour cloning")
     if algo == "ppo":
         venv = make_vec_env(env_id, n_envs=n_envs, seed=seed, monitor_kwargs=monitor)
         if normalize:
-            venv = VecNormalize(venv, norm_obs=True, norm_reward=True, norm_obs_keys=list(NORMALIZED_KEYS))
+            venv = VecNormalize(
+                venv, norm_obs=True, norm_reward=dagger_teacher is None, norm_obs_keys=list(NORMALIZED_KEYS)
+            )
         model = PPO(
             "MultiInputPolicy",
             venv,
             seed=seed,
             n_steps=512,
             batch_size=256,
+            learning_rate=learning_rate,
             verbose=0,
             device="cpu",
-            policy_kwargs={"log_std_init": log_std_init, "net_arch": list(net_arch)},
+            policy_kwargs=_policy_kwargs(log_std_init, net_arch, policy_keys),
         )
     elif algo == "sac":
         venv = make_vec_env(env_id, n_envs=1, seed=seed, monitor_kwargs=monitor)
         if normalize:
             venv = VecNormalize(venv, norm_obs=True, norm_reward=True, norm_obs_keys=list(NORMALIZED_KEYS))
-        kwargs = {"log_std_init": log_std_init, "net_arch": list(net_arch)}
-        model = SAC("MultiInputPolicy", venv, seed=seed, verbose=0, device="cpu", policy_kwargs=kwargs)
+        kwargs = _policy_kwargs(log_std_init, net_arch, policy_keys)
+        model = SAC(
+            "MultiInputPolicy", venv, seed=seed, learning_rate=learning_rate, verbose=0, device="cpu",
+            policy_kwargs=kwargs,
+        )  # fmt: skip
     else:
         raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
     bc: dict[str, object] | None = None
@@ -105,6 +124,9 @@ def train(
         if algo != "ppo":
             raise ValueError("behaviour cloning initialises the PPO policy only")
         bc = _behaviour_cloning(model, venv, env_id, bc_dataset, bc_root, bc_epochs, seed)
+    dag: dict[str, object] | None = None
+    if dagger_teacher is not None:
+        dag = _dagger(model, venv, env_id, dagger_teacher, dagger_iterations, dagger_steps, n_envs, seed)
     if steps > 0:
         model.learn(total_timesteps=steps, callback=_Progress(steps))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -119,7 +141,10 @@ def train(
         obs_norm = {
             "clip_obs": float(venv.clip_obs),
             "epsilon": float(venv.epsilon),
-            "keys": {k: {"mean": rms[k].mean.tolist(), "var": rms[k].var.tolist()} for k in NORMALIZED_KEYS},
+            "keys": {
+                k: {"mean": rms[k].mean.tolist(), "var": rms[k].var.tolist(), "count": float(rms[k].count)}
+                for k in NORMALIZED_KEYS
+            },
         }
     meta = {
         "command": "python -m policies.rl.train " + " ".join(sys.argv[1:]),
@@ -130,11 +155,14 @@ def train(
         "n_envs": n_envs,
         "log_std_init": log_std_init,
         "net_arch": list(net_arch),
+        "policy_keys": list(policy_keys) if policy_keys else None,
         "minutes": (time.time() - t0) / 60,
         "mean_return_last_episodes": float(sum(returns) / len(returns)) if returns else None,
         "success_rate_last_episodes": float(sum(successes) / len(successes)) if successes else None,
         "observation_normalization": obs_norm,
         "behaviour_cloning": bc,
+        "dagger": dag,
+        "learning_rate": learning_rate,
         "versions": {"cadp_gym": cadp_gym.__version__, "gymnasium": gym.__version__, "torch": torch.__version__},
     }
     out.with_suffix(".json").write_text(json.dumps(meta, indent=2))
@@ -171,6 +199,52 @@ def _behaviour_cloning(
     }
 
 
+def _policy_kwargs(log_std_init: float, net_arch: Sequence[int], keys: Sequence[str] | None) -> dict[str, Any]:
+    kw: dict[str, Any] = {"log_std_init": log_std_init, "net_arch": list(net_arch)}
+    if keys:
+        from policies.rl.features import KeysExtractor
+
+        kw["features_extractor_class"] = KeysExtractor
+        kw["features_extractor_kwargs"] = {"keys": list(keys)}
+    return kw
+
+
+TEACHERS = ("greedy",)
+
+
+def _dagger(
+    model: Any, venv: Any, env_id: str, teacher: str, iterations: int, steps: int, n_envs: int, seed: int
+) -> dict[str, object]:
+    """DAgger from ``teacher`` (:mod:`policies.rl.dagger`); its observation statistics become
+    VecNormalize's, frozen."""
+    from policies.agents import GreedyAgent
+    from policies.rl.dagger import dagger
+
+    if teacher not in TEACHERS:
+        raise ValueError(f"dagger teacher must be one of {TEACHERS}, got {teacher!r}")
+    eps, clip = (venv.epsilon, venv.clip_obs) if isinstance(venv, VecNormalize) else (1e-8, float("inf"))
+    keys = NORMALIZED_KEYS if isinstance(venv, VecNormalize) else ()
+    res = dagger(model, env_id, GreedyAgent, keys, iterations, steps, n_envs=n_envs, seed=seed + 200_000,
+                 eps=eps, clip=clip)  # fmt: skip
+    if isinstance(venv, VecNormalize):
+        rms = venv.obs_rms
+        assert isinstance(rms, dict)
+        for k, (mean, var) in res.statistics.items():
+            rms[k].mean, rms[k].var, rms[k].count = mean, var, float(res.pairs[0])
+        venv.training = False  # the policy was fitted to these statistics: keep them
+    return {
+        "teacher": teacher,
+        "iterations": iterations,
+        "steps_per_iteration": steps,
+        "pairs": res.pairs,
+        "beta": res.beta,
+        "episodes": res.episodes,
+        "rollout_success_rate": res.success_rate,
+        "loss": res.loss,
+        "episode_seeds_from": seed + 200_000,
+    }
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m policies.rl.train", description=__doc__)
     parser.add_argument("--env", default="CADP-Cluttered-v0", choices=ENV_IDS)
@@ -186,11 +260,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--bc-root", default=None, help="datasets root of --bc-dataset")
     parser.add_argument("--bc-epochs", type=int, default=30)
     parser.add_argument("--net-arch", type=int, nargs="+", default=[64, 64], help="hidden layer sizes")
+    parser.add_argument("--dagger-teacher", default=None, choices=TEACHERS, help="DAgger from this teacher first (PPO)")
+    parser.add_argument("--dagger-iterations", type=int, default=6)
+    parser.add_argument("--dagger-steps", type=int, default=20_000, help="decisions per DAgger iteration")
+    parser.add_argument("--learning-rate", type=float, default=3e-4, help="PPO/SAC learning rate")
+    parser.add_argument(
+        "--policy-keys", nargs="+", default=None, help="observation keys the networks read (default: all)"
+    )
     parser.add_argument("--out", type=Path, default=Path("policies/rl/checkpoints/ppo_cluttered.zip"))
     args = parser.parse_args(argv)
     meta = train(
         args.env, args.algo, args.steps, args.seed, args.out, args.n_envs, args.log_std_init, args.normalize,
-        args.bc_dataset, args.bc_root, args.bc_epochs, args.net_arch,
+        args.bc_dataset, args.bc_root, args.bc_epochs, args.net_arch, args.dagger_teacher, args.dagger_iterations,
+        args.dagger_steps, args.learning_rate, args.policy_keys,
     )  # fmt: skip
     print(json.dumps(meta, indent=2))
     return 0
