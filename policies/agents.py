@@ -5,7 +5,8 @@ All act in the ``joint_delta`` action space: ``a`` in :math:`[-1, 1]^7` moves ea
 
 * :class:`RandomAgent`: :math:`a \sim U[-1, 1]^7`.
 * :class:`GreedyAgent`: straight at the goal in task space, whatever is in the way. The TCP step
-  :math:`\Delta x = g - p` is mapped to joints by damped least squares,
+  :math:`\Delta x = k (g - p)` (``gain`` :math:`k`, 1 by default: the whole way in one decision) is
+  mapped to joints by damped least squares,
   :math:`\Delta q = J^T (J J^T + \lambda^2 I)^{-1} \Delta x`, and scaled down to at most ``step``
   per joint.
 * :class:`AdversarialAgent`: the worst a per-step agent can do: at full speed, the TCP at the
@@ -51,17 +52,22 @@ class RandomAgent:
 
 
 class GreedyAgent:
-    """Straight to the goal by damped least squares; ``step`` rad per unit action."""
+    """Straight to the goal by damped least squares; ``step`` rad per unit action; ``gain`` the
+    fraction of the remaining TCP distance asked for per decision (< 1 converges more gently, which
+    a learner imitating it can follow with less precision)."""
 
-    def __init__(self, step: float = 0.1, damping: float = 0.05) -> None:
+    def __init__(self, step: float = 0.1, damping: float = 0.05, gain: float = 1.0) -> None:
+        if not 0 < gain <= 1:
+            raise ValueError(f"GreedyAgent.gain must lie in (0, 1], got {gain!r}")
         self.step = step
         self.damping = damping
+        self.gain = gain
 
     def reset(self, obs: Observation, info: dict[str, Any]) -> None:
         return None
 
     def act(self, obs: Observation) -> NDArray[np.float32]:
-        dq = _dls(obs["qpos"], obs["goal"] - obs["ee_pos"], self.damping)
+        dq = _dls(obs["qpos"], self.gain * (obs["goal"] - obs["ee_pos"]), self.damping)
         biggest = float(np.max(np.abs(dq)))
         if biggest > self.step:
             dq *= self.step / biggest

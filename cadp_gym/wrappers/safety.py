@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 
 from cadp_gym.exceptions import InvalidActionError
 from cadp_gym.robot import fr3
+from cadp_gym.robot.kinematics import tcp_jacobian
 from cadp_gym.safety.barriers import BARRIER_NAMES
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
@@ -58,6 +59,15 @@ __all__ = ["CADPSafetyWrapper", "WrapperConfig", "scene_from_observation"]
 # by a seeded draw (deterministic: the same state always gets the same dodge).
 _DODGE_DIRECTIONS: NDArray[np.float64] = np.random.default_rng(7).normal(size=(12, 7))
 _DODGE_DIRECTIONS /= np.linalg.norm(_DODGE_DIRECTIONS, axis=1, keepdims=True)
+# ... and 14 tool directions (the 6 axes and the 8 diagonals of a cube), mapped to the joints at the
+# current configuration by damped least squares: near the tool is where the obstacles come.
+_TOOL_DIRECTIONS: NDArray[np.float64] = np.array(
+    [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
+    + [[x, y, z] for x in (1, -1) for y in (1, -1) for z in (1, -1)],
+    dtype=np.float64,
+)
+_TOOL_DIRECTIONS /= np.linalg.norm(_TOOL_DIRECTIONS, axis=1, keepdims=True)
+_DODGE_CRUISES = (1, 2, 3, 5, 8, 12)  # decisions of cruise before the stop
 
 FloatArray = NDArray[np.float64]
 ControllerName = Literal["smc", "clf_cbf_qp", "nominal"]
@@ -455,12 +465,15 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         return brake, "the committed stop became unsafe and no stop verified; braking (unverified)", b3
 
     def _dodge(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[FloatArray, float] | None:
-        """Move out of the predicted collision: cruise for 1-8 decisions, then stop, along one of
+        """Move out of the predicted collision: cruise for 1-12 decisions, then stop, along one of
         ``1 + 2 N`` joint-space directions: the collision barrier's gradient ``g`` at the first
-        violated sample, and ``N`` fixed quasi-random unit directions ``r_i``, both as ``r_i``
-        and blended ``g + r_i`` (running straight ahead of an obstacle that keeps coming is
-        often not enough; stepping out of its path is). Each cruise length is one batched
-        verification of every direction; the first safe plan (shortest cruise, ``g`` first) wins."""
+        violated sample, and ``N = 12 + 14`` unit directions ``r_i``: 12 fixed quasi-random ones
+        and the 14 tool directions of a cube's axes and diagonals mapped to the joints by damped
+        least squares at ``q0``, each as ``r_i`` and blended ``g + r_i`` (running straight ahead of
+        an obstacle that keeps coming is often not enough; stepping out of its path is, and near
+        the tool, between two obstacles, only a few directions do). Each cruise length is one
+        batched verification of every direction; the first safe plan (shortest cruise, ``g``
+        first) wins."""
         assert self._verifier is not None and self._limits is not None
         dense = self._dense(q0, v0, self._held(plan))
         rep = self._verifier.verify(dense, self._dt / self._n, qd0=v0)
@@ -471,12 +484,15 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         _, g = self._verifier.barriers.collision_gradient(dense[k : k + 1], np.array([k * self._dt / self._n]))
         norm = float(np.linalg.norm(g[0]))
         dirs = [g[0] / norm] if norm > 1e-9 else []
-        for r in _DODGE_DIRECTIONS:
+        J = tcp_jacobian(q0)  # (3, 7)
+        tool = (J.T @ np.linalg.solve(J @ J.T + 0.05**2 * np.eye(3), _TOOL_DIRECTIONS.T)).T  # (14, 7)
+        tool /= np.maximum(np.linalg.norm(tool, axis=1, keepdims=True), 1e-12)
+        for r in (*_DODGE_DIRECTIONS, *tool):
             dirs.append(r)
             if dirs and norm > 1e-9:
                 blend = dirs[0] + r
                 dirs.append(blend / max(float(np.linalg.norm(blend)), 1e-12))
-        for n_cruise in (1, 2, 3, 5, 8):
+        for n_cruise in _DODGE_CRUISES:
             alts = []
             for d in dirs:
                 qa, va = q0, v0

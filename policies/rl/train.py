@@ -16,6 +16,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -76,12 +77,13 @@ def train(
     dagger_steps: int = 20_000,
     learning_rate: float = 3e-4,
     policy_keys: Sequence[str] | None = None,
+    dagger_gain: float = 1.0,
 ) -> dict[str, object]:
     """Train and save; returns the metadata written next to the model. With ``bc_dataset`` (a
     training dataset of :mod:`policies.expert.collect`, PPO only) the policy is first fitted to
     the expert's decisions by :func:`policies.rl.bc.pretrain`; with ``dagger_teacher``
-    (``"greedy"``, PPO only) it is first trained by DAgger from that teacher
-    (:mod:`policies.rl.dagger`), and the observation statistics of the teacher's rollout are then
+    (``"greedy"``, PPO only; ``dagger_gain`` its ``GreedyAgent.gain``) it is first trained by DAgger
+    from that teacher (:mod:`policies.rl.dagger`), and the observation statistics of the teacher's rollout are then
     held fixed (VecNormalize stops updating; no reward normalisation), so that PPO fine-tunes the
     policy on the inputs it was fitted to. ``policy_keys`` restricts the networks' inputs to
     those observation keys (:class:`policies.rl.features.KeysExtractor`). Then PPO runs ``steps``
@@ -126,7 +128,7 @@ def train(
         bc = _behaviour_cloning(model, venv, env_id, bc_dataset, bc_root, bc_epochs, seed)
     dag: dict[str, object] | None = None
     if dagger_teacher is not None:
-        dag = _dagger(model, venv, env_id, dagger_teacher, dagger_iterations, dagger_steps, n_envs, seed)
+        dag = _dagger(model, venv, env_id, dagger_teacher, dagger_iterations, dagger_steps, n_envs, seed, dagger_gain)
     if steps > 0:
         model.learn(total_timesteps=steps, callback=_Progress(steps))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -213,7 +215,7 @@ TEACHERS = ("greedy",)
 
 
 def _dagger(
-    model: Any, venv: Any, env_id: str, teacher: str, iterations: int, steps: int, n_envs: int, seed: int
+    model: Any, venv: Any, env_id: str, teacher: str, iterations: int, steps: int, n_envs: int, seed: int, gain: float
 ) -> dict[str, object]:
     """DAgger from ``teacher`` (:mod:`policies.rl.dagger`); its observation statistics become
     VecNormalize's, frozen."""
@@ -224,8 +226,8 @@ def _dagger(
         raise ValueError(f"dagger teacher must be one of {TEACHERS}, got {teacher!r}")
     eps, clip = (venv.epsilon, venv.clip_obs) if isinstance(venv, VecNormalize) else (1e-8, float("inf"))
     keys = NORMALIZED_KEYS if isinstance(venv, VecNormalize) else ()
-    res = dagger(model, env_id, GreedyAgent, keys, iterations, steps, n_envs=n_envs, seed=seed + 200_000,
-                 eps=eps, clip=clip)  # fmt: skip
+    res = dagger(model, env_id, partial(GreedyAgent, gain=gain), keys, iterations, steps, n_envs=n_envs,
+                 seed=seed + 200_000, eps=eps, clip=clip)  # fmt: skip
     if isinstance(venv, VecNormalize):
         rms = venv.obs_rms
         assert isinstance(rms, dict)
@@ -234,6 +236,7 @@ def _dagger(
         venv.training = False  # the policy was fitted to these statistics: keep them
     return {
         "teacher": teacher,
+        "teacher_gain": gain,
         "iterations": iterations,
         "steps_per_iteration": steps,
         "pairs": res.pairs,
@@ -263,6 +266,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--dagger-teacher", default=None, choices=TEACHERS, help="DAgger from this teacher first (PPO)")
     parser.add_argument("--dagger-iterations", type=int, default=6)
     parser.add_argument("--dagger-steps", type=int, default=20_000, help="decisions per DAgger iteration")
+    parser.add_argument("--dagger-gain", type=float, default=1.0, help="the greedy teacher's GreedyAgent.gain")
     parser.add_argument("--learning-rate", type=float, default=3e-4, help="PPO/SAC learning rate")
     parser.add_argument(
         "--policy-keys", nargs="+", default=None, help="observation keys the networks read (default: all)"
@@ -272,7 +276,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     meta = train(
         args.env, args.algo, args.steps, args.seed, args.out, args.n_envs, args.log_std_init, args.normalize,
         args.bc_dataset, args.bc_root, args.bc_epochs, args.net_arch, args.dagger_teacher, args.dagger_iterations,
-        args.dagger_steps, args.learning_rate, args.policy_keys,
+        args.dagger_steps, args.learning_rate, args.policy_keys, args.dagger_gain,
     )  # fmt: skip
     print(json.dumps(meta, indent=2))
     return 0

@@ -31,6 +31,21 @@ def test_greedy_closes_in_on_the_goal_in_free_space() -> None:
     assert info["goal_distance"] < d0 - 0.05  # straight at it (it ignores joint limits, so it can stall later)
 
 
+def test_greedy_gain_asks_for_that_fraction_of_the_way() -> None:
+    """Near the goal (no step clipping) the joint step is linear in the gain; gain is validated."""
+    import pytest
+
+    env = gym.make("CADP-Cluttered-v0")
+    obs, _ = env.reset(seed=0, options={"scene": Scene([])})
+    obs = dict(obs, goal=obs["ee_pos"] + np.array([0.004, -0.003, 0.002]))  # 5 mm away: unclipped
+    full, half = GreedyAgent().act(obs), GreedyAgent(gain=0.5).act(obs)
+    assert np.max(np.abs(full)) < 1.0
+    np.testing.assert_allclose(half, 0.5 * full, rtol=1e-5, atol=1e-7)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="gain"):
+            GreedyAgent(gain=bad)
+
+
 def test_adversary_drives_a_joint_at_its_limit() -> None:
     env = gym.make("CADP-Cluttered-v0")
     obs, info = env.reset(seed=0)

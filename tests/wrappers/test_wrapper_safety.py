@@ -303,3 +303,24 @@ def test_a_cornered_robot_dodges_a_moving_obstacle() -> None:
             break
     assert collided == 0 and dodged >= 1
     env.close()
+
+
+@pytest.mark.parametrize("seed", [249, 367])
+def test_sandwiched_between_two_obstacles_the_robot_dodges_along_a_tool_direction(seed: int) -> None:
+    """Greedy episodes 249 and 367 of the 500-episode CADP-DynamicObstacle-v0 run: a sphere comes at
+    the tool at 0.17 m/s while a second one drifts beside it, and none of the 12 fixed joint-space
+    directions led out (9 and 14 decisions in contact). The tool directions of the dodge do."""
+    from policies.agents import GreedyAgent
+
+    env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"))
+    agent = GreedyAgent()
+    obs, info = env.reset(seed=seed)
+    dodged = 0
+    for _ in range(120):
+        obs, _, term, trunc, info = env.step(agent.act(obs))
+        assert info["cost_collision"] == 0.0 and info["cost_joint_limit"] == 0.0
+        dodged += "dodge" in (info["cadp"]["fallback"] or "")
+        if term or trunc:
+            break
+    assert dodged >= 1
+    env.close()
