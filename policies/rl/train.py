@@ -7,6 +7,13 @@ last episodes and (with ``--normalize``, the default) the running mean and varia
 observations that :class:`~stable_baselines3.common.vec_env.VecNormalize` learned, so that
 :class:`policies.rl.agent.SB3Agent` normalises observations exactly as in training (stored as JSON,
 not as VecNormalize's pickle).
+
+The checkpoint kept in the repository (``policies/rl/checkpoints/ppo_cluttered.zip``) is a PPO
+actor-critic trained by DAgger from the greedy teacher at half gain, reading the arm and the goal
+only (its JSON holds the command). PPO from scratch (600k steps) and behaviour cloning of the
+expert planner both gave 0 % success: the env's success needs the arm at rest within 3 cm, which
+a Gaussian policy's exploration noise never is, and which an imitation of a precise teacher
+reaches only when the imitation is precise too (``--policy-keys``, ``--dagger-gain``).
 """
 
 from __future__ import annotations

@@ -64,3 +64,20 @@ def test_the_kept_ppo_checkpoint_loads_and_acts() -> None:
     agent.reset(obs, info)
     a1, a2 = agent.act(obs), agent.act(obs)
     assert env.action_space.shape == a1.shape and np.array_equal(a1, a2)  # deterministic
+
+
+def test_the_kept_ppo_checkpoint_reaches_goals() -> None:
+    """The DAgger-trained checkpoint (its JSON has the command) reaches the goal, at rest, in three
+    seeded CADP-Cluttered-v0 episodes it solved when it was trained (10-20 decisions each)."""
+    from policies.rl import load_pretrained
+
+    agent = load_pretrained("ppo_cluttered")
+    env = gym.make("CADP-Cluttered-v0")
+    for seed in (3, 4, 5):
+        obs, info = env.reset(seed=seed)
+        agent.reset(obs, info)
+        for _ in range(40):
+            obs, _, term, trunc, info = env.step(agent.act(obs))
+            if term or trunc:
+                break
+        assert info["is_success"], f"seed {seed}: goal distance {info['goal_distance']:.3f} m"
