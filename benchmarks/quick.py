@@ -4,7 +4,8 @@
 writes ``OUT/<id>.png``, rolls out ``--episodes`` short episodes with a uniformly random agent
 and prints, per scenario, how often each constraint was violated (the cost terms) and the
 smallest robot-obstacle distance seen; then the greedy agent with and without the safety wrapper
-(success, safety, violations by constraint) in every scenario.
+(success, safety, violations by constraint) in every scenario, the kept PPO checkpoint in
+Cluttered, and the expert planner in the two training scenarios.
 """
 
 from __future__ import annotations
@@ -98,7 +99,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
     """The greedy agent with and without ``CADPSafetyWrapper`` in every scenario (at most ``steps``
-    decisions an episode), and the expert planner (whole episodes) in the two training scenarios:
+    decisions an episode), the kept PPO checkpoint likewise in Cluttered (where it was trained),
+    and the expert planner (whole episodes) in the two training scenarios:
     a Markdown table (also written to ``OUT/compare.md``; the full benchmarks are
     ``benchmarks.wrapper_safety`` and ``benchmarks.expert_planner``)."""
     from cadp_gym.evaluation import evaluate, table
@@ -110,6 +112,11 @@ def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
     for env_id in tqdm(ENV_IDS, desc="greedy, wrapped and not"):
         for wrapper in (None, CADPSafetyWrapper):
             results.append(evaluate(env_id, GreedyAgent(), episodes, seed=seed, wrapper=wrapper, max_steps=steps))
+    from policies.rl import load_pretrained
+
+    ppo = load_pretrained("ppo_cluttered")
+    for wrapper in (None, CADPSafetyWrapper):
+        results.append(evaluate("CADP-Cluttered-v0", ppo, episodes, seed=seed, wrapper=wrapper, max_steps=steps))
     for env_id in tqdm(("CADP-Cluttered-v0", "CADP-NarrowPassage-v0"), desc="expert planner, wrapped and not"):
         for wrapper in (None, CADPSafetyWrapper):
             env = gym.make(env_id, action_mode="chunk")  # the planner reads env.unwrapped only
