@@ -250,6 +250,8 @@ class Barriers:
         trq = torque_barrier(tau, lim)
 
         def full(x: NDArray[Any], fill: float) -> NDArray[Any]:
+            if start == 0:  # every waypoint checked: the values as they are (each a fresh array)
+                return x.reshape(b, T, *x.shape[1:])
             out = np.full((b, T, *x.shape[1:]), fill, dtype=x.dtype)
             out[:, sl] = x.reshape(b, n_t, *x.shape[1:])
             return out
@@ -260,8 +262,9 @@ class Barriers:
             "velocity": full(vel, np.inf),
             "torque": full(trq, np.inf),
         }
-        for name in BARRIER_NAMES:
-            values[name][~finite] = -np.inf
+        if not finite.all():
+            for name in BARRIER_NAMES:
+                values[name][~finite] = -np.inf
         return BarrierValues(
             values=values,
             sdf=full(sdf, np.inf),

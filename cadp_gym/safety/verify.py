@@ -235,12 +235,13 @@ class Verifier(abc.ABC):
         if v0 is not None and not np.all(np.isfinite(v0)):
             finite[~np.all(np.isfinite(v0), axis=1), 0] = False
             v0 = np.where(np.isfinite(v0), v0, 0.0)
-        zeroed = np.where(finite[:, :, None], a, 0.0)
-        if not finite.all():  # a waypoint's finite differences use its neighbours: they are undefined too
+        all_finite = bool(finite.all())
+        zeroed = a if all_finite else np.where(finite[:, :, None], a, 0.0)
+        if not all_finite:  # a waypoint's finite differences use its neighbours: they are undefined too
             finite[:, 1:] &= finite[:, :-1].copy()
             finite[:, :-1] &= np.all(np.isfinite(a[:, 1:]), axis=2)
         vals = self._evaluate(zeroed, d, t, v0, k)
-        if not finite.all():
+        if not all_finite:
             vals = _mark_nonfinite(vals, finite)
         return self._report(vals, d, tic)
 
