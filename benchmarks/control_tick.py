@@ -21,7 +21,7 @@ import numpy as np
 import cadp_gym  # noqa: F401
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
-from cadp_gym.safety.smc import SlidingModeController
+from cadp_gym.safety.smc import SlidingModeController, SMCConfig
 from cadp_gym.safety.unified_smc import UnifiedSlidingMode
 from cadp_gym.wrappers import CADPSafetyWrapper
 
@@ -50,8 +50,13 @@ def measure(rounds: int = 5, decisions: int = 40) -> dict[str, dict[str, float]]
     """Median and p95 tick time (us) per controller."""
     states, env = record_states(decisions)
     barriers = env.verifier.barriers if env.verifier is not None else None
+    reference = SlidingModeController()
     ctrls: dict[str, Controller] = {
         "smc": SlidingModeController(),
+        # the same law line by line in numpy (what the compiled tick replaced), and the design for
+        # a 3 N m disturbance (a 7x7 inverse more)
+        "smc_numpy_reference": reference.tick_reference,
+        "smc_designed_3Nm": SlidingModeController(SMCConfig(disturbance_bound=3.0)),
         "nominal": ComputedTorque(),
         "clf_cbf_qp": CLFCBFQP(),
         "paper_unified_smc": UnifiedSlidingMode(),
