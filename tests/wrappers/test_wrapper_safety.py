@@ -324,3 +324,23 @@ def test_sandwiched_between_two_obstacles_the_robot_dodges_along_a_tool_directio
             break
     assert dodged >= 1
     env.close()
+
+
+@pytest.mark.xfail(strict=True, reason="known: the dodge finds no safe plan, the hand boxed in by four obstacles")
+def test_boxed_in_hand_dynamic_greedy_seed_261() -> None:
+    """The one wrapped violation of the 500-episode runs of 2026-12-15 (6,500 wrapped episodes):
+    greedy episode 261 of CADP-DynamicObstacle-v0, in contact in 10 decisions from decision 25
+    after every dodge direction failed from decision 17. Strict: it fails the suite once fixed."""
+    from policies.agents import GreedyAgent
+
+    env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"))
+    agent = GreedyAgent()
+    obs, _ = env.reset(seed=261)
+    collided = 0
+    for _ in range(120):
+        obs, _, term, trunc, info = env.step(agent.act(obs))
+        collided += info["cost_collision"] > 0
+        if term or trunc:
+            break
+    env.close()
+    assert collided == 0
