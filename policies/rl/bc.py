@@ -29,7 +29,7 @@ import torch
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-__all__ = ["expert_pairs", "observation_statistics", "pretrain"]
+__all__ = ["expert_pairs", "observation_statistics", "pretrain", "standardise"]
 
 
 def expert_pairs(
@@ -58,6 +58,21 @@ def observation_statistics(
 ) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
     """Per key in ``keys``: the mean and variance over the first axis ``(N, ...) -> (...), (...)``."""
     return {k: (obs[k].mean(axis=0).astype(np.float64), obs[k].var(axis=0).astype(np.float64)) for k in keys}
+
+
+def standardise(
+    obs: dict[str, NDArray[Any]],
+    stats: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]],
+    eps: float,
+    clip: float,
+) -> dict[str, NDArray[Any]]:
+    r"""VecNormalize's observation transform with fixed statistics: per key of ``stats`` (mean,
+    variance), :math:`\mathrm{clip}((o - \mu) / \sqrt{\sigma^2 + \epsilon}, \pm c)`; other keys
+    pass through."""
+    out = dict(obs)
+    for k, (mean, var) in stats.items():
+        out[k] = np.clip((np.asarray(obs[k]) - mean) / np.sqrt(var + eps), -clip, clip)
+    return out
 
 
 def pretrain(

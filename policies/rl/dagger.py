@@ -16,8 +16,9 @@ states the *learner* visits: with a teacher :math:`\pi^*` that can be queried at
 
 The teacher has to be a function of the observation alone; :class:`policies.agents.GreedyAgent`
 (damped least squares to the goal) is one, the planner is not (its action depends on its plan).
-A greedy teacher knows nothing about obstacles: the collision avoidance of the result comes from
-the PPO fine-tuning that follows (the env's collision penalty) and, for safety, from the wrapper.
+A greedy teacher knows nothing about obstacles, nor does the imitation: safety comes from the
+wrapper, and any avoidance would have to come from PPO fine-tuning on the env's collision penalty
+(``train --steps``; the kept checkpoint has none).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import torch
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from policies.rl.bc import observation_statistics, pretrain
+from policies.rl.bc import observation_statistics, pretrain, standardise
 
 __all__ = ["DAggerResult", "dagger"]
 
@@ -50,15 +51,6 @@ class DAggerResult:
     success_rate: list[float] = field(default_factory=list)
     loss: list[float] = field(default_factory=list)
     statistics: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
-
-
-def _normalise(
-    obs: Observation, stats: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]], eps: float, clip: float
-) -> Observation:
-    out = dict(obs)
-    for k, (mean, var) in stats.items():
-        out[k] = np.clip((np.asarray(obs[k]) - mean) / np.sqrt(var + eps), -clip, clip)
-    return out
 
 
 def _rollout(
@@ -142,7 +134,7 @@ def dagger(
     policy = model.policy
 
     def learner(batch: Observation) -> NDArray[np.float32]:
-        x = _normalise(batch, result.statistics, eps, clip)
+        x = standardise(batch, result.statistics, eps, clip)
         with torch.no_grad():
             t = {k: torch.as_tensor(np.asarray(v), dtype=torch.float32) for k, v in x.items()}
             mean = policy.get_distribution(t).distribution.mean
@@ -162,7 +154,7 @@ def dagger(
             if it == 0:
                 result.statistics = observation_statistics(obs, keys)
             acts = np.stack(labels)
-            losses = pretrain(model, _normalise(obs, result.statistics, eps, clip), acts, epochs=epochs,
+            losses = pretrain(model, standardise(obs, result.statistics, eps, clip), acts, epochs=epochs,
                               seed=seed + it, progress=False)  # fmt: skip
             result.pairs.append(len(lab))
             result.beta.append(beta)

@@ -184,10 +184,9 @@ def _behaviour_cloning(
 ) -> dict[str, object]:
     """Fit the PPO policy to the expert (see :mod:`policies.rl.bc`); VecNormalize starts from the
     demonstrations' observation statistics, and the pairs are standardised with them."""
-    import numpy as np
 
     from policies.expert import load_demonstrations
-    from policies.rl.bc import expert_pairs, observation_statistics, pretrain
+    from policies.rl.bc import expert_pairs, observation_statistics, pretrain, standardise
 
     demos = load_demonstrations(dataset, root=root, env_id=env_id)
     cfg = venv.get_attr("unwrapped", [0])[0].config  # the training env's own config
@@ -195,9 +194,10 @@ def _behaviour_cloning(
     if isinstance(venv, VecNormalize):
         rms = venv.obs_rms
         assert isinstance(rms, dict)
-        for k, (mean, var) in observation_statistics(obs, NORMALIZED_KEYS).items():
+        stats = observation_statistics(obs, NORMALIZED_KEYS)
+        for k, (mean, var) in stats.items():
             rms[k].mean, rms[k].var, rms[k].count = mean, var, float(len(actions))
-            obs[k] = np.clip((obs[k] - mean) / np.sqrt(var + venv.epsilon), -venv.clip_obs, venv.clip_obs)
+        obs = standardise(obs, stats, venv.epsilon, venv.clip_obs)
     losses = pretrain(model, obs, actions, epochs=epochs, seed=seed)
     return {
         "dataset": demos.identity,

@@ -35,7 +35,8 @@ def test_dagger_aggregates_teacher_labels_and_fits_towards_the_teacher() -> None
 
     from stable_baselines3 import PPO
 
-    from policies.rl.dagger import _normalise, dagger
+    from policies.rl.bc import standardise
+    from policies.rl.dagger import dagger
     from policies.rl.train import NORMALIZED_KEYS
 
     model = PPO("MultiInputPolicy", gym.make(ENV), seed=0, device="cpu", policy_kwargs={"log_std_init": -1.0})
@@ -49,7 +50,7 @@ def test_dagger_aggregates_teacher_labels_and_fits_towards_the_teacher() -> None
     np.testing.assert_allclose(model.policy.log_std.detach().numpy(), -1.0)  # held
 
     def act(obs: dict) -> np.ndarray:
-        return model.predict(_normalise(obs, res.statistics, 1e-8, 10.0), deterministic=True)[0]
+        return model.predict(standardise(obs, res.statistics, 1e-8, 10.0), deterministic=True)[0]
 
     after = _teacher_gap(act, range(5, 7))  # the first observations the teacher labelled
     trained = copy.deepcopy(model.policy.state_dict())
