@@ -18,7 +18,9 @@ raw plans safer is this column, vanilla against CADP). Writes ``results.json`` a
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 import numpy as np
+from tqdm import tqdm
 
 import cadp_gym  # noqa: F401
 from benchmarks.report import write_report
@@ -80,10 +83,14 @@ def run(
     replan_every: int = 25,
     max_steps: int | None = None,
 ) -> dict[str, Any]:
-    """One row: the checkpoint's agent in ``env_id`` executed ``mode``-ly."""
-    from policies.diffusion import DiffusionAgent, load_checkpoint
+    """One row: the checkpoint's agent in ``env_id`` executed ``mode``-ly. ``ckpt`` is a checkpoint
+    directory or the name of a kept policy (:func:`policies.diffusion.load_pretrained`)."""
+    from policies.diffusion import DiffusionAgent, load_checkpoint, load_pretrained, pretrained_names
 
-    policy, _, _ = load_checkpoint(ckpt)
+    if not Path(ckpt).is_dir() and ckpt in pretrained_names():
+        policy = load_pretrained(ckpt)
+    else:
+        policy, _, _ = load_checkpoint(ckpt)
     env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
     if mode == "wrapped":
         env = CADPSafetyWrapper(env)
@@ -111,6 +118,16 @@ def run(
     }
 
 
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _run_job(job: tuple[Any, ...]) -> dict[str, Any]:
+    return run(*job)
+
+
 def _markdown(rows: list[dict[str, Any]]) -> str:
     def pct(x: float) -> str:
         return f"{100 * x:.1f}"
@@ -134,7 +151,9 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry point (``--help``)."""
     p = argparse.ArgumentParser(prog="python -m benchmarks.diffusion_policy", description=__doc__.split("\n\n")[0])
-    p.add_argument("checkpoints", nargs="+", help="checkpoint directories (policies.diffusion.train --out)")
+    p.add_argument(
+        "checkpoints", nargs="+", help="checkpoint directories (policies.diffusion.train --out) or kept policy names"
+    )
     p.add_argument("--env", nargs="+", default=list(ENVS), choices=ENVS)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--episodes", type=int, default=100)
@@ -142,13 +161,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--replan-every", type=int, default=25, help="decisions between plans (receding horizon)")
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most (default: the env's)")
     p.add_argument("--out", type=Path, default=Path("out/diffusion_policy"))
+    p.add_argument("--workers", type=int, default=1, help="processes, one row each at a time")
     args = p.parse_args(argv)
-    rows = [
-        run(c, e, m, args.episodes, args.seed, args.replan_every, args.max_steps)
+    jobs = [
+        (c, e, m, args.episodes, args.seed, args.replan_every, args.max_steps)
         for c in args.checkpoints
         for e in args.env
         for m in args.modes
     ]
+    if args.workers > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(min(args.workers, len(jobs)), initializer=_one_thread) as pool:
+            rows = list(tqdm(pool.imap(_run_job, jobs), total=len(jobs), desc="rows", file=sys.stderr))
+    else:
+        rows = [_run_job(j) for j in tqdm(jobs, desc="rows", file=sys.stderr)]
     md = _markdown(rows)
     write_report(args.out, rows, md)
     print(md)

@@ -39,6 +39,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from policies.diffusion.data import build_windows, fingerprint
     from policies.diffusion.demos import synthetic_demonstrations
     from policies.diffusion.errors import CheckpointMismatchError
+    from policies.diffusion.processing import observation_of
 
     demos = synthetic_demonstrations(a.demos, seed=a.data_seed)
     dataset_id = f"synthetic:{a.demos}:{a.data_seed}:{fingerprint(demos)}"
@@ -55,12 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rms, start, safe, col = [], [], [], []
         for i in pick:
             c = w.conditions[i]
-            obs = {
-                "qpos": c[:7],
-                "qvel": c[7:14],
-                "goal": c[14:17],
-                "key_sdf": c[17:] if cfg.use_key_configurations else None,
-            }
+            obs = observation_of(c, cfg.use_key_configurations)
             noise = torch.randn(cfg.sequence_length, 7, generator=noise_gen)
             plan = policy.predict_action_chunk(obs, noise)
             rms.append(float(np.sqrt(((plan - w.targets[i]) ** 2).sum(-1).mean())))

@@ -8,7 +8,9 @@ of a random one), then, for each bin of the *distance to the constraint* of a wi
 .. math::
     d = \min_{k < H} \mathrm{SDF}(q_k, t_k) - \delta_{safe} \quad \text{(the clean target plan; m)},
 
-with the bins of Table VI (``> 0.1``, ``0.05-0.1``, ``< 0.05`` m), draws ``--batches`` batches
+with :math:`\delta_{safe}` and the barriers' limits those the demonstrations were made under
+(:func:`policies.diffusion.data.demonstration_limits`), and with the bins of Table VI
+(``> 0.1``, ``0.05-0.1``, ``< 0.05`` m), draws ``--batches`` batches
 of ``--batch-size`` windows of that bin and measures, on the same diffusion steps and noise,
 
 .. math::
@@ -79,10 +81,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from cadp_gym.safety.barriers import Barriers
     from cadp_gym.safety.field import ObstacleField
-    from cadp_gym.safety.limits import SafetyLimits
     from cadp_gym.safety.model import RobotModel
     from policies.diffusion.config import DiffusionConfig
-    from policies.diffusion.data import fingerprint
+    from policies.diffusion.data import demonstration_limits, fingerprint
     from policies.diffusion.demos import planner_demonstrations, synthetic_demonstrations
     from policies.diffusion.losses import BarrierBank
     from policies.diffusion.train import Trainer, compute_loss, prepare, to_batch
@@ -97,10 +98,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     trainer = Trainer(policy, data, None, seed=a.seed)
     trainer.run(progress=not a.no_progress)
 
-    model, limits = RobotModel.fr3(), SafetyLimits()
+    model, limits_of = RobotModel.fr3(), demonstration_limits(demos)
     distance = np.empty(len(windows))
     for i in range(len(demos)):
         rows = np.flatnonzero(windows.demo == i)
+        limits = limits_of[i]
         bar = Barriers(model, ObstacleField(windows.scenes[i]), limits)
         q = windows.targets[rows].reshape(-1, 7)
         t = (windows.decision[rows, None] + np.arange(cfg.horizon)[None]) * cfg.dt
@@ -114,7 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for spec in a.barrier_sets:
         names = tuple(n.strip() for n in spec.split(",") if n.strip())
         policy.config = cfg.replace(cbf_barriers=names)
-        bank = BarrierBank(windows.scenes, policy.config)
+        bank = BarrierBank(windows.scenes, policy.config, limits=limits_of)
         rng = np.random.default_rng(a.seed)
         rows_out = []
         for (name, _, _), idx in zip(BINS, bins, strict=True):

@@ -4,7 +4,8 @@ training windows, losses, sampling, checkpoints and training.
 Module layout: ``config`` (DiffusionConfig), ``model`` (the FiLM U-Net), ``processing``
 (normalisers), ``data`` (DemonstrationLike, windows, key-configuration candidates), ``demos``
 (synthetic and planner demonstration sets), ``losses`` (Eq. 3, 6-8, 20), ``policy``
-(DiffusionPolicy, DiffusionAgent), ``checkpoint``, ``train`` (the two stages, CLI), ``errors``.
+(DiffusionPolicy, DiffusionAgent), ``checkpoint``, ``train`` (the two stages, CLI), ``pretrained``
+(the kept weights: ``load_pretrained(name)``), ``errors``.
 """
 
 from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
@@ -18,6 +19,7 @@ from policies.diffusion.errors import (
 )
 from policies.diffusion.model import ConditionalUnet1D
 from policies.diffusion.policy import DiffusionAgent, DiffusionPolicy
+from policies.diffusion.pretrained import load_pretrained, pretrained_names
 from policies.diffusion.processing import DiffusionProcessor, RangeNormalizer
 
 __all__ = [
@@ -37,5 +39,7 @@ __all__ = [
     "fingerprint",
     "key_candidates",
     "load_checkpoint",
+    "load_pretrained",
+    "pretrained_names",
     "save_checkpoint",
 ]

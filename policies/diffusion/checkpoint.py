@@ -9,12 +9,17 @@ Layout of ``DIR``:
 * ``optimizer.pt`` (optional, for resuming): the optimiser and learning-rate scheduler states,
   read back with ``torch.load(weights_only=True)``.
 
+An inference-only checkpoint (``save_checkpoint(..., inference_only=True)``, the form of the
+pretrained weights in :mod:`policies.diffusion.pretrained`) has ``ema.safetensors`` alone: sampling
+reads only the EMA network, and it halves the size. Loaded, its ``net`` is a copy of the EMA network.
+
 Loading checks the hashes first (:class:`CheckpointCorruptError`), then that the weights fit the
 config (:class:`CheckpointMismatchError`).
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 from pathlib import Path
@@ -54,14 +59,23 @@ def save_checkpoint(
     policy: DiffusionPolicy,
     training: dict[str, Any] | None = None,
     optimizer_state: dict[str, Any] | None = None,
+    inference_only: bool = False,
 ) -> Path:
     """Write ``policy`` (and optionally the training and optimiser state) to ``directory``
-    (created; files in it are replaced). Returns the directory."""
+    (created; files in it are replaced). ``inference_only`` writes the EMA weights alone (no
+    optimiser state either: it cannot be resumed). Returns the directory."""
+    if inference_only and optimizer_state is not None:
+        raise ValueError("an inference-only checkpoint has no optimiser state")
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    save_file(_tensors(policy.net), str(d / _MODEL))
+    files = [_EMA]
     save_file(_tensors(policy.ema), str(d / _EMA))
-    files = [_MODEL, _EMA]
+    if inference_only:
+        if (d / _MODEL).exists():
+            (d / _MODEL).unlink()
+    else:
+        save_file(_tensors(policy.net), str(d / _MODEL))
+        files.insert(0, _MODEL)
     if optimizer_state is not None:
         torch.save(optimizer_state, d / _OPTIM)
         files.append(_OPTIM)
@@ -75,6 +89,7 @@ def save_checkpoint(
         "dataset_id": policy.dataset_id,
         "key_configurations": None if policy.keys is None else policy.keys.to_dict(),
         "training": training or {},
+        "inference_only": inference_only,
         "sha256": {f: _sha256(d / f) for f in files},
     }
     tmp = d / (_META + ".tmp")
@@ -98,7 +113,8 @@ def _read_meta(d: Path) -> dict[str, Any]:
     if meta.get("version") != VERSION:
         raise CheckpointMismatchError(f"{p}: checkpoint version {meta.get('version')!r}, this code reads {VERSION}")
     hashes = meta.get("sha256")
-    if not isinstance(hashes, dict) or _MODEL not in hashes or _EMA not in hashes:
+    need = (_EMA,) if meta.get("inference_only") else (_MODEL, _EMA)
+    if not isinstance(hashes, dict) or any(n not in hashes for n in need):
         raise CheckpointCorruptError(f"{p}: no content hashes of the weight files")
     for name, digest in hashes.items():
         f = d / name
@@ -144,10 +160,14 @@ def load_checkpoint(
         dataset_id = str(meta["dataset_id"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointMismatchError(f"{d / _META}: invalid record: {e}") from e
-    net = ConditionalUnet1D(config)
-    _load_weights(net, d / _MODEL)
     ema = make_ema(ConditionalUnet1D(config), config.ema_decay)
     _load_weights(ema, d / _EMA)
+    net: ConditionalUnet1D
+    if meta.get("inference_only"):
+        net = copy.deepcopy(ema.module)  # type: ignore[assignment]  # AveragedModel.module is the EMA's net
+    else:
+        net = ConditionalUnet1D(config)
+        _load_weights(net, d / _MODEL)
     try:
         policy = DiffusionPolicy(config, processor, keys, dataset_id, net=net, ema=ema)
     except ValueError as e:

@@ -13,10 +13,11 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
-__all__ = ["BetaSchedule", "DiffusionConfig", "PredictionType"]
+__all__ = ["BetaSchedule", "DiffusionConfig", "PlanFrame", "PredictionType"]
 
 BetaSchedule = Literal["linear", "scaled_linear", "squaredcos_cap_v2"]
 PredictionType = Literal["epsilon"]
+PlanFrame = Literal["absolute", "relative"]
 BarrierName = Literal["collision", "joint", "velocity", "torque"]
 
 
@@ -47,6 +48,8 @@ class DiffusionConfig:
         use_key_configurations: ablation switch; ``False`` drops the encoding from the condition.
         encoding_clip: SDF values (m) above this are clipped before normalisation (far is far;
             an empty scene reads ``+inf``).
+        plan_frame: ``"relative"`` models the plan as offsets from the configuration at the
+            decision, ``"absolute"`` as joint positions (:mod:`policies.diffusion.processing`).
 
     Network (:class:`policies.diffusion.model.ConditionalUnet1D`):
         hidden_dims: channels per U-Net level (the down path; the up path mirrors it).
@@ -88,6 +91,7 @@ class DiffusionConfig:
     n_key_configurations: int = 16
     use_key_configurations: bool = True
     encoding_clip: float = 0.5
+    plan_frame: PlanFrame = "relative"
 
     hidden_dims: tuple[int, ...] = (32, 64, 128)
     attention_resolutions: tuple[int, ...] = ()
@@ -129,6 +133,8 @@ class DiffusionConfig:
         if not isinstance(self.use_key_configurations, bool):
             raise ValueError("DiffusionConfig.use_key_configurations must be a bool")
         _num(self.encoding_clip, "encoding_clip", 0.0, strict=True)
+        if self.plan_frame not in ("absolute", "relative"):
+            raise ValueError(f"DiffusionConfig.plan_frame must be 'absolute' or 'relative', got {self.plan_frame!r}")
         dims = tuple(self.hidden_dims)
         if not dims or any(isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in dims):
             raise ValueError(f"DiffusionConfig.hidden_dims must be ints >= 1, got {self.hidden_dims!r}")
@@ -214,8 +220,9 @@ class DiffusionConfig:
 
     @property
     def condition_dim(self) -> int:
-        """Width of the condition vector: start ``q`` (7), velocity (7), goal (3), encoding (K)."""
-        return 17 + (self.n_key_configurations if self.use_key_configurations else 0)
+        """Width of the condition vector: start ``q`` (7), velocity (7), goal (3), goal minus the
+        start's TCP (3), encoding (K)."""
+        return 20 + (self.n_key_configurations if self.use_key_configurations else 0)
 
     # ------------------------------------------------------------------ variants
     @classmethod

@@ -18,7 +18,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,7 +32,14 @@ from cadp_gym.scene import Scene
 from policies.diffusion.config import DiffusionConfig
 from policies.diffusion.processing import condition_vector
 
-__all__ = ["DemonstrationLike", "TrainingWindows", "build_windows", "fingerprint", "key_candidates"]
+__all__ = [
+    "DemonstrationLike",
+    "TrainingWindows",
+    "build_windows",
+    "demonstration_limits",
+    "fingerprint",
+    "key_candidates",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -100,6 +107,45 @@ def fingerprint(demos: Sequence[DemonstrationLike]) -> str:
         h.update(d.scene.to_json(sort_keys=True).encode())
         h.update(f"{d.seed}|{d.env_id}".encode())
     return "sha256:" + h.hexdigest()[:16]
+
+
+def demonstration_limits(demos: Sequence[DemonstrationLike]) -> tuple[SafetyLimits, ...]:
+    """The safety limits each demonstration was made and verified under, ``(N,)``.
+
+    For a registered cadp_gym env id: the env's ``safety_limits`` after ``reset(seed=demo.seed)``
+    (its ``delta_safe``, ``v_max``, ``a_max`` and the layout's speed zones: the narrow passage has
+    ``delta_safe = 0`` and a 0.3 rad/s zone at the slot), used when that reset reproduces the
+    demonstration's scene; otherwise the env config's margins without zones. Anything else
+    (synthetic demonstrations): ``SafetyLimits()``. One env per id is made (about 0.3 s) and one
+    reset per demonstration (about 5 ms).
+
+    The CADP loss must judge a plan by these: judged by the default 5 cm margin, 95 % of the
+    narrow-passage demonstration windows "violate" (their clearance in the slot is 0-1 cm), and
+    the barrier terms then push the model off its own data.
+    """
+    import gymnasium as gym
+
+    import cadp_gym  # noqa: F401  (registers the ids)
+
+    envs: dict[str, Any] = {}
+    out: list[SafetyLimits] = []
+    for d in demos:
+        spec = gym.registry.get(d.env_id)
+        if spec is None or not str(spec.entry_point).startswith("cadp_gym."):
+            out.append(SafetyLimits())
+            continue
+        if d.env_id not in envs:
+            envs[d.env_id] = gym.make(d.env_id)
+        u = envs[d.env_id].unwrapped
+        u.reset(seed=int(d.seed))
+        if u.scene.to_json(sort_keys=True) == d.scene.to_json(sort_keys=True):
+            out.append(u.safety_limits)
+        else:
+            c = u.config
+            out.append(SafetyLimits(delta_safe=c.delta_safe, v_max=c.v_max, a_max=c.a_max))
+    for e in envs.values():
+        e.close()
+    return tuple(out)
 
 
 def _barriers(scene: Scene, model: RobotModel, limits: SafetyLimits) -> Barriers:

@@ -85,21 +85,28 @@ def predicted_clean(sample: Tensor, eps_pred: Tensor, alphas_cumprod: Tensor, ti
 
 class BarrierBank:
     """Differentiable barriers of the training scenes: one :class:`TorchBarriers` per scene, made
-    on first use (float32, CPU by default)."""
+    on first use (float32, CPU by default). ``limits``: one :class:`SafetyLimits` for all
+    scenes, or one per scene (:func:`policies.diffusion.data.demonstration_limits`: the limits
+    the demonstrations were made under)."""
 
     def __init__(
         self,
         scenes: Sequence[Scene],
         config: DiffusionConfig,
         model: RobotModel | None = None,
-        limits: SafetyLimits | None = None,
+        limits: SafetyLimits | Sequence[SafetyLimits] | None = None,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str = "cpu",
     ) -> None:
         self.scenes = tuple(scenes)
         self.config = config
         self.model = RobotModel.fr3() if model is None else model
-        self.limits = SafetyLimits() if limits is None else limits
+        if limits is None or isinstance(limits, SafetyLimits):
+            self.limits: tuple[SafetyLimits, ...] = (SafetyLimits() if limits is None else limits,) * len(self.scenes)
+        else:
+            self.limits = tuple(limits)
+            if len(self.limits) != len(self.scenes):
+                raise ValueError(f"{len(self.limits)} limits for {len(self.scenes)} scenes")
         self.dtype = dtype
         self.device = torch.device(device)
         self._cache: dict[int, TorchBarriers] = {}
@@ -109,7 +116,7 @@ class BarrierBank:
         tb = self._cache.get(scene_index)
         if tb is None:
             field = ObstacleField(self.scenes[scene_index])
-            tb = TorchBarriers(self.model, field, self.limits, dtype=self.dtype, device=self.device)
+            tb = TorchBarriers(self.model, field, self.limits[scene_index], dtype=self.dtype, device=self.device)
             self._cache[scene_index] = tb
         return tb
 

@@ -10,7 +10,8 @@ normalisers, the key configurations and the config. A plan is sampled by diffuse
     \epsilon_\theta(\xi^{(t_i)}, t_i, c), \qquad
     \hat\xi^{(0)}_i = \frac{\xi^{(t_i)} - \sqrt{1 - \bar\alpha_{t_i}}\,\epsilon_\theta}{\sqrt{\bar\alpha_{t_i}}},
 
-over ``num_inference_steps`` steps; the first ``H`` waypoints, unnormalised, are the plan
+over ``num_inference_steps`` steps; the first ``H`` waypoints, unnormalised and taken out of the
+plan frame (plus the current configuration for ``plan_frame="relative"``), are the plan
 ``(H, 7)``. The same initial noise gives the same plan (pass ``noise``).
 
 :class:`DiffusionAgent` is the :class:`policies.base.Planner` for a cadp_gym env: at reset (and
@@ -40,7 +41,7 @@ from cadp_gym.safety.model import RobotModel
 from policies.base import plan_action
 from policies.diffusion.config import DiffusionConfig
 from policies.diffusion.model import ConditionalUnet1D
-from policies.diffusion.processing import DiffusionProcessor, condition_vector
+from policies.diffusion.processing import DiffusionProcessor, condition_vector, from_plan_frame
 
 __all__ = ["DiffusionAgent", "DiffusionPolicy", "make_schedulers"]
 
@@ -176,7 +177,8 @@ class DiffusionPolicy:
         dev = next(self.ema.module.parameters()).device
         cond = torch.as_tensor(self.processor.condition.normalize(c), dtype=torch.float32, device=dev)[None]
         x = self.sample(cond, self._noise(noise, 1))
-        plan = self.processor.trajectory.unnormalize(x[0, : self.config.horizon].double().cpu().numpy())
+        x_h = self.processor.trajectory.unnormalize(x[0, : self.config.horizon].double().cpu().numpy())
+        plan: FloatArray = from_plan_frame(x_h, np.asarray(obs["qpos"], np.float64).reshape(7), self.config.plan_frame)
         return plan
 
     def copy(self) -> DiffusionPolicy:

@@ -11,8 +11,16 @@ constant feature (``u = l``) maps to ``-1`` and back exactly. :class:`DiffusionP
 one for the trajectories (7 joints; all waypoints pooled) and one for the condition vector; it
 is saved with the checkpoint (:meth:`DiffusionProcessor.to_dict`).
 
-The condition vector of a decision is ``[q (7), qd (7), goal (3), e (K)]`` with ``e`` the
-key-configuration encoding clipped to ``encoding_clip`` (m) (:func:`condition_vector`).
+The condition vector of a decision is ``[q (7), qd (7), g (3), g - p(q) (3), e (K)]`` with ``g``
+the goal TCP position, :math:`p(q)` the TCP position at ``q`` (forward kinematics) and ``e`` the
+key-configuration encoding clipped to ``encoding_clip`` (m) (:func:`condition_vector`). The
+offset :math:`g - p(q)` is redundant in principle but is what the plan has to close; given
+explicitly the network need not learn the FR3's forward kinematics from 1,000 demonstrations.
+
+The plan frame (``DiffusionConfig.plan_frame``): ``"absolute"`` models the joint positions
+:math:`q_{k+i}`; ``"relative"`` models :math:`q_{k+i} - q_k` (:func:`to_plan_frame`), so a
+sampled plan starts at the robot's configuration up to the network's error at waypoint 0 (a
+few mrad) instead of up to its error on the absolute position (0.1-0.2 rad with the CPU network).
 """
 
 from __future__ import annotations
@@ -25,7 +33,16 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import Tensor
 
-__all__ = ["DiffusionProcessor", "RangeNormalizer", "condition_vector"]
+from cadp_gym.robot.kinematics import tcp_position
+
+__all__ = [
+    "DiffusionProcessor",
+    "RangeNormalizer",
+    "condition_vector",
+    "from_plan_frame",
+    "observation_of",
+    "to_plan_frame",
+]
 
 FloatArray = NDArray[np.float64]
 _EPS = 1e-6
@@ -34,15 +51,47 @@ _EPS = 1e-6
 def condition_vector(
     q: ArrayLike, qd: ArrayLike, goal: ArrayLike, encoding: ArrayLike | None, encoding_clip: float
 ) -> FloatArray:
-    """``[q (7), qd (7), goal (3), min(e, clip) (K)]`` -> ``(17 + K,)`` (``encoding`` ``None``: 17)."""
-    parts = [np.asarray(q, np.float64).reshape(7), np.asarray(qd, np.float64).reshape(7)]
-    parts.append(np.asarray(goal, np.float64).reshape(3))
+    """``[q (7), qd (7), g (3), g - p(q) (3), min(e, clip) (K)]`` -> ``(20 + K,)`` (``encoding``
+    ``None``: 20)."""
+    qv = np.asarray(q, np.float64).reshape(7)
+    g = np.asarray(goal, np.float64).reshape(3)
+    parts = [qv, np.asarray(qd, np.float64).reshape(7), g, g - tcp_position(qv)]
     if encoding is not None:
         parts.append(np.minimum(np.asarray(encoding, np.float64).reshape(-1), encoding_clip))
     out = np.concatenate(parts)
     if not np.all(np.isfinite(out)):
         raise ValueError("condition vector has non-finite entries (q, qd, goal or the encoding)")
     return out
+
+
+def to_plan_frame(plans: Any, q0: Any, frame: str) -> Any:
+    """Plans ``(..., H, 7)`` (rad) in the model's frame: ``plans - q0[..., None, :]`` for
+    ``"relative"`` (``q0`` ``(..., 7)``, the configuration at the decision), unchanged for
+    ``"absolute"``. numpy or torch (differentiable)."""
+    if frame == "absolute":
+        return plans
+    if frame != "relative":
+        raise ValueError(f"unknown plan frame {frame!r}")
+    return plans - q0[..., None, :]
+
+
+def from_plan_frame(x: Any, q0: Any, frame: str) -> Any:
+    """Inverse of :func:`to_plan_frame`: model-frame plans ``(..., H, 7)`` back to joint positions."""
+    if frame == "absolute":
+        return x
+    if frame != "relative":
+        raise ValueError(f"unknown plan frame {frame!r}")
+    return x + q0[..., None, :]
+
+
+def observation_of(condition: ArrayLike, with_keys: bool = True) -> dict[str, FloatArray | None]:
+    """The inverse of :func:`condition_vector` for what :meth:`DiffusionPolicy.predict_action_chunk`
+    reads: a raw condition ``(20 + K,)`` -> ``{"qpos", "qvel", "goal", "key_sdf"}`` (``key_sdf``
+    ``None`` when ``with_keys`` is False)."""
+    c = np.asarray(condition, np.float64).reshape(-1)
+    if c.size < 20:
+        raise ValueError(f"a condition vector has at least 20 entries, got {c.size}")
+    return {"qpos": c[:7], "qvel": c[7:14], "goal": c[14:17], "key_sdf": c[20:] if with_keys else None}
 
 
 @dataclass(frozen=True, eq=False)

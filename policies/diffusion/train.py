@@ -12,10 +12,13 @@ Command line (``python -m policies.diffusion.train --help``)::
     python -m policies.diffusion.train --out out/dp --dataset synthetic --demos 64 \
         --stage1-epochs 20 --stage2-epochs 5 --seed 0
     python -m policies.diffusion.train --out out/dp --resume        # continue where it stopped
+    python -m policies.diffusion.train --out out/dp --resume --stage2-epochs 3   # add stage 2
 
 A checkpoint (:mod:`policies.diffusion.checkpoint`) is written after every ``--save-every``
 epochs and at the end; ``--resume`` reads it back (weights, optimiser, learning-rate schedule,
-generator, weights :math:`\lambda`, history) and refuses a different dataset.
+generator, weights :math:`\lambda`, history) and refuses a different dataset; with
+``--stage1-epochs``/``--stage2-epochs`` it extends the run (a stage-1-only "vanilla" run gets its
+CADP stage 2 this way, so both checkpoints share stage 1 step for step).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +41,14 @@ from tqdm import tqdm
 from cadp_gym.safety.keyconfig import KeyConfigurations, KeySelectionSettings, select_key_configurations
 from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.diffusion.config import DiffusionConfig
-from policies.diffusion.data import DemonstrationLike, TrainingWindows, build_windows, fingerprint, key_candidates
+from policies.diffusion.data import (
+    DemonstrationLike,
+    TrainingWindows,
+    build_windows,
+    demonstration_limits,
+    fingerprint,
+    key_candidates,
+)
 from policies.diffusion.errors import CheckpointMismatchError
 from policies.diffusion.losses import (
     BarrierBank,
@@ -49,9 +60,9 @@ from policies.diffusion.losses import (
     violation_rates,
 )
 from policies.diffusion.policy import DiffusionPolicy
-from policies.diffusion.processing import DiffusionProcessor
+from policies.diffusion.processing import DiffusionProcessor, from_plan_frame, to_plan_frame
 
-__all__ = ["Batch", "TrainState", "Trainer", "compute_loss", "main", "prepare"]
+__all__ = ["Batch", "TrainState", "Trainer", "compute_loss", "frame_targets", "main", "prepare", "to_batch"]
 
 _FAR = 1e6  # barrier value of the samples that the CADP terms skip (weight and penalty 0)
 
@@ -86,12 +97,14 @@ class TrainState:
 
 @dataclass(frozen=True)
 class Batch:
-    """Training tensors of ``W`` windows: normalised ``targets`` ``(W, T, 7)`` (padded with the last
-    waypoint), normalised ``conditions`` ``(W, D)``, start velocities ``qd0`` ``(W, 7)`` (rad/s),
-    start times ``t0`` ``(W,)`` (s), ``demo`` ``(W,)`` (numpy: indexes the scenes)."""
+    """Training tensors of ``W`` windows: normalised ``targets`` ``(W, T, 7)`` in the plan frame
+    (padded with the last waypoint), normalised ``conditions`` ``(W, D)``, start configurations
+    ``q0`` and velocities ``qd0`` ``(W, 7)`` (rad, rad/s), start times ``t0`` ``(W,)`` (s),
+    ``demo`` ``(W,)`` (numpy: indexes the scenes)."""
 
     targets: Tensor
     conditions: Tensor
+    q0: Tensor
     qd0: Tensor
     t0: Tensor
     demo: np.ndarray
@@ -100,17 +113,29 @@ class Batch:
         return int(self.targets.shape[0])
 
     def select(self, idx: Tensor) -> Batch:
-        return Batch(self.targets[idx], self.conditions[idx], self.qd0[idx], self.t0[idx], self.demo[idx.cpu().numpy()])
+        return Batch(
+            self.targets[idx],
+            self.conditions[idx],
+            self.q0[idx],
+            self.qd0[idx],
+            self.t0[idx],
+            self.demo[idx.cpu().numpy()],
+        )
 
     def to(self, device: torch.device | str) -> Batch:
         """The tensors on ``device`` (``demo`` stays numpy)."""
         d = torch.device(device)
-        return Batch(self.targets.to(d), self.conditions.to(d), self.qd0.to(d), self.t0.to(d), self.demo)
+        return Batch(self.targets.to(d), self.conditions.to(d), self.q0.to(d), self.qd0.to(d), self.t0.to(d), self.demo)
+
+
+def frame_targets(windows: TrainingWindows, config: DiffusionConfig) -> np.ndarray:
+    """The windows' target plans ``(W, H, 7)`` in the config's plan frame."""
+    return np.asarray(to_plan_frame(windows.targets, windows.conditions[:, :7], config.plan_frame))
 
 
 def to_batch(windows: TrainingWindows, processor: DiffusionProcessor, config: DiffusionConfig) -> Batch:
     """The normalised, padded tensors of all windows."""
-    x = processor.trajectory.normalize(windows.targets)  # (W, H, 7)
+    x = processor.trajectory.normalize(frame_targets(windows, config))  # (W, H, 7)
     pad = config.sequence_length - config.horizon
     x = np.concatenate([x, np.repeat(x[:, -1:], pad, axis=1)], axis=1)
     c = processor.condition.normalize(windows.conditions)
@@ -118,6 +143,7 @@ def to_batch(windows: TrainingWindows, processor: DiffusionProcessor, config: Di
     return Batch(
         torch.as_tensor(x, dtype=f32),
         torch.as_tensor(c, dtype=f32),
+        torch.as_tensor(windows.conditions[:, :7], dtype=f32),
         torch.as_tensor(windows.conditions[:, 7:14], dtype=f32),
         torch.as_tensor(windows.decision * config.dt, dtype=f32),
         windows.demo,
@@ -157,7 +183,8 @@ def compute_loss(
         with torch.set_grad_enabled(cbf and torch.is_grad_enabled()):
             sel = torch.nonzero(mask).reshape(-1)
             x0 = predicted_clean(xt[sel], eps[sel], policy.ddpm.alphas_cumprod, t[sel])
-            q = policy.processor.trajectory.unnormalize_torch(x0[:, : cfg.horizon])
+            x = policy.processor.trajectory.unnormalize_torch(x0[:, : cfg.horizon])
+            q = from_plan_frame(x, batch.q0[sel], cfg.plan_frame)
             vals = bank.composite(q, batch.demo[sel.cpu().numpy()], batch.t0[sel], batch.qd0[sel])
             barrier = barrier.index_put((sel,), vals)
     lam = lambdas if cbf else (0.0, 0.0)
@@ -196,7 +223,10 @@ class Trainer:
         self.scheduler = self._cosine(self.state.stage)
         if optimizer_state is not None:
             self.optimizer.load_state_dict(optimizer_state["optimizer"])
-            self.scheduler.load_state_dict(optimizer_state["scheduler"])
+            if "scheduler" in optimizer_state:
+                self.scheduler.load_state_dict(optimizer_state["scheduler"])
+            else:  # a changed stage length: a fresh cosine over the rest, from the full learning rate
+                self.scheduler = self._cosine(self.state.stage)
             self.generator.set_state(optimizer_state["generator"])
 
     def _cosine(self, stage: int) -> torch.optim.lr_scheduler.LRScheduler:
@@ -217,6 +247,7 @@ class Trainer:
     def epoch(self) -> dict[str, float]:
         """One epoch of the current stage; returns its record (means over the steps)."""
         cfg, st = self.policy.config, self.state
+        t_wall, t_cpu = time.perf_counter(), time.process_time()
         self.policy.net.train()
         perm = torch.randperm(len(self.data), generator=self.generator)
         sums: dict[str, float] = {"loss": 0.0, "standard": 0.0, "weighted": 0.0, "penalty": 0.0}
@@ -237,6 +268,7 @@ class Trainer:
             masks.append(terms.mask)
         rec = {k: v / self.steps_per_epoch for k, v in sums.items()}
         rec.update(stage=float(st.stage), epoch=float(st.epoch), lambda1=st.lambdas[0], lambda2=st.lambdas[1])
+        rec.update(wall_s=time.perf_counter() - t_wall, cpu_s=time.process_time() - t_cpu)
         if st.stage == 2:
             near, violation = violation_rates(torch.cat(barriers), torch.cat(masks), cfg.gamma)
             rec.update(near_rate=near, violation_rate=violation)
@@ -287,7 +319,7 @@ def prepare(
                 f"only {len(keys)} distinct key configurations in the data, config wants {config.n_key_configurations}"
             )
     windows = build_windows(demos, config, keys)
-    processor = DiffusionProcessor.fit(windows.targets, windows.conditions)
+    processor = DiffusionProcessor.fit(frame_targets(windows, config), windows.conditions)
     torch.manual_seed(seed)
     return DiffusionPolicy(config, processor, keys, dataset_id, seed=seed), windows
 
@@ -355,8 +387,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise CheckpointMismatchError(
                 f"checkpoint was trained on {policy.dataset_id!r}, this run's data is {dataset_id!r}"
             )
-        windows = build_windows(demos, policy.config, policy.keys)
         state = TrainState.from_dict(training)
+        prior_commands: list[Any] = list(training.get("commands", []))
+        more = {
+            n: v for n, v in (("stage1_epochs", a.stage1_epochs), ("stage2_epochs", a.stage2_epochs)) if v is not None
+        }
+        if more:  # extend (or shorten, down to what is done) the run: e.g. stage 2 after a stage-1-only run
+            done1 = state.epoch if state.stage == 1 else policy.config.stage1_epochs
+            if more.get("stage1_epochs", policy.config.stage1_epochs) < done1 or (
+                state.stage == 2 and more.get("stage1_epochs", done1) != done1
+            ):
+                raise SystemExit(f"--resume: stage 1 has run {done1} epochs; it cannot be changed to {more}")
+            if state.stage == 2 and more.get("stage2_epochs", state.epoch) < state.epoch:
+                raise SystemExit(f"--resume: stage 2 has run {state.epoch} epochs already")
+            policy = DiffusionPolicy(
+                policy.config.replace(**more), policy.processor, policy.keys, policy.dataset_id, policy.net, policy.ema
+            )
+            if opt is not None and f"stage{state.stage}_epochs" in more:
+                opt.pop("scheduler")  # the current stage's length changed: its cosine restarts from here
+        windows = build_windows(demos, policy.config, policy.keys)
     else:
         changes: dict[str, Any] = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
         for name, val in (("stage1_epochs", a.stage1_epochs), ("stage2_epochs", a.stage2_epochs)):
@@ -371,17 +420,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = DiffusionConfig.paper(**changes) if a.config == "paper" else DiffusionConfig(**changes)
         policy, windows = prepare(demos, config, dataset_id, seed=a.seed)
         state, opt = None, None
+        prior_commands = []
     data = to_batch(windows, policy.processor, policy.config)
-    bank = BarrierBank(windows.scenes, policy.config, device=a.device)
+    limits = demonstration_limits(demos) if policy.config.stage2_epochs > 0 else None
+    bank = BarrierBank(windows.scenes, policy.config, limits=limits, device=a.device)
     trainer = Trainer(policy, data, bank, seed=a.seed, state=state, optimizer_state=opt, device=a.device)
+
+    commands = [
+        *prior_commands,
+        ["python", "-m", "policies.diffusion.train", *(sys.argv[1:] if argv is None else argv)],
+    ]
 
     def save(st: TrainState) -> None:
         n = len(st.history)
         if n % a.save_every == 0 or trainer.done():
-            save_checkpoint(a.out, policy, st.to_dict(), trainer.optimizer_state())
+            save_checkpoint(a.out, policy, {**st.to_dict(), "commands": commands}, trainer.optimizer_state())
 
     st = trainer.run(on_epoch=save, progress=not a.no_progress)
-    save_checkpoint(a.out, policy, st.to_dict(), trainer.optimizer_state())
+    save_checkpoint(a.out, policy, {**st.to_dict(), "commands": commands}, trainer.optimizer_state())
     last = st.history[-1] if st.history else {}
     print(json.dumps({"out": str(a.out), "epochs": len(st.history), "steps": st.step, "last": last}))
     return 0

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.safety.barriers import Barriers
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import encode_scene
@@ -25,8 +26,8 @@ from .conftest import TINY
 def test_default_config_pads_to_the_levels() -> None:
     cfg = DiffusionConfig()
     assert cfg.horizon == 50 and cfg.sequence_length == 52 and cfg.level_lengths == (52, 26, 13)
-    assert cfg.condition_dim == 17 + cfg.n_key_configurations
-    assert DiffusionConfig(use_key_configurations=False).condition_dim == 17
+    assert cfg.condition_dim == 20 + cfg.n_key_configurations
+    assert DiffusionConfig(use_key_configurations=False).condition_dim == 20
     assert cfg.replace(hidden_dims=(32, 64, 128, 256)).sequence_length == 56  # derived, not stored
     assert DiffusionConfig.from_dict(cfg.to_dict()) == cfg
 
@@ -95,9 +96,11 @@ def test_windows(demos: list[Demonstration], windows: TrainingWindows, policy: D
     bar = Barriers(RobotModel.fr3(), ObstacleField(demos[0].scene), SafetyLimits())
     assert policy.keys is not None
     enc = np.minimum(encode_scene(policy.keys, bar).sdf, cfg.encoding_clip)
-    np.testing.assert_allclose(windows.conditions[first[k], 17:], enc)
+    np.testing.assert_allclose(windows.conditions[first[k], 20:], enc)
+    goal_offset = demos[0].goal - tcp_position(demos[0].plan[k])
+    np.testing.assert_allclose(windows.conditions[first[k], 14:20], np.concatenate([demos[0].goal, goal_offset]))
     no_keys = build_windows(demos[:1], cfg.replace(use_key_configurations=False), None)
-    assert no_keys.conditions.shape[1] == 17
+    assert no_keys.conditions.shape[1] == 20
     with pytest.raises(ValueError, match="key configurations"):
         build_windows(demos[:1], cfg, None)
 

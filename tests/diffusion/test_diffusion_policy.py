@@ -31,14 +31,14 @@ from policies.diffusion import (
     save_checkpoint,
 )
 from policies.diffusion.losses import BarrierBank, adapt_weights, cadp_loss
+from policies.diffusion.processing import observation_of
 from policies.diffusion.train import Trainer, TrainState, compute_loss, main, prepare, to_batch
 
 from .conftest import TINY
 
 
 def _obs(policy: DiffusionPolicy, windows: TrainingWindows, i: int = 0) -> dict[str, np.ndarray]:
-    c = windows.conditions[i]
-    return {"qpos": c[:7], "qvel": c[7:14], "goal": c[14:17], "key_sdf": c[17:]}
+    return observation_of(windows.conditions[i])  # type: ignore[return-value]
 
 
 def test_predict_shapes_and_determinism_with_fixed_noise(policy: DiffusionPolicy, windows: TrainingWindows) -> None:
@@ -51,7 +51,8 @@ def test_predict_shapes_and_determinism_with_fixed_noise(policy: DiffusionPolicy
     assert not np.array_equal(a, c)
     lo, hi = policy.processor.trajectory.low, policy.processor.trajectory.high
     span = hi - lo
-    assert np.all(a >= lo - 1e-6 * span - 1e-9) and np.all(a <= hi + 1e-6 * span + 1e-9)  # DDIM clips to [-1, 1]
+    x = a - windows.conditions[0, :7]  # the relative plan frame: offsets from the start
+    assert np.all(x >= lo - 1e-6 * span - 1e-9) and np.all(x <= hi + 1e-6 * span + 1e-9)  # DDIM clips to [-1, 1]
     with pytest.raises(ValueError, match="noise"):
         policy.predict_action_chunk(_obs(policy, windows), noise=torch.zeros(TINY.sequence_length + 2, 7))
     with pytest.raises(ValueError, match="key_sdf"):
@@ -250,6 +251,52 @@ def test_cli_trains_resumes_and_refuses_other_data(tmp_path: Path, capsys: pytes
         main(["--help"])
 
 
+def test_cli_adds_stage2_to_a_stage1_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    base = ["--out", str(out), "--demos", "2", "--no-progress"]
+    assert main([*base, *_TINY_CLI, "--stage1-epochs", "2", "--stage2-epochs", "0"]) == 0
+    capsys.readouterr()
+    vanilla, training, _ = load_checkpoint(out)
+    assert [h["stage"] for h in training["history"]] == [1, 1] and vanilla.config.stage2_epochs == 0
+    assert all(h["wall_s"] > 0 and h["cpu_s"] > 0 for h in training["history"])
+    with pytest.raises(SystemExit, match="stage 1 has run 2"):
+        main([*base, "--resume", "--stage1-epochs", "1"])
+    assert main([*base, "--resume", "--stage2-epochs", "1"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["epochs"] == 3 and rec["last"]["stage"] == 2
+    cadp, training, _ = load_checkpoint(out)
+    assert cadp.config.stage2_epochs == 1 and cadp.config.stage1_epochs == 2
+    assert len(training["commands"]) == 2 and training["commands"][1][-1] == "1"  # both runs recorded
+    assert rec["last"]["lambda1"] > 0  # the CBF loss was on (the tiny net's x0_hat violates)
+
+
+def test_exported_weights_load_by_name_and_sample_like_the_checkpoint(
+    policy: DiffusionPolicy, windows: TrainingWindows, tmp_path: Path
+) -> None:
+    from policies.diffusion import pretrained
+
+    ck = save_checkpoint(tmp_path / "ck", policy, {"history": [{"stage": 1, "standard": 0.5, "wall_s": 2.0}]})
+    root = tmp_path / "weights"
+    d = pretrained.export(ck, "tiny", "a test policy", root=root)
+    assert not (d / "model.safetensors").exists() and (d / "ema.safetensors").is_file()
+    assert pretrained.pretrained_names(root) == ["tiny"]
+    c = pretrained.card("tiny", root)
+    assert c["dataset_id"] == policy.dataset_id and c["epochs"] == {"stage1": 1, "stage2": 0}
+    back = pretrained.load_pretrained("tiny", root=root)
+    noise = torch.randn(TINY.sequence_length, 7, generator=torch.Generator().manual_seed(3))
+    np.testing.assert_array_equal(
+        back.predict_action_chunk(_obs(policy, windows), noise),
+        policy.predict_action_chunk(_obs(policy, windows), noise),
+    )
+    with pytest.raises(CheckpointError, match="no pretrained"):
+        pretrained.load_pretrained("nope", root=root)
+    with pytest.raises(ValueError, match="inference-only"):
+        save_checkpoint(tmp_path / "x", policy, None, {"optimizer": {}}, inference_only=True)
+    (d / "ema.safetensors").write_bytes(b"0" * 10)
+    with pytest.raises(CheckpointCorruptError):
+        pretrained.load_pretrained("tiny", root=root)
+
+
 def test_stage2_without_the_cbf_loss_logs_rates_and_keeps_the_weights(demos: list, dataset_id: str) -> None:
     cfg = TINY.replace(stage1_epochs=0, stage2_epochs=1, use_cbf_loss=False)
     p, w = prepare(demos[:2], cfg, dataset_id, seed=0)
@@ -291,3 +338,31 @@ def test_cli_trains_on_a_minari_expert_dataset(
     rows = json.loads((bench / "results.json").read_text())
     assert [r["mode"] for r in rows] == ["nominal", "wrapped"]
     assert all(r["raw_plans"] >= 1 and 0.0 <= r["raw_plans_unsafe"] <= 1.0 for r in rows)
+
+
+def test_demonstration_limits_are_those_of_the_env_that_made_each_demo() -> None:
+    from policies.diffusion.data import demonstration_limits
+    from policies.diffusion.demos import Demonstration
+    from policies.expert.dataset import BUNDLED_ROOT, load_demonstrations
+
+    narrow = load_demonstrations("cadp/narrowpassage-expert-small-v0", root=BUNDLED_ROOT, split="train")[0]
+    clutter = load_demonstrations("cadp/cluttered-expert-small-v0", root=BUNDLED_ROOT, split="train")[0]
+    other_scene = Demonstration(clutter.plan, Scene(()), clutter.goal, clutter.seed, clutter.env_id)
+    synthetic = Demonstration(clutter.plan, clutter.scene, clutter.goal, 0, "synthetic")
+    lim = demonstration_limits([narrow, clutter, other_scene, synthetic])
+    assert lim[0].delta_safe == 0.0 and len(lim[0].speed_zones) == 1  # the slot: contact is the limit, 0.3 rad/s
+    assert lim[0].speed_zones[0].v_max == pytest.approx(0.3)
+    assert lim[1].delta_safe == 0.05 and lim[1].speed_zones == ()
+    assert lim[2].delta_safe == 0.05 and lim[2].speed_zones == ()  # scene not reproduced: the config's margins
+    assert lim[3].delta_safe == SafetyLimits().delta_safe and lim[3].speed_zones == ()
+    # Judged by its own limits, the narrow-passage demonstration is safe; by the default 5 cm margin it is not.
+    cfg = TINY.replace(cbf_barriers=("collision",))
+    q = torch.as_tensor(narrow.plan[None, : cfg.horizon])
+    t0, qd0 = torch.zeros(1), torch.zeros(1, 7)
+    own = BarrierBank([narrow.scene], cfg, limits=lim[:1], dtype=torch.float64).composite(
+        q, np.zeros(1, np.intp), t0, qd0
+    )
+    default = BarrierBank([narrow.scene], cfg, dtype=torch.float64).composite(q, np.zeros(1, np.intp), t0, qd0)
+    assert float(own[0]) >= 0.0 > float(default[0])
+    with pytest.raises(ValueError, match="limits for"):
+        BarrierBank([narrow.scene], cfg, limits=lim)
