@@ -38,6 +38,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from cadp_gym.provenance import code_version
 from cadp_gym.safety.keyconfig import KeyConfigurations, KeySelectionSettings, select_key_configurations
 from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.diffusion.config import DiffusionConfig
@@ -426,10 +427,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     bank = BarrierBank(windows.scenes, policy.config, limits=limits, device=a.device)
     trainer = Trainer(policy, data, bank, seed=a.seed, state=state, optimizer_state=opt, device=a.device)
 
-    commands = [
-        *prior_commands,
-        ["python", "-m", "policies.diffusion.train", *(sys.argv[1:] if argv is None else argv)],
-    ]
+    this = {
+        "argv": ["python", "-m", "policies.diffusion.train", *(sys.argv[1:] if argv is None else argv)],
+        "code_version": code_version(),
+    }
+    commands = [*prior_commands, this]
 
     def save(st: TrainState) -> None:
         n = len(st.history)

@@ -32,7 +32,6 @@ import math
 import multiprocessing as mp
 import os
 import shutil
-import subprocess
 import sys
 import time
 import warnings
@@ -47,6 +46,7 @@ import numpy as np
 import cadp_gym
 from cadp_gym.envs.fr3_env import COST_KEYS
 from cadp_gym.exceptions import DatasetError, DatasetMismatchError
+from cadp_gym.provenance import code_version
 from policies.expert.dataset import (
     FORMAT,
     HELD_OUT_ENV_IDS,
@@ -97,21 +97,6 @@ def default_dataset_id(env_id: str, tag: str = "expert") -> str:
     """``"CADP-NarrowPassage-v0"`` -> ``"cadp/narrowpassage-expert-v0"``."""
     name = env_id.removeprefix("CADP-").rsplit("-v", 1)[0].lower()
     return f"cadp/{name}-{tag}-v0"
-
-
-def code_version() -> dict[str, Any]:
-    """The package version and, in a git checkout, the commit and whether the tree is dirty."""
-    out: dict[str, Any] = {"cadp_gym": cadp_gym.__version__, "git": "unknown", "dirty": None}
-    here = Path(__file__).resolve().parent
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
-        if sha.returncode == 0:
-            out["git"] = sha.stdout.strip()
-            st = subprocess.run(["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True, timeout=10)
-            out["dirty"] = bool(st.stdout.strip())
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return out
 
 
 # ------------------------------------------------------------------ one attempt (worker side)

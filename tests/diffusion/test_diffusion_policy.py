@@ -266,7 +266,7 @@ def test_cli_adds_stage2_to_a_stage1_run(tmp_path: Path, capsys: pytest.CaptureF
     assert rec["epochs"] == 3 and rec["last"]["stage"] == 2
     cadp, training, _ = load_checkpoint(out)
     assert cadp.config.stage2_epochs == 1 and cadp.config.stage1_epochs == 2
-    assert len(training["commands"]) == 2 and training["commands"][1][-1] == "1"  # both runs recorded
+    assert len(training["commands"]) == 2 and training["commands"][1]["argv"][-1] == "1"  # both runs recorded
     assert rec["last"]["lambda1"] > 0  # the CBF loss was on (the tiny net's x0_hat violates)
 
 
