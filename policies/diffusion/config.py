@@ -13,11 +13,12 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
-__all__ = ["BetaSchedule", "DiffusionConfig", "PlanFrame", "PredictionType"]
+__all__ = ["BetaSchedule", "DiffusionConfig", "PlanFrame", "PredictionType", "TrajectoryNormalization"]
 
 BetaSchedule = Literal["linear", "scaled_linear", "squaredcos_cap_v2"]
 PredictionType = Literal["epsilon"]
 PlanFrame = Literal["absolute", "relative"]
+TrajectoryNormalization = Literal["pooled", "per_waypoint"]
 BarrierName = Literal["collision", "joint", "velocity", "torque"]
 
 
@@ -50,6 +51,8 @@ class DiffusionConfig:
             an empty scene reads ``+inf``).
         plan_frame: ``"relative"`` models the plan as offsets from the configuration at the
             decision, ``"absolute"`` as joint positions (:mod:`policies.diffusion.processing`).
+        trajectory_normalization: ``"pooled"`` (one range per joint) or ``"per_waypoint"`` (one
+            per joint and waypoint index; :class:`~policies.diffusion.processing.DiffusionProcessor`).
 
     Network (:class:`policies.diffusion.model.ConditionalUnet1D`):
         hidden_dims: channels per U-Net level (the down path; the up path mirrors it).
@@ -92,6 +95,7 @@ class DiffusionConfig:
     use_key_configurations: bool = True
     encoding_clip: float = 0.5
     plan_frame: PlanFrame = "relative"
+    trajectory_normalization: TrajectoryNormalization = "pooled"
 
     hidden_dims: tuple[int, ...] = (32, 64, 128)
     attention_resolutions: tuple[int, ...] = ()
@@ -135,6 +139,11 @@ class DiffusionConfig:
         _num(self.encoding_clip, "encoding_clip", 0.0, strict=True)
         if self.plan_frame not in ("absolute", "relative"):
             raise ValueError(f"DiffusionConfig.plan_frame must be 'absolute' or 'relative', got {self.plan_frame!r}")
+        if self.trajectory_normalization not in ("pooled", "per_waypoint"):
+            raise ValueError(
+                "DiffusionConfig.trajectory_normalization must be 'pooled' or 'per_waypoint', "
+                f"got {self.trajectory_normalization!r}"
+            )
         dims = tuple(self.hidden_dims)
         if not dims or any(isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in dims):
             raise ValueError(f"DiffusionConfig.hidden_dims must be ints >= 1, got {self.hidden_dims!r}")

@@ -99,9 +99,11 @@ class DiffusionPolicy:
             raise TypeError(f"config must be a DiffusionConfig, got {type(config).__name__}")
         if not isinstance(processor, DiffusionProcessor):
             raise TypeError(f"processor must be a DiffusionProcessor, got {type(processor).__name__}")
-        if processor.condition.dim != config.condition_dim or processor.trajectory.dim != 7:
+        traj_dim = 7 * config.horizon if config.trajectory_normalization == "per_waypoint" else 7
+        if processor.condition.dim != config.condition_dim or processor.trajectory.dim != traj_dim:
             raise ValueError(
-                f"processor fits conditions of {processor.condition.dim} features, config needs {config.condition_dim}"
+                f"processor fits {processor.condition.dim} condition and {processor.trajectory.dim} plan features, "
+                f"config needs {config.condition_dim} and {traj_dim}"
             )
         if config.use_key_configurations:
             if not isinstance(keys, KeyConfigurations) or len(keys) != config.n_key_configurations:
@@ -177,7 +179,7 @@ class DiffusionPolicy:
         dev = next(self.ema.module.parameters()).device
         cond = torch.as_tensor(self.processor.condition.normalize(c), dtype=torch.float32, device=dev)[None]
         x = self.sample(cond, self._noise(noise, 1))
-        x_h = self.processor.trajectory.unnormalize(x[0, : self.config.horizon].double().cpu().numpy())
+        x_h = self.processor.unnormalize_plan(x[0, : self.config.horizon].double().cpu().numpy())
         plan: FloatArray = from_plan_frame(x_h, np.asarray(obs["qpos"], np.float64).reshape(7), self.config.plan_frame)
         return plan
 

@@ -15,6 +15,13 @@ commands, the dataset identity, the training time and, once measured, its evalua
     # export a trained checkpoint (and later its evaluation) into the repository:
     python -m policies.diffusion.pretrained export out/dp/cadp --name cadp --description "..."
     python -m policies.diffusion.pretrained card cadp --evaluation out/diffusion_policy/results.json
+    # pin the kept policies' outputs (tests/diffusion/test_pretrained.py compares against them):
+    python -m policies.diffusion.pretrained golden --out tests/diffusion/golden
+
+The golden outputs: for each kept policy, the plans it samples from fixed noise (seeded) for the
+first decisions of the bundled demonstrations (``policies/expert/datasets``: 3 windows of the
+first Cluttered and the first narrow-passage demonstration), with the observations they were
+sampled from, so the test runs the network alone.
 """
 
 from __future__ import annotations
@@ -25,11 +32,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.diffusion.errors import CheckpointError
 from policies.diffusion.policy import DiffusionPolicy
 
-__all__ = ["WEIGHTS", "card", "export", "load_pretrained", "main", "pretrained_names"]
+__all__ = ["WEIGHTS", "card", "export", "golden_outputs", "load_pretrained", "main", "pretrained_names"]
 
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 _CARD = "card.json"
@@ -99,6 +108,43 @@ def _set_evaluation(name: str, results: Path, root: str | Path) -> dict[str, Any
     return rec
 
 
+GOLDEN_WINDOWS = ((0, 0), (0, 10), (0, 20))  # (demonstration, decision) of each bundled dataset
+GOLDEN_NOISE_SEED = 1234
+
+
+def golden_outputs(policy: DiffusionPolicy) -> dict[str, np.ndarray]:
+    """The golden record of ``policy`` (module docstring): ``obs_qpos`` ``(N, 7)``, ``obs_qvel``
+    ``(N, 7)``, ``obs_goal`` ``(N, 3)``, ``obs_key_sdf`` ``(N, K)`` (``K = 0`` without key
+    configurations), ``noise`` ``(N, T, 7)`` and the sampled ``plans`` ``(N, H, 7)``."""
+    import torch
+
+    from policies.diffusion.data import build_windows
+    from policies.diffusion.processing import observation_of
+    from policies.expert.dataset import BUNDLED_ROOT, load_demonstrations
+
+    cfg = policy.config
+    obs: list[dict[str, Any]] = []
+    for name in ("cadp/cluttered-expert-small-v0", "cadp/narrowpassage-expert-small-v0"):
+        demos = load_demonstrations(name, root=BUNDLED_ROOT, split="train")
+        for i, k in GOLDEN_WINDOWS:
+            w = build_windows([demos[i]], cfg, policy.keys)
+            obs.append(
+                observation_of(w.conditions[int(np.flatnonzero(w.decision == k)[0])], cfg.use_key_configurations)
+            )
+    gen = torch.Generator().manual_seed(GOLDEN_NOISE_SEED)
+    noise = torch.randn(len(obs), cfg.sequence_length, 7, generator=gen)
+    plans = np.stack([policy.predict_action_chunk(o, noise[j]) for j, o in enumerate(obs)])
+    empty = np.zeros(0)
+    return {
+        "obs_qpos": np.stack([o["qpos"] for o in obs]),
+        "obs_qvel": np.stack([o["qvel"] for o in obs]),
+        "obs_goal": np.stack([o["goal"] for o in obs]),
+        "obs_key_sdf": np.stack([o["key_sdf"] if o["key_sdf"] is not None else empty for o in obs]),
+        "noise": noise.numpy(),
+        "plans": plans,
+    }
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m policies.diffusion.pretrained", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -112,12 +158,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--evaluation", type=Path, help="benchmarks.diffusion_policy results.json")
     c.add_argument("--root", type=Path, default=WEIGHTS)
     sub.add_parser("list", help="the kept policies")
+    g = sub.add_parser("golden", help="write the kept policies' golden outputs")
+    g.add_argument("--out", type=Path, default=Path("tests/diffusion/golden"))
     a = p.parse_args(argv)
     if a.cmd == "export":
         print(export(a.checkpoint, a.name, a.description, a.root))
     elif a.cmd == "card":
         rec = _set_evaluation(a.name, a.evaluation, a.root) if a.evaluation else card(a.name, a.root)
         print(json.dumps(rec, indent=1))
+    elif a.cmd == "golden":
+        a.out.mkdir(parents=True, exist_ok=True)
+        for name in pretrained_names():
+            np.savez_compressed(a.out / f"{name}.npz", **golden_outputs(load_pretrained(name)))
+            print(a.out / f"{name}.npz")
     else:
         print("\n".join(pretrained_names()))
     return 0

@@ -174,18 +174,56 @@ class RangeNormalizer:
 
 @dataclass(frozen=True, eq=False)
 class DiffusionProcessor:
-    """The two normalisers of a policy: ``trajectory`` (7 joints) and ``condition`` (``D``)."""
+    """The two normalisers of a policy: ``trajectory`` and ``condition`` (``D`` features).
+
+    ``trajectory`` has 7 features (``"pooled"``: one range per joint over all waypoints) or
+    ``7 H`` (``"per_waypoint"``: one range per joint and waypoint index). Per waypoint suits the
+    relative plan frame, where the offsets grow from 0 at waypoint 0 to the whole motion at
+    ``H - 1``: pooled, a normalised error of 0.05 is 0.1 rad at every waypoint (the range of the
+    largest offsets); per waypoint it is 0.05 of what waypoint ``k`` can move. Use
+    :meth:`normalize_plan` / :meth:`unnormalize_plan` for plans ``(..., H, 7)`` either way.
+    """
 
     trajectory: RangeNormalizer
     condition: RangeNormalizer
 
     @classmethod
-    def fit(cls, targets: ArrayLike, conditions: ArrayLike) -> DiffusionProcessor:
+    def fit(cls, targets: ArrayLike, conditions: ArrayLike, per_waypoint: bool = False) -> DiffusionProcessor:
         """Fit on the training windows: ``targets`` ``(W, H, 7)``, ``conditions`` ``(W, D)``."""
         t = np.asarray(targets, dtype=np.float64)
         if t.ndim != 3 or t.shape[-1] != 7:
             raise ValueError(f"targets must be (W, H, 7), got shape {t.shape}")
-        return cls(RangeNormalizer.fit(t), RangeNormalizer.fit(conditions))
+        traj = RangeNormalizer.fit(t.reshape(t.shape[0], -1) if per_waypoint else t)
+        return cls(traj, RangeNormalizer.fit(conditions))
+
+    @property
+    def per_waypoint(self) -> bool:
+        """Whether the trajectory ranges are per waypoint index (``7 H`` features)."""
+        return self.trajectory.dim != 7
+
+    def _flat(self, shape: tuple[int, ...]) -> tuple[int, ...]:
+        if len(shape) < 2 or shape[-1] != 7:
+            raise ValueError(f"plans must be (..., H, 7), got shape {shape}")
+        if not self.per_waypoint:
+            return shape
+        if shape[-2] * 7 != self.trajectory.dim:
+            raise ValueError(f"plans must have {self.trajectory.dim // 7} waypoints, got shape {shape}")
+        return (*shape[:-2], shape[-2] * 7)
+
+    def normalize_plan(self, x: ArrayLike) -> FloatArray:
+        """Plans ``(..., H, 7)`` (model frame, rad) -> normalised ``(..., H, 7)``."""
+        a = np.asarray(x, dtype=np.float64)
+        return self.trajectory.normalize(a.reshape(self._flat(a.shape))).reshape(a.shape)
+
+    def unnormalize_plan(self, x: ArrayLike) -> FloatArray:
+        """Inverse of :meth:`normalize_plan`."""
+        a = np.asarray(x, dtype=np.float64)
+        return self.trajectory.unnormalize(a.reshape(self._flat(a.shape))).reshape(a.shape)
+
+    def unnormalize_plan_torch(self, x: Tensor) -> Tensor:
+        """:meth:`unnormalize_plan` in torch (differentiable)."""
+        shape = tuple(x.shape)
+        return self.trajectory.unnormalize_torch(x.reshape(self._flat(shape))).reshape(shape)
 
     def to_dict(self) -> dict[str, Any]:
         return {"trajectory": self.trajectory.to_dict(), "condition": self.condition.to_dict()}

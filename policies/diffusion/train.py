@@ -136,7 +136,7 @@ def frame_targets(windows: TrainingWindows, config: DiffusionConfig) -> np.ndarr
 
 def to_batch(windows: TrainingWindows, processor: DiffusionProcessor, config: DiffusionConfig) -> Batch:
     """The normalised, padded tensors of all windows."""
-    x = processor.trajectory.normalize(frame_targets(windows, config))  # (W, H, 7)
+    x = processor.normalize_plan(frame_targets(windows, config))  # (W, H, 7)
     pad = config.sequence_length - config.horizon
     x = np.concatenate([x, np.repeat(x[:, -1:], pad, axis=1)], axis=1)
     c = processor.condition.normalize(windows.conditions)
@@ -184,7 +184,7 @@ def compute_loss(
         with torch.set_grad_enabled(cbf and torch.is_grad_enabled()):
             sel = torch.nonzero(mask).reshape(-1)
             x0 = predicted_clean(xt[sel], eps[sel], policy.ddpm.alphas_cumprod, t[sel])
-            x = policy.processor.trajectory.unnormalize_torch(x0[:, : cfg.horizon])
+            x = policy.processor.unnormalize_plan_torch(x0[:, : cfg.horizon])
             q = from_plan_frame(x, batch.q0[sel], cfg.plan_frame)
             vals = bank.composite(q, batch.demo[sel.cpu().numpy()], batch.t0[sel], batch.qd0[sel])
             barrier = barrier.index_put((sel,), vals)
@@ -320,7 +320,9 @@ def prepare(
                 f"only {len(keys)} distinct key configurations in the data, config wants {config.n_key_configurations}"
             )
     windows = build_windows(demos, config, keys)
-    processor = DiffusionProcessor.fit(frame_targets(windows, config), windows.conditions)
+    processor = DiffusionProcessor.fit(
+        frame_targets(windows, config), windows.conditions, config.trajectory_normalization == "per_waypoint"
+    )
     torch.manual_seed(seed)
     return DiffusionPolicy(config, processor, keys, dataset_id, seed=seed), windows
 

@@ -130,3 +130,31 @@ def test_normalisers_round_trip() -> None:
     np.testing.assert_array_equal(back.condition.high, p.condition.high)
     with pytest.raises(ValueError):
         n.normalize(x[..., :6])
+
+
+def test_per_waypoint_normalisation_scales_each_waypoint_by_its_own_range() -> None:
+    rng = np.random.default_rng(1)
+    H = 6
+    x = rng.normal(size=(40, H, 7)) * np.arange(H)[None, :, None]  # offsets that grow along the plan
+    x[:, 0] = 0.0  # the relative frame's waypoint 0
+    pooled = DiffusionProcessor.fit(x, rng.normal(size=(40, 3)))
+    per = DiffusionProcessor.fit(x, rng.normal(size=(40, 3)), per_waypoint=True)
+    assert not pooled.per_waypoint and per.per_waypoint and per.trajectory.dim == 7 * H
+    y = per.normalize_plan(x)
+    assert y.shape == x.shape and y.min() >= -1 - 1e-12 and y.max() <= 1 + 1e-12
+    for k in range(1, H):  # every waypoint spans [-1, 1] per joint
+        np.testing.assert_allclose(y[:, k].min(axis=0), -1.0)
+        np.testing.assert_allclose(y[:, k].max(axis=0), 1.0)
+    np.testing.assert_allclose(per.unnormalize_plan(y), x, atol=1e-12)
+    np.testing.assert_allclose(per.unnormalize_plan_torch(torch.tensor(y)).numpy(), x, atol=1e-12)
+    np.testing.assert_allclose(pooled.unnormalize_plan(pooled.normalize_plan(x)), x, atol=1e-12)
+    # A normalised error of 0.1 at waypoint 1 is a tenth of what waypoint 1 moves, not of the whole motion.
+    e = np.zeros((1, H, 7))
+    e[0, 1] = 0.1
+    assert np.abs(per.unnormalize_plan(y[:1] + e) - x[:1])[0, 1].max() < np.abs(
+        pooled.unnormalize_plan(pooled.normalize_plan(x[:1]) + e) - x[:1]
+    )[0, 1].max()
+    with pytest.raises(ValueError, match="waypoints"):
+        per.normalize_plan(x[:, :3])
+    back = DiffusionProcessor.from_dict(per.to_dict())
+    assert back.per_waypoint

@@ -288,6 +288,9 @@ def test_exported_weights_load_by_name_and_sample_like_the_checkpoint(
         back.predict_action_chunk(_obs(policy, windows), noise),
         policy.predict_action_chunk(_obs(policy, windows), noise),
     )
+    g = pretrained.golden_outputs(back)
+    assert g["plans"].shape == (6, 50, 7) and g["obs_key_sdf"].shape == (6, TINY.n_key_configurations)
+    np.testing.assert_array_equal(g["plans"], pretrained.golden_outputs(back)["plans"])  # fixed noise
     with pytest.raises(CheckpointError, match="no pretrained"):
         pretrained.load_pretrained("nope", root=root)
     with pytest.raises(ValueError, match="inference-only"):
@@ -366,3 +369,15 @@ def test_demonstration_limits_are_those_of_the_env_that_made_each_demo() -> None
     assert float(own[0]) >= 0.0 > float(default[0])
     with pytest.raises(ValueError, match="limits for"):
         BarrierBank([narrow.scene], cfg, limits=lim)
+
+
+def test_per_waypoint_normalisation_trains_and_samples(demos: list, dataset_id: str) -> None:
+    cfg = TINY.replace(trajectory_normalization="per_waypoint", stage1_epochs=1, stage2_epochs=1)
+    p, w = prepare(demos[:2], cfg, dataset_id, seed=0)
+    assert p.processor.trajectory.dim == 7 * cfg.horizon
+    st = Trainer(p, to_batch(w, p.processor, cfg), BarrierBank(w.scenes, cfg), seed=0).run(progress=False)
+    assert [h["stage"] for h in st.history] == [1, 2] and np.isfinite(st.history[-1]["loss"])
+    plan = p.predict_action_chunk(_obs(p, w), torch.zeros(cfg.sequence_length, 7))
+    assert plan.shape == (cfg.horizon, 7) and np.all(np.isfinite(plan))
+    with pytest.raises(ValueError, match="plan features"):
+        DiffusionPolicy(cfg.replace(trajectory_normalization="pooled"), p.processor, p.keys, dataset_id)
