@@ -13,6 +13,7 @@ Command line (``python -m policies.diffusion.train --help``)::
         --stage1-epochs 20 --stage2-epochs 5 --seed 0
     python -m policies.diffusion.train --out out/dp --resume        # continue where it stopped
     python -m policies.diffusion.train --out out/dp --resume --stage2-epochs 3   # add stage 2
+    python -m policies.diffusion.train --out out/dp2 --resume-from out/dp --stage2-epochs 3  # ... elsewhere
 
 A checkpoint (:mod:`policies.diffusion.checkpoint`) is written after every ``--save-every``
 epochs and at the end; ``--resume`` reads it back (weights, optimiser, learning-rate schedule,
@@ -378,14 +379,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the network, batches, noise and key selection")
     p.add_argument("--save-every", type=int, default=1, help="epochs between checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument(
+        "--resume-from",
+        type=Path,
+        default=None,
+        help="continue from this checkpoint, writing to --out (e.g. stage 2 of a kept stage-1 run)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--device", default="cpu", help="torch device of the network and batches (e.g. cuda)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     demos, dataset_id = _demos(a)
-    if a.resume:
-        policy, training, opt = load_checkpoint(a.out, with_optimizer=True)
+    if a.resume or a.resume_from is not None:
+        policy, training, opt = load_checkpoint(a.resume_from or a.out, with_optimizer=True)
         if policy.dataset_id != dataset_id:
             raise CheckpointMismatchError(
                 f"checkpoint was trained on {policy.dataset_id!r}, this run's data is {dataset_id!r}"

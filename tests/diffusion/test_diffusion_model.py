@@ -151,9 +151,10 @@ def test_per_waypoint_normalisation_scales_each_waypoint_by_its_own_range() -> N
     # A normalised error of 0.1 at waypoint 1 is a tenth of what waypoint 1 moves, not of the whole motion.
     e = np.zeros((1, H, 7))
     e[0, 1] = 0.1
-    assert np.abs(per.unnormalize_plan(y[:1] + e) - x[:1])[0, 1].max() < np.abs(
-        pooled.unnormalize_plan(pooled.normalize_plan(x[:1]) + e) - x[:1]
-    )[0, 1].max()
+    assert (
+        np.abs(per.unnormalize_plan(y[:1] + e) - x[:1])[0, 1].max()
+        < np.abs(pooled.unnormalize_plan(pooled.normalize_plan(x[:1]) + e) - x[:1])[0, 1].max()
+    )
     with pytest.raises(ValueError, match="waypoints"):
         per.normalize_plan(x[:, :3])
     back = DiffusionProcessor.from_dict(per.to_dict())

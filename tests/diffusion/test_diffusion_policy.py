@@ -261,10 +261,13 @@ def test_cli_adds_stage2_to_a_stage1_run(tmp_path: Path, capsys: pytest.CaptureF
     assert all(h["wall_s"] > 0 and h["cpu_s"] > 0 for h in training["history"])
     with pytest.raises(SystemExit, match="stage 1 has run 2"):
         main([*base, "--resume", "--stage1-epochs", "1"])
-    assert main([*base, "--resume", "--stage2-epochs", "1"]) == 0
+    out2 = tmp_path / "cadp"
+    tail = ["--demos", "2", "--no-progress", "--stage2-epochs", "1"]
+    assert main(["--out", str(out2), "--resume-from", str(out), *tail]) == 0
     rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rec["epochs"] == 3 and rec["last"]["stage"] == 2
-    cadp, training, _ = load_checkpoint(out)
+    assert len(load_checkpoint(out)[1]["history"]) == 2  # the stage-1 checkpoint is left as it was
+    cadp, training, _ = load_checkpoint(out2)
     assert cadp.config.stage2_epochs == 1 and cadp.config.stage1_epochs == 2
     assert len(training["commands"]) == 2 and training["commands"][1]["argv"][-1] == "1"  # both runs recorded
     assert rec["last"]["lambda1"] > 0  # the CBF loss was on (the tiny net's x0_hat violates)
