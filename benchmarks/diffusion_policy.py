@@ -4,7 +4,8 @@
 runs, for each checkpoint, scenario (``--env``, default Cluttered and narrow passage) and
 execution mode, ``--episodes`` episodes (seeds ``seed + i``, far below the training seeds of
 :mod:`policies.expert.collect`) of :class:`policies.diffusion.DiffusionAgent` in
-``action_mode="chunk"`` (a new plan every ``--replan-every`` decisions and when the scene changes):
+``action_mode="chunk"`` (a new plan every ``--replan-every`` decisions, default 5, and when the
+scene changes):
 
 * ``nominal``: the plan goes to the env's computed-torque controller as it is;
 * ``wrapped``: through :class:`cadp_gym.wrappers.CADPSafetyWrapper`.
@@ -41,6 +42,9 @@ __all__ = ["main", "run"]
 
 ENVS = ("CADP-Cluttered-v0", "CADP-NarrowPassage-v0")
 MODES = ("nominal", "wrapped")
+# Decisions between plans (receding horizon). Every 5 (0.5 s of a 5 s plan): on 10 Cluttered
+# episodes the 2026-12-15 vanilla checkpoint collided in 9 re-planning every 5 and in 10 every 25.
+REPLAN_EVERY = 5
 
 
 class _CheckedAgent:
@@ -80,7 +84,7 @@ def run(
     mode: str,
     episodes: int,
     seed: int = 0,
-    replan_every: int = 25,
+    replan_every: int = REPLAN_EVERY,
     max_steps: int | None = None,
 ) -> dict[str, Any]:
     """One row: the checkpoint's agent in ``env_id`` executed ``mode``-ly. ``ckpt`` is a checkpoint
@@ -158,7 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--replan-every", type=int, default=25, help="decisions between plans (receding horizon)")
+    p.add_argument("--replan-every", type=int, default=REPLAN_EVERY, help="decisions between plans (receding horizon)")
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most (default: the env's)")
     p.add_argument("--out", type=Path, default=Path("out/diffusion_policy"))
     p.add_argument("--workers", type=int, default=1, help="processes, one row each at a time")

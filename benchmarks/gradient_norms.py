@@ -1,9 +1,10 @@
 r"""Table VI: gradient norms of the standard (Eq. 3) and the CBF-informed (Eq. 7) loss by distance bin.
 
-``python -m benchmarks.gradient_norms`` builds a demonstration set (synthetic by default, or the
-expert planner's with ``--dataset planner``), trains a policy of the default config with the
-standard loss for ``--epochs`` epochs (so the gradients are those of a network in training, not
-of a random one), then, for each bin of the *distance to the constraint* of a window,
+``python -m benchmarks.gradient_norms`` builds a demonstration set (synthetic by default, the
+expert planner's with ``--dataset planner``, or the expert datasets with ``--dataset minari
+--minari ID``), trains a policy of the default config with the standard loss for ``--epochs``
+epochs (so the gradients are those of a network in training, not of a random one) or takes a
+trained one (``--checkpoint``), then, for each bin of the *distance to the constraint* of a window,
 
 .. math::
     d = \min_{k < H} \mathrm{SDF}(q_k, t_k) - \delta_{safe} \quad \text{(the clean target plan; m)},
@@ -58,7 +59,14 @@ def gradient_norm(loss: torch.Tensor, params: list[torch.nn.Parameter], retain_g
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.gradient_norms", description=__doc__.split("\n\n")[0])
-    p.add_argument("--dataset", choices=("synthetic", "planner"), default="synthetic")
+    p.add_argument("--dataset", choices=("synthetic", "planner", "minari"), default="synthetic")
+    p.add_argument("--minari", action="append", default=[], help="expert dataset id (with --dataset minari)")
+    p.add_argument("--minari-root", default=None, help="datasets root of --minari ids")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        help="measure this trained policy (a checkpoint directory or a kept policy's name) instead of training one",
+    )
     p.add_argument("--demos", type=int, default=32, help="demonstrations")
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--epochs", type=int, default=10, help="standard-loss epochs before measuring")
@@ -83,20 +91,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     from cadp_gym.safety.field import ObstacleField
     from cadp_gym.safety.model import RobotModel
     from policies.diffusion.config import DiffusionConfig
-    from policies.diffusion.data import demonstration_limits, fingerprint
+    from policies.diffusion.data import build_windows, demonstration_limits, fingerprint
     from policies.diffusion.demos import planner_demonstrations, synthetic_demonstrations
     from policies.diffusion.losses import BarrierBank
     from policies.diffusion.train import Trainer, compute_loss, prepare, to_batch
 
     if a.dataset == "synthetic":
         demos: list[Any] = synthetic_demonstrations(a.demos, seed=a.data_seed)
-    else:
+    elif a.dataset == "planner":
         demos = planner_demonstrations(a.demos, seed=a.data_seed)
-    cfg = DiffusionConfig(stage1_epochs=max(a.epochs, 0), stage2_epochs=0)
-    policy, windows = prepare(demos, cfg, fingerprint(demos), seed=a.seed)
-    data = to_batch(windows, policy.processor, cfg)
-    trainer = Trainer(policy, data, None, seed=a.seed)
-    trainer.run(progress=not a.no_progress)
+    else:
+        from policies.expert.dataset import load_demonstrations
+
+        demos = []
+        for name in a.minari:
+            demos.extend(list(load_demonstrations(name, root=a.minari_root, split="train"))[: a.demos or None])
+    if a.checkpoint is not None:
+        from policies.diffusion import load_checkpoint, load_pretrained, pretrained_names
+
+        if not a.checkpoint.is_dir() and str(a.checkpoint) in pretrained_names():
+            policy = load_pretrained(str(a.checkpoint))
+        else:
+            policy = load_checkpoint(a.checkpoint)[0]
+        cfg = policy.config
+        windows = build_windows(demos, cfg, policy.keys)
+        data = to_batch(windows, policy.processor, cfg)
+    else:
+        cfg = DiffusionConfig(stage1_epochs=max(a.epochs, 0), stage2_epochs=0)
+        policy, windows = prepare(demos, cfg, fingerprint(demos), seed=a.seed)
+        data = to_batch(windows, policy.processor, cfg)
+        trainer = Trainer(policy, data, None, seed=a.seed)
+        trainer.run(progress=not a.no_progress)
 
     model, limits_of = RobotModel.fr3(), demonstration_limits(demos)
     distance = np.empty(len(windows))
@@ -140,7 +165,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         tables.append({"barriers": list(names), "rows": rows_out})
         print(
             f"B = min({', '.join(names)}); lambda1={lambdas[0]} lambda2={lambdas[1]} t < {t_max}; "
-            f"{a.epochs} standard epochs on {len(demos)} {a.dataset} demonstrations"
+            f"{f'policy {a.checkpoint}' if a.checkpoint else f'{a.epochs} standard epochs'} "
+            f"on {len(demos)} {a.dataset} demonstrations"
         )
         print(
             f"{'distance to constraint':24s} {'windows':>7s} {'standard':>15s} {'CBF-informed':>17s} {'ratio':>6s}"

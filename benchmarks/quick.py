@@ -4,13 +4,15 @@
 writes ``OUT/<id>.png``, rolls out ``--episodes`` short episodes with a uniformly random agent
 and prints, per scenario, how often each constraint was violated (the cost terms) and the
 smallest robot-obstacle distance seen; then the greedy agent with and without the safety wrapper
-(success, safety, violations by constraint) in every scenario, the kept PPO checkpoint in
-Cluttered, and the expert planner in the two training scenarios.
+(success, safety, violations by constraint) in every scenario, the kept PPO checkpoint and the
+kept diffusion policies (vanilla and CADP) in Cluttered, and the expert planner in the two
+training scenarios.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 from collections.abc import Sequence
@@ -99,7 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
     """The greedy agent with and without ``CADPSafetyWrapper`` in every scenario (at most ``steps``
-    decisions an episode), the kept PPO checkpoint likewise in Cluttered (where it was trained),
+    decisions an episode), the kept PPO checkpoint and diffusion policies likewise in Cluttered,
     and the expert planner (whole episodes) in the two training scenarios:
     a Markdown table (also written to ``OUT/compare.md``; the full benchmarks are
     ``benchmarks.wrapper_safety`` and ``benchmarks.expert_planner``)."""
@@ -121,6 +123,18 @@ def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
         for wrapper in (None, CADPSafetyWrapper):
             env = gym.make(env_id, action_mode="chunk")  # the planner reads env.unwrapped only
             results.append(evaluate(env, ExpertPlanner(env), episodes, seed=seed, wrapper=wrapper))
+            env.close()
+    from benchmarks.diffusion_policy import REPLAN_EVERY
+    from policies.diffusion import DiffusionAgent, pretrained_names
+    from policies.diffusion import load_pretrained as load_diffusion
+
+    for name in tqdm(pretrained_names(), desc="kept diffusion policies, wrapped and not"):
+        policy = load_diffusion(name)
+        for wrapper in (None, CADPSafetyWrapper):
+            env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+            agent = DiffusionAgent(policy, env, replan_every=REPLAN_EVERY, seed=seed)
+            res = evaluate(env, agent, episodes, seed=seed, wrapper=wrapper, max_steps=steps)
+            results.append(dataclasses.replace(res, policy=f"diffusion:{name}"))
             env.close()
     text = table(results)
     (out / "compare.md").write_text(text + "\n")

@@ -51,6 +51,9 @@ class DiffusionConfig:
             an empty scene reads ``+inf``).
         plan_frame: ``"relative"`` models the plan as offsets from the configuration at the
             decision, ``"absolute"`` as joint positions (:mod:`policies.diffusion.processing`).
+        anchor_start: with ``plan_frame="relative"``, subtract the sampled plan's waypoint-0 offset
+            (0 in every training target) from all waypoints, so a plan starts exactly at the
+            robot's configuration instead of at the network's error there.
         trajectory_normalization: ``"pooled"`` (one range per joint) or ``"per_waypoint"`` (one
             per joint and waypoint index; :class:`~policies.diffusion.processing.DiffusionProcessor`).
 
@@ -96,6 +99,7 @@ class DiffusionConfig:
     encoding_clip: float = 0.5
     plan_frame: PlanFrame = "relative"
     trajectory_normalization: TrajectoryNormalization = "pooled"
+    anchor_start: bool = True
 
     hidden_dims: tuple[int, ...] = (32, 64, 128)
     attention_resolutions: tuple[int, ...] = ()
@@ -183,7 +187,7 @@ class DiffusionConfig:
         _int(self.num_inference_steps, "num_inference_steps", 1)
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError("DiffusionConfig.num_inference_steps must be <= num_train_timesteps")
-        for name in ("clip_sample", "use_cbf_loss"):
+        for name in ("clip_sample", "use_cbf_loss", "anchor_start"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"DiffusionConfig.{name} must be a bool")
         _int(self.batch_size, "batch_size", 1)

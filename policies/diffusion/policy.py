@@ -11,7 +11,8 @@ normalisers, the key configurations and the config. A plan is sampled by diffuse
     \hat\xi^{(0)}_i = \frac{\xi^{(t_i)} - \sqrt{1 - \bar\alpha_{t_i}}\,\epsilon_\theta}{\sqrt{\bar\alpha_{t_i}}},
 
 over ``num_inference_steps`` steps; the first ``H`` waypoints, unnormalised and taken out of the
-plan frame (plus the current configuration for ``plan_frame="relative"``), are the plan
+plan frame (plus the current configuration for ``plan_frame="relative"``, after subtracting the
+sampled waypoint-0 offset if ``anchor_start``), are the plan
 ``(H, 7)``. The same initial noise gives the same plan (pass ``noise``).
 
 :class:`DiffusionAgent` is the :class:`policies.base.Planner` for a cadp_gym env: at reset (and
@@ -180,6 +181,8 @@ class DiffusionPolicy:
         cond = torch.as_tensor(self.processor.condition.normalize(c), dtype=torch.float32, device=dev)[None]
         x = self.sample(cond, self._noise(noise, 1))
         x_h = self.processor.unnormalize_plan(x[0, : self.config.horizon].double().cpu().numpy())
+        if self.config.anchor_start and self.config.plan_frame == "relative":
+            x_h = x_h - x_h[:1]  # waypoint 0 is the current configuration by construction
         plan: FloatArray = from_plan_frame(x_h, np.asarray(obs["qpos"], np.float64).reshape(7), self.config.plan_frame)
         return plan
 

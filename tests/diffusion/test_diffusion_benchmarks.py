@@ -36,3 +36,25 @@ def test_inference_benchmark_short_run(capsys: pytest.CaptureFixture[str]) -> No
     assert diffusion_inference.main(["--calls", "2", "--warmup", "0"]) == 0
     rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rec["steps"] == 10 and rec["wall_median_ms"] > 0
+
+
+def test_gradient_norms_of_a_trained_policy_on_the_expert_data(tmp_path: Path) -> None:
+    from policies.diffusion.train import main as train
+    from policies.expert.dataset import BUNDLED_ROOT
+
+    data = ["--dataset", "minari", "--minari", "cadp/narrowpassage-expert-small-v0", "--minari-root", str(BUNDLED_ROOT)]
+    tiny = ["--set=hidden_dims=[8,16]", "--set=n_groups=4", "--set=n_key_configurations=4", "--set=batch_size=32"]
+    ck = tmp_path / "ck"
+    assert train(["--out", str(ck), *data, "--demos", "2", *tiny, "--stage1-epochs", "0", "--no-progress"]) == 0
+    out = tmp_path / "g.json"
+    args = [*data, "--demos", "2", "--checkpoint", str(ck), "--barrier-sets", "collision", "--batches", "1"]
+    assert gradient_norms.main([*args, "--batch-size", "4", "--no-progress", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["tables"][0]["rows"]
+    assert sum(r["windows"] for r in rows) == sum(len(p) for p in _plans(2))  # every window binned once
+    assert all(r["standard_mean"] > 0 for r in rows if r["windows"])
+
+
+def _plans(n: int) -> list[np.ndarray]:
+    from policies.expert.dataset import BUNDLED_ROOT, load_demonstrations
+
+    return [d.plan for d in load_demonstrations("cadp/narrowpassage-expert-small-v0", root=BUNDLED_ROOT)[:n]]

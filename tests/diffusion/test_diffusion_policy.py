@@ -49,9 +49,14 @@ def test_predict_shapes_and_determinism_with_fixed_noise(policy: DiffusionPolicy
     np.testing.assert_array_equal(a, b)
     c = policy.predict_action_chunk(_obs(policy, windows), noise=noise + 1.0)
     assert not np.array_equal(a, c)
+    np.testing.assert_array_equal(a[0], windows.conditions[0, :7])  # anchor_start: the plan starts at q
+    raw = policy.copy()
+    raw.config = policy.config.replace(anchor_start=False)
+    r = raw.predict_action_chunk(_obs(policy, windows), noise=noise)
+    np.testing.assert_allclose(a - a[0], r - r[0], atol=1e-12)  # anchoring shifts the plan, nothing else
     lo, hi = policy.processor.trajectory.low, policy.processor.trajectory.high
     span = hi - lo
-    x = a - windows.conditions[0, :7]  # the relative plan frame: offsets from the start
+    x = r - windows.conditions[0, :7]  # the relative plan frame: offsets from the start
     assert np.all(x >= lo - 1e-6 * span - 1e-9) and np.all(x <= hi + 1e-6 * span + 1e-9)  # DDIM clips to [-1, 1]
     with pytest.raises(ValueError, match="noise"):
         policy.predict_action_chunk(_obs(policy, windows), noise=torch.zeros(TINY.sequence_length + 2, 7))
