@@ -8,6 +8,8 @@ Module layout: ``config`` (DiffusionConfig), ``model`` (the FiLM U-Net), ``proce
 (the kept weights: ``load_pretrained(name)``), ``errors``.
 """
 
+from typing import TYPE_CHECKING, Any
+
 from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.diffusion.config import DiffusionConfig
 from policies.diffusion.data import DemonstrationLike, TrainingWindows, build_windows, fingerprint, key_candidates
@@ -19,8 +21,21 @@ from policies.diffusion.errors import (
 )
 from policies.diffusion.model import ConditionalUnet1D
 from policies.diffusion.policy import DiffusionAgent, DiffusionPolicy
-from policies.diffusion.pretrained import load_pretrained, pretrained_names
 from policies.diffusion.processing import DiffusionProcessor, RangeNormalizer
+
+if TYPE_CHECKING:
+    from policies.diffusion.pretrained import load_pretrained, pretrained_names
+
+
+def __getattr__(name: str) -> Any:
+    # Lazy, so that ``python -m policies.diffusion.pretrained`` does not import its own module
+    # twice (runpy warns when the package has imported it already).
+    if name in ("load_pretrained", "pretrained_names"):
+        from policies.diffusion import pretrained
+
+        return getattr(pretrained, name)
+    raise AttributeError(f"module 'policies.diffusion' has no attribute {name!r}")
+
 
 __all__ = [
     "CheckpointCorruptError",

@@ -169,7 +169,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif a.cmd == "golden":
         a.out.mkdir(parents=True, exist_ok=True)
         for name in pretrained_names():
-            np.savez_compressed(a.out / f"{name}.npz", **golden_outputs(load_pretrained(name)))
+            record: dict[str, Any] = golden_outputs(load_pretrained(name))
+            np.savez_compressed(a.out / f"{name}.npz", **record)
             print(a.out / f"{name}.npz")
     else:
         print("\n".join(pretrained_names()))

@@ -389,6 +389,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--device", default="cpu", help="torch device of the network and batches (e.g. cuda)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     a = p.parse_args(argv)
+    version = code_version()  # first: the tree as it is when this run starts
     torch.set_num_threads(a.threads)
     demos, dataset_id = _demos(a)
     if a.resume or a.resume_from is not None:
@@ -438,7 +439,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     this = {
         "argv": ["python", "-m", "policies.diffusion.train", *(sys.argv[1:] if argv is None else argv)],
-        "code_version": code_version(),
+        "code_version": version,
     }
     commands = [*prior_commands, this]
 
