@@ -351,6 +351,35 @@ def _demos(args: argparse.Namespace) -> tuple[list[Any], str]:
     return demos, f"{args.dataset}:{args.demos}:{args.data_seed}:{fingerprint(demos)}"
 
 
+# Config fields that a resumed run may change (--set): the stage-2 loss only, never the network,
+# the data processing or the schedule of the diffusion.
+_RESUMABLE = frozenset(
+    {
+        "cbf_barriers",
+        "lambda1",
+        "lambda2",
+        "gamma",
+        "max_weight",
+        "cbf_max_timestep",
+        "adapt_rate",
+        "violation_target",
+        "lambda_bounds",
+        "use_cbf_loss",
+    }
+)
+_TUPLES = frozenset({"hidden_dims", "attention_resolutions", "cbf_barriers", "lambda_bounds"})
+
+
+def _set_changes(a: argparse.Namespace) -> dict[str, Any]:
+    """The ``--set FIELD=JSON`` overrides (lists as tuples where the config has tuples)."""
+    changes: dict[str, Any] = {}
+    for item in a.set:
+        k, v = item.split("=", 1)
+        val = json.loads(v)
+        changes[k] = tuple(val) if k in _TUPLES and isinstance(val, list) else val
+    return changes
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m policies.diffusion.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, type=Path, help="checkpoint directory")
@@ -400,6 +429,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         state = TrainState.from_dict(training)
         prior_commands: list[Any] = list(training.get("commands", []))
+        changes = _set_changes(a)
+        bad = sorted(set(changes) - _RESUMABLE)
+        if bad:
+            raise SystemExit(f"--resume: --set may change only the stage-2 loss fields {sorted(_RESUMABLE)}, not {bad}")
+        if a.no_cbf_loss:
+            changes["use_cbf_loss"] = False
         more = {
             n: v for n, v in (("stage1_epochs", a.stage1_epochs), ("stage2_epochs", a.stage2_epochs)) if v is not None
         }
@@ -411,14 +446,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise SystemExit(f"--resume: stage 1 has run {done1} epochs; it cannot be changed to {more}")
             if state.stage == 2 and more.get("stage2_epochs", state.epoch) < state.epoch:
                 raise SystemExit(f"--resume: stage 2 has run {state.epoch} epochs already")
-            policy = DiffusionPolicy(
-                policy.config.replace(**more), policy.processor, policy.keys, policy.dataset_id, policy.net, policy.ema
-            )
             if opt is not None and f"stage{state.stage}_epochs" in more:
                 opt.pop("scheduler")  # the current stage's length changed: its cosine restarts from here
+        if changes or more:
+            cfg = policy.config.replace(**changes, **more)
+            policy = DiffusionPolicy(cfg, policy.processor, policy.keys, policy.dataset_id, policy.net, policy.ema)
         windows = build_windows(demos, policy.config, policy.keys)
     else:
-        changes: dict[str, Any] = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
+        changes = _set_changes(a)
         for name, val in (("stage1_epochs", a.stage1_epochs), ("stage2_epochs", a.stage2_epochs)):
             if val is not None:
                 changes[name] = val
@@ -426,8 +461,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             changes["use_key_configurations"] = False
         if a.no_cbf_loss:
             changes["use_cbf_loss"] = False
-        tuples = {"hidden_dims", "attention_resolutions", "cbf_barriers", "lambda_bounds"}
-        changes = {k: tuple(v) if k in tuples else v for k, v in changes.items()}
         config = DiffusionConfig.paper(**changes) if a.config == "paper" else DiffusionConfig(**changes)
         policy, windows = prepare(demos, config, dataset_id, seed=a.seed)
         state, opt = None, None

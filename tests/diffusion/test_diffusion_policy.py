@@ -268,13 +268,17 @@ def test_cli_adds_stage2_to_a_stage1_run(tmp_path: Path, capsys: pytest.CaptureF
         main([*base, "--resume", "--stage1-epochs", "1"])
     out2 = tmp_path / "cadp"
     tail = ["--demos", "2", "--no-progress", "--stage2-epochs", "1"]
+    with pytest.raises(SystemExit, match="stage-2 loss fields"):
+        main(["--out", str(out2), "--resume-from", str(out), *tail, "--set=hidden_dims=[4,8]"])
+    tail.append('--set=cbf_barriers=["collision"]')
     assert main(["--out", str(out2), "--resume-from", str(out), *tail]) == 0
     rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rec["epochs"] == 3 and rec["last"]["stage"] == 2
     assert len(load_checkpoint(out)[1]["history"]) == 2  # the stage-1 checkpoint is left as it was
     cadp, training, _ = load_checkpoint(out2)
     assert cadp.config.stage2_epochs == 1 and cadp.config.stage1_epochs == 2
-    assert len(training["commands"]) == 2 and training["commands"][1]["argv"][-1] == "1"  # both runs recorded
+    assert cadp.config.cbf_barriers == ("collision",) and cadp.config.hidden_dims == vanilla.config.hidden_dims
+    assert len(training["commands"]) == 2 and "--resume-from" in training["commands"][1]["argv"]  # both runs recorded
     assert rec["last"]["lambda1"] > 0  # the CBF loss was on (the tiny net's x0_hat violates)
 
 
