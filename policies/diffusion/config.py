@@ -78,7 +78,12 @@ class DiffusionConfig:
         use_cbf_loss: ablation switch; ``False`` trains stage 2 with the standard loss too.
 
     CADP loss (Eq. 6-7, 20):
-        cbf_barriers: the barriers whose minimum is ``B`` (Eq. 6: collision, velocity, joint).
+        cbf_barriers: the barriers whose minimum is ``B``. Default: the collision barrier alone;
+            Eq. 6's composite (collision, velocity, joint) is ``("collision", "joint",
+            "velocity")``. With the composite, the velocity barrier of the noisy ``x0_hat``
+            dominates (95 % of the training batches' ``x0_hat`` violate it) and one epoch of
+            stage 2 raised the standard loss of the 2026-12-15 run from 0.009 to 0.17; with the
+            collision barrier alone, to 0.013 (docs/performance.md).
         lambda1, lambda2: initial weights of the exponential weighting and of the violation
             penalty (Section V-B: 0.1, 0.05).
         gamma: :math:`\\gamma` of :math:`e^{-B/\\gamma}`.
@@ -94,11 +99,11 @@ class DiffusionConfig:
     horizon: int = 50
     dt: float = 0.1
     padded_horizon: int | None = None
-    n_key_configurations: int = 16
+    n_key_configurations: int = 32
     use_key_configurations: bool = True
     encoding_clip: float = 0.5
     plan_frame: PlanFrame = "relative"
-    trajectory_normalization: TrajectoryNormalization = "pooled"
+    trajectory_normalization: TrajectoryNormalization = "per_waypoint"
     anchor_start: bool = True
 
     hidden_dims: tuple[int, ...] = (32, 64, 128)
@@ -115,7 +120,7 @@ class DiffusionConfig:
     clip_sample: bool = True
     num_inference_steps: int = 10
 
-    batch_size: int = 64
+    batch_size: int = 128
     learning_rate: float = 1e-3
     weight_decay: float = 1e-6
     ema_decay: float = 0.99
@@ -124,7 +129,7 @@ class DiffusionConfig:
     stage2_epochs: int = 20
     use_cbf_loss: bool = True
 
-    cbf_barriers: tuple[BarrierName, ...] = ("collision", "joint", "velocity")
+    cbf_barriers: tuple[BarrierName, ...] = ("collision",)
     lambda1: float = 0.1
     lambda2: float = 0.05
     gamma: float = 0.05

@@ -54,8 +54,10 @@ def test_predict_shapes_and_determinism_with_fixed_noise(policy: DiffusionPolicy
     raw.config = policy.config.replace(anchor_start=False)
     r = raw.predict_action_chunk(_obs(policy, windows), noise=noise)
     np.testing.assert_allclose(a - a[0], r - r[0], atol=1e-12)  # anchoring shifts the plan, nothing else
-    lo, hi = policy.processor.trajectory.low, policy.processor.trajectory.high
-    span = hi - lo
+    # the ranges per joint (pooled: (1, 7)) or per joint and waypoint ((H, 7))
+    # (a feature constant in training, as waypoint 0 of a relative plan, spans [low, low + 2])
+    lo, span = (v.reshape(-1, 7) for v in (policy.processor.trajectory.low, policy.processor.trajectory.scale))
+    hi = lo + span
     x = r - windows.conditions[0, :7]  # the relative plan frame: offsets from the start
     assert np.all(x >= lo - 1e-6 * span - 1e-9) and np.all(x <= hi + 1e-6 * span + 1e-9)  # DDIM clips to [-1, 1]
     with pytest.raises(ValueError, match="noise"):
@@ -129,7 +131,7 @@ def test_weighting_and_penalty_follow_eq7() -> None:
 
 def test_differentiable_barrier_equals_the_numpy_barriers() -> None:
     scene = Scene([Obstacle("sphere", [0.45, 0.1, 0.4], [0.06, 0, 0], velocity=[0.0, -0.1, 0.0])])
-    cfg = TINY
+    cfg = TINY.replace(cbf_barriers=("collision", "joint", "velocity"))  # Eq. 6's composite
     rng = np.random.default_rng(0)
     q = (
         np.array([0.0, 0.0, 0.0, -1.57, 0.0, 1.57, 0.78])
