@@ -4,7 +4,7 @@
 (``num_inference_steps`` DDIM steps of the EMA network, normalisation included; the scene
 encoding is not: it is computed once per scene) on one torch thread, after ``--warmup`` calls,
 and prints the median and the 95th percentile of the wall time and of the process CPU time (the
-CPU time is what the call costs on a machine shared with other jobs). ``--checkpoint DIR`` times
+CPU time is what the call costs on a machine shared with other jobs). ``--checkpoint DIR|NAME`` times
 a trained policy; without it a fresh policy of the default config (fitted on a few synthetic
 demonstrations: the weights do not change the cost).
 """
@@ -52,21 +52,23 @@ def measure(policy: object, calls: int = 50, warmup: int = 5, steps: int | None 
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.diffusion_inference", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", help="a policy checkpoint directory (default: a fresh default-config policy)")
+    p.add_argument(
+        "--checkpoint", help="a checkpoint directory or a kept policy's name (default: a fresh default-config policy)"
+    )
     p.add_argument("--calls", type=int, default=50, help="timed calls")
     p.add_argument("--warmup", type=int, default=5, help="untimed calls first")
     p.add_argument("--steps", type=int, help="DDIM steps (default: the config's)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
-    from policies.diffusion.checkpoint import load_checkpoint
     from policies.diffusion.config import DiffusionConfig
     from policies.diffusion.data import fingerprint
     from policies.diffusion.demos import synthetic_demonstrations
+    from policies.diffusion.pretrained import load_policy
     from policies.diffusion.train import prepare
 
     if a.checkpoint:
-        policy = load_checkpoint(a.checkpoint)[0]
+        policy = load_policy(a.checkpoint)
     else:
         demos = synthetic_demonstrations(4, seed=0)
         policy = prepare(demos, DiffusionConfig(), fingerprint(demos))[0]

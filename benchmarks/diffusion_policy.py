@@ -89,12 +89,10 @@ def run(
 ) -> dict[str, Any]:
     """One row: the checkpoint's agent in ``env_id`` executed ``mode``-ly. ``ckpt`` is a checkpoint
     directory or the name of a kept policy (:func:`policies.diffusion.load_pretrained`)."""
-    from policies.diffusion import DiffusionAgent, load_checkpoint, load_pretrained, pretrained_names
+    from policies.diffusion import DiffusionAgent
+    from policies.diffusion.pretrained import load_policy
 
-    if not Path(ckpt).is_dir() and ckpt in pretrained_names():
-        policy = load_pretrained(ckpt)
-    else:
-        policy, _, _ = load_checkpoint(ckpt)
+    policy = load_policy(ckpt)
     env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
     if mode == "wrapped":
         env = CADPSafetyWrapper(env)

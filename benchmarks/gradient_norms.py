@@ -107,12 +107,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in a.minari:
             demos.extend(list(load_demonstrations(name, root=a.minari_root, split="train"))[: a.demos or None])
     if a.checkpoint is not None:
-        from policies.diffusion import load_checkpoint, load_pretrained, pretrained_names
+        from policies.diffusion.pretrained import load_policy
 
-        if not a.checkpoint.is_dir() and str(a.checkpoint) in pretrained_names():
-            policy = load_pretrained(str(a.checkpoint))
-        else:
-            policy = load_checkpoint(a.checkpoint)[0]
+        policy = load_policy(a.checkpoint)
         cfg = policy.config
         windows = build_windows(demos, cfg, policy.keys)
         data = to_batch(windows, policy.processor, cfg)

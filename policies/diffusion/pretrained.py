@@ -38,7 +38,16 @@ from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.diffusion.errors import CheckpointError
 from policies.diffusion.policy import DiffusionPolicy
 
-__all__ = ["WEIGHTS", "card", "export", "golden_outputs", "load_pretrained", "main", "pretrained_names"]
+__all__ = [
+    "WEIGHTS",
+    "card",
+    "export",
+    "golden_outputs",
+    "load_policy",
+    "load_pretrained",
+    "main",
+    "pretrained_names",
+]
 
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 _CARD = "card.json"
@@ -68,6 +77,14 @@ def load_pretrained(name: str, root: str | Path = WEIGHTS) -> DiffusionPolicy:
     card(name, root)
     policy, _, _ = load_checkpoint(Path(root) / name)
     return policy
+
+
+def load_policy(ref: str | Path) -> DiffusionPolicy:
+    """A checkpoint directory, or else the name of a kept policy: the :class:`DiffusionPolicy`.
+    (The benchmarks' ``CKPT`` arguments take either.)"""
+    if not Path(ref).is_dir() and str(ref) in pretrained_names():
+        return load_pretrained(str(ref))
+    return load_checkpoint(ref)[0]
 
 
 def export(checkpoint: str | Path, name: str, description: str, root: str | Path = WEIGHTS) -> Path:

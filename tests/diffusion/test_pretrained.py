@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from policies.diffusion import DiffusionPolicy, load_pretrained, pretrained_names
-from policies.diffusion.pretrained import WEIGHTS, card, golden_outputs
+from policies.diffusion.pretrained import WEIGHTS, card, golden_outputs, load_policy
 
 GOLDEN = Path(__file__).parent / "golden"
 KEPT = ("cadp", "vanilla")
@@ -29,6 +29,9 @@ def test_the_kept_policies_are_vanilla_and_cadp_within_20_mb() -> None:
         assert c["commands"] and c["dataset_id"].startswith("cadp/cluttered-expert-v0")
         assert c["training_wall_s"] <= 30 * 60  # the budget per checkpoint, 2-core CPU
     assert card("vanilla")["epochs"]["stage2"] == 0 and card("cadp")["epochs"]["stage2"] > 0
+    # a name or a directory: the same policy
+    by_name, by_dir = load_policy("cadp"), load_policy(WEIGHTS / "cadp")
+    assert by_name.config == by_dir.config and by_name.dataset_id == by_dir.dataset_id
 
 
 @pytest.mark.parametrize("name", KEPT)
