@@ -13,7 +13,9 @@ scene changes):
 Each raw plan the policy samples is also checked by :class:`cadp_gym.safety.BatchVerifier`
 against the env's limits at the env time it was sampled: ``raw plans unsafe`` is the fraction
 that violates any barrier somewhere (the paper's claim that CBF-informed training makes the
-raw plans safer is this column, vanilla against CADP). Writes ``results.json`` and ``results.md``.
+raw plans safer is this column, vanilla against CADP), also by barrier, within the part of the plan
+executed before the next one, and as the median smallest collision barrier. Writes
+``results.json`` and ``results.md``.
 """
 
 from __future__ import annotations
@@ -51,11 +53,15 @@ class _CheckedAgent:
     """A :class:`DiffusionAgent` whose every sampled plan is verified on the side (counted, not
     changed)."""
 
-    def __init__(self, agent: Any, env: gym.Env[Any, Any]) -> None:
+    def __init__(self, agent: Any, env: gym.Env[Any, Any], head: int = REPLAN_EVERY) -> None:
         self.agent = agent
         self.env = env
+        self.head = head
         self.plans = 0
         self.unsafe = 0
+        self.head_unsafe = 0  # a violation within the waypoints executed before the next plan
+        self.by_barrier: dict[str, int] = {}
+        self.min_collision: list[float] = []
         self._last: int | None = None
 
     def reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
@@ -74,8 +80,13 @@ class _CheckedAgent:
         self._last = id(plan)
         u: Any = self.env.unwrapped
         v = BatchVerifier(u.scene, limits=u.safety_limits, t0=float(u.time))
+        rep = v.verify(np.asarray(plan), u.config.dt)
         self.plans += 1
-        self.unsafe += not bool(v.verify(np.asarray(plan), u.config.dt).safe[0])
+        self.unsafe += not bool(rep.safe[0])
+        self.head_unsafe += bool(0 <= int(rep.first_violation[0]) <= self.head)
+        for name, vals in rep.barriers.items():
+            self.by_barrier[name] = self.by_barrier.get(name, 0) + bool(np.min(vals[0]) < 0)
+        self.min_collision.append(float(np.min(rep.barriers["collision"][0])))
 
 
 def run(
@@ -96,7 +107,7 @@ def run(
     env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
     if mode == "wrapped":
         env = CADPSafetyWrapper(env)
-    agent = _CheckedAgent(DiffusionAgent(policy, env, replan_every=replan_every, seed=seed), env)
+    agent = _CheckedAgent(DiffusionAgent(policy, env, replan_every=replan_every, seed=seed), env, head=replan_every)
     res = evaluate(env, agent, episodes, seed=seed, max_steps=max_steps)
     env.close()
     n = len(res.episodes)
@@ -115,6 +126,9 @@ def run(
         "stopped_short": sum(e.stopped_short for e in res.episodes) / n,
         "raw_plans": agent.plans,
         "raw_plans_unsafe": agent.unsafe / max(agent.plans, 1),
+        "raw_plans_head_unsafe": agent.head_unsafe / max(agent.plans, 1),
+        "raw_plans_unsafe_by_barrier": {k: c / max(agent.plans, 1) for k, c in sorted(agent.by_barrier.items())},
+        "raw_plan_min_collision_median_m": float(np.median(agent.min_collision)) if agent.min_collision else None,
         "inference_ms_mean": float(np.mean([e.inference_ms_mean for e in res.episodes])),
         "inference_ms_max": float(np.max([e.inference_ms_max for e in res.episodes])),
     }
@@ -146,6 +160,25 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
             f"[{pct(r['safety_ci'][0])}-{pct(r['safety_ci'][1])}] | {pct(r['collision_episodes'])} | "
             f"{pct(r['stopped_short'])} | {r['raw_plans']} | {pct(r['raw_plans_unsafe'])} | "
             f"{r['inference_ms_mean']:.1f} / {r['inference_ms_max']:.1f} |"
+        )
+    names = sorted({k for r in rows for k in r.get("raw_plans_unsafe_by_barrier", {})})
+    out += [
+        "",
+        "Raw plans by barrier: the share of sampled plans with that barrier < 0 somewhere in the plan; "
+        "'executed part' = a violation within the waypoints executed before the next plan; the median "
+        "over plans of the plan's smallest collision barrier (SDF - delta_safe).",
+        "",
+        "| checkpoint | env | execution | " + " | ".join(f"{n} %" for n in names) + " | executed part % | "
+        "collision barrier min, median (m) |",
+        "|---|---|---|" + "---|" * len(names) + "---|---|",
+    ]
+    for r in rows:
+        by = r.get("raw_plans_unsafe_by_barrier", {})
+        m = r.get("raw_plan_min_collision_median_m")
+        out.append(
+            f"| {Path(r['checkpoint']).name} | {r['env']} | {r['mode']} | "
+            + " | ".join(pct(by.get(n, 0.0)) for n in names)
+            + f" | {pct(r.get('raw_plans_head_unsafe', 0.0))} | {'' if m is None else f'{m:.3f}'} |"
         )
     return "\n".join(out) + "\n"
 

@@ -355,6 +355,11 @@ def test_cli_trains_on_a_minari_expert_dataset(
     rows = json.loads((bench / "results.json").read_text())
     assert [r["mode"] for r in rows] == ["nominal", "wrapped"]
     assert all(r["raw_plans"] >= 1 and 0.0 <= r["raw_plans_unsafe"] <= 1.0 for r in rows)
+    for r in rows:  # a plan unsafe in its executed part or by any one barrier is unsafe
+        assert r["raw_plans_head_unsafe"] <= r["raw_plans_unsafe"]
+        assert set(r["raw_plans_unsafe_by_barrier"]) >= {"collision", "joint", "velocity"}
+        assert max(r["raw_plans_unsafe_by_barrier"].values()) <= r["raw_plans_unsafe"]
+    assert "executed part" in (bench / "results.md").read_text()
 
 
 def test_demonstration_limits_are_those_of_the_env_that_made_each_demo() -> None:
