@@ -52,6 +52,7 @@ def measure(policy: object, calls: int = 50, warmup: int = 5, steps: int | None 
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.diffusion_inference", description=__doc__.split("\n\n")[0])
+    p.add_argument("--eager", action="store_true", help="sample with the eager network, not its torch.jit trace")
     p.add_argument(
         "--checkpoint", help="a checkpoint directory or a kept policy's name (default: a fresh default-config policy)"
     )
@@ -72,8 +73,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         demos = synthetic_demonstrations(4, seed=0)
         policy = prepare(demos, DiffusionConfig(), fingerprint(demos))[0]
+    policy.jit = not a.eager
     res = measure(policy, a.calls, a.warmup, a.steps)
-    print(json.dumps({"threads": a.threads, "hidden_dims": list(policy.config.hidden_dims), **res}))
+    print(json.dumps({"threads": a.threads, "hidden_dims": list(policy.config.hidden_dims), "jit": policy.jit, **res}))
     return 0
 
 

@@ -138,14 +138,26 @@ class ConditionalUnet1D(nn.Module):
             _ConvBlock(dims[0], dims[0], cfg.kernel_size, cfg.n_groups), nn.Conv1d(dims[0], action_dim, 1)
         )
 
-    def forward(self, sample: Tensor, timestep: Tensor | int, condition: Tensor) -> Tensor:
+    def check_inputs(self, sample: Tensor, condition: Tensor) -> None:
+        """``ValueError`` unless ``sample`` is ``(B, T, 7)`` and ``condition`` ``(B, D)``."""
         cfg = self.config
         if sample.ndim != 3 or sample.shape[1:] != (cfg.sequence_length, self.action_dim):
             raise ValueError(f"sample must be (B, {cfg.sequence_length}, {self.action_dim}), got {tuple(sample.shape)}")
         b = sample.shape[0]
         if condition.shape != (b, cfg.condition_dim):
             raise ValueError(f"condition must be ({b}, {cfg.condition_dim}), got {tuple(condition.shape)}")
-        t = torch.as_tensor(timestep, device=sample.device).reshape(-1).expand(b)
+
+    def forward(self, sample: Tensor, timestep: Tensor | int, condition: Tensor) -> Tensor:
+        self.check_inputs(sample, condition)
+        t = torch.as_tensor(timestep, device=sample.device).reshape(-1).expand(sample.shape[0])
+        return self.denoise(sample, t, condition)
+
+    def denoise(self, sample: Tensor, t: Tensor, condition: Tensor) -> Tensor:
+        """:meth:`forward` without its checks: ``sample`` ``(B, T, 7)``, ``t`` ``(B,)`` diffusion
+        steps, ``condition`` ``(B, D)`` -> ``(B, T, 7)``. Tensor operations only, so it can be
+        traced (:class:`policies.diffusion.policy.DiffusionPolicy` samples through a
+        ``torch.jit.trace`` of it: half the time per call on a CPU)."""
+        cfg = self.config
         z = torch.cat([self.step_mlp(sinusoidal_embedding(t, cfg.step_embed_dim)), self.cond_mlp(condition)], dim=-1)
         x = sample.transpose(1, 2)  # (B, 7, T)
         skips = []

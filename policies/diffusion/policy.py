@@ -24,6 +24,7 @@ the key configurations and samples a plan from ``obs["qpos"]``, ``obs["qvel"]``,
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -72,6 +73,17 @@ def make_ema(net: ConditionalUnet1D, decay: float) -> AveragedModel:
     return AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
 
 
+class _Denoise(torch.nn.Module):
+    """``net.denoise`` as a module's forward (what ``torch.jit.trace`` traces)."""
+
+    def __init__(self, net: ConditionalUnet1D) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: Tensor, t: Tensor, condition: Tensor) -> Tensor:
+        return self.net.denoise(x, t, condition)
+
+
 class DiffusionPolicy:
     """A trained (or untrained) CADP diffusion policy.
 
@@ -84,6 +96,9 @@ class DiffusionPolicy:
         net: the noise network (a fresh one if ``None``); ``ema`` its EMA copy (made from ``net``
             if ``None``). Sampling uses ``ema.module``.
         seed: seed of the generator that draws the initial noise when none is passed.
+        jit: sample through a ``torch.jit.trace`` of the network (the same operations; outputs
+            equal to the eager network's to float32 rounding, about 1e-6), about half the time
+            per DDIM step on a CPU.
     """
 
     def __init__(
@@ -95,6 +110,7 @@ class DiffusionPolicy:
         net: ConditionalUnet1D | None = None,
         ema: AveragedModel | None = None,
         seed: int = 0,
+        jit: bool = True,
     ) -> None:
         if not isinstance(config, DiffusionConfig):
             raise TypeError(f"config must be a DiffusionConfig, got {type(config).__name__}")
@@ -119,6 +135,8 @@ class DiffusionPolicy:
         self.ddim: Any
         self.ddpm, self.ddim = make_schedulers(config)
         self.generator = torch.Generator().manual_seed(seed)
+        self.jit = jit
+        self._traced: dict[tuple[Any, ...], Any] = {}
 
     # ------------------------------------------------------------------ conditions
     def condition(self, qpos: ArrayLike, qvel: ArrayLike, goal: ArrayLike, key_sdf: ArrayLike | None) -> FloatArray:
@@ -157,13 +175,37 @@ class DiffusionPolicy:
         normalised clean plans ``(B, T, 7)``."""
         net = self.ema.module if use_ema else self.net
         was_training = net.training
-        net.eval()
+        if was_training:  # (eval() walks every submodule: 3 ms a call on this network)
+            net.eval()
         x = noise.to(next(net.parameters()).device)
+        b = x.shape[0]
+        net.check_inputs(x, condition)
+        denoise = self._denoiser(net, x, condition) if self.jit else net.denoise
         for t in self.ddim.timesteps:
-            eps = net(x, t, condition)
+            eps = denoise(x, t.reshape(1).expand(b).to(x.device), condition)
             x = self.ddim.step(eps, t, x).prev_sample
-        net.train(was_training)
+        if was_training:
+            net.train()
         return x
+
+    def _denoiser(self, net: ConditionalUnet1D, x: Tensor, condition: Tensor) -> Any:
+        """``torch.jit.trace`` of ``net.denoise`` for this batch shape, made once and reused while the
+        weights are unchanged (the key holds every parameter's in-place version counter)."""
+        params = list(net.parameters())
+        key = (id(net), tuple(x.shape), tuple(condition.shape), x.device, tuple(p._version for p in params))
+        fn = self._traced.get(key)
+        if fn is None:
+            self._traced.clear()
+            t = self.ddim.timesteps[0].reshape(1).expand(x.shape[0]).to(x.device)
+            with warnings.catch_warnings():
+                # torch 2.13 deprecates torch.jit in favour of torch.compile, which here costs 42 s
+                # of compilation and 2.4 ms a call against the trace's 1.6 ms (eager: 3.1 ms);
+                # jit=False is the eager path for when the trace is gone.
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                fn = torch.jit.trace(_Denoise(net), (x, t, condition), check_trace=False)
+            self._traced[key] = fn
+        return fn
 
     def predict_action_chunk(self, obs: Observation, noise: ArrayLike | Tensor | None = None) -> FloatArray:
         """The plan ``(H, 7)`` (joint positions, rad; waypoint 0 = now) for one decision.

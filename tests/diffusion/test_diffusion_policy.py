@@ -400,3 +400,23 @@ def test_per_waypoint_normalisation_trains_and_samples(demos: list, dataset_id: 
     assert plan.shape == (cfg.horizon, 7) and np.all(np.isfinite(plan))
     with pytest.raises(ValueError, match="plan features"):
         DiffusionPolicy(cfg.replace(trajectory_normalization="pooled"), p.processor, p.keys, dataset_id)
+
+
+def test_traced_sampling_equals_eager_and_follows_weight_changes(
+    policy: DiffusionPolicy, windows: TrainingWindows
+) -> None:
+    p = policy.copy()
+    noise = torch.randn(TINY.sequence_length, 7, generator=torch.Generator().manual_seed(5))
+    p.jit = False
+    eager = p.predict_action_chunk(_obs(p, windows), noise)
+    p.jit = True
+    traced = p.predict_action_chunk(_obs(p, windows), noise)
+    np.testing.assert_allclose(traced, eager, atol=1e-5)
+    assert len(p._traced) == 1
+    with torch.no_grad():  # an in-place weight change (as an EMA update) must not reuse the old trace
+        for q in p.ema.module.parameters():
+            q.mul_(1.01)
+    changed = p.predict_action_chunk(_obs(p, windows), noise)
+    p.jit = False
+    np.testing.assert_allclose(changed, p.predict_action_chunk(_obs(p, windows), noise), atol=1e-5)
+    assert not np.allclose(changed, traced, atol=1e-6)
