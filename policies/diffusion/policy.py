@@ -229,9 +229,15 @@ class DiffusionPolicy:
         return plan
 
     def copy(self) -> DiffusionPolicy:
-        """An independent copy (weights and the noise generator's state included)."""
+        """An independent copy (weights, the noise generator's state and ``jit`` included)."""
         out = DiffusionPolicy(
-            self.config, self.processor, self.keys, self.dataset_id, copy.deepcopy(self.net), copy.deepcopy(self.ema)
+            self.config,
+            self.processor,
+            self.keys,
+            self.dataset_id,
+            copy.deepcopy(self.net),
+            copy.deepcopy(self.ema),
+            jit=self.jit,
         )
         out.generator.set_state(self.generator.get_state())
         return out
