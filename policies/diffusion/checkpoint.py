@@ -173,7 +173,7 @@ def load_checkpoint(
     except ValueError as e:
         raise CheckpointMismatchError(f"{d}: {e}") from e
     opt = None
-    if with_optimizer and (d / _OPTIM).is_file():
+    if with_optimizer and (d / _OPTIM).is_file() and _OPTIM in meta.get("sha256", {}):
         try:
             opt = torch.load(d / _OPTIM, weights_only=True)
         except Exception as e:  # torch raises several types for a bad pickle

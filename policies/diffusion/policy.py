@@ -173,7 +173,7 @@ class DiffusionPolicy:
     def sample(self, condition: Tensor, noise: Tensor, use_ema: bool = True) -> Tensor:
         """DDIM from ``noise`` ``(B, T, 7)`` given normalised ``condition`` ``(B, D)`` -> the
         normalised clean plans ``(B, T, 7)``."""
-        net = self.ema.module if use_ema else self.net
+        net: ConditionalUnet1D = self.ema.module if use_ema else self.net  # type: ignore[assignment]
         was_training = net.training
         if was_training:  # (eval() walks every submodule: 3 ms a call on this network)
             net.eval()
@@ -190,10 +190,13 @@ class DiffusionPolicy:
 
     def _denoiser(self, net: ConditionalUnet1D, x: Tensor, condition: Tensor) -> Any:
         """``torch.jit.trace`` of ``net.denoise`` for this batch shape, made once and reused while the
-        weights are unchanged (the key holds every parameter's in-place version counter)."""
-        params = list(net.parameters())
-        key = (id(net), tuple(x.shape), tuple(condition.shape), x.device, tuple(p._version for p in params))
-        fn = self._traced.get(key)
+        network holds the same parameter objects (the trace shares them, so in-place updates, as
+        an optimiser step or an EMA update, are seen; a replaced parameter is not, so it re-traces).
+        The cache keeps the objects it keys on alive, so their ids cannot be reused."""
+        params = tuple(net.parameters())
+        key = (id(net), *map(id, params), tuple(x.shape), tuple(condition.shape), x.device)
+        hit = self._traced.get(key)
+        fn = None if hit is None else hit[0]
         if fn is None:
             self._traced.clear()
             t = self.ddim.timesteps[0].reshape(1).expand(x.shape[0]).to(x.device)
@@ -204,7 +207,7 @@ class DiffusionPolicy:
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
                 warnings.simplefilter("ignore", DeprecationWarning)
                 fn = torch.jit.trace(_Denoise(net), (x, t, condition), check_trace=False)
-            self._traced[key] = fn
+            self._traced[key] = (fn, net, params)
         return fn
 
     def predict_action_chunk(self, obs: Observation, noise: ArrayLike | Tensor | None = None) -> FloatArray:

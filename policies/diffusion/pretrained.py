@@ -117,7 +117,7 @@ def _set_evaluation(name: str, results: Path, root: str | Path) -> dict[str, Any
     rec = card(name, root)
     rows = json.loads(results.read_text())
     rows = rows.get("rows", rows) if isinstance(rows, dict) else rows
-    mine = [r for r in rows if isinstance(r, dict) and r.get("checkpoint") == name]
+    mine = [r for r in rows if isinstance(r, dict) and Path(str(r.get("checkpoint", ""))).name == name]
     if not mine:
         raise SystemExit(f"{results}: no rows with checkpoint == {name!r}")
     rec["evaluation"] = {"results": str(results), "rows": mine}

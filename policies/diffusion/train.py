@@ -186,6 +186,8 @@ def compute_loss(
             sel = torch.nonzero(mask).reshape(-1)
             x0 = predicted_clean(xt[sel], eps[sel], policy.ddpm.alphas_cumprod, t[sel])
             x = policy.processor.unnormalize_plan_torch(x0[:, : cfg.horizon])
+            if cfg.anchor_start and cfg.plan_frame == "relative":
+                x = x - x[:, :1]  # as sampling does
             q = from_plan_frame(x, batch.q0[sel], cfg.plan_frame)
             vals = bank.composite(q, batch.demo[sel.cpu().numpy()], batch.t0[sel], batch.qd0[sel])
             barrier = barrier.index_put((sel,), vals)
@@ -228,15 +230,16 @@ class Trainer:
             if "scheduler" in optimizer_state:
                 self.scheduler.load_state_dict(optimizer_state["scheduler"])
             else:  # a changed stage length: a fresh cosine over the rest, from the full learning rate
-                self.scheduler = self._cosine(self.state.stage)
+                self.scheduler = self._cosine(self.state.stage, self.state.epoch)
             self.generator.set_state(optimizer_state["generator"])
 
-    def _cosine(self, stage: int) -> torch.optim.lr_scheduler.LRScheduler:
+    def _cosine(self, stage: int, done: int = 0) -> torch.optim.lr_scheduler.LRScheduler:
+        """Cosine annealing from the full learning rate over the stage's epochs after ``done``."""
         cfg = self.policy.config
         for g in self.optimizer.param_groups:
             g["lr"] = cfg.learning_rate
             g["initial_lr"] = cfg.learning_rate
-        epochs = cfg.stage1_epochs if stage == 1 else cfg.stage2_epochs
+        epochs = (cfg.stage1_epochs if stage == 1 else cfg.stage2_epochs) - done
         return torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=max(1, epochs * self.steps_per_epoch))
 
     def optimizer_state(self) -> dict[str, Any]:
@@ -423,6 +426,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     demos, dataset_id = _demos(a)
     if a.resume or a.resume_from is not None:
         policy, training, opt = load_checkpoint(a.resume_from or a.out, with_optimizer=True)
+        if opt is None:
+            raise CheckpointMismatchError(
+                f"{a.resume_from or a.out} has no optimiser state (an inference-only checkpoint, e.g. kept "
+                "weights): it cannot be resumed"
+            )
         if policy.dataset_id != dataset_id:
             raise CheckpointMismatchError(
                 f"checkpoint was trained on {policy.dataset_id!r}, this run's data is {dataset_id!r}"
@@ -446,8 +454,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise SystemExit(f"--resume: stage 1 has run {done1} epochs; it cannot be changed to {more}")
             if state.stage == 2 and more.get("stage2_epochs", state.epoch) < state.epoch:
                 raise SystemExit(f"--resume: stage 2 has run {state.epoch} epochs already")
-            if opt is not None and f"stage{state.stage}_epochs" in more:
+            key = f"stage{state.stage}_epochs"
+            if key in more and more[key] != getattr(policy.config, key):
                 opt.pop("scheduler")  # the current stage's length changed: its cosine restarts from here
+        if {"lambda1", "lambda2"} & set(changes):
+            if state.stage == 2 and state.epoch > 0:
+                raise SystemExit("--resume: lambda1/lambda2 are adapted by Eq. 20 once stage 2 runs; set them before")
+            state.lambdas = (
+                float(changes.get("lambda1", policy.config.lambda1)),
+                float(changes.get("lambda2", policy.config.lambda2)),
+            )
         if changes or more:
             cfg = policy.config.replace(**changes, **more)
             policy = DiffusionPolicy(cfg, policy.processor, policy.keys, policy.dataset_id, policy.net, policy.ema)

@@ -45,7 +45,8 @@ def test_gradient_norms_of_a_trained_policy_on_the_expert_data(tmp_path: Path) -
     data = ["--dataset", "minari", "--minari", "cadp/narrowpassage-expert-small-v0", "--minari-root", str(BUNDLED_ROOT)]
     tiny = ["--set=hidden_dims=[8,16]", "--set=n_groups=4", "--set=n_key_configurations=4", "--set=batch_size=32"]
     ck = tmp_path / "ck"
-    assert train(["--out", str(ck), *data, "--demos", "2", *tiny, "--stage1-epochs", "0", "--no-progress"]) == 0
+    epochs = ["--stage1-epochs", "0", "--stage2-epochs", "0", "--no-progress"]
+    assert train(["--out", str(ck), *data, "--demos", "2", *tiny, *epochs]) == 0
     out = tmp_path / "g.json"
     args = [*data, "--demos", "2", "--checkpoint", str(ck), "--barrier-sets", "collision", "--batches", "1"]
     assert gradient_norms.main([*args, "--batch-size", "4", "--no-progress", "--json", str(out)]) == 0

@@ -281,7 +281,19 @@ def test_cli_adds_stage2_to_a_stage1_run(tmp_path: Path, capsys: pytest.CaptureF
     assert cadp.config.stage2_epochs == 1 and cadp.config.stage1_epochs == 2
     assert cadp.config.cbf_barriers == ("collision",) and cadp.config.hidden_dims == vanilla.config.hidden_dims
     assert len(training["commands"]) == 2 and "--resume-from" in training["commands"][1]["argv"]  # both runs recorded
-    assert rec["last"]["lambda1"] > 0  # the CBF loss was on (the tiny net's x0_hat violates)
+    assert rec["last"]["weighted"] > 0  # the CBF loss was on
+    # the kept weights cannot be resumed; lambdas set on resume are the ones that train
+    from policies.diffusion import pretrained
+
+    kept = pretrained.export(out2, "tiny", "", root=tmp_path / "weights")
+    with pytest.raises(CheckpointMismatchError, match="cannot be resumed"):
+        main(["--out", str(tmp_path / "x"), "--resume-from", str(kept), *tail])
+    out3 = tmp_path / "lam"
+    assert main(["--out", str(out3), "--resume-from", str(out), *tail, "--set=lambda1=0.7"]) == 0
+    assert load_checkpoint(out3)[1]["history"][-1]["lambda1"] == pytest.approx(0.7)
+    more = ["--demos", "2", "--no-progress", "--stage2-epochs", "2", "--set=lambda1=0.2"]
+    with pytest.raises(SystemExit, match="adapted"):
+        main(["--out", str(tmp_path / "y"), "--resume-from", str(out3), *more])
 
 
 def test_exported_weights_load_by_name_and_sample_like_the_checkpoint(
@@ -390,16 +402,18 @@ def test_demonstration_limits_are_those_of_the_env_that_made_each_demo() -> None
         BarrierBank([narrow.scene], cfg, limits=lim)
 
 
-def test_per_waypoint_normalisation_trains_and_samples(demos: list, dataset_id: str) -> None:
-    cfg = TINY.replace(trajectory_normalization="per_waypoint", stage1_epochs=1, stage2_epochs=1)
+@pytest.mark.parametrize(("frame", "norm"), [("relative", "per_waypoint"), ("absolute", "pooled")])
+def test_plan_frames_and_normalisations_train_and_sample(demos: list, dataset_id: str, frame: str, norm: str) -> None:
+    cfg = TINY.replace(plan_frame=frame, trajectory_normalization=norm, stage1_epochs=1, stage2_epochs=1)
     p, w = prepare(demos[:2], cfg, dataset_id, seed=0)
-    assert p.processor.trajectory.dim == 7 * cfg.horizon
+    assert p.processor.trajectory.dim == (7 * cfg.horizon if norm == "per_waypoint" else 7)
     st = Trainer(p, to_batch(w, p.processor, cfg), BarrierBank(w.scenes, cfg), seed=0).run(progress=False)
     assert [h["stage"] for h in st.history] == [1, 2] and np.isfinite(st.history[-1]["loss"])
     plan = p.predict_action_chunk(_obs(p, w), torch.zeros(cfg.sequence_length, 7))
     assert plan.shape == (cfg.horizon, 7) and np.all(np.isfinite(plan))
+    other = "pooled" if norm == "per_waypoint" else "per_waypoint"
     with pytest.raises(ValueError, match="plan features"):
-        DiffusionPolicy(cfg.replace(trajectory_normalization="pooled"), p.processor, p.keys, dataset_id)
+        DiffusionPolicy(cfg.replace(trajectory_normalization=other), p.processor, p.keys, dataset_id)
 
 
 def test_traced_sampling_equals_eager_and_follows_weight_changes(
@@ -420,3 +434,10 @@ def test_traced_sampling_equals_eager_and_follows_weight_changes(
     p.jit = False
     np.testing.assert_allclose(changed, p.predict_action_chunk(_obs(p, windows), noise), atol=1e-5)
     assert not np.allclose(changed, traced, atol=1e-6)
+    # replaced parameter objects (load_state_dict(assign=True)) must not reuse the old trace either
+    p.jit = True
+    state = {k: v.clone() * 0.98 for k, v in p.ema.module.state_dict().items()}
+    p.ema.module.load_state_dict(state, assign=True)
+    replaced = p.predict_action_chunk(_obs(p, windows), noise)
+    p.jit = False
+    np.testing.assert_allclose(replaced, p.predict_action_chunk(_obs(p, windows), noise), atol=1e-5)
