@@ -424,6 +424,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     version = code_version()  # first: the tree as it is when this run starts
     torch.set_num_threads(a.threads)
     demos, dataset_id = _demos(a)
+    given = (("stage1_epochs", a.stage1_epochs), ("stage2_epochs", a.stage2_epochs))
+    more = {n: v for n, v in given if v is not None}  # the stage lengths asked for
     if a.resume or a.resume_from is not None:
         policy, training, opt = load_checkpoint(a.resume_from or a.out, with_optimizer=True)
         if opt is None:
@@ -443,9 +445,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise SystemExit(f"--resume: --set may change only the stage-2 loss fields {sorted(_RESUMABLE)}, not {bad}")
         if a.no_cbf_loss:
             changes["use_cbf_loss"] = False
-        more = {
-            n: v for n, v in (("stage1_epochs", a.stage1_epochs), ("stage2_epochs", a.stage2_epochs)) if v is not None
-        }
         if more:  # extend (or shorten, down to what is done) the run: e.g. stage 2 after a stage-1-only run
             done1 = state.epoch if state.stage == 1 else policy.config.stage1_epochs
             if more.get("stage1_epochs", policy.config.stage1_epochs) < done1 or (
@@ -469,10 +468,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             policy = DiffusionPolicy(cfg, policy.processor, policy.keys, policy.dataset_id, policy.net, policy.ema)
         windows = build_windows(demos, policy.config, policy.keys)
     else:
-        changes = _set_changes(a)
-        for name, val in (("stage1_epochs", a.stage1_epochs), ("stage2_epochs", a.stage2_epochs)):
-            if val is not None:
-                changes[name] = val
+        changes = {**_set_changes(a), **more}
         if a.no_key_configurations:
             changes["use_key_configurations"] = False
         if a.no_cbf_loss:
