@@ -8,8 +8,8 @@ A :class:`RangeNormalizer` maps each feature :math:`x_j` with fitted range
 
 and back by :math:`x_j = (\hat x_j + 1) s_j / 2 + l_j` (numpy and, differentiably, torch). A
 constant feature (``u = l``) maps to ``-1`` and back exactly. :class:`DiffusionProcessor` holds
-one for the trajectories (7 joints; all waypoints pooled) and one for the condition vector; it
-is saved with the checkpoint (:meth:`DiffusionProcessor.to_dict`).
+one for the trajectories (7 joints, pooled over the waypoints or per waypoint: see the class) and
+one for the condition vector; it is saved with the checkpoint (:meth:`DiffusionProcessor.to_dict`).
 
 The condition vector of a decision is ``[q (7), qd (7), g (3), g - p(q) (3), e (K)]`` with ``g``
 the goal TCP position, :math:`p(q)` the TCP position at ``q`` (forward kinematics) and ``e`` the
@@ -19,8 +19,9 @@ explicitly the network need not learn the FR3's forward kinematics from 1,000 de
 
 The plan frame (``DiffusionConfig.plan_frame``): ``"absolute"`` models the joint positions
 :math:`q_{k+i}`; ``"relative"`` models :math:`q_{k+i} - q_k` (:func:`to_plan_frame`), so a
-sampled plan starts at the robot's configuration up to the network's error at waypoint 0 (a
-few mrad) instead of up to its error on the absolute position (0.1-0.2 rad with the CPU network).
+sampled plan starts at the robot's configuration up to the network's error at waypoint 0 (and
+exactly with ``anchor_start``) instead of up to its error on the absolute position (0.1-0.2 rad
+with the CPU network).
 """
 
 from __future__ import annotations
