@@ -117,9 +117,10 @@ def resample(q: FloatArray, dt_from: float, dt_to: float) -> FloatArray:
 
 
 def hermite_path(q: FloatArray, v: FloatArray, dt: float, n: int) -> FloatArray:
-    r"""The piecewise-cubic reference through waypoints ``q`` ``(K, 7)`` with velocities ``v``
-    ``(K, 7)``, ``dt`` apart, sampled ``n`` times a segment: ``(1 + (K - 1) n, 7)``, from
-    ``q[0]`` to ``q[-1]``. Segment ``k`` at :math:`s = j / n` is the cubic Hermite
+    r"""The piecewise-cubic reference through waypoints ``q`` ``(..., K, 7)`` with velocities ``v``
+    ``(..., K, 7)``, ``dt`` apart, sampled ``n`` times a segment: ``(..., 1 + (K - 1) n, 7)``, from
+    ``q[..., 0, :]`` to ``q[..., -1, :]`` (leading axes: a batch of paths). Segment ``k`` at
+    :math:`s = j / n` is the cubic Hermite
 
     .. math::
         h_{00}(s) q_k + h_{10}(s)\,dt\,v_k + h_{01}(s) q_{k+1} + h_{11}(s)\,dt\,v_{k+1},
@@ -127,11 +128,15 @@ def hermite_path(q: FloatArray, v: FloatArray, dt: float, n: int) -> FloatArray:
     the reference an FR3 env executes between two decisions."""
     q = np.asarray(q, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
-    if q.ndim != 2 or q.shape != v.shape or len(q) < 1 or n < 1:
-        raise ValueError(f"hermite_path: q and v must be equal (K, J) arrays and n >= 1, got {q.shape}, {v.shape}, {n}")
-    s = (np.arange(1, n + 1) / n)[None, :, None]  # (1, n, 1)
+    if q.ndim < 2 or q.shape != v.shape or q.shape[-2] < 1 or n < 1:
+        raise ValueError(
+            f"hermite_path: q and v must be equal (..., K, J) arrays and n >= 1, got {q.shape}, {v.shape}, {n}"
+        )
+    s = (np.arange(1, n + 1) / n)[:, None]  # (n, 1)
     h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
     h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
-    q0, v0, q1, v1 = q[:-1, None], v[:-1, None], q[1:, None], v[1:, None]  # (K-1, 1, J)
-    seg = h00 * q0 + h10 * dt * v0 + h01 * q1 + h11 * dt * v1  # (K-1, n, J)
-    return np.concatenate([q[:1], seg.reshape(-1, q.shape[1])], axis=0)
+    q0, v0 = q[..., :-1, None, :], v[..., :-1, None, :]  # (..., K-1, 1, J)
+    q1, v1 = q[..., 1:, None, :], v[..., 1:, None, :]
+    seg = h00 * q0 + h10 * dt * v0 + h01 * q1 + h11 * dt * v1  # (..., K-1, n, J)
+    lead = q.shape[:-2]
+    return np.concatenate([q[..., :1, :], seg.reshape(*lead, -1, q.shape[-1])], axis=-2)

@@ -49,7 +49,7 @@ from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick
-from cadp_gym.safety.timing import braking_trajectory, hermite_path, resample
+from cadp_gym.safety.timing import hermite_path, resample
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Obstacle, ObstacleType, Scene
 
@@ -345,21 +345,32 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
 
     def _shape(self, q0: FloatArray, v0: FloatArray, q1: FloatArray) -> tuple[FloatArray, FloatArray]:
         """The segment end that follows the agent's target ``q1`` within the plan's velocity and
-        acceleration bounds: desired velocity ``(q1 - q0) / dt`` scaled into the speed limits (norm,
-        per joint, speed zones), reached from ``v0`` with at most ``a_max`` (infinity norm), and
+        acceleration bounds (one state: :meth:`_shape_batch` of a batch of one)."""
+        q, v = self._shape_batch(q0[None], v0[None], q1[None])
+        return q[0], v[0]
+
+    def _shape_batch(self, q0: FloatArray, v0: FloatArray, q1: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Segment ends ``(B, 7)``, ``(B, 7)`` that follow the targets ``q1`` ``(B, 7)`` from the
+        states ``(q0, v0)`` ``(B, 7)`` within the plan's velocity and acceleration bounds: desired
+        velocity ``(q1 - q0) / dt`` scaled into the speed limits (norm, per joint, the speed zones
+        at both ends), reached from ``v0`` with at most ``a_max`` (infinity norm), and
         ``q1' = q0 + (v0 + v1') dt / 2`` so that the cubic segment has constant acceleration (no
         velocity overshoot between the waypoints)."""
         assert self._limits is not None
         lim = self._limits
+        B = len(q0)
         v_des = (q1 - q0) / self._dt
-        v_lim = lim.v_max
         if lim.speed_zones:
-            v_lim = float(np.min(lim.speed_limit(RobotModel.tcp(RobotModel.frames(np.stack([q0, q1]))))))
-        v_lim *= 1.0 - 1e-6  # strictly inside: the next decision re-checks this velocity as its start
-        k = max(float(np.linalg.norm(v_des)) / v_lim, float(np.max(np.abs(v_des) / (lim.qd_max * (1.0 - 1e-6)))), 1.0)
-        dv = v_des / k - v0
-        k_a = max(float(np.max(np.abs(dv))) / (lim.a_max * (1.0 - 1e-6) * self._dt), 1.0)
-        v1 = v0 + dv / k_a
+            tcp = RobotModel.tcp(RobotModel.frames(np.concatenate([q0, q1])))
+            v_lim = np.min(lim.speed_limit(tcp).reshape(2, B), axis=0)
+        else:
+            v_lim = np.full(B, lim.v_max)
+        v_lim = v_lim * (1.0 - 1e-6)  # strictly inside: the next decision re-checks this velocity as its start
+        k_joint = np.max(np.abs(v_des) / (lim.qd_max * (1.0 - 1e-6)), axis=1)
+        k = np.maximum(np.maximum(np.linalg.norm(v_des, axis=1) / v_lim, k_joint), 1.0)
+        dv = v_des / k[:, None] - v0
+        k_a = np.maximum(np.max(np.abs(dv), axis=1) / (lim.a_max * (1.0 - 1e-6) * self._dt), 1.0)
+        v1 = v0 + dv / k_a[:, None]
         return q0 + 0.5 * (v0 + v1) * self._dt, v1
 
     def _candidate(self, q1: FloatArray, v1: FloatArray) -> FloatArray:
@@ -369,14 +380,26 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
     def _stop(self, q: FloatArray, v: FloatArray) -> FloatArray:
         """The waypoints ``(K, 2, 7)`` after ``(q, v)`` of a stop at ``a_max`` along the current path
         (:func:`~cadp_gym.safety.timing.braking_trajectory`), the last one at rest."""
+        stops, n = self._stop_batch(q[None], v[None])
+        return stops[0, : n[0]]
+
+    def _stop_batch(self, q: FloatArray, v: FloatArray) -> tuple[FloatArray, NDArray[np.intp]]:
+        r""":meth:`_stop` of each state ``(q, v)`` ``(B, 7)``: waypoints ``(B, K, 2, 7)`` and their
+        counts ``n`` ``(B,)`` (stop ``b`` is ``[b, :n[b]]``; after it, rest at its last waypoint).
+        Each joint decelerates in proportion, :math:`\dot q(t) = \dot q_0 (1 - t / t_s)_+` with
+        :math:`t_s = \lVert \dot q_0 \rVert_\infty / a_{max}`, clipped to the joint limits."""
         assert self._limits is not None
         a_max = self._limits.a_max
-        t_stop = float(np.max(np.abs(v))) / a_max
-        n = max(1, math.ceil(t_stop / self._dt)) + 1
-        qs = braking_trajectory(q, v, self._dt, n + 1, a_max, self._limits.q_min, self._limits.q_max)[1:]
-        ts = self._dt * np.arange(1, n + 1)[:, None]
-        vs = v * np.clip(1.0 - ts / max(t_stop, 1e-12), 0.0, 1.0) if t_stop > 0 else np.zeros((n, 7))
-        return np.stack([qs, vs], axis=1)
+        t_stop = np.max(np.abs(v), axis=1) / a_max  # (B,)
+        n = np.maximum(1, np.ceil(t_stop / self._dt).astype(np.intp)) + 1
+        t = self._dt * np.arange(1, int(n.max()) + 1)  # (K,)
+        moving = t_stop > 0
+        ts = np.where(moving, t_stop, 1.0)[:, None, None]
+        tc = np.minimum(t[None, :, None], np.where(moving, t_stop, 0.0)[:, None, None])  # (B, K, 1)
+        qs = np.clip(q[:, None] + v[:, None] * (tc - tc**2 / (2 * ts)), self._limits.q_min, self._limits.q_max)
+        vs = v[:, None] * np.clip(1.0 - t[None, :, None] / ts, 0.0, 1.0)
+        vs[~moving] = 0.0
+        return np.stack([qs, vs], axis=2), n
 
     def _dense(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> FloatArray:
         """The executed reference of ``plan`` sampled ``substeps`` times a period: ``(1 + K n, 7)``."""
@@ -402,9 +425,17 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         first safe one, else ``(-1, False, b_last)``. The dense references are padded to one length
         by holding their last sample (every plan ends at rest, so the padding changes no barrier)."""
         assert self._verifier is not None
-        dense = [self._dense(q0, v0, self._held(p)) for p in plans]
-        T = max(len(d) for d in dense)
-        batch = np.stack([np.concatenate([d, d[-1:].repeat(T - len(d), axis=0)]) for d in dense])
+        held = [self._held(p) for p in plans]
+        lengths = np.array([len(h) for h in held])
+        K = int(lengths.max())
+        stack = np.empty((len(held), 1 + K, 2, 7))
+        stack[:, 0, 0], stack[:, 0, 1] = q0, v0
+        for i, h in enumerate(held):
+            stack[i, 1 : 1 + len(h)] = h
+            stack[i, 1 + len(h) :, 0], stack[i, 1 + len(h) :, 1] = h[-1, 0], 0.0
+        batch = hermite_path(stack[:, :, 0], stack[:, :, 1], self._dt, self._n)  # (B, 1 + K n, 7)
+        for i, k in enumerate(lengths):  # the held last sample, exactly
+            batch[i, 1 + k * self._n :] = batch[i, k * self._n]
         rep = self._verifier.verify(batch, self._dt / self._n, qd0=np.repeat(v0[None], len(plans), axis=0))
         b = np.min(np.stack([rep.barriers[name] for name in BARRIER_NAMES]), axis=(0, 2))  # (B,)
         for i in range(len(plans)):
@@ -492,16 +523,17 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             if dirs and norm > 1e-9:
                 blend = dirs[0] + r
                 dirs.append(blend / max(float(np.linalg.norm(blend)), 1e-12))
-        for n_cruise in _DODGE_CRUISES:
-            alts = []
-            for d in dirs:
-                qa, va = q0, v0
-                heads = []
-                for _ in range(n_cruise):
-                    qa, va = self._shape(qa, va, qa + d * self._limits.v_max * self._dt)
-                    heads.append(np.stack([qa, va]))
-                stop = self._stop(qa, va) if np.any(va) else np.zeros((0, 2, 7))
-                alts.append(np.concatenate([np.stack(heads), stop], axis=0))
+        D = np.stack(dirs)  # (N_d, 7)
+        qa, va = np.repeat(q0[None], len(D), axis=0), np.repeat(v0[None], len(D), axis=0)
+        heads: list[FloatArray] = []
+        for n_cruise in _DODGE_CRUISES:  # each cruise extends the previous one
+            while len(heads) < n_cruise:
+                qa, va = self._shape_batch(qa, va, qa + D * self._limits.v_max * self._dt)
+                heads.append(np.stack([qa, va], axis=1))
+            cruise = np.stack(heads, axis=1)  # (N_d, n_cruise, 2, 7)
+            stops, n = self._stop_batch(qa, va)
+            moving = np.any(va != 0, axis=1)
+            alts = [np.concatenate([cruise[i], stops[i, : n[i]]]) if moving[i] else cruise[i] for i in range(len(D))]
             i, ok, b = self._verify_first(q0, v0, alts)
             if ok:
                 return alts[i], b

@@ -296,3 +296,9 @@ def test_hermite_path_interpolates_the_waypoints_with_their_velocities() -> None
     np.testing.assert_allclose((fine[1] - fine[0]) / h, v[1], rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError):
         hermite_path(q, v[:3], dt, n)
+    # a batch of paths is each path on its own
+    qb, vb = rng.normal(size=(3, 4, 7)), rng.normal(size=(3, 4, 7))
+    batch = hermite_path(qb, vb, dt, n)
+    assert batch.shape == (3, 1 + 3 * n, 7)
+    for i in range(3):
+        np.testing.assert_array_equal(batch[i], hermite_path(qb[i], vb[i], dt, n))
