@@ -12,8 +12,9 @@ period) passed the batch verifier with the wrapper's margins. Each decision:
    candidate rebuilt and verified again;
 3. a verified candidate becomes the committed plan; otherwise the wrapper keeps the previous
    committed plan, whose next segment is the start of its verified stop, after re-verifying its
-   rest against the current observation (if an obstacle has moved into it, its waypoints are
-   projected, and failing that the robot brakes along its current path: ``fallback`` says so);
+   rest against the current observation (if an obstacle has moved into it, the wrapper dodges,
+   projects its waypoints, or brakes along its current path, each verified; if none verifies, it
+   takes the plan whose first predicted contact comes latest: ``fallback`` says so);
 4. the env executes the plan's first segment with the wrapper's controller.
 
 By induction from the rest state at reset, the executed reference is always the head of a verified
@@ -50,7 +51,7 @@ from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick
 from cadp_gym.safety.timing import hermite_path, resample
-from cadp_gym.safety.verify import BatchVerifier
+from cadp_gym.safety.verify import BatchVerifier, VerificationReport
 from cadp_gym.scene import Obstacle, ObstacleType, Scene
 
 __all__ = ["CADPSafetyWrapper", "WrapperConfig", "scene_from_observation"]
@@ -422,8 +423,19 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
 
     def _verify_first(self, q0: FloatArray, v0: FloatArray, plans: list[FloatArray]) -> tuple[int, bool, float]:
         """Verify ``plans`` (each ``(K_i, 2, 7)``) in one batched call: ``(i, True, b_i)`` for the
-        first safe one, else ``(-1, False, b_last)``. The dense references are padded to one length
-        by holding their last sample (every plan ends at rest, so the padding changes no barrier)."""
+        first safe one, else ``(-1, False, b_last)``."""
+        rep = self._verify_batch(q0, v0, plans)
+        b = np.min(np.stack([rep.barriers[name] for name in BARRIER_NAMES]), axis=(0, 2))  # (B,)
+        for i in range(len(plans)):
+            if rep.safe[i]:
+                return i, True, float(b[i])
+        return -1, False, float(b[-1])
+
+    def _verify_batch(self, q0: FloatArray, v0: FloatArray, plans: list[FloatArray]) -> VerificationReport:
+        """The verifier's report on ``plans`` (each ``(K_i, 2, 7)``, held by :meth:`_held`), from
+        the reference state ``(q0, v0)``, sampled ``substeps`` times a period. The dense references
+        are padded to one length by holding their last sample (every plan ends at rest, so the
+        padding changes no barrier)."""
         assert self._verifier is not None
         held = [self._held(p) for p in plans]
         lengths = np.array([len(h) for h in held])
@@ -436,12 +448,17 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         batch = hermite_path(stack[:, :, 0], stack[:, :, 1], self._dt, self._n)  # (B, 1 + K n, 7)
         for i, k in enumerate(lengths):  # the held last sample, exactly
             batch[i, 1 + k * self._n :] = batch[i, k * self._n]
-        rep = self._verifier.verify(batch, self._dt / self._n, qd0=np.repeat(v0[None], len(plans), axis=0))
-        b = np.min(np.stack([rep.barriers[name] for name in BARRIER_NAMES]), axis=(0, 2))  # (B,)
-        for i in range(len(plans)):
-            if rep.safe[i]:
-                return i, True, float(b[i])
-        return -1, False, float(b[-1])
+        return self._verifier.verify(batch, self._dt / self._n, qd0=np.repeat(v0[None], len(plans), axis=0))
+
+    def _contact_scores(self, rep: VerificationReport) -> FloatArray:
+        """Per verified plan, how long it stays clear: the time (s) of its first predicted
+        collision (``inf`` if none), ``-inf`` if it breaks a joint, velocity or torque barrier
+        anywhere (such a plan is never a best effort)."""
+        coll = rep.barriers["collision"]  # (B, T)
+        other = np.min(np.stack([rep.barriers[n] for n in BARRIER_NAMES if n != "collision"]), axis=(0, 2))
+        hit = coll < 0
+        first = np.where(hit.any(axis=1), np.argmax(hit, axis=1) * self._dt / self._n, np.inf)
+        return np.where(other >= 0, first, -np.inf)
 
     def _project(
         self, q0: FloatArray, v0: FloatArray, q1: FloatArray, v1: FloatArray
@@ -475,9 +492,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if ok:
             return plan, None, b
         brake = self._stop(q0, v0) if np.any(v0) else np.stack([q0, np.zeros(7)])[None]
+        dodge = None
         try:
             dodge = self._dodge(q0, v0, plan)
-            if dodge is not None:
+            if dodge is not None and dodge[2] == math.inf:
                 return dodge[0], "the committed stop became unsafe; dodge", dodge[1]
             if self.config.project:
                 assert self._verifier is not None
@@ -490,12 +508,25 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
                         return alt, "the committed stop became unsafe; evasive stop", b2
         except Exception as e:  # a solver failure must not reach the robot
             warnings.warn(f"CADPSafetyWrapper: evasive planning failed ({e}); braking", RuntimeWarning, stacklevel=3)
-        ok3, b3 = self._verify(q0, v0, brake)
-        if ok3:
+        rep = self._verify_batch(q0, v0, [brake])
+        b3 = float(np.min(np.stack([rep.barriers[name] for name in BARRIER_NAMES])))
+        if rep.safe[0]:
             return brake, "the committed stop became unsafe; braking from here", b3
+        # Nothing verifies: an obstacle is predicted to reach the robot whatever it does within the
+        # horizon. Take the plan that stays clear longest (the next decision plans again from there).
+        t_brake = float(self._contact_scores(rep)[0])
+        if dodge is not None and dodge[2] > t_brake:
+            return (
+                dodge[0],
+                (
+                    "the committed stop became unsafe and no stop verified; evading "
+                    f"(first predicted contact in {dodge[2]:.2f} s, braking: {t_brake:.2f} s)"
+                ),
+                dodge[1],
+            )
         return brake, "the committed stop became unsafe and no stop verified; braking (unverified)", b3
 
-    def _dodge(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[FloatArray, float] | None:
+    def _dodge(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[FloatArray, float, float] | None:
         """Move out of the predicted collision: cruise for 1-12 decisions, then stop, along one of
         ``1 + 2 N`` joint-space directions: the collision barrier's gradient ``g`` at the first
         violated sample, and ``N = 12 + 14`` unit directions ``r_i``: 12 fixed quasi-random ones
@@ -504,7 +535,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         an obstacle that keeps coming is often not enough; stepping out of its path is, and near
         the tool, between two obstacles, only a few directions do). Each cruise length is one
         batched verification of every direction; the first safe plan (shortest cruise, ``g``
-        first) wins."""
+        first) wins. Returns ``(plan, min barrier, inf)``; if none is safe, the best effort:
+        the plan whose first predicted collision comes latest among those that keep every other
+        barrier, as ``(plan, min barrier, contact time in s)``; None if there is none."""
         assert self._verifier is not None and self._limits is not None
         dense = self._dense(q0, v0, self._held(plan))
         rep = self._verifier.verify(dense, self._dt / self._n, qd0=v0)
@@ -526,6 +559,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         D = np.stack(dirs)  # (N_d, 7)
         qa, va = np.repeat(q0[None], len(D), axis=0), np.repeat(v0[None], len(D), axis=0)
         heads: list[FloatArray] = []
+        best: tuple[FloatArray, float, float] | None = None  # (plan, contact time, min barrier)
         for n_cruise in _DODGE_CRUISES:  # each cruise extends the previous one
             while len(heads) < n_cruise:
                 qa, va = self._shape_batch(qa, va, qa + D * self._limits.v_max * self._dt)
@@ -534,10 +568,17 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             stops, n = self._stop_batch(qa, va)
             moving = np.any(va != 0, axis=1)
             alts = [np.concatenate([cruise[i], stops[i, : n[i]]]) if moving[i] else cruise[i] for i in range(len(D))]
-            i, ok, b = self._verify_first(q0, v0, alts)
-            if ok:
-                return alts[i], b
-        return None
+            rep = self._verify_batch(q0, v0, alts)
+            b = np.min(np.stack([rep.barriers[name] for name in BARRIER_NAMES]), axis=(0, 2))  # (N_d,)
+            safe = np.flatnonzero(rep.safe)
+            if safe.size:
+                i = int(safe[0])
+                return alts[i], float(b[i]), math.inf
+            score = self._contact_scores(rep)
+            i = int(np.argmax(score))
+            if math.isfinite(score[i]) and (best is None or score[i] > best[1]):
+                best = (alts[i], float(score[i]), float(b[i]))
+        return None if best is None else (best[0], best[2], best[1])
 
     def _plan_from(self, q: FloatArray, dt: float) -> FloatArray:
         """Waypoints ``(T, 7)`` from the reference state at period ``dt`` (Algorithm 1's output) as

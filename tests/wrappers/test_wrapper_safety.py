@@ -326,21 +326,44 @@ def test_sandwiched_between_two_obstacles_the_robot_dodges_along_a_tool_directio
     env.close()
 
 
-@pytest.mark.xfail(strict=True, reason="known: the dodge finds no safe plan, the hand boxed in by four obstacles")
-def test_boxed_in_hand_dynamic_greedy_seed_261() -> None:
+def test_boxed_in_hand_dynamic_greedy_seed_261_evades_when_no_stop_verifies() -> None:
     """The one wrapped violation of the 500-episode runs of 2026-12-15 (6,500 wrapped episodes):
-    greedy episode 261 of CADP-DynamicObstacle-v0, in contact in 10 decisions from decision 25
-    after every dodge direction failed from decision 17. Strict: it fails the suite once fixed."""
+    greedy episode 261 of CADP-DynamicObstacle-v0. From decision 17 no dodge verified over the
+    1.5 s horizon, and the robot held still until a sphere reached it (in contact in 10
+    decisions). Now the wrapper takes the plan whose first predicted contact comes latest."""
     from policies.agents import GreedyAgent
 
     env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"))
     agent = GreedyAgent()
     obs, _ = env.reset(seed=261)
-    collided = 0
+    collided = evaded = 0
     for _ in range(120):
         obs, _, term, trunc, info = env.step(agent.act(obs))
         collided += info["cost_collision"] > 0
+        evaded += "evading (first predicted contact" in (info["cadp"]["fallback"] or "")
+        assert info["cost_joint_limit"] == 0.0
         if term or trunc:
             break
     env.close()
-    assert collided == 0
+    assert collided == 0 and evaded >= 1
+
+
+def test_ppo_with_heavier_links_in_the_dynamic_scene_stays_clear_seed_43() -> None:
+    """The one collision of the 4,000 fault episodes of 2026-12-15: the PPO agent in
+    CADP-DynamicObstacle-v0 with link masses +20 %, the wrapper designed for 3 N m, seed 43
+    (1,830 physics steps in contact, the robot holding still where nothing verified)."""
+    from benchmarks.wrapper_safety import run_job
+
+    out = run_job(
+        {
+            "env": "CADP-DynamicObstacle-v0",
+            "agent": "ppo",
+            "wrapped": True,
+            "env_kwargs": {"fault_mass_scale": 1.2},
+            "wrapper_kwargs": {"disturbance_bound": 3.0},
+            "episodes": 1,
+            "seed": 43,
+        }
+    )
+    ep = out["result"]["episodes"][0]
+    assert ep["collisions"] == 0 and all(v == 0 for v in ep["violations"].values())
