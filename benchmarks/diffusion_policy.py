@@ -38,7 +38,7 @@ import cadp_gym  # noqa: F401
 from benchmarks.report import write_report
 from cadp_gym.evaluation import evaluate, wilson_interval
 from cadp_gym.safety.verify import BatchVerifier
-from cadp_gym.wrappers import CADPSafetyWrapper
+from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
 __all__ = ["main", "run"]
 
@@ -97,16 +97,27 @@ def run(
     seed: int = 0,
     replan_every: int = REPLAN_EVERY,
     max_steps: int | None = None,
+    controller: str = "smc",
+    hand_keys: bool = True,
 ) -> dict[str, Any]:
     """One row: the checkpoint's agent in ``env_id`` executed ``mode``-ly. ``ckpt`` is a checkpoint
-    directory or the name of a kept policy (:func:`policies.diffusion.load_pretrained`)."""
+    directory or the name of a kept policy (:func:`policies.diffusion.load_pretrained`). Wrapped,
+    ``controller`` is the wrapper's (:class:`~cadp_gym.wrappers.WrapperConfig`), and with
+    ``hand_keys`` the policy's key configurations go to the wrapper
+    (:meth:`~cadp_gym.wrappers.CADPSafetyWrapper.set_key_configurations`), which hands the scene's
+    critical ones to its controller."""
     from policies.diffusion import DiffusionAgent
     from policies.diffusion.pretrained import load_policy
 
     policy = load_policy(ckpt)
     env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
+    keys_handed = False
     if mode == "wrapped":
-        env = CADPSafetyWrapper(env)
+        wrapper = CADPSafetyWrapper(env, WrapperConfig(controller=controller))  # type: ignore[arg-type]
+        if hand_keys and policy.keys is not None:
+            wrapper.set_key_configurations(policy.keys)
+            keys_handed = True
+        env = wrapper
     agent = _CheckedAgent(DiffusionAgent(policy, env, replan_every=replan_every, seed=seed), env, head=replan_every)
     res = evaluate(env, agent, episodes, seed=seed, max_steps=max_steps)
     env.close()
@@ -117,6 +128,8 @@ def run(
         "checkpoint": ckpt,
         "env": env_id,
         "mode": mode,
+        "controller": controller if mode == "wrapped" else None,
+        "keys_handed": keys_handed,
         "episodes": n,
         "success": won / n,
         "success_ci": wilson_interval(won, n),
@@ -131,6 +144,7 @@ def run(
         "raw_plan_min_collision_median_m": float(np.median(agent.min_collision)) if agent.min_collision else None,
         "inference_ms_mean": float(np.mean([e.inference_ms_mean for e in res.episodes])),
         "inference_ms_max": float(np.max([e.inference_ms_max for e in res.episodes])),
+        "tracking_error_cm_mean": float(np.mean([e.tracking_error_cm for e in res.episodes])),
     }
 
 
@@ -144,6 +158,16 @@ def _run_job(job: tuple[Any, ...]) -> dict[str, Any]:
     return run(*job)
 
 
+def _execution(row: dict[str, Any]) -> str:
+    """``nominal``, ``wrapped``, or e.g. ``wrapped (unified_smc, no keys)`` off the defaults."""
+    if row["mode"] != "wrapped":
+        return str(row["mode"])
+    extra = [] if row.get("controller", "smc") == "smc" else [str(row["controller"])]
+    if not row.get("keys_handed", True):
+        extra.append("no keys")
+    return "wrapped" + (f" ({', '.join(extra)})" if extra else "")
+
+
 def _markdown(rows: list[dict[str, Any]]) -> str:
     def pct(x: float) -> str:
         return f"{100 * x:.1f}"
@@ -155,7 +179,7 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
     ]
     for r in rows:
         out.append(
-            f"| {Path(r['checkpoint']).name} | {r['env']} | {r['mode']} | {r['episodes']} | {pct(r['success'])} "
+            f"| {Path(r['checkpoint']).name} | {r['env']} | {_execution(r)} | {r['episodes']} | {pct(r['success'])} "
             f"[{pct(r['success_ci'][0])}-{pct(r['success_ci'][1])}] | {pct(r['safety'])} "
             f"[{pct(r['safety_ci'][0])}-{pct(r['safety_ci'][1])}] | {pct(r['collision_episodes'])} | "
             f"{pct(r['stopped_short'])} | {r['raw_plans']} | {pct(r['raw_plans_unsafe'])} | "
@@ -176,7 +200,7 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
         by = r.get("raw_plans_unsafe_by_barrier", {})
         m = r.get("raw_plan_min_collision_median_m")
         out.append(
-            f"| {Path(r['checkpoint']).name} | {r['env']} | {r['mode']} | "
+            f"| {Path(r['checkpoint']).name} | {r['env']} | {_execution(r)} | "
             + " | ".join(pct(by.get(n, 0.0)) for n in names)
             + f" | {pct(r.get('raw_plans_head_unsafe', 0.0))} | {'' if m is None else f'{m:.3f}'} |"
         )
@@ -197,9 +221,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most (default: the env's)")
     p.add_argument("--out", type=Path, default=Path("out/diffusion_policy"))
     p.add_argument("--workers", type=int, default=1, help="processes, one row each at a time")
+    p.add_argument(
+        "--controller",
+        default="smc",
+        choices=("smc", "clf_cbf_qp", "nominal", "unified_smc"),
+        help="the wrapper's controller in the wrapped rows",
+    )
+    p.add_argument(
+        "--no-key-handoff",
+        action="store_true",
+        help="do not give the policy's key configurations to the wrapper (whose controller gets the critical ones)",
+    )
     args = p.parse_args(argv)
     jobs = [
-        (c, e, m, args.episodes, args.seed, args.replan_every, args.max_steps)
+        (c, e, m, args.episodes, args.seed, args.replan_every, args.max_steps, args.controller, not args.no_key_handoff)
         for c in args.checkpoints
         for e in args.env
         for m in args.modes

@@ -32,6 +32,16 @@ say over which samples; we take a sliding window of the controller's own recent 
 from Table I's ``beta0`` = 0.1 and moving towards Eq. 10 at the rate ``gamma_beta`` = 0.3 1/s.
 ``K`` = ``K0`` = 50, ``Phi`` = 0.01 (Table I); Eq. 13's adaptation is optional. Table I's
 ``gamma_P`` has no adaptation law in the text, so ``P`` stays ``P0``.
+
+Key configurations (Section IV-A: "we rely on key configurations as waypoints for sliding manifold
+design"). :meth:`set_key_configurations` takes the critical key configurations
+:math:`\bar q^k` ``(n, 7)`` of the current scene (the wrapper hands them over,
+:meth:`cadp_gym.wrappers.CADPSafetyWrapper.set_key_configurations`); their barriers at rest,
+:math:`B_e(\bar q^k, 0) = \alpha B(\bar q^k)`, join the window's barrier samples in Eq. 10's
+:math:`\mathrm{Var}[B]` and :math:`E[B]`, so that the manifold's offset and slope account for the
+states where the learned motions meet the obstacles, not only the states the robot has been in.
+:math:`V` has no value at a key configuration without a reference there, so its statistics stay
+the window's.
 """
 
 from __future__ import annotations
@@ -39,7 +49,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.robot import fr3
 from cadp_gym.safety.barriers import Barriers
@@ -75,13 +85,34 @@ class UnifiedSlidingMode:
         self.terms = RobotTerms()
         self.barriers: Barriers | None = None
         self.t0 = 0.0
+        self.key_configurations: FloatArray | None = None  # (n, 7), see set_key_configurations
+        self.key_barriers = np.zeros(0)  # (n,) their B_e at rest in the current scene
         self._V: deque[float] = deque(maxlen=window)
         self._B: deque[float] = deque(maxlen=window)
         self.reset()
 
     def set_scene(self, barriers: Barriers | None, t0: float) -> None:
+        """The obstacles from now on (``t0``: the env time of the scene's ``t = 0``)."""
         self.barriers = barriers
         self.t0 = float(t0)
+        self._key_barriers()
+
+    def set_key_configurations(self, q: ArrayLike | None) -> None:
+        """Key configurations ``(n, 7)`` whose barriers at rest join Eq. 10's barrier statistics
+        (see the module docstring); None or ``(0, 7)`` removes them."""
+        if q is None:
+            self.key_configurations = None
+        else:
+            k = np.asarray(q, dtype=np.float64)
+            if k.ndim != 2 or k.shape[1] != 7 or not np.all(np.isfinite(k)):
+                raise ValueError(f"key configurations must be finite (n, 7), got shape {k.shape}")
+            self.key_configurations = k.copy() if len(k) else None
+        self._key_barriers()
+
+    def _key_barriers(self) -> None:
+        k = self.key_configurations
+        zero = np.zeros(7)
+        self.key_barriers = np.zeros(0) if k is None else np.array([self._barrier(q, zero, self.t0)[0] for q in k])
 
     def reset(self) -> None:
         self.beta = self.beta0
@@ -122,10 +153,11 @@ class UnifiedSlidingMode:
         self._V.append(V)
         self._B.append(B)
         if len(self._V) > 2:
-            var_b = float(np.var(self._B))
+            b_samples = np.concatenate([np.fromiter(self._B, float, len(self._B)), self.key_barriers])
+            var_b = float(np.var(b_samples))
             target = float(np.var(self._V)) / var_b if var_b > 1e-12 else self.beta
             self.beta += self.gamma_beta * self.h * (target - self.beta)
-            self.c = float(np.mean(self._V)) + self.beta * float(np.mean(self._B))
+            self.c = float(np.mean(self._V)) + self.beta * float(np.mean(b_samples))
         self.s = V + self.beta * B - self.c
         self.B, self.V = B, V
         M = self.terms.mass(q)

@@ -38,7 +38,7 @@ from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.exceptions import InvalidActionError
 from cadp_gym.robot import fr3
@@ -46,11 +46,13 @@ from cadp_gym.robot.kinematics import tcp_jacobian
 from cadp_gym.safety.barriers import BARRIER_NAMES
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
+from cadp_gym.safety.keyconfig import KeyConfigurations, encode_scene
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick
 from cadp_gym.safety.timing import hermite_path, resample
+from cadp_gym.safety.unified_smc import UnifiedSlidingMode
 from cadp_gym.safety.verify import BatchVerifier, VerificationReport
 from cadp_gym.scene import Obstacle, ObstacleType, Scene
 
@@ -71,7 +73,7 @@ _TOOL_DIRECTIONS /= np.linalg.norm(_TOOL_DIRECTIONS, axis=1, keepdims=True)
 _DODGE_CRUISES = (1, 2, 3, 5, 8, 12)  # decisions of cruise before the stop
 
 FloatArray = NDArray[np.float64]
-ControllerName = Literal["smc", "clf_cbf_qp", "nominal"]
+ControllerName = Literal["smc", "clf_cbf_qp", "nominal", "unified_smc"]
 _TYPES: tuple[ObstacleType, ...] = ("box", "sphere", "cylinder", "capsule")
 # The wrapper's projection QPs: velocity and acceleration rows (dynamics=True) keep the timing that
 # moving obstacles were checked at; a looser OSQP tolerance with a stiffer initial rho takes a
@@ -89,6 +91,16 @@ class WrapperConfig:
     narrow passage uses 0); ``joint_margin`` (rad) keeps the plan off the joint limits;
     ``torque_headroom`` and ``velocity_headroom`` scale the limits the plan is verified against,
     leaving the rest to the controller's feedback and to the tracking error.
+
+    ``controller``: ``"smc"`` (the default vector sliding-mode tracker,
+    :class:`~cadp_gym.safety.smc.SlidingModeController`), ``"clf_cbf_qp"`` (the baseline QP),
+    ``"nominal"`` (computed torque) or ``"unified_smc"`` (the paper's scalar manifold,
+    :class:`~cadp_gym.safety.unified_smc.UnifiedSlidingMode`, for the ablations; it takes the
+    critical key configurations, :meth:`CADPSafetyWrapper.set_key_configurations`). Only
+    ``"smc"`` keeps the arm within the tube the margins assume: the paper's scalar law leaves six
+    of the seven error directions uncontrolled and does not hold the arm against gravity
+    (``docs/paper-notes.md``), so with it the wrapper's plans are safe and the executed motion
+    is not.
 
     ``disturbance_bound`` (N m, per joint and control tick) is the torque disturbance the wrapper
     is designed for: the ``"smc"`` controller sizes its switching gain and its velocity barrier
@@ -115,9 +127,10 @@ class WrapperConfig:
     disturbance_bound: float = 0.0  # N m per joint and control tick (0: the fault-free design)
 
     def __post_init__(self) -> None:
-        if self.controller not in ("smc", "clf_cbf_qp", "nominal"):
+        if self.controller not in ("smc", "clf_cbf_qp", "nominal", "unified_smc"):
             raise ValueError(
-                f"WrapperConfig.controller must be 'smc', 'clf_cbf_qp' or 'nominal', got {self.controller!r}"
+                "WrapperConfig.controller must be 'smc', 'clf_cbf_qp', 'nominal' or 'unified_smc', "
+                f"got {self.controller!r}"
             )
         if not (0 < self.torque_headroom <= 1 and 0 < self.velocity_headroom <= 1):
             raise ValueError("WrapperConfig.torque_headroom and velocity_headroom must lie in (0, 1]")
@@ -183,11 +196,62 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._verifier: BatchVerifier | None = None
         self._scene_key: tuple[bytes, bytes] | None = None  # the observed obstacles the verifier holds
         self._limits: SafetyLimits | None = None
+        self._keys: FloatArray | None = None  # (K, 7) key configurations, see set_key_configurations
+        self._n_critical = 4
+        self._critical: NDArray[np.intp] | None = None
+        self._critical_sdf = float("nan")
 
     @property
     def verifier(self) -> BatchVerifier | None:
         """The batch verifier of the current episode (its scene: the last observation's obstacles)."""
         return self._verifier
+
+    def set_key_configurations(self, keys: KeyConfigurations | ArrayLike | None, n_critical: int = 4) -> None:
+        r"""Key configurations :math:`\bar q^k` ``(K, 7)`` (e.g. a CADP policy's, ``policy.keys``)
+        for the rest of this wrapper's life; None removes them.
+
+        Whenever the observed scene changes (at reset, and when an obstacle moves, appears or
+        goes), the wrapper encodes it at them (:func:`~cadp_gym.safety.keyconfig.encode_scene`:
+        the SDF of each, batched) and hands the ``n_critical`` closest, ``(n, 7)``, to a controller
+        that takes them (``set_key_configurations``: the ``"unified_smc"`` controller uses them in
+        its manifold's statistics, Eq. 10). ``info["cadp"]["critical_keys"]`` lists their indices
+        (closest first) and ``critical_key_sdf`` the smallest distance (m). The verification does
+        not depend on them: every plan is checked against the whole scene."""
+        if isinstance(n_critical, bool) or not isinstance(n_critical, int) or n_critical < 1:
+            raise ValueError(f"n_critical must be an int >= 1, got {n_critical!r}")
+        if keys is None:
+            self._keys = None
+        else:
+            q = keys.q if isinstance(keys, KeyConfigurations) else np.asarray(keys, dtype=np.float64)
+            if q.ndim != 2 or q.shape[1] != 7 or len(q) == 0 or not np.all(np.isfinite(q)):
+                raise ValueError(f"key configurations must be finite (K, 7) with K >= 1, got shape {q.shape}")
+            self._keys = np.array(q, dtype=np.float64)
+        self._n_critical = n_critical
+        if self._verifier is not None:
+            self._encode_keys()
+
+    @property
+    def critical_key_configurations(self) -> FloatArray | None:
+        """The critical key configurations ``(n, 7)`` of the current scene, closest first (None
+        without key configurations or before the first reset)."""
+        if self._keys is None or self._critical is None:
+            return None
+        return self._keys[self._critical].copy()
+
+    def _encode_keys(self) -> None:
+        """Encode the verifier's scene at the key configurations; hand the critical ones on."""
+        assert self._verifier is not None
+        take = getattr(self.controller, "set_key_configurations", None)
+        if self._keys is None:
+            self._critical, self._critical_sdf = None, float("nan")
+            if take is not None:
+                take(None)
+            return
+        enc = encode_scene(self._keys, self._verifier.barriers, 0.0, self._n_critical)
+        self._critical = enc.critical
+        self._critical_sdf = float(enc.sdf[enc.critical[0]])
+        if take is not None:
+            take(self._keys[enc.critical])
 
     def _make_controller(self, dt: float) -> Controller:
         kw = self.config.controller_kwargs
@@ -198,6 +262,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             return SlidingModeController(**smc)
         if name == "nominal":
             return ComputedTorque(**kw)
+        if name == "unified_smc":
+            return UnifiedSlidingMode(**{"control_period": dt, **kw})
         return CLFCBFQP(**kw)
 
     # ------------------------------------------------------------------ gym API
@@ -221,8 +287,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self.controller.reset()
         if isinstance(self.controller, SlidingModeController):
             self.controller.set_limits(base)
-        if isinstance(self.controller, CLFCBFQP):
+        if isinstance(self.controller, CLFCBFQP | UnifiedSlidingMode):
             self.controller.set_scene(self._verifier.barriers, u.time)
+        self._encode_keys()
         self._plan = np.zeros((0, 2, 7))
         self._obs = obs
         self._scene_key = (np.asarray(obs["obstacles"]).tobytes(), np.asarray(obs["obstacle_mask"]).tobytes())
@@ -241,6 +308,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if key != self._scene_key:  # a static scene is built once, not at every decision
             self._verifier.update_scene(scene_from_observation(self._obs, self._table), t0=0.0)
             self._scene_key = key
+            self._encode_keys()
         q0, v0 = u.reference_state
         fallback: str | None = None
         status = "not needed"
@@ -313,7 +381,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
     ) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """Commit ``chosen``, run the env's step along its first segment, report."""
         assert self._verifier is not None
-        if isinstance(self.controller, CLFCBFQP):
+        if isinstance(self.controller, CLFCBFQP | UnifiedSlidingMode):
             self.controller.set_scene(self._verifier.barriers, u.time)
         verification_ms = 1e3 * (time.perf_counter() - tic)
         q1, v1 = chosen[0]
@@ -607,6 +675,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             "control_ms": float(control_ms) if timed else None,
             "fallback": fallback,
             "solver_status": status,
+            "critical_keys": None if self._critical is None else [int(i) for i in self._critical],
+            "critical_key_sdf": None if self._critical is None else self._critical_sdf,
         }
 
 

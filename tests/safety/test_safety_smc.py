@@ -37,6 +37,32 @@ def test_unified_smc_runs_and_reports_its_sliding_variable() -> None:
     assert np.all(np.isfinite(r["s"])) and np.all(np.isfinite(r["tau"]))
 
 
+def test_unified_smc_key_configurations_join_the_barrier_statistics() -> None:
+    """Eq. 10 with key configurations: their barriers at rest (alpha B) are the joint-limit
+    barrier's here (no scene), pooled with the window's samples; removing them restores the
+    controller without them exactly."""
+    from cadp_gym.robot import fr3
+
+    keys = np.stack([np.asarray(fr3.Q_HOME), np.asarray(fr3.Q_MAX) - 0.05])  # the second near a limit
+    ctrl = UnifiedSlidingMode()
+    ctrl.set_key_configurations(keys)
+    expected = [5.0 * float(np.min(np.concatenate([k - fr3.Q_MIN, fr3.Q_MAX - k]))) for k in keys]
+    np.testing.assert_allclose(ctrl.key_barriers, expected, rtol=1e-12)
+    with_keys = simulate(ctrl, duration=0.1)
+    b_window = np.array(ctrl._B)
+    pooled = np.concatenate([b_window, ctrl.key_barriers])
+    v_window = np.array(ctrl._V)
+    assert ctrl.c == pytest.approx(float(np.mean(v_window)) + ctrl.beta * float(np.mean(pooled)), rel=1e-9)
+    plain = simulate(UnifiedSlidingMode(), duration=0.1)
+    ctrl.set_key_configurations(None)
+    ctrl.reset()
+    again = simulate(ctrl, duration=0.1)
+    np.testing.assert_array_equal(again["tau"], plain["tau"])
+    assert not np.allclose(with_keys["s"], plain["s"])  # the near-limit key moved the manifold
+    with pytest.raises(ValueError):
+        ctrl.set_key_configurations(np.zeros((2, 6)))
+
+
 # ---------------------------------------------------------------- robustness to the issue's faults
 D_MAX = 3.0  # N m, the benchmark's torque disturbance
 DT = 0.004  # s, 250 Hz

@@ -45,7 +45,47 @@ def test_spaces_are_the_wrapped_envs() -> None:
         "control_ms",
         "fallback",
         "solver_status",
+        "critical_keys",
+        "critical_key_sdf",
     }
+    assert info["cadp"]["critical_keys"] is None  # no key configurations given
+
+
+def test_key_configurations_are_encoded_and_the_critical_ones_reach_the_controller() -> None:
+    """The scene is encoded at the key configurations whenever it changes (here: obstacles that
+    move every decision); the closest ones go to a controller that takes them."""
+    from cadp_gym.robot import fr3
+    from cadp_gym.safety.keyconfig import encode_scene
+    from cadp_gym.wrappers import WrapperConfig
+
+    env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"), WrapperConfig(controller="unified_smc"))
+    obs, info = env.reset(seed=4)
+    assert info["cadp"]["critical_keys"] is None
+    # configurations about the start, where the obstacles cross (given mid-episode: encoded at once)
+    keys = np.clip(obs["qpos"] + np.random.default_rng(0).normal(0.0, 0.15, (12, 7)), fr3.Q_MIN, fr3.Q_MAX)
+    env.set_key_configurations(keys, n_critical=3)
+    assert env.critical_key_configurations is not None
+    sdfs = []
+    for _ in range(8):
+        # (the paper's scalar law does not hold the arm: only the hand-over is checked here)
+        info = env.step(np.zeros(7, dtype=np.float32))[-1]
+        assert env.verifier is not None  # it holds the scene this decision was made in
+        enc = encode_scene(keys, env.verifier.barriers, 0.0, 3)
+        assert info["cadp"]["critical_keys"] == [int(i) for i in enc.critical]
+        assert info["cadp"]["critical_key_sdf"] == pytest.approx(float(enc.sdf[enc.critical[0]]))
+        crit = env.critical_key_configurations
+        assert crit is not None and crit.shape == (3, 7)
+        np.testing.assert_array_equal(crit, keys[enc.critical])
+        np.testing.assert_array_equal(env.controller.key_configurations, crit)  # type: ignore[attr-defined]
+        sdfs.append(info["cadp"]["critical_key_sdf"])
+    assert len(set(sdfs)) > 1  # re-encoded as the obstacles moved
+    env.set_key_configurations(None)
+    assert env.critical_key_configurations is None and env.controller.key_configurations is None  # type: ignore[attr-defined]
+    with pytest.raises(ValueError):
+        env.set_key_configurations(np.zeros((3, 6)))
+    with pytest.raises(ValueError):
+        env.set_key_configurations(keys, n_critical=0)
+    env.close()
 
 
 @pytest.mark.parametrize("env_id", STATIC)
