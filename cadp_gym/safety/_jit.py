@@ -18,7 +18,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["closest_pairs", "link_frames_batch", "rnea_batch", "smc_tick", "zone_speed_limit"]
+__all__ = ["barrier_pass", "closest_pairs", "link_frames_batch", "rnea_batch", "smc_tick", "zone_speed_limit"]
 
 FloatArray = NDArray[np.float64]
 
@@ -220,6 +220,166 @@ def rnea_batch(
             zx, zy, zz = frames[b, i + 1, 0, 2], frames[b, i + 1, 1, 2], frames[b, i + 1, 2, 2]
             tau[b, i] = zx * mx + zy * my + zz * mz + armature[i] * qdd[b, i]
     return tau
+
+
+@numba.njit(cache=True)
+def barrier_pass(
+    q: FloatArray,  # (B, T, 7), finite
+    dt: FloatArray,  # (B,)
+    qd0: FloatArray,  # (B, 7), used if has_qd0
+    has_qd0: bool,
+    start: int,
+    t0: float,
+    sphere_link: NDArray[np.int64],  # (S,) the frame of each sphere
+    sphere_center: FloatArray,  # (S, 3) in that frame
+    radii: FloatArray,  # (S,)
+    table_spheres: NDArray[np.bool_],  # (S,)
+    table_height: float,  # nan: no table
+    kinds: NDArray[np.int64],  # the obstacle field, as closest_pairs
+    pos: FloatArray,
+    vel: FloatArray,
+    rot: FloatArray,
+    sizes: FloatArray,
+    appear: FloatArray,
+    bound: FloatArray,
+    ca: FloatArray,  # DH twists' cos, sin, a, d (7,)
+    sa: FloatArray,
+    dh_a: FloatArray,
+    dh_d: FloatArray,
+    mass: FloatArray,  # dynamics, as rnea_batch
+    first: FloatArray,
+    inertia: FloatArray,
+    armature: FloatArray,
+    gravity: FloatArray,
+    damping: FloatArray,  # (7,)
+    q_min: FloatArray,  # (7,) limits
+    q_max: FloatArray,
+    joint_margin: float,
+    v_max: float,
+    qd_max: FloatArray,
+    tau_max: FloatArray,
+    delta_safe: float,
+    zone_c: FloatArray,  # (Z, 3) speed zones: centres, half extents, speed limits
+    zone_h: FloatArray,
+    zone_v: FloatArray,
+    tcp_reach: float,  # the TCP on the flange's z axis, m from frame 7
+) -> tuple[
+    FloatArray,
+    FloatArray,
+    FloatArray,
+    FloatArray,
+    FloatArray,
+    NDArray[np.int64],
+    NDArray[np.int64],
+    FloatArray,
+    FloatArray,
+    FloatArray,
+]:
+    """Every barrier of every waypoint in one compiled pass, the formulas of
+    :meth:`cadp_gym.safety.barriers.Barriers.evaluate` (tested equal to it): the finite
+    differences, the frames, the sphere centres, the closest pair, the joint, velocity (with the
+    speed zones at the TCP) and torque barriers. Returns ``collision``, ``joint``, ``velocity``,
+    ``torque``, ``sdf`` ``(B, T)``, closest sphere and obstacle ``(B, T)`` and ``qd``, ``qdd``,
+    ``tau`` ``(B, T, 7)``; waypoints before ``start`` read ``+inf`` (sphere -1, obstacle -2, tau 0)."""
+    B, T = q.shape[0], q.shape[1]
+    qd = np.zeros((B, T, 7))
+    qdd = np.zeros((B, T, 7))
+    for b in range(B):
+        d = dt[b]
+        if T >= 2:
+            for k in range(1, T - 1):
+                for j in range(7):
+                    qd[b, k, j] = (q[b, k + 1, j] - q[b, k - 1, j]) / (2 * d)
+            for j in range(7):
+                qd[b, 0, j] = (q[b, 1, j] - q[b, 0, j]) / d
+                qd[b, T - 1, j] = (q[b, T - 1, j] - q[b, T - 2, j]) / d
+        if has_qd0:
+            for j in range(7):
+                qd[b, 0, j] = qd0[b, j]
+        if T >= 3:
+            for k in range(1, T - 1):
+                for j in range(7):
+                    qdd[b, k, j] = (q[b, k + 1, j] - 2 * q[b, k, j] + q[b, k - 1, j]) / (d * d)
+        if T >= 2:
+            for j in range(7):
+                qdd[b, 0, j] = (qd[b, 1, j] - qd[b, 0, j]) / d
+                qdd[b, T - 1, j] = (qd[b, T - 1, j] - qd[b, T - 2, j]) / d
+    nt = T - start
+    N = B * nt
+    qq = np.empty((N, 7))
+    vv = np.empty((N, 7))
+    aa = np.empty((N, 7))
+    times = np.empty(N)
+    for b in range(B):
+        for k in range(nt):
+            n = b * nt + k
+            times[n] = t0 + dt[b] * (start + k)
+            for j in range(7):
+                qq[n, j] = q[b, start + k, j]
+                vv[n, j] = qd[b, start + k, j]
+                aa[n, j] = qdd[b, start + k, j]
+    frames = link_frames_batch(qq, ca, sa, dh_a, dh_d)
+    n_sph = sphere_link.shape[0]
+    centers = np.empty((N, n_sph, 3))
+    for n in range(N):
+        for s in range(n_sph):
+            lk = sphere_link[s]
+            c0, c1, c2 = sphere_center[s, 0], sphere_center[s, 1], sphere_center[s, 2]
+            for i in range(3):
+                centers[n, s, i] = (
+                    frames[n, lk, i, 0] * c0 + frames[n, lk, i, 1] * c1 + frames[n, lk, i, 2] * c2 + frames[n, lk, i, 3]
+                )
+    sdf, sph, obs = closest_pairs(
+        centers, times, radii, table_spheres, table_height, kinds, pos, vel, rot, sizes, appear, bound
+    )
+    tau = rnea_batch(frames, vv, aa, mass, first, inertia, armature, gravity)
+    collision = np.full((B, T), np.inf)
+    joint = np.full((B, T), np.inf)
+    velocity = np.full((B, T), np.inf)
+    torque = np.full((B, T), np.inf)
+    sdf_out = np.full((B, T), np.inf)
+    sph_out = np.full((B, T), -1, dtype=np.int64)
+    obs_out = np.full((B, T), -2, dtype=np.int64)
+    tau_out = np.zeros((B, T, 7))
+    n_zones = zone_v.shape[0]
+    for b in range(B):
+        for k in range(nt):
+            n = b * nt + k
+            t = start + k
+            jb = np.inf
+            for j in range(7):
+                x = min(qq[n, j] - q_min[j], q_max[j] - qq[n, j])
+                jb = min(jb, x)
+            v_lim = v_max
+            if n_zones:
+                px = frames[n, 7, 0, 3] + tcp_reach * frames[n, 7, 0, 2]
+                py = frames[n, 7, 1, 3] + tcp_reach * frames[n, 7, 1, 2]
+                pz = frames[n, 7, 2, 3] + tcp_reach * frames[n, 7, 2, 2]
+                for z in range(n_zones):
+                    if (
+                        abs(px - zone_c[z, 0]) <= zone_h[z, 0]
+                        and abs(py - zone_c[z, 1]) <= zone_h[z, 1]
+                        and abs(pz - zone_c[z, 2]) <= zone_h[z, 2]
+                    ):
+                        v_lim = min(v_lim, zone_v[z])
+            sq = 0.0
+            vj = np.inf
+            tb = np.inf
+            for j in range(7):
+                v = vv[n, j]
+                sq += v * v
+                vj = min(vj, qd_max[j] * qd_max[j] - v * v)
+                tj = tau[n, j] + damping[j] * v
+                tau_out[b, t, j] = tj
+                tb = min(tb, tau_max[j] * tau_max[j] - tj * tj)
+            collision[b, t] = sdf[n] - delta_safe
+            joint[b, t] = jb - joint_margin
+            velocity[b, t] = min(v_lim * v_lim - sq, vj)
+            torque[b, t] = tb
+            sdf_out[b, t] = sdf[n]
+            sph_out[b, t] = sph[n]
+            obs_out[b, t] = obs[n]
+    return collision, joint, velocity, torque, sdf_out, sph_out, obs_out, qd, qdd, tau_out
 
 
 @numba.njit(cache=True)

@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cadp_gym.safety._jit import closest_pairs
+from cadp_gym.robot import fr3
+from cadp_gym.safety._jit import barrier_pass, closest_pairs
 from cadp_gym.safety.field import TABLE, ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
@@ -152,6 +153,16 @@ class CollisionPairs:
     gradient: FloatArray
 
 
+def _plain(x: Any) -> Any:
+    """``x`` as a fresh C-ordered writable array (int64 for integers, float64 for other
+    numbers, bool kept); scalars as they are."""
+    if isinstance(x, float):
+        return x
+    a = np.asarray(x)
+    dtype = np.bool_ if a.dtype == np.bool_ else (np.int64 if np.issubdtype(a.dtype, np.integer) else np.float64)
+    return np.array(a, dtype=dtype, order="C", copy=True)
+
+
 class Barriers:
     """Evaluate the barriers of :mod:`cadp_gym.safety.limits` for a robot model in a scene."""
 
@@ -159,6 +170,49 @@ class Barriers:
         self.model = model
         self.field = field
         self.limits = limits
+        self._pass_args: tuple[Any, ...] | None = None
+        # evaluate finite waypoints by the compiled pass (False: the numpy reference)
+        self.compiled = True
+
+    def _compiled_args(self) -> tuple[Any, ...]:
+        """The model, scene and limit arrays of :func:`~cadp_gym.safety._jit.barrier_pass` (built
+        once: a Barriers' model, field and limits do not change)."""
+        if self._pass_args is None:
+            m, f, lim = self.model, self.field, self.limits
+            h = f.table_height if (f.table_height is not None and lim.check_table) else math.nan
+            zones = lim.speed_zones
+            arrays = (
+                m.cover.link,
+                m.cover.centers,
+                m.cover.radii,
+                m.table_spheres,
+                float(h),
+                f.kinds,
+                f.pos,
+                f.vel,
+                f.rot,
+                f.sizes,
+                f.appear,
+                f.radius,
+                *m.kinematics_arrays(),
+                *m.dynamics_arrays(),
+                m.damping,
+                lim.q_min,
+                lim.q_max,
+                float(lim.joint_margin),
+                float(lim.v_max),
+                lim.qd_max,
+                lim.tau_max,
+                float(lim.delta_safe),
+                np.array([z.center for z in zones], dtype=np.float64).reshape(-1, 3),
+                np.array([z.half_extents for z in zones], dtype=np.float64).reshape(-1, 3),
+                np.array([z.v_max for z in zones], dtype=np.float64),
+                float(fr3.FLANGE_D + fr3.TCP_OFFSET),
+            )
+            # fresh, writable, C-ordered copies of one dtype each: numba compiles one
+            # specialisation per combination of array layouts and flags
+            self._pass_args = tuple(_plain(x) for x in arrays)
+        return self._pass_args
 
     # ------------------------------------------------------------------ distances
     def sphere_distances(self, centers: FloatArray, times: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -229,9 +283,24 @@ class Barriers:
     ) -> BarrierValues:
         """All barriers of ``q`` ``(B, T, 7)`` with period ``dt`` (scalar or ``(B,)``); finite
         differences over the whole trajectory, barriers from waypoint ``start`` on."""
+        finite = np.all(np.isfinite(q), axis=2)  # (B, T)
+        if finite.all() and self.compiled:
+            return self._evaluate_compiled(q, dt, t0, qd0, start, finite)
+        return self._evaluate_numpy(q, dt, t0, qd0, start, finite)
+
+    def _evaluate_numpy(
+        self,
+        q: FloatArray,
+        dt: float | FloatArray,
+        t0: float,
+        qd0: FloatArray | None,
+        start: int,
+        finite: NDArray[np.bool_],
+    ) -> BarrierValues:
+        """:meth:`evaluate` in numpy: the reference of the compiled pass, and the path of
+        non-finite waypoints (zeroed for the arithmetic, then marked ``-inf``)."""
         lim, model = self.limits, self.model
         b, T, _ = q.shape
-        finite = np.all(np.isfinite(q), axis=2)  # (B, T)
         qs = np.where(finite[:, :, None], q, 0.0) if not finite.all() else q
         qd, qdd = finite_differences(qs, dt, qd0)
         sl = slice(start, T)
@@ -273,6 +342,42 @@ class Barriers:
             qd=qd,
             qdd=qdd,
             tau=full(tau, 0.0),
+            finite=finite,
+            start=start,
+        )
+
+    def _evaluate_compiled(
+        self,
+        q: FloatArray,
+        dt: float | FloatArray,
+        t0: float,
+        qd0: FloatArray | None,
+        start: int,
+        finite: NDArray[np.bool_],
+    ) -> BarrierValues:
+        """:meth:`evaluate` of finite waypoints by one compiled pass (the numpy path above is the
+        reference it is tested against, and handles non-finite waypoints)."""
+        b = q.shape[0]
+        # every array C-ordered and writable (one compiled specialisation)
+        dtb = np.array(np.broadcast_to(np.asarray(dt, dtype=np.float64).reshape(-1), (b,)), order="C")
+        v0 = np.zeros((b, 7)) if qd0 is None else np.array(np.broadcast_to(qd0, (b, 7)), dtype=np.float64, order="C")
+        col, joint, vel, trq, sdf, sphere, obstacle, qd, qdd, tau = barrier_pass(
+            np.require(q, np.float64, ["C", "W"]),
+            dtb,
+            v0,
+            qd0 is not None,
+            int(start),
+            float(t0),
+            *self._compiled_args(),
+        )
+        return BarrierValues(
+            values={"collision": col, "joint": joint, "velocity": vel, "torque": trq},
+            sdf=sdf,
+            closest_sphere=sphere.astype(np.intp),
+            closest_obstacle=obstacle.astype(np.intp),
+            qd=qd,
+            qdd=qdd,
+            tau=tau,
             finite=finite,
             start=start,
         )

@@ -167,6 +167,16 @@ class RobotModel:
         cols *= self._chain[sphere][:, :, None]
         return np.swapaxes(cols, 1, 2)
 
+    @staticmethod
+    def kinematics_arrays() -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The DH arrays of the compiled kinematics: twists' cos and sin, ``a``, ``d`` ``(7,)``."""
+        return _CA, _SA, fr3.DH_A, fr3.DH_D
+
+    def dynamics_arrays(self) -> tuple[FloatArray, ...]:
+        """The arrays of the compiled inverse dynamics (:func:`~cadp_gym.safety._jit.rnea_batch`):
+        link masses, first moments, inertias, armature, gravity."""
+        return self._mass, self._first, self._inertia, self.armature, self.gravity
+
     # ------------------------------------------------------------------ dynamics
     def rnea(self, q: FloatArray, qd: FloatArray, qdd: FloatArray, frames: FloatArray | None = None) -> FloatArray:
         """Inverse dynamics over ``N`` waypoints ``(N, 7)`` x3 -> ``(N, 7)``: the formula of

@@ -149,3 +149,34 @@ def test_compiled_closest_pair_equals_the_numpy_kernels(model: RobotModel) -> No
         ref = bar._closest(*bar.sphere_distances(centers, t))
         np.testing.assert_allclose(fast[0], ref[0], atol=1e-12)
         np.testing.assert_array_equal(fast[2], ref[2])
+
+
+@pytest.mark.parametrize("start", [0, 3])
+def test_compiled_barrier_pass_equals_the_numpy_evaluation(model: RobotModel, start: int) -> None:
+    """Barriers.evaluate's compiled pass against its numpy reference: every barrier, the closest
+    pair, the finite differences and the torques, with moving obstacles, a table, speed zones,
+    per-trajectory periods, a measured start velocity, and unchecked waypoints before ``start``."""
+    rng = np.random.default_rng(5)
+    zone = SpeedLimitZone(center=(0.45, 0.0, 0.4), half_extents=(0.2, 0.3, 0.3), v_max=0.4)
+    for i in range(12):
+        scene = random_scene(rng, n=int(rng.integers(0, 7)), moving=bool(i % 2))
+        limits = SafetyLimits(check_table=bool(i % 3), speed_zones=(zone,) if i % 4 < 2 else (), joint_margin=0.02)
+        compiled = Barriers(model, ObstacleField(scene), limits)
+        numpy_ = Barriers(model, ObstacleField(scene), limits)
+        numpy_.compiled = False
+        B, T = 3, 12
+        q = random_trajectories(rng, B, T, 0.08)
+        dt = rng.uniform(0.02, 0.1, B) if i % 2 else 0.05
+        qd0 = rng.normal(0.0, 0.5, (B, 7)) if i % 3 == 0 else None
+        a = compiled.evaluate(q, dt, t0=0.3, qd0=qd0, start=start)
+        r = numpy_.evaluate(q, dt, t0=0.3, qd0=qd0, start=start)
+        for name in a.values:
+            np.testing.assert_allclose(a.values[name], r.values[name], rtol=1e-12, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(a.sdf, r.sdf, atol=1e-12)
+        np.testing.assert_array_equal(a.closest_obstacle, r.closest_obstacle)
+        hit = a.closest_obstacle != -2
+        np.testing.assert_array_equal(a.closest_sphere[hit], r.closest_sphere[hit])
+        np.testing.assert_allclose(a.qd, r.qd, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(a.qdd, r.qdd, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(a.tau, r.tau, rtol=1e-12, atol=1e-9)
+        assert np.all(np.isinf(a.values["collision"][:, :start]))
