@@ -1,11 +1,19 @@
-"""Where a benchmark's results go: ``OUT/results.json`` (the records) and ``OUT/results.md`` (the
-table that ``docs/results.md`` quotes)."""
+"""Where a benchmark's results go: ``OUT/results.json`` (the records), ``OUT/results.md`` (the
+table that ``docs/results.md`` quotes) and ``OUT/provenance.json`` (the command line, and the
+commit of the code as the process started: a long run keeps the code it imported, whatever is
+committed while it runs)."""
 
 from __future__ import annotations
 
 import json
+import sys
+import time
 from pathlib import Path
 from typing import Any
+
+from cadp_gym.provenance import code_version
+
+_STARTED = {"code": code_version(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 __all__ = ["write_report"]
 
@@ -17,3 +25,5 @@ def write_report(out: Path, results: Any | None, markdown: str) -> None:
     if results is not None:
         (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
     (out / "results.md").write_text(markdown)
+    record = {**_STARTED, "argv": sys.argv, "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    (out / "provenance.json").write_text(json.dumps(record, indent=1))

@@ -75,3 +75,5 @@ def test_qp_baseline_benchmark_short_run(tmp_path) -> None:
     assert len(rows) == 1 and rows[0]["episodes"] == 1
     assert 0.0 <= rows[0]["infeasible_tick_rate"] <= 1.0
     assert "CADP-Cluttered-v0 | greedy" in (out / "results.md").read_text()
+    prov = json.loads((out / "provenance.json").read_text())  # what made these rows
+    assert "--max-steps" in prov["argv"] and set(prov["code"]) == {"cadp_gym", "git", "dirty"}
