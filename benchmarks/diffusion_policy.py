@@ -246,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         rows = [_run_job(j) for j in tqdm(jobs, desc="rows", file=sys.stderr)]
     md = _markdown(rows)
-    write_report(args.out, rows, md)
+    write_report(args.out, rows, md, argv)
     print(md)
     return 0
 

@@ -101,7 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     rows = [run(e, a, args.episodes, args.seed, not args.quiet, args.max_steps) for e in args.env for a in args.agents]
     md = _markdown(rows)
-    write_report(args.out, rows, md)
+    write_report(args.out, rows, md, argv)
     print(md)
     return 0
 

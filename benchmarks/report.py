@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,12 +19,14 @@ _STARTED = {"code": code_version(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%
 __all__ = ["write_report"]
 
 
-def write_report(out: Path, results: Any | None, markdown: str) -> None:
+def write_report(out: Path, results: Any | None, markdown: str, argv: Sequence[str] | None = None) -> None:
     """Create ``out`` and write ``results.json`` (unless ``results`` is None; values JSON cannot
-    hold are written as their ``str``) and ``results.md``."""
+    hold are written as their ``str``), ``results.md`` and ``provenance.json`` (``argv``: the
+    benchmark's arguments, default this process's command line)."""
     out.mkdir(parents=True, exist_ok=True)
     if results is not None:
         (out / "results.json").write_text(json.dumps(results, indent=1, default=str))
     (out / "results.md").write_text(markdown)
-    record = {**_STARTED, "argv": sys.argv, "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    args = list(sys.argv if argv is None else [sys.argv[0], *argv])
+    record = {**_STARTED, "argv": args, "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     (out / "provenance.json").write_text(json.dumps(record, indent=1))

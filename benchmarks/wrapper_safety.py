@@ -260,7 +260,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         text = render(outs, None)
         print(text)
         if args.out:
-            write_report(args.out, None, text)
+            write_report(args.out, None, text, argv)
         return 0
     jobs = _jobs(args)
     from tqdm import tqdm
@@ -274,7 +274,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = render(outs, tp)
     print(text)
     if args.out:
-        write_report(args.out, {"runs": outs, "throughput": tp}, text)
+        write_report(args.out, {"runs": outs, "throughput": tp}, text, argv)
     return 0
 
 
