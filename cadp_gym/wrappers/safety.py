@@ -71,6 +71,7 @@ _TOOL_DIRECTIONS: NDArray[np.float64] = np.array(
 )
 _TOOL_DIRECTIONS /= np.linalg.norm(_TOOL_DIRECTIONS, axis=1, keepdims=True)
 _DODGE_CRUISES = (1, 2, 3, 5, 8, 12)  # decisions of cruise before the stop
+_EVADE_WITHIN = 0.5  # s: an unverified evasion only when the brake's predicted contact is this near
 
 FloatArray = NDArray[np.float64]
 ControllerName = Literal["smc", "clf_cbf_qp", "nominal", "unified_smc"]
@@ -581,9 +582,11 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if rep.safe[0]:
             return brake, "the committed stop became unsafe; braking from here", b3
         # Nothing verifies: an obstacle is predicted to reach the robot whatever it does within the
-        # horizon. Take the plan that stays clear longest (the next decision plans again from there).
+        # horizon. Once the brake's contact is imminent, take the plan that stays clear longest (the
+        # next decision plans again from there); until then hold on: the predictions are renewed
+        # every decision, and an unverified motion taken early can lead into a corner.
         t_brake = float(self._contact_scores(rep)[0])
-        if dodge is not None and dodge[2] > t_brake:
+        if dodge is not None and dodge[2] > t_brake and t_brake < _EVADE_WITHIN:
             return (
                 dodge[0],
                 (

@@ -388,6 +388,26 @@ def test_boxed_in_hand_dynamic_greedy_seed_261_evades_when_no_stop_verifies() ->
     assert collided == 0 and evaded >= 1
 
 
+def test_no_unverified_evasion_while_the_predicted_contact_is_far_dynamic_greedy_seed_63() -> None:
+    """Greedy episode 63 of CADP-DynamicObstacle-v0: evading at once, whenever the brake's
+    predicted contact (1 s ahead) came later than a dodge's, drove the arm low into a corner from
+    which nothing verified, and a box came down on it (1,200 physics steps in contact). Holding
+    until contact is imminent (under 0.5 s) keeps it clear."""
+    from policies.agents import GreedyAgent
+
+    env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"))
+    agent = GreedyAgent()
+    obs, _ = env.reset(seed=63)
+    collided = 0
+    for _ in range(120):
+        obs, _, term, trunc, info = env.step(agent.act(obs))
+        collided += info["cost_collision"] > 0
+        if term or trunc:
+            break
+    env.close()
+    assert collided == 0
+
+
 def test_ppo_with_heavier_links_in_the_dynamic_scene_stays_clear_seed_43() -> None:
     """The one collision of the 4,000 fault episodes of 2026-12-15: the PPO agent in
     CADP-DynamicObstacle-v0 with link masses +20 %, the wrapper designed for 3 N m, seed 43
