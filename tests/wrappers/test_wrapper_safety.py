@@ -427,3 +427,38 @@ def test_ppo_with_heavier_links_in_the_dynamic_scene_stays_clear_seed_43() -> No
     )
     ep = out["result"]["episodes"][0]
     assert ep["collisions"] == 0 and all(v == 0 for v in ep["violations"].values())
+
+
+def test_batched_plan_verification_equals_one_plan_at_a_time() -> None:
+    """The wrapper verifies candidates of different lengths in one padded batch (and builds its
+    stops as arrays): each plan's verdict, first violation and smallest barrier are the ones it
+    gets alone, and a batched stop is the single-state stop."""
+    env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"))
+    obs, _ = env.reset(seed=4)
+    q0 = np.asarray(obs["qpos"], dtype=np.float64)
+    rng = np.random.default_rng(2)
+    plans = []
+    for cruise in (1, 4, 9):  # cruises of 1, 4 and 9 decisions, then their stops: three lengths
+        d = rng.normal(0.0, 1.0, 7)
+        q, v, heads = q0, np.zeros(7), []
+        for _ in range(cruise):
+            q, v = env._shape(q, v, q + d * env._dt)
+            heads.append(np.stack([q, v]))
+        plans.append(np.concatenate([np.stack(heads), env._stop(q, v)]))
+    assert len({len(p) for p in plans}) > 1
+    batch = env._verify_batch(q0, np.zeros(7), plans)
+    for i, p in enumerate(plans):
+        alone = env._verify_batch(q0, np.zeros(7), [p])
+        assert batch.safe[i] == alone.safe[0]
+        n = alone.barriers["collision"].shape[1]
+        for name in ("collision", "joint", "velocity", "torque"):
+            np.testing.assert_array_equal(batch.barriers[name][i, :n], alone.barriers[name][0])
+    qs = rng.normal(0.0, 0.5, (4, 7)) + q0
+    vs = rng.normal(0.0, 0.4, (4, 7))
+    vs[1] = 0.0  # at rest: a stop of one waypoint at rest
+    stops, n = env._stop_batch(qs, vs)
+    for i in range(4):
+        one = env._stop(qs[i], vs[i])
+        np.testing.assert_array_equal(stops[i, : n[i]], one)
+        assert np.all(one[-1, 1] == 0.0)
+    env.close()
