@@ -1,4 +1,5 @@
-r"""The four barriers of Eq. 2 and their minimum (Eq. 6), batched over (batch, time), in numpy.
+r"""The four barriers of Eq. 2 and their minimum (Eq. 6), batched over (batch, time): in numpy, and
+for finite waypoints in one compiled pass (:func:`cadp_gym.safety._jit.barrier_pass`, tested equal).
 
 A trajectory is ``T`` waypoints ``q`` ``(B, T, 7)`` a period ``dt`` apart; waypoint ``k`` is at time
 ``t0 + k dt``. Its velocities and accelerations are the finite differences that the env's chunk
