@@ -494,7 +494,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         """Verify ``plans`` (each ``(K_i, 2, 7)``) in one batched call: ``(i, True, b_i)`` for the
         first safe one, else ``(-1, False, b_last)``."""
         rep = self._verify_batch(q0, v0, plans)
-        b = np.min(np.stack([rep.barriers[name] for name in BARRIER_NAMES]), axis=(0, 2))  # (B,)
+        b = rep.min_barrier.min(axis=1)  # (B,)
         for i in range(len(plans)):
             if rep.safe[i]:
                 return i, True, float(b[i])
@@ -557,13 +557,13 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         plan = self._plan
         if len(plan) == 0:
             plan = np.stack([q0, np.zeros(7)])[None]  # at rest: hold
-        ok, b = self._verify(q0, v0, plan)
-        if ok:
-            return plan, None, b
+        committed = self._verify_batch(q0, v0, [plan])
+        if committed.safe[0]:
+            return plan, None, float(committed.min_barrier.min())
         brake = self._stop(q0, v0) if np.any(v0) else np.stack([q0, np.zeros(7)])[None]
         dodge = None
         try:
-            dodge = self._dodge(q0, v0, plan)
+            dodge = self._dodge(q0, v0, plan, committed.barriers["collision"][0])
             if dodge is not None and dodge[2] == math.inf:
                 return dodge[0], "the committed stop became unsafe; dodge", dodge[1]
             if self.config.project:
@@ -578,7 +578,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         except Exception as e:  # a solver failure must not reach the robot
             warnings.warn(f"CADPSafetyWrapper: evasive planning failed ({e}); braking", RuntimeWarning, stacklevel=3)
         rep = self._verify_batch(q0, v0, [brake])
-        b3 = float(np.min(np.stack([rep.barriers[name] for name in BARRIER_NAMES])))
+        b3 = float(rep.min_barrier.min())
         if rep.safe[0]:
             return brake, "the committed stop became unsafe; braking from here", b3
         # Nothing verifies: an obstacle is predicted to reach the robot whatever it does within the
@@ -597,7 +597,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             )
         return brake, "the committed stop became unsafe and no stop verified; braking (unverified)", b3
 
-    def _dodge(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[FloatArray, float, float] | None:
+    def _dodge(
+        self, q0: FloatArray, v0: FloatArray, plan: FloatArray, collision: FloatArray
+    ) -> tuple[FloatArray, float, float] | None:
         """Move out of the predicted collision: cruise for 1-12 decisions, then stop, along one of
         ``1 + 2 N`` joint-space directions: the collision barrier's gradient ``g`` at the first
         violated sample, and ``N = 12 + 14`` unit directions ``r_i``: 12 fixed quasi-random ones
@@ -608,11 +610,12 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         batched verification of every direction; the first safe plan (shortest cruise, ``g``
         first) wins. Returns ``(plan, min barrier, inf)``; if none is safe, the best effort:
         the plan whose first predicted collision comes latest among those that keep every other
-        barrier, as ``(plan, min barrier, contact time in s)``; None if there is none."""
+        barrier, as ``(plan, min barrier, contact time in s)``; None if there is none.
+        ``collision`` is the committed ``plan``'s collision barrier at its dense samples, as
+        :meth:`_verify_batch` gave it."""
         assert self._verifier is not None and self._limits is not None
         dense = self._dense(q0, v0, self._held(plan))
-        rep = self._verifier.verify(dense, self._dt / self._n, qd0=v0)
-        bad = np.flatnonzero(rep.barriers["collision"][0] < 0)
+        bad = np.flatnonzero(collision < 0)
         if bad.size == 0:
             return None
         k = int(bad[0])
@@ -640,7 +643,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             moving = np.any(va != 0, axis=1)
             alts = [np.concatenate([cruise[i], stops[i, : n[i]]]) if moving[i] else cruise[i] for i in range(len(D))]
             rep = self._verify_batch(q0, v0, alts)
-            b = np.min(np.stack([rep.barriers[name] for name in BARRIER_NAMES]), axis=(0, 2))  # (N_d,)
+            b = rep.min_barrier.min(axis=1)  # (N_d,)
             safe = np.flatnonzero(rep.safe)
             if safe.size:
                 i = int(safe[0])
