@@ -226,9 +226,8 @@ class DiffusionPolicy:
         cond = torch.as_tensor(self.processor.condition.normalize(c), dtype=torch.float32, device=dev)[None]
         x = self.sample(cond, self._noise(noise, 1))
         x_h = self.processor.unnormalize_plan(x[0, : self.config.horizon].double().cpu().numpy())
-        if self.config.anchor_start and self.config.plan_frame == "relative":
-            x_h = x_h - x_h[:1]  # waypoint 0 is the current configuration by construction
-        plan: FloatArray = from_plan_frame(x_h, np.asarray(obs["qpos"], np.float64).reshape(7), self.config.plan_frame)
+        q0 = np.asarray(obs["qpos"], np.float64).reshape(7)
+        plan: FloatArray = from_plan_frame(x_h, q0, self.config.plan_frame, anchor=self.config.anchor_start)
         return plan
 
     def copy(self) -> DiffusionPolicy:

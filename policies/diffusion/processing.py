@@ -76,12 +76,17 @@ def to_plan_frame(plans: Any, q0: Any, frame: str) -> Any:
     return plans - q0[..., None, :]
 
 
-def from_plan_frame(x: Any, q0: Any, frame: str) -> Any:
-    """Inverse of :func:`to_plan_frame`: model-frame plans ``(..., H, 7)`` back to joint positions."""
+def from_plan_frame(x: Any, q0: Any, frame: str, anchor: bool = False) -> Any:
+    """Inverse of :func:`to_plan_frame`: model-frame plans ``(..., H, 7)`` back to joint positions.
+    ``anchor`` (``DiffusionConfig.anchor_start``; relative frame only) first subtracts each plan's
+    waypoint-0 offset (0 in every training target), so that the plan starts exactly at ``q0``.
+    numpy or torch (differentiable)."""
     if frame == "absolute":
         return x
     if frame != "relative":
         raise ValueError(f"unknown plan frame {frame!r}")
+    if anchor:
+        x = x - x[..., :1, :]
     return x + q0[..., None, :]
 
 

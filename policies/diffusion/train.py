@@ -186,9 +186,7 @@ def compute_loss(
             sel = torch.nonzero(mask).reshape(-1)
             x0 = predicted_clean(xt[sel], eps[sel], policy.ddpm.alphas_cumprod, t[sel])
             x = policy.processor.unnormalize_plan_torch(x0[:, : cfg.horizon])
-            if cfg.anchor_start and cfg.plan_frame == "relative":
-                x = x - x[:, :1]  # as sampling does
-            q = from_plan_frame(x, batch.q0[sel], cfg.plan_frame)
+            q = from_plan_frame(x, batch.q0[sel], cfg.plan_frame, anchor=cfg.anchor_start)  # as sampling does
             vals = bank.composite(q, batch.demo[sel.cpu().numpy()], batch.t0[sel], batch.qd0[sel])
             barrier = barrier.index_put((sel,), vals)
     lam = lambdas if cbf else (0.0, 0.0)
