@@ -92,10 +92,14 @@ class UnifiedSlidingMode:
         self.reset()
 
     def set_scene(self, barriers: Barriers | None, t0: float) -> None:
-        """The obstacles from now on (``t0``: the env time of the scene's ``t = 0``)."""
+        """The obstacles from now on (``t0``: the env time of the scene's ``t = 0``). The key
+        configurations' barriers are those at the scene's ``t = 0``: recomputed only for a new
+        scene (the wrapper passes the same one with a later ``t0`` while nothing moves)."""
+        new_scene = barriers is not self.barriers
         self.barriers = barriers
         self.t0 = float(t0)
-        self._key_barriers()
+        if new_scene:
+            self._key_barriers()
 
     def set_key_configurations(self, q: ArrayLike | None) -> None:
         """Key configurations ``(n, 7)`` whose barriers at rest join Eq. 10's barrier statistics
