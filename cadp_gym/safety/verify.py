@@ -302,11 +302,16 @@ class Verifier(abc.ABC):
         t0: float | None = None,
         qd0: ArrayLike | None = None,
         fallback: bool = True,
+        configuration_unsafe: NDArray[np.bool_] | None = None,
     ) -> EnforceResult:
         """Algorithm 1 in full: verify; project the unsafe plans (start waypoint fixed) until the
         configuration barriers hold or the iterations run out; stretch the time where velocity,
         acceleration or torque limits are exceeded; verify the result. ``fallback`` (default) also
-        builds and verifies a braking trajectory from each start (``EnforceResult.fallback``)."""
+        builds and verifies a braking trajectory from each start (``EnforceResult.fallback``).
+
+        ``configuration_unsafe`` ``(B, T)``: where the collision or joint barrier of ``q`` is
+        already known to be negative (a denser verification of the same plans, read at their
+        waypoints); the first verification, which would only find that, is then skipped."""
         tic = time.perf_counter()
         a, d, v0, _ = self._check(q, dt, qd0, 0)
         t = self.t0 if t0 is None else float(t0)
@@ -325,11 +330,17 @@ class Verifier(abc.ABC):
         todo = finite.copy()
         projected = np.zeros(B, bool)
         settings = self.projection
+        rep: VerificationReport | None = None  # the report on the current ``out`` with ``d``
+        if configuration_unsafe is not None and np.shape(configuration_unsafe) != (B, T):
+            raise ValueError(f"configuration_unsafe must have shape ({B}, {T}), got {np.shape(configuration_unsafe)}")
         for it in range(settings.max_iterations + 1):
-            rep = self.verify(out, d, 0, t, v0) if B else None
-            if rep is None:
-                break
-            geo = (rep.barriers["collision"] < 0) | (rep.barriers["joint"] < 0)
+            if it == 0 and configuration_unsafe is not None:
+                geo = np.asarray(configuration_unsafe, dtype=bool) | ~np.all(np.isfinite(a), axis=2)
+            else:
+                rep = self.verify(out, d, 0, t, v0) if B else None
+                if rep is None:
+                    break
+                geo = (rep.barriers["collision"] < 0) | (rep.barriers["joint"] < 0)
             need = todo & geo[:, 1:].any(axis=1) & ~geo[:, 0]
             for b in np.flatnonzero(todo & geo[:, 0]):
                 reasons[b].append("the start waypoint violates a configuration barrier; it cannot be moved")
@@ -366,7 +377,12 @@ class Verifier(abc.ABC):
                 dt_new[b] = d[b] * k
                 scaled[b] = True
                 reasons[b].append(f"time scaled by {k:.3f} for the {why} limit (dt {d[b]:.4g} -> {dt_new[b]:.4g} s)")
-        final = self.verify(out, dt_new, 0, t, v0) if B else self._report(_empty_values(T, 0), dt_new, tic)
+        if not B:
+            final = self._report(_empty_values(T, 0), dt_new, tic)
+        elif rep is not None and not scaled.any():  # nothing has changed since the last verification
+            final = rep
+        else:
+            final = self.verify(out, dt_new, 0, t, v0)
         acc_ok = final.max_acceleration <= self.limits.a_max * (1 + 1e-6)
         if v0 is not None and B:  # the start acceleration is set by the measured velocity; it cannot scale
             acc_ok = np.abs(final.details.qdd[:, 1:]).max(axis=(1, 2), initial=0.0) <= self.limits.a_max * (1 + 1e-6)

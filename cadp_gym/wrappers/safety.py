@@ -344,7 +344,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         chosen: FloatArray | None = None
         q1, v1 = self._shape(q0, v0, self._target(a, q0)[0])
         cand = self._candidate(q1, v1)
-        ok, min_b = self._verify(q0, v0, cand)
+        first = self._verify_batch(q0, v0, [cand])
+        ok, min_b = bool(first.safe[0]), float(first.min_barrier[0].min())
         if ok:
             chosen = cand
         else:  # the same direction, slower: cheap, and often enough next to an obstacle
@@ -356,7 +357,11 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if chosen is None and self.config.project:
             intervened = True
             try:
-                proj, status = self._project(q0, v0, q1, v1)
+                # the candidate's waypoints are every n-th of its dense samples: their configuration
+                # barriers are known, and the projection need not verify them again
+                at_waypoints = first.barriers["collision"][0, :: self._n] < 0
+                at_waypoints |= first.barriers["joint"][0, :: self._n] < 0
+                proj, status = self._project(q0, v0, q1, v1, at_waypoints)
             except Exception as e:  # a solver failure must not reach the robot
                 proj, status = None, f"projection error: {type(e).__name__}: {e}"
                 warnings.warn(f"CADPSafetyWrapper: {status}", RuntimeWarning, stacklevel=2)
@@ -530,14 +535,24 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         return np.where(other >= 0, first, -np.inf)
 
     def _project(
-        self, q0: FloatArray, v0: FloatArray, q1: FloatArray, v1: FloatArray
+        self,
+        q0: FloatArray,
+        v0: FloatArray,
+        q1: FloatArray,
+        v1: FloatArray,
+        configuration_unsafe: NDArray[np.bool_] | None = None,
     ) -> tuple[tuple[FloatArray, float] | None, str]:
         """Algorithm 1 on the candidate's waypoints; the projected segment end, rebuilt with its
-        own stop and verified densely (with its smallest barrier), or None."""
+        own stop and verified densely (with its smallest barrier), or None.
+        ``configuration_unsafe`` ``(T,)``: where the candidate's (held) waypoints, ``q0`` first,
+        are known to break the collision or joint barrier (see ``BatchVerifier.enforce``)."""
         assert self._verifier is not None
         cand = self._held(self._candidate(q1, v1))
         coarse = np.concatenate([q0[None], cand[:, 0]], axis=0)
-        res = self._verifier.enforce(coarse, self._dt, qd0=v0, fallback=False)
+        known = None
+        if configuration_unsafe is not None and len(configuration_unsafe) == len(coarse):
+            known = np.asarray(configuration_unsafe, dtype=bool)[None]
+        res = self._verifier.enforce(coarse, self._dt, qd0=v0, fallback=False, configuration_unsafe=known)
         if res.ok[0]:  # the whole projected plan, e.g. a dodge of a moving obstacle
             alt = self._plan_from(res.q[0], float(res.dt[0]))
             ok, b = self._verify(q0, v0, alt)

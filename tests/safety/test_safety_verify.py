@@ -145,6 +145,25 @@ def test_enforce_projects_an_unsafe_plan_to_a_safe_one() -> None:
     assert any("projected" in r for r in e.reasons[0])
 
 
+def test_enforce_with_known_configuration_barriers_skips_nothing_that_matters() -> None:
+    """Handing enforce the waypoints already known to break the collision or joint barrier (as
+    the wrapper does from its denser verification) gives the same projection; a wrong shape is a
+    ValueError."""
+    v = BatchVerifier(_blocking_scene())
+    rep = v.verify(SWEEP, 0.1)
+    known = (rep.barriers["collision"] < 0) | (rep.barriers["joint"] < 0)
+    plain, given = v.enforce(SWEEP, 0.1), v.enforce(SWEEP, 0.1, configuration_unsafe=known)
+    assert plain.ok[0] and given.ok[0] and given.projected[0]
+    np.testing.assert_array_equal(given.q, plain.q)
+    np.testing.assert_array_equal(given.dt, plain.dt)
+    assert given.reasons == plain.reasons
+    # nothing known unsafe: the plan is taken as it is at the waypoints, and still verified at the end
+    blind = v.enforce(SWEEP, 0.1, configuration_unsafe=np.zeros_like(known))
+    assert not blind.projected[0] and not blind.ok[0]
+    with pytest.raises(ValueError, match="configuration_unsafe"):
+        v.enforce(SWEEP, 0.1, configuration_unsafe=known[:, :-1])
+
+
 def test_enforce_leaves_a_safe_plan_alone() -> None:
     e = BatchVerifier(Scene([])).enforce(SWEEP, 0.1)
     assert e.ok[0] and not e.projected[0] and not e.time_scaled[0]
