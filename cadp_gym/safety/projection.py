@@ -65,6 +65,8 @@ class ProjectionSettings:
     osqp_eps: float = 1e-6  # eps_abs = eps_rel
     osqp_max_iter: int = 10000
     osqp_rho: float = 0.1  # OSQP's initial ADMM step (its default); adapted by OSQP as it runs
+    hard_first: bool = True  # try the QP without slacks first (see solve_projection)
+    hard_iterations: int = 200  # ADMM iterations for that try (median 75 where it is feasible)
 
 
 @dataclass(frozen=True, eq=False)
@@ -292,14 +294,58 @@ def osqp_settings(settings: ProjectionSettings) -> dict[str, Any]:
     }
 
 
-def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSettings) -> tuple[FloatArray, str]:
-    """Solve with OSQP, warm-started at ``x0`` ``(B, T, 7)``: the waypoints (same shape) and
-    OSQP's status text (``"solved"`` on success; anything else means the result is unusable)."""
+def _without_slacks(qp: ProjectionQP) -> tuple[sp.csc_matrix, FloatArray, sp.csc_matrix, FloatArray, FloatArray]:
+    """The same QP with the collision rows hard: the slack columns and their ``s >= 0`` rows
+    dropped (``P, c, A, l, u``). Cut from the CSC arrays directly: the first ``n`` columns of ``A``
+    have no entry in the slack rows ``n .. n + m``, so the rows after them move up by ``m``."""
+    n, m = int(np.prod(qp.shape)), qp.n_collision
+    k = int(qp.P.indptr[n])
+    P = sp.csc_matrix((qp.P.data[:k], qp.P.indices[:k], qp.P.indptr[: n + 1]), shape=(n, n))
+    end = int(qp.A.indptr[n])
+    idx = qp.A.indices[:end]
+    A = sp.csc_matrix(
+        (qp.A.data[:end], np.where(idx >= n + m, idx - m, idx), qp.A.indptr[: n + 1]), shape=(qp.A.shape[0] - m, n)
+    )
+    keep = np.r_[0:n, n + m : qp.A.shape[0]]
+    return P, qp.c[:n], A, qp.l[keep], qp.u[keep]
+
+
+def _osqp(
+    P: sp.csc_matrix, c: FloatArray, A: sp.csc_matrix, l: FloatArray, u: FloatArray, x0: FloatArray, **kw: Any
+) -> Any:
     solver = osqp.OSQP(algebra="builtin")  # named: OSQP probes for its other algebras at every construction (0.1 ms)
-    solver.setup(qp.P, qp.c, qp.A, qp.l, qp.u, **osqp_settings(settings))
-    n = int(np.prod(qp.shape))
-    solver.warm_start(x=np.concatenate([x0.reshape(-1), np.zeros(qp.n_collision)]))
-    res = solver.solve(raise_error=False)
+    solver.setup(P, c, A, l, u, **kw)
+    solver.warm_start(x=x0)
+    return solver.solve(raise_error=False)
+
+
+def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSettings) -> tuple[FloatArray, str]:
+    r"""Solve with OSQP, warm-started at ``x0`` ``(B, T, 7)``: the waypoints (same shape) and
+    OSQP's status text (``"solved"`` on success; anything else means the result is unusable).
+
+    With ``settings.hard_first`` (default) the QP without slacks is tried first, for at most
+    ``hard_iterations`` ADMM iterations. Its solution is the slack QP's whenever it exists and every
+    collision row's multiplier is below the penalty :math:`\mu` (the exact-penalty property of the
+    L1 slacks), which is checked from OSQP's duals. Only where it does not hold (the linearised safe
+    set is out of reach within the trust region, or a multiplier reaches :math:`\mu`) is the slack
+    QP solved. The slacks' large multipliers (:math:`\mu` on every violated row) are what makes
+    ADMM slow; the hard QP takes about a quarter of the iterations."""
+    n, m = int(np.prod(qp.shape)), qp.n_collision
+    opts = osqp_settings(settings)
+    res = None
+    if settings.hard_first:
+        P, c, A, lo, hi = _without_slacks(qp)
+        hard = _osqp(P, c, A, lo, hi, x0.reshape(-1), **{**opts, "max_iter": settings.hard_iterations})
+        # OSQP's y: negative where a lower bound is active; the collision rows follow the n identity rows
+        if (
+            str(hard.info.status) == "solved"
+            and hard.x is not None
+            and np.all(np.isfinite(hard.x))
+            and (m == 0 or float(np.max(-hard.y[n : n + m])) < settings.slack_penalty)
+        ):
+            res = hard
+    if res is None:
+        res = _osqp(qp.P, qp.c, qp.A, qp.l, qp.u, np.concatenate([x0.reshape(-1), np.zeros(m)]), **opts)
     status = str(res.info.status)
     if res.x is None or not np.all(np.isfinite(res.x)):
         return x0.copy(), status if status != "solved" else "non-finite solution"

@@ -179,3 +179,66 @@ def test_the_cached_objective_is_not_shared_mutably() -> None:
     a = build_projection_qp(q, q, none, limits, ProjectionSettings())
     with pytest.raises(ValueError):
         a.P.data[0] = 1e9  # read-only: the next build would see it otherwise
+
+
+def _one_pair_qp(demand: float, settings: ProjectionSettings) -> tuple[ProjectionQP, FloatArray]:
+    """Six waypoints at rest at the home pose, one collision row on waypoint 3 asking for
+    ``demand`` metres more distance along joint 1's gradient (unit), with dynamics rows."""
+    limits = SafetyLimits()
+    q = np.tile(np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]), (1, 6, 1))
+    g = np.zeros((1, 7))
+    g[0, 0] = 1.0
+    pairs = CollisionPairs(np.array([3]), np.array([5]), np.array([0]), np.array([limits.delta_safe - demand]), g)
+    qp = build_projection_qp(q, q, pairs, limits, settings, dt=np.array([0.1]), qd0=np.zeros((1, 7)))
+    return qp, q
+
+
+def test_the_qp_without_slacks_is_the_slack_qp_with_its_slacks_removed() -> None:
+    from cadp_gym.safety.projection import _without_slacks
+
+    qp, _ = _one_pair_qp(0.05, ProjectionSettings(dynamics=True))
+    n, m = 6 * 7, qp.n_collision
+    P, c, A, lo, hi = _without_slacks(qp)
+    rows = np.r_[0:n, n + m : qp.A.shape[0]]
+    assert abs(P - qp.P[:n, :n]).max() == 0.0
+    assert abs(A - qp.A.tocsr()[rows][:, :n]).max() == 0.0 and A.shape == (qp.A.shape[0] - m, n)
+    np.testing.assert_array_equal(c, qp.c[:n])
+    np.testing.assert_array_equal(lo, qp.l[rows])
+    np.testing.assert_array_equal(hi, qp.u[rows])
+
+
+@pytest.mark.parametrize("demand", [0.01, 0.05])
+def test_hard_first_finds_the_slack_qps_solution_where_the_safe_set_is_in_reach(demand: float) -> None:
+    from cadp_gym.safety.projection import solve_projection
+
+    st = ProjectionSettings(dynamics=True, osqp_eps=1e-6)
+    qp, q = _one_pair_qp(demand, st)
+    a, sa = solve_projection(qp, q, st)
+    b, sb = solve_projection(qp, q, ProjectionSettings(dynamics=True, osqp_eps=1e-6, hard_first=False))
+    assert sa == sb == "solved"
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    assert a[0, 3, 0] - q[0, 3, 0] >= demand - 1e-4  # the row holds: joint 1 moved by the demand
+
+
+def test_hard_first_falls_back_to_the_slacks_out_of_reach_and_below_the_penalty() -> None:
+    from cadp_gym.safety.projection import solve_projection
+
+    # 2 m more distance along a unit gradient cannot be had within a 0.25 rad trust region: the
+    # hard QP is infeasible and the slack QP moves as far as it may.
+    st = ProjectionSettings(dynamics=True, osqp_eps=1e-6)
+    qp, q = _one_pair_qp(2.0, st)
+    a, status = solve_projection(qp, q, st)
+    assert status == "solved"
+    b, _ = solve_projection(qp, q, ProjectionSettings(dynamics=True, osqp_eps=1e-6, hard_first=False))
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    assert 0.0 < a[0, 3, 0] - q[0, 3, 0] <= st.trust_region + 1e-6
+    # A penalty too small to pay for the motion: the L1 solution leaves the row violated, which
+    # the hard QP cannot; its multiplier exceeds the penalty, so the slack QP is solved.
+    cheap = ProjectionSettings(dynamics=True, osqp_eps=1e-6, slack_penalty=1e-3)
+    qp, q = _one_pair_qp(0.05, cheap)
+    a, _ = solve_projection(qp, q, cheap)
+    b, _ = solve_projection(
+        qp, q, ProjectionSettings(dynamics=True, osqp_eps=1e-6, slack_penalty=1e-3, hard_first=False)
+    )
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    assert a[0, 3, 0] - q[0, 3, 0] < 0.01
