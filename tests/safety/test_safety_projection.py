@@ -6,6 +6,8 @@ each block); the library now assembles the same matrices from cached index tripl
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -237,8 +239,6 @@ def test_hard_first_falls_back_to_the_slacks_out_of_reach_and_below_the_penalty(
     cheap = ProjectionSettings(dynamics=True, osqp_eps=1e-6, slack_penalty=1e-3)
     qp, q = _one_pair_qp(0.05, cheap)
     a, _ = solve_projection(qp, q, cheap)
-    b, _ = solve_projection(
-        qp, q, ProjectionSettings(dynamics=True, osqp_eps=1e-6, slack_penalty=1e-3, hard_first=False)
-    )
+    b, _ = solve_projection(qp, q, replace(cheap, hard_first=False))
     np.testing.assert_allclose(a, b, atol=1e-4)
     assert a[0, 3, 0] - q[0, 3, 0] < 0.01
