@@ -18,7 +18,15 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["barrier_pass", "closest_pairs", "link_frames_batch", "rnea_batch", "smc_tick", "zone_speed_limit"]
+__all__ = [
+    "barrier_pass",
+    "closest_pairs",
+    "hermite_batch",
+    "link_frames_batch",
+    "rnea_batch",
+    "smc_tick",
+    "zone_speed_limit",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -492,4 +500,31 @@ def zone_speed_limit(
                 inside = False
         if inside and zone_v[z] < out:
             out = zone_v[z]
+    return out
+
+
+@numba.njit(cache=True)
+def hermite_batch(
+    q: FloatArray,  # (B, K, J)
+    v: FloatArray,  # (B, K, J)
+    h00: FloatArray,  # (n,) the Hermite basis at s = 1/n .. 1
+    c10: FloatArray,  # (n,) h10 dt
+    h01: FloatArray,  # (n,)
+    c11: FloatArray,  # (n,) h11 dt
+) -> FloatArray:
+    """:func:`cadp_gym.safety.timing.hermite_path` of a batch, ``(B, 1 + (K - 1) n, J)``: the
+    same products and sums in the same order (so the same bits), without numpy's temporaries."""
+    B, K, J = q.shape
+    n = h00.shape[0]
+    out = np.empty((B, 1 + (K - 1) * n, J))
+    for b in range(B):
+        for j in range(J):
+            out[b, 0, j] = q[b, 0, j]
+        for k in range(K - 1):
+            for i in range(n):
+                r = 1 + k * n + i
+                for j in range(J):
+                    out[b, r, j] = (
+                        h00[i] * q[b, k, j] + c10[i] * v[b, k, j] + h01[i] * q[b, k + 1, j] + c11[i] * v[b, k + 1, j]
+                    )
     return out

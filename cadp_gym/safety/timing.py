@@ -18,11 +18,13 @@ the scale is computed from the other waypoints (the final verification still che
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 from numpy.typing import NDArray
 
+from cadp_gym.safety._jit import hermite_batch
 from cadp_gym.safety.barriers import finite_differences
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
@@ -132,11 +134,24 @@ def hermite_path(q: FloatArray, v: FloatArray, dt: float, n: int) -> FloatArray:
         raise ValueError(
             f"hermite_path: q and v must be equal (..., K, J) arrays and n >= 1, got {q.shape}, {v.shape}, {n}"
         )
-    s = (np.arange(1, n + 1) / n)[:, None]  # (n, 1)
-    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
-    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
-    q0, v0 = q[..., :-1, None, :], v[..., :-1, None, :]  # (..., K-1, 1, J)
-    q1, v1 = q[..., 1:, None, :], v[..., 1:, None, :]
-    seg = h00 * q0 + h10 * dt * v0 + h01 * q1 + h11 * dt * v1  # (..., K-1, n, J)
-    lead = q.shape[:-2]
-    return np.concatenate([q[..., :1, :], seg.reshape(*lead, -1, q.shape[-1])], axis=-2)
+    h00, h10, h01, h11 = _hermite_basis(int(n))
+    lead, (K, J) = q.shape[:-2], q.shape[-2:]
+    out = hermite_batch(
+        np.ascontiguousarray(q.reshape(-1, K, J)),
+        np.ascontiguousarray(v.reshape(-1, K, J)),
+        h00,
+        h10 * dt,  # numpy's association: (h10 dt) v
+        h01,
+        h11 * dt,
+    )
+    return out.reshape(*lead, 1 + (K - 1) * n, J)
+
+
+@functools.lru_cache(maxsize=16)
+def _hermite_basis(n: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The cubic Hermite basis ``h00, h10, h01, h11`` at :math:`s = 1/n, ..., 1`, each ``(n,)``."""
+    s = np.arange(1, n + 1) / n
+    out = (2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2)
+    for a in out:
+        a.setflags(write=False)
+    return out

@@ -199,12 +199,17 @@ class Verifier(abc.ABC):
         B, T, _ = a.shape
         if T == 0:
             raise ValueError("q needs at least one waypoint (T >= 1)")
-        d = np.asarray(dt, dtype=np.float64)
-        if d.ndim > 1 or (d.ndim == 1 and d.shape[0] not in (1, B)):
-            raise ValueError(f"dt must be a scalar or have shape ({B},), got {d.shape}")
-        d = np.broadcast_to(d.reshape(-1), (B,)).copy()
-        if not np.all(np.isfinite(d)) or np.any(d <= 0):
-            raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+        if isinstance(dt, float | int | np.floating | np.integer) and not isinstance(dt, bool):
+            if not (math.isfinite(dt) and dt > 0):
+                raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+            d = np.full(B, float(dt))
+        else:
+            d = np.asarray(dt, dtype=np.float64)
+            if d.ndim > 1 or (d.ndim == 1 and d.shape[0] not in (1, B)):
+                raise ValueError(f"dt must be a scalar or have shape ({B},), got {d.shape}")
+            d = np.broadcast_to(d.reshape(-1), (B,)).copy()
+            if not np.all(np.isfinite(d)) or np.any(d <= 0):
+                raise ValueError(f"dt must be finite and > 0, got {dt!r}")
         v0 = None
         if qd0 is not None:
             v0 = np.asarray(qd0, dtype=np.float64)

@@ -511,18 +511,19 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         are padded to one length by holding their last sample (every plan ends at rest, so the
         padding changes no barrier)."""
         assert self._verifier is not None
-        held = [self._held(p) for p in plans]
-        lengths = np.array([len(h) for h in held])
+        lengths = np.array([len(p) for p in plans])
+        if self._verifier.barriers.field.moving:  # as _held: at rest up to the horizon
+            lengths = np.maximum(lengths, math.ceil(self.config.horizon / self._dt - 1e-9))
         K = int(lengths.max())
-        stack = np.empty((len(held), 1 + K, 2, 7))
-        stack[:, 0, 0], stack[:, 0, 1] = q0, v0
-        for i, h in enumerate(held):
-            stack[i, 1 : 1 + len(h)] = h
-            stack[i, 1 + len(h) :, 0], stack[i, 1 + len(h) :, 1] = h[-1, 0], 0.0
-        batch = hermite_path(stack[:, :, 0], stack[:, :, 1], self._dt, self._n)  # (B, 1 + K n, 7)
-        for i, k in enumerate(lengths):  # the held last sample, exactly
+        stack = np.empty((2, len(plans), 1 + K, 7))  # positions, velocities
+        stack[0, :, 0], stack[1, :, 0] = q0, v0
+        for i, p in enumerate(plans):
+            stack[:, i, 1 : 1 + len(p)] = p.transpose(1, 0, 2)
+            stack[0, i, 1 + len(p) :], stack[1, i, 1 + len(p) :] = p[-1, 0], 0.0
+        batch = hermite_path(stack[0], stack[1], self._dt, self._n)  # (B, 1 + K n, 7)
+        for i, k in enumerate(lengths):  # the padding after the held plan: its last sample, exactly
             batch[i, 1 + k * self._n :] = batch[i, k * self._n]
-        return self._verifier.verify(batch, self._dt / self._n, qd0=np.repeat(v0[None], len(plans), axis=0))
+        return self._verifier.verify(batch, self._dt / self._n, qd0=np.broadcast_to(v0, (len(plans), 7)))
 
     def _contact_scores(self, rep: VerificationReport) -> FloatArray:
         """Per verified plan, how long it stays clear: the time (s) of its first predicted

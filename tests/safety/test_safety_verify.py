@@ -98,6 +98,9 @@ def test_non_finite_start_velocity_is_unsafe() -> None:
         (np.zeros((0, 7)), 0.1, {}),
         (SWEEP, 0.0, {}),
         (SWEEP, np.nan, {}),
+        (SWEEP, -0.1, {}),
+        (SWEEP, np.float64(np.inf), {}),
+        (SWEEP, np.array([0.1, -0.1]), {}),
         (SWEEP, np.ones(3), {}),
         (SWEEP, 0.1, {"start": 50}),
         (SWEEP, 0.1, {"start": -1}),
@@ -321,3 +324,17 @@ def test_hermite_path_interpolates_the_waypoints_with_their_velocities() -> None
     assert batch.shape == (3, 1 + 3 * n, 7)
     for i in range(3):
         np.testing.assert_array_equal(batch[i], hermite_path(qb[i], vb[i], dt, n))
+
+
+def test_hermite_path_keeps_its_leading_axes_and_checks_its_input() -> None:
+    from cadp_gym.safety.timing import hermite_path
+
+    rng = np.random.default_rng(3)
+    q, v = rng.normal(size=(2, 3, 5, 7)), rng.normal(size=(2, 3, 5, 7))
+    batch = hermite_path(q, v, 0.04, 4)
+    assert batch.shape == (2, 3, 1 + 4 * 4, 7)
+    np.testing.assert_array_equal(batch[1, 2], hermite_path(q[1, 2], v[1, 2], 0.04, 4))
+    np.testing.assert_array_equal(batch[..., ::4, :], q)  # every n-th sample is a waypoint, exactly
+    assert hermite_path(q[0, 0, :1], v[0, 0, :1], 0.04, 4).shape == (1, 7)
+    with pytest.raises(ValueError):
+        hermite_path(q, v[..., :6], 0.04, 4)
