@@ -23,8 +23,11 @@ __all__ = [
     "closest_pairs",
     "hermite_batch",
     "link_frames_batch",
+    "position_estimate",
     "rnea_batch",
+    "shape_segments",
     "smc_tick",
+    "stop_segments",
     "zone_speed_limit",
 ]
 
@@ -392,12 +395,14 @@ def barrier_pass(
 
 @numba.njit(cache=True)
 def smc_tick(
-    e: FloatArray,
-    ed: FloatArray,
+    q: FloatArray,
+    q_ref: FloatArray,
     qd: FloatArray,
+    qd_ref: FloatArray,
     qdd_ref: FloatArray,
     M: FloatArray,
-    h: FloatArray,
+    nle: FloatArray,
+    damping: FloatArray,
     prm: FloatArray,
     qd_max: FloatArray,
     tau_max: FloatArray,
@@ -407,13 +412,19 @@ def smc_tick(
     gain: FloatArray,
 ) -> int:
     """One tick of :class:`cadp_gym.safety.smc.SlidingModeController` without the adaptive gain
-    (the same formulas as its ``_tick``, tested equal): ``e = q - q_ref``, ``ed = qd - qd_ref``,
-    ``M`` ``(7, 7)`` with its upper triangle filled (Pinocchio's ``crba``; the lower one is
-    mirrored here), ``h`` ``(7,)`` the full bias ``C qd + g + D qd``, ``prm`` = ``(lam, k_sigma,
-    K, Phi, dt, d_max, keep, barrier)``, ``radius`` the speed limit at the tool (rad/s, zones
-    applied). Writes ``tau``, ``sigma`` and ``gain``; returns ``1`` if the torque saturated plus
-    ``2`` if the velocity barrier changed the command."""
+    (the same formulas as its ``tick_reference``, tested equal): ``e = q - q_ref``,
+    ``ed = qd - qd_ref``, ``M`` ``(7, 7)`` with its upper triangle filled (Pinocchio's ``crba``; the
+    lower one is mirrored here), the bias ``h = nle + damping qd`` (``nle = C qd + g``, Pinocchio's
+    ``nonLinearEffects``), ``prm`` = ``(lam, k_sigma, K, Phi, dt, d_max, keep, barrier)``,
+    ``radius`` the speed limit at the tool (rad/s, zones applied). Writes ``tau``, ``sigma`` and
+    ``gain``; returns ``1`` if the torque saturated plus ``2`` if the velocity barrier changed the
+    command."""
     lam, k_sigma, K, phi0, dt, d_max, keep, barrier = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7]
+    e, ed, h = np.empty(7), np.empty(7), np.empty(7)
+    for i in range(7):
+        e[i] = q[i] - q_ref[i]
+        ed[i] = qd[i] - qd_ref[i]
+        h[i] = nle[i] + damping[i] * qd[i]
     Mf = np.empty((7, 7))
     for i in range(7):
         for j in range(7):
@@ -475,6 +486,19 @@ def smc_tick(
 
 
 @numba.njit(cache=True)
+def position_estimate(
+    q_hat: FloatArray, qd_prev: FloatArray, qd: FloatArray, q_meas: FloatArray, alpha: float, dt: float
+) -> FloatArray:
+    """:meth:`cadp_gym.safety.smc.SlidingModeController.estimate`'s update, in its order of
+    operations: ``alpha (q_hat + dt/2 (qd_prev + qd)) + (1 - alpha) q_meas`` ``(7,)``."""
+    out = np.empty(q_hat.shape[0])
+    half = 0.5 * dt
+    for i in range(q_hat.shape[0]):
+        out[i] = alpha * (q_hat[i] + half * (qd_prev[i] + qd[i])) + (1.0 - alpha) * q_meas[i]
+    return out
+
+
+@numba.njit(cache=True)
 def zone_speed_limit(
     q: FloatArray,
     grow: float,
@@ -528,3 +552,77 @@ def hermite_batch(
                         h00[i] * q[b, k, j] + c10[i] * v[b, k, j] + h01[i] * q[b, k + 1, j] + c11[i] * v[b, k + 1, j]
                     )
     return out
+
+
+@numba.njit(cache=True)
+def shape_segments(
+    q0: FloatArray,  # (B, 7)
+    v0: FloatArray,  # (B, 7)
+    q1: FloatArray,  # (B, 7) the targets
+    v_lim: FloatArray,  # (B,) the speed limit (norm) of each segment
+    qd_max: FloatArray,  # (7,)
+    a_max: float,
+    dt: float,
+) -> tuple[FloatArray, FloatArray]:
+    """The segment ends of :meth:`cadp_gym.wrappers.CADPSafetyWrapper._shape_batch` once the
+    speed limits are known, in numpy's order of operations there (the same bits): ``(q1', v1)``."""
+    B = q0.shape[0]
+    q_out, v_out = np.empty((B, 7)), np.empty((B, 7))
+    keep = 1.0 - 1e-6
+    a_keep = a_max * keep * dt
+    vd, dv = np.empty(7), np.empty(7)
+    for b in range(B):
+        sq, kj = 0.0, -np.inf
+        for j in range(7):
+            vd[j] = (q1[b, j] - q0[b, j]) / dt
+            sq += vd[j] * vd[j]  # numpy's norm of a row of 7: the same sequential sum
+            kj = max(kj, abs(vd[j]) / (qd_max[j] * keep))
+        k = max(max(math.sqrt(sq) / (v_lim[b] * keep), kj), 1.0)
+        ka = -np.inf
+        for j in range(7):
+            dv[j] = vd[j] / k - v0[b, j]
+            ka = max(ka, abs(dv[j]) / a_keep)
+        ka = max(ka, 1.0)
+        for j in range(7):
+            v1 = v0[b, j] + dv[j] / ka
+            v_out[b, j] = v1
+            q_out[b, j] = q0[b, j] + 0.5 * (v0[b, j] + v1) * dt
+    return q_out, v_out
+
+
+@numba.njit(cache=True)
+def stop_segments(
+    q: FloatArray,  # (B, 7)
+    v: FloatArray,  # (B, 7)
+    a_max: float,
+    dt: float,
+    q_min: FloatArray,
+    q_max: FloatArray,
+) -> tuple[FloatArray, NDArray[np.int64]]:
+    """:meth:`cadp_gym.wrappers.CADPSafetyWrapper._stop_batch` in numpy's order of operations
+    there (the same bits): waypoints ``(B, K, 2, 7)`` and counts ``(B,)``."""
+    B = q.shape[0]
+    t_stop = np.empty(B)
+    n = np.empty(B, dtype=np.int64)
+    K = 0
+    for b in range(B):
+        m = 0.0
+        for j in range(7):
+            m = max(m, abs(v[b, j]))
+        t_stop[b] = m / a_max
+        n[b] = max(1, math.ceil(t_stop[b] / dt)) + 1
+        K = max(K, n[b])
+    out = np.empty((B, K, 2, 7))
+    for b in range(B):
+        moving = t_stop[b] > 0
+        ts = t_stop[b] if moving else 1.0
+        cap = t_stop[b] if moving else 0.0
+        for k in range(K):
+            t = dt * (k + 1)
+            tc = min(t, cap)
+            s = tc - tc * tc / (2 * ts)
+            f = min(max(1.0 - t / ts, 0.0), 1.0)
+            for j in range(7):
+                out[b, k, 0, j] = min(max(q[b, j] + v[b, j] * s, q_min[j]), q_max[j])
+                out[b, k, 1, j] = v[b, j] * f if moving else 0.0
+    return out, n

@@ -83,7 +83,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from cadp_gym.robot import fr3
-from cadp_gym.safety._jit import smc_tick, zone_speed_limit
+from cadp_gym.safety._jit import position_estimate, smc_tick, zone_speed_limit
 from cadp_gym.safety.control import RobotTerms
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import _CA, _SA
@@ -221,11 +221,13 @@ class SlidingModeController:
             q = self.estimate(q, qd)
         terms = self.terms
         M = pin.crba(terms.model, terms.data, q)  # upper triangle
-        h = pin.nonLinearEffects(terms.model, terms.data, q, qd) + terms.damping * qd
+        nle = pin.nonLinearEffects(terms.model, terms.data, q, qd)
         radius = self.speed_limit(q, qd) if c.velocity_barrier else 0.0
         tau, sigma, gain = np.empty(7), np.empty(7), np.empty(7)
-        e, ed = q - q_ref, qd - qd_ref
-        flags = smc_tick(e, ed, qd, qdd_ref, M, h, self._prm, self.limits.qd_max, fr3.TAU_MAX, radius, tau, sigma, gain)
+        flags = smc_tick(
+            q, q_ref, qd, qd_ref, qdd_ref, M, nle, terms.damping, self._prm, self.limits.qd_max, fr3.TAU_MAX, radius,
+            tau, sigma, gain,
+        )  # fmt: skip
         self.sigma, self.gain = sigma, gain
         self.saturated += flags & 1
         self.barrier_active += flags >> 1
@@ -285,8 +287,15 @@ class SlidingModeController:
         a = self.config.position_filter
         if self._q_hat is None:
             q_hat = np.array(q_meas, dtype=np.float64)
-        else:
-            q_hat = a * (self._q_hat + 0.5 * self.config.dt * (self._qd_prev + qd)) + (1.0 - a) * q_meas
+        else:  # compiled: the same operations in the same order
+            q_hat = position_estimate(
+                self._q_hat,
+                self._qd_prev,
+                np.asarray(qd, np.float64),
+                np.asarray(q_meas, np.float64),
+                a,
+                self.config.dt,
+            )
         self._q_hat = q_hat
         self._qd_prev = np.array(qd, dtype=np.float64)
         return q_hat

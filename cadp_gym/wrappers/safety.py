@@ -43,6 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 from cadp_gym.exceptions import InvalidActionError
 from cadp_gym.robot import fr3
 from cadp_gym.robot.kinematics import tcp_jacobian
+from cadp_gym.safety._jit import shape_segments, stop_segments
 from cadp_gym.safety.barriers import BARRIER_NAMES
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
@@ -434,19 +435,22 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         assert self._limits is not None
         lim = self._limits
         B = len(q0)
-        v_des = (q1 - q0) / self._dt
         if lim.speed_zones:
             tcp = RobotModel.tcp(RobotModel.frames(np.concatenate([q0, q1])))
             v_lim = np.min(lim.speed_limit(tcp).reshape(2, B), axis=0)
         else:
             v_lim = np.full(B, lim.v_max)
-        v_lim = v_lim * (1.0 - 1e-6)  # strictly inside: the next decision re-checks this velocity as its start
-        k_joint = np.max(np.abs(v_des) / (lim.qd_max * (1.0 - 1e-6)), axis=1)
-        k = np.maximum(np.maximum(np.linalg.norm(v_des, axis=1) / v_lim, k_joint), 1.0)
-        dv = v_des / k[:, None] - v0
-        k_a = np.maximum(np.max(np.abs(dv), axis=1) / (lim.a_max * (1.0 - 1e-6) * self._dt), 1.0)
-        v1 = v0 + dv / k_a[:, None]
-        return q0 + 0.5 * (v0 + v1) * self._dt, v1
+        # within the limits times (1 - 1e-6), strictly inside: the next decision re-checks this
+        # velocity as its start (compiled, numpy's order of operations)
+        return shape_segments(
+            np.ascontiguousarray(q0, np.float64),
+            np.ascontiguousarray(v0, np.float64),
+            np.ascontiguousarray(q1, np.float64),
+            np.ascontiguousarray(v_lim, np.float64),
+            lim.qd_max,
+            float(lim.a_max),
+            float(self._dt),
+        )
 
     def _candidate(self, q1: FloatArray, v1: FloatArray) -> FloatArray:
         """Waypoints ``(K, 2, 7)``: the segment end ``(q1, v1)``, then :meth:`_stop` from it."""
@@ -464,17 +468,16 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         Each joint decelerates in proportion, :math:`\dot q(t) = \dot q_0 (1 - t / t_s)_+` with
         :math:`t_s = \lVert \dot q_0 \rVert_\infty / a_{max}`, clipped to the joint limits."""
         assert self._limits is not None
-        a_max = self._limits.a_max
-        t_stop = np.max(np.abs(v), axis=1) / a_max  # (B,)
-        n = np.maximum(1, np.ceil(t_stop / self._dt).astype(np.intp)) + 1
-        t = self._dt * np.arange(1, int(n.max()) + 1)  # (K,)
-        moving = t_stop > 0
-        ts = np.where(moving, t_stop, 1.0)[:, None, None]
-        tc = np.minimum(t[None, :, None], np.where(moving, t_stop, 0.0)[:, None, None])  # (B, K, 1)
-        qs = np.clip(q[:, None] + v[:, None] * (tc - tc**2 / (2 * ts)), self._limits.q_min, self._limits.q_max)
-        vs = v[:, None] * np.clip(1.0 - t[None, :, None] / ts, 0.0, 1.0)
-        vs[~moving] = 0.0
-        return np.stack([qs, vs], axis=2), n
+        lim = self._limits
+        stops, n = stop_segments(
+            np.ascontiguousarray(q, np.float64),
+            np.ascontiguousarray(v, np.float64),
+            float(lim.a_max),
+            float(self._dt),
+            lim.q_min,
+            lim.q_max,
+        )  # compiled, numpy's order of operations
+        return stops, n.astype(np.intp)
 
     def _dense(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> FloatArray:
         """The executed reference of ``plan`` sampled ``substeps`` times a period: ``(1 + K n, 7)``."""
