@@ -310,13 +310,56 @@ def _without_slacks(qp: ProjectionQP) -> tuple[sp.csc_matrix, FloatArray, sp.csc
     return P, qp.c[:n], A, qp.l[keep], qp.u[keep]
 
 
+@dataclass(frozen=True)
+class _Solution:
+    status: str
+    x: FloatArray | None
+    y: FloatArray | None
+
+
+_INFTY = 1e30  # OSQP's infinity (OSQP_INFTY): its Python interface clips the bounds to it
+
+
 def _osqp(
     P: sp.csc_matrix, c: FloatArray, A: sp.csc_matrix, l: FloatArray, u: FloatArray, x0: FloatArray, **kw: Any
-) -> Any:
-    solver = osqp.OSQP(algebra="builtin")  # named: OSQP probes for its other algebras at every construction (0.1 ms)
-    solver.setup(P, c, A, l, u, **kw)
-    solver.warm_start(x=x0)
-    return solver.solve(raise_error=False)
+) -> _Solution:
+    """One OSQP solve of ``min 1/2 x^T P x + c^T x, l <= A x <= u`` (``P`` upper triangular, both
+    canonical CSC), warm-started at ``x0``, with the settings ``kw``.
+
+    Through OSQP's compiled solver object where it is there: for these small QPs the Python
+    interface's ``setup`` costs about three times the C set-up (it copies the lower triangle of
+    ``P`` to check that it is empty, and factorises the KKT matrix a second time to set ``rho``,
+    which the settings already hold), and its ``solve`` builds a namespace of every statistic.
+    Same problem, same settings, the same iterates (tested against the interface)."""
+    if _EXT is None:
+        solver = osqp.OSQP(algebra="builtin")  # named: OSQP probes for its other algebras otherwise (0.1 ms)
+        solver.setup(P, c, A, l, u, **kw)
+        solver.warm_start(x=x0)
+        res = solver.solve(raise_error=False)
+        return _Solution(str(res.info.status), res.x, res.y)
+    settings = _EXT.OSQPSettings()
+    _EXT.osqp_set_default_settings(settings)
+    for key, value in kw.items():
+        setattr(settings, key, value)
+    m, n = A.shape
+    s = _EXT.OSQPSolver(_EXT.CSC(P), c, _EXT.CSC(A), np.maximum(l, -_INFTY), np.minimum(u, _INFTY), m, n, settings)
+    s.warm_start(x0, None)
+    s.solve()
+    return _Solution(str(s.info.status), np.array(s.solution.x), np.array(s.solution.y))
+
+
+def _compiled_osqp() -> Any:
+    try:
+        from osqp import ext_builtin
+
+        for name in ("OSQPSettings", "osqp_set_default_settings", "OSQPSolver", "CSC"):
+            getattr(ext_builtin, name)
+    except (ImportError, AttributeError):  # another OSQP layout: its Python interface
+        return None
+    return ext_builtin
+
+
+_EXT = _compiled_osqp()
 
 
 def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSettings) -> tuple[FloatArray, str]:
@@ -338,15 +381,16 @@ def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSetti
         hard = _osqp(P, c, A, lo, hi, x0.reshape(-1), **{**opts, "max_iter": settings.hard_iterations})
         # OSQP's y: negative where a lower bound is active; the collision rows follow the n identity rows
         if (
-            str(hard.info.status) == "solved"
+            hard.status == "solved"
             and hard.x is not None
+            and hard.y is not None
             and np.all(np.isfinite(hard.x))
             and (m == 0 or float(np.max(-hard.y[n : n + m])) < settings.slack_penalty)
         ):
             res = hard
     if res is None:
         res = _osqp(qp.P, qp.c, qp.A, qp.l, qp.u, np.concatenate([x0.reshape(-1), np.zeros(m)]), **opts)
-    status = str(res.info.status)
+    status = res.status
     if res.x is None or not np.all(np.isfinite(res.x)):
         return x0.copy(), status if status != "solved" else "non-finite solution"
     return np.asarray(res.x[:n]).reshape(qp.shape), status

@@ -242,3 +242,21 @@ def test_hard_first_falls_back_to_the_slacks_out_of_reach_and_below_the_penalty(
     b, _ = solve_projection(qp, q, replace(cheap, hard_first=False))
     np.testing.assert_allclose(a, b, atol=1e-4)
     assert a[0, 3, 0] - q[0, 3, 0] < 0.01
+
+
+@pytest.mark.parametrize("demand", [0.05, 2.0])
+def test_the_compiled_solver_object_gives_the_interfaces_iterates(
+    demand: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """solve_projection through OSQP's solver object (the default) and through osqp.OSQP: the
+    same waypoints and status, bit for bit (in reach: the hard QP; out of reach: the slack QP)."""
+    import cadp_gym.safety.projection as projection
+
+    assert projection._EXT is not None  # this OSQP has the compiled solver object
+    st = ProjectionSettings(dynamics=True)
+    qp, q = _one_pair_qp(demand, st)
+    fast = projection.solve_projection(qp, q, st)
+    monkeypatch.setattr(projection, "_EXT", None)
+    public = projection.solve_projection(qp, q, st)
+    assert fast[1] == public[1] == "solved"
+    np.testing.assert_array_equal(fast[0], public[0])
