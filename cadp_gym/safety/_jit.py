@@ -24,6 +24,7 @@ __all__ = [
     "hermite_batch",
     "link_frames_batch",
     "position_estimate",
+    "report_reductions",
     "rnea_batch",
     "shape_segments",
     "smc_tick",
@@ -626,3 +627,51 @@ def stop_segments(
                 out[b, k, 0, j] = min(max(q[b, j] + v[b, j] * s, q_min[j]), q_max[j])
                 out[b, k, 1, j] = v[b, j] * f if moving else 0.0
     return out, n
+
+
+@numba.njit(cache=True)
+def report_reductions(
+    collision: FloatArray,  # (B, T), the four barriers
+    joint: FloatArray,
+    velocity: FloatArray,
+    torque: FloatArray,
+    finite: NDArray[np.bool_],  # (B, T)
+    qdd: FloatArray,  # (B, T, 7)
+    start: int,
+) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_], NDArray[np.int64], FloatArray]:
+    """What :meth:`cadp_gym.safety.verify.Verifier.verify` reports from the barriers: the composite
+    ``min_i B_i`` ``(B, T)`` (NaN if any is NaN, ``-inf`` where not finite), the unsafe waypoints
+    from ``start`` on (NaN counts as unsafe), safe ``(B,)``, the first unsafe waypoint or -1, and
+    the largest ``|qdd|`` from ``start`` on (NaN if any is NaN; 0 if none)."""
+    B, T = collision.shape
+    mb = np.empty((B, T))
+    unsafe = np.zeros((B, T), dtype=np.bool_)
+    safe = np.ones(B, dtype=np.bool_)
+    first = np.full(B, -1, dtype=np.int64)
+    acc = np.zeros(B)
+    for b in range(B):
+        for t in range(T):
+            x = collision[b, t]
+            for y in (joint[b, t], velocity[b, t], torque[b, t]):
+                if x != x or y != y:
+                    x = np.nan
+                elif y < x:
+                    x = y
+            if not finite[b, t]:
+                x = -np.inf
+            mb[b, t] = x
+            if t >= start and not x >= 0:
+                unsafe[b, t] = True
+                if safe[b]:
+                    safe[b] = False
+                    first[b] = t
+        a = 0.0
+        for t in range(start, T):
+            for j in range(qdd.shape[2]):
+                v = abs(qdd[b, t, j])
+                if v != v or a != a:
+                    a = np.nan
+                elif v > a:
+                    a = v
+        acc[b] = a
+    return mb, unsafe, safe, first, acc

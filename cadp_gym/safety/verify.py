@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cadp_gym.safety._jit import report_reductions
 from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers, BarrierValues
 from cadp_gym.safety.field import TABLE, ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
@@ -251,21 +252,26 @@ class Verifier(abc.ABC):
         return self._report(vals, d, tic)
 
     def _report(self, vals: BarrierValues, dt: FloatArray, tic: float) -> VerificationReport:
-        B, T = vals.finite.shape
         k = vals.start
-        checked = np.zeros((B, T), bool)
-        checked[:, k:] = True
-        mb = vals.min_barrier
-        unsafe = checked & ~(mb >= 0)  # NaN counts as unsafe
-        safe = np.asarray(~unsafe.any(axis=1))
-        first = np.where(safe, -1, np.argmax(unsafe, axis=1)).astype(np.intp)
-        acc = np.abs(vals.qdd[:, k:]).max(axis=(1, 2), initial=0.0) if T else np.zeros(B)
+        c = np.ascontiguousarray
+        # one compiled pass for B = min_i B_i (vals.min_barrier), the unsafe waypoints from k on (NaN
+        # counts as unsafe), the first of them, and the largest |qdd| from k on
+        v = vals.values
+        mb, unsafe, safe, first, acc = report_reductions(
+            c(v["collision"], np.float64),
+            c(v["joint"], np.float64),
+            c(v["velocity"], np.float64),
+            c(v["torque"], np.float64),
+            c(vals.finite, bool),
+            c(vals.qdd, np.float64),
+            k,
+        )
         return VerificationReport(
             safe=safe,
             barriers=vals.values,
             min_barrier=mb,
             unsafe=unsafe,
-            first_violation=first,
+            first_violation=first.astype(np.intp),
             max_acceleration=acc,
             dt=dt,
             start=k,

@@ -69,3 +69,29 @@ def test_position_estimate_equals_the_numpy_formula() -> None:
         a, dt = float(rng.uniform(0, 1)), 0.004
         want = a * (q_hat + 0.5 * dt * (qd_prev + qd)) + (1.0 - a) * q
         np.testing.assert_array_equal(position_estimate(q_hat, qd_prev, qd, q, a, dt), want)
+
+
+def test_report_reductions_equal_the_numpy_formulas_with_nan_and_inf() -> None:
+    from cadp_gym.safety._jit import report_reductions
+
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        B, T, k = int(rng.integers(0, 5)), int(rng.integers(1, 30)), 0
+        k = int(rng.integers(0, T))
+        bars = [rng.normal(0.5, 1.0, (B, T)) for _ in range(4)]
+        qdd = rng.normal(0, 5, (B, T, 7))
+        finite = rng.random((B, T)) > 0.1
+        if B and trial % 4 == 0:  # NaN and infinities where a barrier or an acceleration is undefined
+            bars[trial % 3][0, T // 2] = np.nan
+            bars[3][-1, 0] = -np.inf
+            qdd[0, -1, 3] = np.nan
+        mb = np.where(finite, np.minimum.reduce(bars), -np.inf)
+        checked = np.zeros((B, T), bool)
+        checked[:, k:] = True
+        unsafe = checked & ~(mb >= 0)
+        safe = ~unsafe.any(axis=1)
+        first = np.where(safe, -1, np.argmax(unsafe, axis=1))
+        acc = np.abs(qdd[:, k:]).max(axis=(1, 2), initial=0.0)
+        got = report_reductions(*bars, finite, qdd, k)
+        for g, w in zip(got, (mb, unsafe, safe, first, acc), strict=True):
+            np.testing.assert_array_equal(g, w)
