@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import osqp
@@ -294,19 +294,29 @@ def osqp_settings(settings: ProjectionSettings) -> dict[str, Any]:
     }
 
 
-def _without_slacks(qp: ProjectionQP) -> tuple[sp.csc_matrix, FloatArray, sp.csc_matrix, FloatArray, FloatArray]:
+class _CSC(NamedTuple):
+    """A CSC matrix as OSQP's solver object reads one (scipy's attributes, without its checks)."""
+
+    shape: tuple[int, int]
+    nnz: int
+    data: FloatArray
+    indices: NDArray[np.int32]
+    indptr: NDArray[np.int32]
+
+
+def _without_slacks(qp: ProjectionQP) -> tuple[_CSC, FloatArray, _CSC, FloatArray, FloatArray]:
     """The same QP with the collision rows hard: the slack columns and their ``s >= 0`` rows
     dropped (``P, c, A, l, u``). Cut from the CSC arrays directly: the first ``n`` columns of ``A``
     have no entry in the slack rows ``n .. n + m``, so the rows after them move up by ``m``."""
     n, m = int(np.prod(qp.shape)), qp.n_collision
     k = int(qp.P.indptr[n])
-    P = sp.csc_matrix((qp.P.data[:k], qp.P.indices[:k], qp.P.indptr[: n + 1]), shape=(n, n))
+    P = _CSC((n, n), k, qp.P.data[:k], qp.P.indices[:k], qp.P.indptr[: n + 1])
     end = int(qp.A.indptr[n])
     idx = qp.A.indices[:end]
-    A = sp.csc_matrix(
-        (qp.A.data[:end], np.where(idx >= n + m, idx - m, idx), qp.A.indptr[: n + 1]), shape=(qp.A.shape[0] - m, n)
-    )
-    keep = np.r_[0:n, n + m : qp.A.shape[0]]
+    rows = np.where(idx >= n + m, idx - m, idx).astype(qp.A.indices.dtype)
+    A = _CSC((qp.A.shape[0] - m, n), end, qp.A.data[:end], rows, qp.A.indptr[: n + 1])
+    keep = np.ones(qp.A.shape[0], bool)
+    keep[n : n + m] = False
     return P, qp.c[:n], A, qp.l[keep], qp.u[keep]
 
 
@@ -321,7 +331,13 @@ _INFTY = 1e30  # OSQP's infinity (OSQP_INFTY): its Python interface clips the bo
 
 
 def _osqp(
-    P: sp.csc_matrix, c: FloatArray, A: sp.csc_matrix, l: FloatArray, u: FloatArray, x0: FloatArray, **kw: Any
+    P: sp.csc_matrix | _CSC,
+    c: FloatArray,
+    A: sp.csc_matrix | _CSC,
+    l: FloatArray,
+    u: FloatArray,
+    x0: FloatArray,
+    **kw: Any,
 ) -> _Solution:
     """One OSQP solve of ``min 1/2 x^T P x + c^T x, l <= A x <= u`` (``P`` upper triangular, both
     canonical CSC), warm-started at ``x0``, with the settings ``kw``.
@@ -333,6 +349,9 @@ def _osqp(
     Same problem, same settings, the same iterates (tested against the interface)."""
     if _EXT is None:
         solver = osqp.OSQP(algebra="builtin")  # named: OSQP probes for its other algebras otherwise (0.1 ms)
+        P, A = (
+            sp.csc_matrix((x.data, x.indices, x.indptr), shape=x.shape) if isinstance(x, _CSC) else x for x in (P, A)
+        )
         solver.setup(P, c, A, l, u, **kw)
         solver.warm_start(x=x0)
         res = solver.solve(raise_error=False)

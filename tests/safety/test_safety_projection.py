@@ -200,7 +200,9 @@ def test_the_qp_without_slacks_is_the_slack_qp_with_its_slacks_removed() -> None
 
     qp, _ = _one_pair_qp(0.05, ProjectionSettings(dynamics=True))
     n, m = 6 * 7, qp.n_collision
-    P, c, A, lo, hi = _without_slacks(qp)
+    Pc, c, Ac, lo, hi = _without_slacks(qp)
+    P, A = (sp.csc_matrix((x.data, x.indices, x.indptr), shape=x.shape) for x in (Pc, Ac))
+    assert Pc.nnz == P.nnz and Ac.nnz == A.nnz and P.has_sorted_indices and A.has_sorted_indices
     rows = np.r_[0:n, n + m : qp.A.shape[0]]
     assert abs(P - qp.P[:n, :n]).max() == 0.0
     assert abs(A - qp.A.tocsr()[rows][:, :n]).max() == 0.0 and A.shape == (qp.A.shape[0] - m, n)
