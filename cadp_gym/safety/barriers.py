@@ -154,6 +154,42 @@ class CollisionPairs:
     gradient: FloatArray
 
 
+_STATIC_ARGS: dict[tuple[int, int], tuple[RobotModel, SafetyLimits, tuple[Any, ...], tuple[Any, ...]]] = {}
+
+
+def _robot_and_limit_args(m: RobotModel, lim: SafetyLimits) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+    """The robot's and the limits' arrays of the barrier pass, as :func:`_plain` copies: built once
+    per (model, limits) pair (the wrapper builds a Barriers for every new scene, with the same
+    model and limits; the entry holds both objects, so that their ids stay theirs)."""
+    key = (id(m), id(lim))
+    hit = _STATIC_ARGS.get(key)
+    if hit is not None and hit[0] is m and hit[1] is lim:
+        return hit[2], hit[3]
+    zones = lim.speed_zones
+    arrays = (m.cover.link, m.cover.centers, m.cover.radii, m.table_spheres, *m.kinematics_arrays())
+    robot = tuple(_plain(x) for x in (*arrays, *m.dynamics_arrays(), m.damping))
+    limits = tuple(
+        _plain(x)
+        for x in (
+            lim.q_min,
+            lim.q_max,
+            float(lim.joint_margin),
+            float(lim.v_max),
+            lim.qd_max,
+            lim.tau_max,
+            float(lim.delta_safe),
+            np.array([z.center for z in zones], dtype=np.float64).reshape(-1, 3),
+            np.array([z.half_extents for z in zones], dtype=np.float64).reshape(-1, 3),
+            np.array([z.v_max for z in zones], dtype=np.float64),
+            float(fr3.FLANGE_D + fr3.TCP_OFFSET),
+        )
+    )
+    if len(_STATIC_ARGS) > 32:
+        _STATIC_ARGS.clear()
+    _STATIC_ARGS[key] = (m, lim, robot, limits)
+    return robot, limits
+
+
 def _plain(x: Any) -> Any:
     """``x`` as a fresh C-ordered writable array (int64 for integers, float64 for other
     numbers, bool kept); scalars as they are."""
@@ -181,38 +217,17 @@ class Barriers:
         if self._pass_args is None:
             m, f, lim = self.model, self.field, self.limits
             h = f.table_height if (f.table_height is not None and lim.check_table) else math.nan
-            zones = lim.speed_zones
-            arrays = (
-                m.cover.link,
-                m.cover.centers,
-                m.cover.radii,
-                m.table_spheres,
-                float(h),
-                f.kinds,
-                f.pos,
-                f.vel,
-                f.rot,
-                f.sizes,
-                f.appear,
-                f.radius,
-                *m.kinematics_arrays(),
-                *m.dynamics_arrays(),
-                m.damping,
-                lim.q_min,
-                lim.q_max,
-                float(lim.joint_margin),
-                float(lim.v_max),
-                lim.qd_max,
-                lim.tau_max,
-                float(lim.delta_safe),
-                np.array([z.center for z in zones], dtype=np.float64).reshape(-1, 3),
-                np.array([z.half_extents for z in zones], dtype=np.float64).reshape(-1, 3),
-                np.array([z.v_max for z in zones], dtype=np.float64),
-                float(fr3.FLANGE_D + fr3.TCP_OFFSET),
-            )
+            robot, limits = _robot_and_limit_args(m, lim)
+            field = (f.kinds, f.pos, f.vel, f.rot, f.sizes, f.appear, f.radius)
             # fresh, writable, C-ordered copies of one dtype each: numba compiles one
             # specialisation per combination of array layouts and flags
-            self._pass_args = tuple(_plain(x) for x in arrays)
+            self._pass_args = (
+                *robot[:4],
+                float(h),
+                *(_plain(x) for x in field),
+                *robot[4:],
+                *limits,
+            )
         return self._pass_args
 
     # ------------------------------------------------------------------ distances
