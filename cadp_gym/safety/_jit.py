@@ -403,24 +403,23 @@ def smc_tick(
     qdd_ref: FloatArray,
     M: FloatArray,
     nle: FloatArray,
-    damping: FloatArray,
+    robot: FloatArray,
     prm: FloatArray,
-    qd_max: FloatArray,
-    tau_max: FloatArray,
     radius: float,
-    tau: FloatArray,
-    sigma: FloatArray,
-    gain: FloatArray,
+    out: FloatArray,
 ) -> int:
     """One tick of :class:`cadp_gym.safety.smc.SlidingModeController` without the adaptive gain
     (the same formulas as its ``tick_reference``, tested equal): ``e = q - q_ref``,
     ``ed = qd - qd_ref``, ``M`` ``(7, 7)`` with its upper triangle filled (Pinocchio's ``crba``; the
     lower one is mirrored here), the bias ``h = nle + damping qd`` (``nle = C qd + g``, Pinocchio's
-    ``nonLinearEffects``), ``prm`` = ``(lam, k_sigma, K, Phi, dt, d_max, keep, barrier)``,
-    ``radius`` the speed limit at the tool (rad/s, zones applied). Writes ``tau``, ``sigma`` and
-    ``gain``; returns ``1`` if the torque saturated plus ``2`` if the velocity barrier changed the
-    command."""
+    ``nonLinearEffects``), ``robot`` ``(3, 7)`` the rows ``damping``, ``qd_max``, ``tau_max``,
+    ``prm`` = ``(lam, k_sigma, K, Phi, dt, d_max, keep, barrier)``, ``radius`` the speed limit at
+    the tool (rad/s, zones applied). Writes ``tau``, ``sigma`` and ``gain`` into the rows of ``out``
+    ``(3, 7)``; returns ``1`` if the torque saturated plus ``2`` if the velocity barrier changed the
+    command. (Few arguments: numba checks the type of each at every call.)"""
     lam, k_sigma, K, phi0, dt, d_max, keep, barrier = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7]
+    damping, qd_max, tau_max = robot[0], robot[1], robot[2]
+    tau, sigma, gain = out[0], out[1], out[2]
     e, ed, h = np.empty(7), np.empty(7), np.empty(7)
     for i in range(7):
         e[i] = q[i] - q_ref[i]

@@ -180,6 +180,7 @@ class SlidingModeController:
     def set_limits(self, limits: SafetyLimits) -> None:
         """The velocity limits (``v_max``, ``qd_max``, ``speed_zones``) the barrier keeps."""
         self.limits = limits
+        self._robot = np.ascontiguousarray(np.stack([self.terms.damping, limits.qd_max, fr3.TAU_MAX]), np.float64)
         z = limits.speed_zones
         self._zone_c = np.array([zz.center for zz in z], dtype=np.float64).reshape(-1, 3)
         self._zone_h = np.array([zz.half_extents for zz in z], dtype=np.float64).reshape(-1, 3)
@@ -223,12 +224,9 @@ class SlidingModeController:
         M = pin.crba(terms.model, terms.data, q)  # upper triangle
         nle = pin.nonLinearEffects(terms.model, terms.data, q, qd)
         radius = self.speed_limit(q, qd) if c.velocity_barrier else 0.0
-        tau, sigma, gain = np.empty(7), np.empty(7), np.empty(7)
-        flags = smc_tick(
-            q, q_ref, qd, qd_ref, qdd_ref, M, nle, terms.damping, self._prm, self.limits.qd_max, fr3.TAU_MAX, radius,
-            tau, sigma, gain,
-        )  # fmt: skip
-        self.sigma, self.gain = sigma, gain
+        out = np.empty((3, 7))  # tau, sigma, gain
+        flags = smc_tick(q, q_ref, qd, qd_ref, qdd_ref, M, nle, self._robot, self._prm, radius, out)
+        tau, self.sigma, self.gain = out
         self.saturated += flags & 1
         self.barrier_active += flags >> 1
         return tau
