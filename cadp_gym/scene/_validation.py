@@ -47,6 +47,8 @@ def check_vector(value: object, n: int, what: str, error: type[ValueError]) -> t
         if value.shape != (n,) or value.dtype.kind not in "iuf":
             raise error(f"{what} must be {n} real numbers, got an array of shape {value.shape} and dtype {value.dtype}")
         items: Sequence[object] = value.tolist()
+        if value.dtype.kind == "f" and bool(np.isfinite(value).all()):  # floats already: as check_real makes them
+            return tuple(items)  # type: ignore[arg-type]
     elif isinstance(value, Sequence) and not isinstance(value, (str, bytes)):
         items = value
     else:
