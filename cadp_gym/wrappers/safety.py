@@ -485,12 +485,19 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             np.concatenate([q0[None], plan[:, 0]]), np.concatenate([v0[None], plan[:, 1]]), self._dt, self._n
         )
 
+    def _held_length(self, n: int) -> int:
+        """The waypoints of a plan of ``n`` once :meth:`_held`: at least ``horizon`` seconds of them
+        when an obstacle moves (nothing can come at a static robot), else ``n``."""
+        assert self._verifier is not None
+        if not self._verifier.barriers.field.moving:
+            return n
+        return max(n, math.ceil(self.config.horizon / self._dt - 1e-9))
+
     def _held(self, plan: FloatArray) -> FloatArray:
         """``plan`` with its last waypoint held at rest until it spans ``horizon`` seconds, so that
         obstacles moving towards the stopped robot are seen early enough to dodge."""
-        need = math.ceil(self.config.horizon / self._dt - 1e-9) - len(plan)
-        assert self._verifier is not None
-        if need <= 0 or not self._verifier.barriers.field.moving:  # nothing can come at a static robot
+        need = self._held_length(len(plan)) - len(plan)
+        if need == 0:
             return plan
         rest = np.stack([plan[-1, 0], np.zeros(7)])[None].repeat(need, axis=0)
         return np.concatenate([plan, rest], axis=0)
@@ -514,9 +521,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         are padded to one length by holding their last sample (every plan ends at rest, so the
         padding changes no barrier)."""
         assert self._verifier is not None
-        lengths = np.array([len(p) for p in plans])
-        if self._verifier.barriers.field.moving:  # as _held: at rest up to the horizon
-            lengths = np.maximum(lengths, math.ceil(self.config.horizon / self._dt - 1e-9))
+        lengths = np.array([self._held_length(len(p)) for p in plans])  # at rest after each plan
         K = int(lengths.max())
         stack = np.empty((2, len(plans), 1 + K, 7))  # positions, velocities
         stack[0, :, 0], stack[1, :, 0] = q0, v0
