@@ -24,9 +24,11 @@ __all__ = [
     "hermite_batch",
     "link_frames_batch",
     "position_estimate",
+    "projection_rows",
     "report_reductions",
     "rnea_batch",
     "shape_segments",
+    "near_pairs",
     "smc_tick",
     "stop_segments",
     "zone_speed_limit",
@@ -102,6 +104,318 @@ def closest_pairs(
                 if d < best[n]:
                     best[n], best_s[n], best_o[n] = d, s, k
     return best, best_s, best_o
+
+
+@numba.njit(cache=True, inline="always")
+def _unit3(x: float, y: float, z: float) -> tuple[float, float, float]:
+    n = math.sqrt(x * x + y * y + z * z)
+    if n > 0.0:
+        return x / n, y / n, z / n
+    return x, y, z
+
+
+@numba.njit(cache=True)
+def _local_gradient(
+    kind: int, x: float, y: float, z: float, sx: float, sy: float, sz: float
+) -> tuple[float, float, float]:
+    """The gradient of :func:`_local_distance` in the primitive's frame (the formulas of
+    :func:`cadp_gym.safety.field._local_gradient`, tested equal; the same subgradients on edges)."""
+    gx = 1.0 if x >= 0 else -1.0
+    gy = 1.0 if y >= 0 else -1.0
+    gz = 1.0 if z >= 0 else -1.0
+    if kind == 1:  # sphere
+        if x == 0.0 and y == 0.0 and z == 0.0:
+            return 0.0, 0.0, 1.0
+        return _unit3(x, y, z)
+    if kind == 0:  # box: outside, the direction to the nearest point; inside, the nearest face
+        ex, ey, ez = abs(x) - sx, abs(y) - sy, abs(z) - sz
+        if ex > 0.0 or ey > 0.0 or ez > 0.0:
+            ux, uy, uz = _unit3(max(ex, 0.0), max(ey, 0.0), max(ez, 0.0))
+            return gx * ux, gy * uy, gz * uz
+        if ex >= ey and ex >= ez:
+            return gx, 0.0, 0.0
+        if ey >= ez:
+            return 0.0, gy, 0.0
+        return 0.0, 0.0, gz
+    rho = math.sqrt(x * x + y * y)
+    ux, uy = (x / rho, y / rho) if rho > 0.0 else (1.0, 0.0)
+    ez = abs(z) - sy
+    if kind == 3:  # capsule
+        return _unit3(x, y, gz * max(ez, 0.0))
+    er = rho - sx  # capped cylinder: (radial, axial) components
+    if er > 0.0 or ez > 0.0:
+        a, b = max(er, 0.0), max(ez, 0.0)
+        n = math.sqrt(a * a + b * b)
+        ra, rb = (a / n, b / n) if n > 0.0 else (a, b)
+    elif er > ez:
+        ra, rb = 1.0, 0.0
+    else:
+        ra, rb = 0.0, 1.0
+    return ux * ra, uy * ra, gz * rb
+
+
+@numba.njit(cache=True)
+def near_pairs(
+    q: FloatArray,  # (N, 7)
+    times: FloatArray,  # (N,)
+    cutoff: float,
+    per_waypoint: int,
+    sphere_link: NDArray[np.int64],  # (S,)
+    sphere_center: FloatArray,  # (S, 3)
+    radii: FloatArray,  # (S,)
+    table_spheres: NDArray[np.bool_],  # (S,)
+    table_height: float,  # nan: no table
+    chain: NDArray[np.bool_],  # (S, 7): joint j moves sphere s
+    kinds: NDArray[np.int64],  # the obstacle field, as closest_pairs
+    pos: FloatArray,
+    vel: FloatArray,
+    rot: FloatArray,
+    sizes: FloatArray,
+    appear: FloatArray,
+    bound: FloatArray,
+    ca: FloatArray,
+    sa: FloatArray,
+    dh_a: FloatArray,
+    dh_d: FloatArray,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], FloatArray, FloatArray]:
+    """The up to ``per_waypoint`` closest (sphere, obstacle-or-table) pairs of each configuration
+    whose signed distance is below ``cutoff``, closest first, linearised: the formulas of
+    :meth:`cadp_gym.safety.barriers.Barriers.collision_pairs_reference` (tested equal) in one
+    pass, with the broad phase of :func:`closest_pairs` against the current ``per_waypoint``-th
+    distance. Returns ``waypoint``, ``sphere``, ``obstacle`` (-1 the table) ``(P,)``, ``distance``
+    ``(P,)`` and the gradient ``(P, 7)``, :math:`\nabla_q d = J_p(q)^T n`: the obstacle's outward
+    normal ``n`` at the sphere's centre ``p`` (the table's ``+z``) through the centre's positional
+    Jacobian, whose column ``j`` is :math:`z_j \times (p - o_j)` where joint ``j`` moves the sphere."""
+    N, S, K = q.shape[0], sphere_link.shape[0], kinds.shape[0]
+    has_table = not math.isnan(table_height)
+    m = min(per_waypoint, S * (K + 1))
+    frames = link_frames_batch(q, ca, sa, dh_a, dh_d)
+    wp = np.empty(N * m, dtype=np.int64)
+    sph = np.empty(N * m, dtype=np.int64)
+    obs = np.empty(N * m, dtype=np.int64)
+    dist = np.empty(N * m)
+    grad = np.zeros((N * m, 7))
+    bd = np.empty(m)  # the waypoint's best pairs so far, ascending (a later tie stays behind)
+    bs = np.empty(m, dtype=np.int64)
+    bo = np.empty(m, dtype=np.int64)
+    centers = np.empty((S, 3))
+    count = 0
+    for n in range(N):
+        t = times[n]
+        nb = 0
+        for s in range(S):
+            lk = sphere_link[s]
+            c0, c1, c2 = sphere_center[s, 0], sphere_center[s, 1], sphere_center[s, 2]
+            for i in range(3):
+                centers[s, i] = (
+                    frames[n, lk, i, 0] * c0 + frames[n, lk, i, 1] * c1 + frames[n, lk, i, 2] * c2 + frames[n, lk, i, 3]
+                )
+            px, py, pz = centers[s, 0], centers[s, 1], centers[s, 2]
+            r = radii[s]
+            for k in range(K + 1):  # the obstacles, then the table (the reference's column order)
+                if k < K:
+                    if appear[k] > t:
+                        continue
+                    qx = px - pos[k, 0] - vel[k, 0] * t
+                    qy = py - pos[k, 1] - vel[k, 1] * t
+                    qz = pz - pos[k, 2] - vel[k, 2] * t
+                    limit = cutoff if nb < m else min(cutoff, bd[m - 1])
+                    lb = bound[k] + r + limit  # no nearer than the ball that holds the obstacle
+                    if lb > 0.0 and qx * qx + qy * qy + qz * qz >= lb * lb:
+                        continue
+                    x = rot[k, 0, 0] * qx + rot[k, 1, 0] * qy + rot[k, 2, 0] * qz  # R^T q
+                    y = rot[k, 0, 1] * qx + rot[k, 1, 1] * qy + rot[k, 2, 1] * qz
+                    z = rot[k, 0, 2] * qx + rot[k, 1, 2] * qy + rot[k, 2, 2] * qz
+                    d = _local_distance(kinds[k], x, y, z, sizes[k, 0], sizes[k, 1], sizes[k, 2]) - r
+                    o = k
+                else:
+                    if not (has_table and table_spheres[s]):
+                        continue
+                    d = pz - r - table_height
+                    o = -1
+                if not d < cutoff or (nb == m and not d < bd[m - 1]):
+                    continue
+                i = min(nb, m - 1)  # insert after every pair not farther
+                while i > 0 and bd[i - 1] > d:
+                    bd[i], bs[i], bo[i] = bd[i - 1], bs[i - 1], bo[i - 1]
+                    i -= 1
+                bd[i], bs[i], bo[i] = d, s, o
+                nb = min(nb + 1, m)
+        for j in range(nb):
+            s, o = bs[j], bo[j]
+            px, py, pz = centers[s, 0], centers[s, 1], centers[s, 2]
+            if o < 0:
+                nx, ny, nz = 0.0, 0.0, 1.0
+            else:
+                qx = px - pos[o, 0] - t * vel[o, 0]
+                qy = py - pos[o, 1] - t * vel[o, 1]
+                qz = pz - pos[o, 2] - t * vel[o, 2]
+                x = rot[o, 0, 0] * qx + rot[o, 1, 0] * qy + rot[o, 2, 0] * qz
+                y = rot[o, 0, 1] * qx + rot[o, 1, 1] * qy + rot[o, 2, 1] * qz
+                z = rot[o, 0, 2] * qx + rot[o, 1, 2] * qy + rot[o, 2, 2] * qz
+                lx, ly, lz = _local_gradient(kinds[o], x, y, z, sizes[o, 0], sizes[o, 1], sizes[o, 2])
+                nx = rot[o, 0, 0] * lx + rot[o, 0, 1] * ly + rot[o, 0, 2] * lz  # R g
+                ny = rot[o, 1, 0] * lx + rot[o, 1, 1] * ly + rot[o, 1, 2] * lz
+                nz = rot[o, 2, 0] * lx + rot[o, 2, 1] * ly + rot[o, 2, 2] * lz
+            for jj in range(7):
+                if chain[s, jj]:
+                    zx, zy, zz = frames[n, jj + 1, 0, 2], frames[n, jj + 1, 1, 2], frames[n, jj + 1, 2, 2]
+                    rx = px - frames[n, jj + 1, 0, 3]
+                    ry = py - frames[n, jj + 1, 1, 3]
+                    rz = pz - frames[n, jj + 1, 2, 3]
+                    cx, cy, cz = _cr(zx, zy, zz, rx, ry, rz)
+                    grad[count, jj] = nx * cx + ny * cy + nz * cz
+            wp[count], sph[count], obs[count], dist[count] = n, s, o, bd[j]
+            count += 1
+    return wp[:count], sph[:count], obs[:count], dist[:count], grad[:count]
+
+
+@numba.njit(cache=True)
+def projection_rows(
+    q_ref: FloatArray,  # (B, T, J)
+    q_lin: FloatArray,  # (B, T, J)
+    wp: NDArray[np.int64],  # (m,) the collision rows' waypoints, flat in B * T, none a start
+    g: FloatArray,  # (m, J) their gradients
+    lo_c: FloatArray,  # (m,) their lower bounds
+    q_lo: FloatArray,  # (J,) the joint box, margins included
+    q_hi: FloatArray,
+    rho: float,  # trust region
+    dynamics: bool,
+    h: FloatArray,  # (B,) periods
+    qd_max: FloatArray,  # (J,)
+    v_seg: FloatArray,  # (B, T - 1) the norm bound of each segment
+    a_max: float,
+    qd0: FloatArray,  # (B, J), used if has_qd0
+    has_qd0: bool,
+) -> tuple[FloatArray, NDArray[np.int32], NDArray[np.int32], FloatArray, FloatArray]:
+    """``A`` as CSC arrays ``(data, indices, indptr)`` with the bounds ``l, u`` of
+    :func:`cadp_gym.safety.projection.build_projection_qp`: the rows ``[I_{n+m}; G, I_m; A_dyn, 0]``
+    (identity, collision, then per plan the velocity, norm, acceleration, end and start rows of
+    ``_dynamics_rows``), written column by column in ascending row order, the explicit zeros of the
+    triplet assembly kept: the same canonical matrix (tested)."""
+    B, T, J = q_ref.shape
+    n = B * T * J
+    m = wp.shape[0]
+    R = 0
+    if dynamics and T >= 2:
+        R = (T - 1) * J + (T - 1)
+        if T >= 3:
+            R += (T - 2) * J + J + (J if has_qd0 else 0)
+    n_rows = n + 2 * m + B * R
+    # the collision rows of each waypoint, in row order (a counting sort on wp)
+    first = np.zeros(B * T + 1, dtype=np.int64)
+    for i in range(m):
+        first[wp[i] + 1] += 1
+    for w in range(B * T):
+        first[w + 1] += first[w]
+    order = np.empty(m, dtype=np.int64)
+    fill = first[:-1].copy()
+    for i in range(m):
+        order[fill[wp[i]]] = i
+        fill[wp[i]] += 1
+    # the unit directions of the norm rows
+    u = np.zeros((B, max(T - 1, 0), J))
+    if R:
+        for b in range(B):
+            for i in range(T - 1):
+                sq = 0.0
+                for j in range(J):
+                    x = q_lin[b, i + 1, j] - q_lin[b, i, j]
+                    sq += x * x
+                nrm = math.sqrt(sq)
+                if nrm > 1e-9:
+                    for j in range(J):
+                        u[b, i, j] = (q_lin[b, i + 1, j] - q_lin[b, i, j]) / max(nrm, 1e-12)
+    cap = n + 2 * m + m * J + B * T * J * 9 + 1
+    data = np.empty(cap)
+    indices = np.empty(cap, dtype=np.int32)
+    indptr = np.zeros(n + m + 1, dtype=np.int32)
+    e = 0
+    for b in range(B):
+        base = n + 2 * m + b * R
+        r_norm = base + (T - 1) * J
+        r_acc = r_norm + (T - 1)
+        r_end = r_acc + (T - 2) * J
+        r_start = r_end + J
+        for k in range(T):
+            w = b * T + k
+            for j in range(J):
+                col = w * J + j
+                data[e], indices[e] = 1.0, col
+                e += 1
+                for t in range(first[w], first[w + 1]):
+                    i = order[t]
+                    data[e], indices[e] = g[i, j], n + m + i
+                    e += 1
+                if R:
+                    if k >= 1:
+                        data[e], indices[e] = 1.0, base + (k - 1) * J + j
+                        e += 1
+                    if k <= T - 2:
+                        data[e], indices[e] = -1.0, base + k * J + j
+                        e += 1
+                    if k >= 1:
+                        data[e], indices[e] = u[b, k - 1, j], r_norm + k - 1
+                        e += 1
+                    if k <= T - 2:
+                        data[e], indices[e] = -u[b, k, j], r_norm + k
+                        e += 1
+                    if T >= 3:
+                        for i, v in ((k - 2, 1.0), (k - 1, -2.0), (k, 1.0)):
+                            if 0 <= i <= T - 3:
+                                data[e], indices[e] = v, r_acc + i * J + j
+                                e += 1
+                        if k >= T - 3:
+                            data[e], indices[e] = (0.5, -1.0, 0.5)[k - (T - 3)], r_end + j
+                            e += 1
+                        if has_qd0 and (k == 0 or k == 2):
+                            data[e], indices[e] = -0.5 if k == 0 else 0.5, r_start + j
+                            e += 1
+                indptr[col + 1] = e
+    for i in range(m):  # the slack columns
+        data[e], indices[e] = 1.0, n + i
+        data[e + 1], indices[e + 1] = 1.0, n + m + i
+        e += 2
+        indptr[n + i + 1] = e
+    lo = np.empty(n_rows)
+    hi = np.empty(n_rows)
+    for b in range(B):
+        for k in range(T):
+            for j in range(J):
+                r = (b * T + k) * J + j
+                if k == 0:
+                    lo[r] = hi[r] = q_ref[b, 0, j]
+                    continue
+                a = max(q_lo[j], q_lin[b, k, j] - rho)
+                z = min(q_hi[j], q_lin[b, k, j] + rho)
+                if a > z:  # further than rho outside a limit: go to the limit
+                    a = z = min(max(q_lin[b, k, j], q_lo[j]), q_hi[j])
+                lo[r], hi[r] = a, z
+    for i in range(m):
+        lo[n + i], hi[n + i] = 0.0, np.inf
+        lo[n + m + i], hi[n + m + i] = lo_c[i], np.inf
+    for b in range(B):
+        if not R:
+            break
+        base = n + 2 * m + b * R
+        hb = h[b]
+        for i in range(T - 1):
+            for j in range(J):
+                bound = min(qd_max[j], v_seg[b, i]) * hb
+                lo[base + i * J + j], hi[base + i * J + j] = -bound, bound
+            r = base + (T - 1) * J + i
+            lo[r], hi[r] = -np.inf, v_seg[b, i] * hb
+        if T >= 3:
+            acc = a_max * hb**2
+            r0 = base + (T - 1) * J + (T - 1)
+            for r in range(r0, r0 + (T - 1) * J):
+                lo[r], hi[r] = -acc, acc
+            if has_qd0:
+                r0 += (T - 1) * J
+                for j in range(J):
+                    lo[r0 + j] = qd0[b, j] * hb - acc
+                    hi[r0 + j] = qd0[b, j] * hb + acc
+    return data[:e].copy(), indices[:e].copy(), indptr, lo, hi
 
 
 @numba.njit(cache=True)

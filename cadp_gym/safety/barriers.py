@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.robot import fr3
-from cadp_gym.safety._jit import barrier_pass, closest_pairs
+from cadp_gym.safety._jit import barrier_pass, closest_pairs, near_pairs
 from cadp_gym.safety.field import TABLE, ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
@@ -208,6 +208,7 @@ class Barriers:
         self.field = field
         self.limits = limits
         self._pass_args: tuple[Any, ...] | None = None
+        self._near_args: tuple[Any, ...] | None = None
         # evaluate finite waypoints by the compiled pass (False: the numpy reference)
         self.compiled = True
 
@@ -438,7 +439,30 @@ class Barriers:
 
     def collision_pairs(self, q: FloatArray, times: FloatArray, cutoff: float, per_waypoint: int) -> CollisionPairs:
         """The up to ``per_waypoint`` closest (sphere, obstacle-or-table) pairs of each
-        configuration ``(N, 7)`` whose distance is below ``cutoff`` (m), linearised."""
+        configuration ``(N, 7)`` at ``times`` ``(N,)`` whose distance is below ``cutoff`` (m),
+        linearised: per configuration, closest first, by one compiled pass
+        (:func:`cadp_gym.safety._jit.near_pairs`; finite ``q``) or by
+        :meth:`collision_pairs_reference`, of which it is the same set (tested)."""
+        q = np.asarray(q, dtype=np.float64).reshape(-1, 7)
+        if not (self.compiled and np.all(np.isfinite(q))):
+            return self.collision_pairs_reference(q, times, cutoff, per_waypoint)
+        if self._near_args is None:
+            m, f, lim = self.model, self.field, self.limits
+            h = f.table_height if (f.table_height is not None and lim.check_table) else math.nan
+            robot, _ = _robot_and_limit_args(m, lim)
+            field = tuple(_plain(x) for x in (f.kinds, f.pos, f.vel, f.rot, f.sizes, f.appear, f.radius))
+            self._near_args = (*robot[:4], float(h), _plain(m.chain), *field, *robot[4:8])
+        t = np.ascontiguousarray(np.broadcast_to(np.asarray(times, dtype=np.float64), (q.shape[0],)))
+        wp, sphere, obstacle, dist, grad = near_pairs(
+            np.ascontiguousarray(q), t, float(cutoff), int(per_waypoint), *self._near_args
+        )
+        return CollisionPairs(wp.astype(np.intp), sphere.astype(np.intp), obstacle.astype(np.intp), dist, grad)
+
+    def collision_pairs_reference(
+        self, q: FloatArray, times: FloatArray, cutoff: float, per_waypoint: int
+    ) -> CollisionPairs:
+        """:meth:`collision_pairs` in numpy (the reference of the compiled pass; the pairs of one
+        configuration in no particular order)."""
         frames = self.model.frames(q)
         centers = self.model.sphere_centers(frames)
         d_obs, d_tab = self.sphere_distances(centers, times)

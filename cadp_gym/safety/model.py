@@ -129,6 +129,13 @@ class RobotModel:
     def n_spheres(self) -> int:
         return len(self.cover)
 
+    @property
+    def chain(self) -> NDArray[np.bool_]:
+        """``(S, 7)``: whether joint ``j`` moves sphere ``s`` (read-only view)."""
+        v = self._chain.view()
+        v.setflags(write=False)
+        return v
+
     # ------------------------------------------------------------------ kinematics
     @staticmethod
     def frames(q: ArrayLike) -> FloatArray:

@@ -30,13 +30,14 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from cadp_gym.safety._jit import projection_rows
 from cadp_gym.safety.barriers import CollisionPairs
 from cadp_gym.safety.limits import SafetyLimits
 
@@ -65,8 +66,18 @@ class ProjectionSettings:
     osqp_eps: float = 1e-6  # eps_abs = eps_rel
     osqp_max_iter: int = 10000
     osqp_rho: float = 0.1  # OSQP's initial ADMM step (its default); adapted by OSQP as it runs
+    osqp_scaling: int = 10  # OSQP's Ruiz equilibration iterations (its default)
+    osqp_polishing: bool = True  # OSQP's active-set refinement of the ADMM solution
     hard_first: bool = True  # try the QP without slacks first (see solve_projection)
     hard_iterations: int = 200  # ADMM iterations for that try (median 75 where it is feasible)
+    # The solver of the QP with slacks: "osqp" (ADMM, warm-started; the default) or "piqp" (PIQP's
+    # proximal interior point, to its own 1e-8 tolerance). ADMM needs 1,000-2,000 iterations where
+    # violated rows' multipliers must climb to mu; PIQP takes about 20 (see solve_projection).
+    slack_solver: Literal["osqp", "piqp"] = "osqp"
+
+    def __post_init__(self) -> None:
+        if self.slack_solver not in ("osqp", "piqp"):
+            raise ValueError(f"ProjectionSettings.slack_solver must be 'osqp' or 'piqp', got {self.slack_solver!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,112 +119,6 @@ def _objective(B: int, T: int, J: int, w: float, lam: float) -> sp.csc_matrix:
     return P
 
 
-@functools.lru_cache(maxsize=64)
-def _dynamics_pattern(T: int, J: int, with_qd0: bool) -> tuple[NDArray[np.int64], NDArray[np.int64], FloatArray, int]:
-    """Triplets ``(rows, cols, vals)`` of one plan's constant velocity/acceleration rows and the
-    block's row count. Row order: the ``(T - 1) J`` per-joint velocity rows, ``T - 1`` norm rows
-    (their values vary: left at 0 here, see :func:`_dynamics_rows`), the ``(T - 2) J``
-    second differences, ``J`` end rows ``(q_{T-3} - 2 q_{T-2} + q_{T-1}) / 2``, and with
-    ``with_qd0`` ``J`` start rows ``(q_2 - q_0) / 2``."""
-    rows: list[NDArray[np.int64]] = []
-    cols: list[NDArray[np.int64]] = []
-    vals: list[FloatArray] = []
-    r0 = 0
-
-    def add(r: NDArray[np.int64], c: NDArray[np.int64], v: FloatArray) -> None:
-        rows.append(r.reshape(-1))
-        cols.append(c.reshape(-1))
-        vals.append(np.broadcast_to(v, r.shape).reshape(-1).astype(np.float64))
-
-    j = np.arange(J)
-    if T >= 2:
-        i = np.arange(T - 1)[:, None]
-        add(i * J + j, i * J + j, np.array(-1.0))
-        add(i * J + j, (i + 1) * J + j, np.array(1.0))
-        r0 += (T - 1) * J
-        r0 += T - 1  # the norm rows
-    if T >= 3:
-        i = np.arange(T - 2)[:, None]
-        for k, v in enumerate((1.0, -2.0, 1.0)):
-            add(r0 + i * J + j, (i + k) * J + j, np.array(v))
-        r0 += (T - 2) * J
-        for k, v in enumerate((0.5, -1.0, 0.5)):
-            add(r0 + j, (T - 3 + k) * J + j, np.array(v))
-        r0 += J
-        if with_qd0:
-            add(r0 + j, 0 * J + j, np.array(-0.5))
-            add(r0 + j, 2 * J + j, np.array(0.5))
-            r0 += J
-    empty_i = np.zeros(0, dtype=np.int64)
-    out = (
-        np.concatenate(rows) if rows else empty_i,
-        np.concatenate(cols) if cols else empty_i,
-        np.concatenate(vals) if vals else np.zeros(0),
-        r0,
-    )
-    for a in out[:3]:
-        a.setflags(write=False)
-    return out
-
-
-def _dynamics_rows(
-    q_lin: FloatArray,
-    dt: FloatArray,
-    limits: SafetyLimits,
-    qd0: FloatArray | None,
-    v_lim: FloatArray | None,
-) -> tuple[tuple[NDArray[np.int64], NDArray[np.int64], FloatArray], int, FloatArray, FloatArray]:
-    r"""Velocity and acceleration rows over the ``(B, T, 7)`` waypoints, as triplets
-    ``(rows, cols, vals)`` with the row count and the bounds ``(l, u)``.
-
-    Per joint and segment :math:`|q_{k+1} - q_k| \le \dot q^{max} dt`; per segment the norm,
-    linearised along the current segment direction :math:`u_k`,
-    :math:`u_k^T (q_{k+1} - q_k) \le v_{max} dt`; per joint the finite-difference accelerations of
-    :func:`~cadp_gym.safety.barriers.finite_differences` within :math:`\pm a_{max}`. The constant
-    part of the pattern is cached per ``(T, J)``; per call only the norm rows' directions and the
-    bounds are computed (building these rows with scipy's ``kron``/``vstack`` cost more than
-    solving the QP)."""
-    B, T, J = q_lin.shape
-    pr, pc, pv, R = _dynamics_pattern(T, J, qd0 is not None)
-    if R == 0:
-        z = np.zeros(0)
-        return (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), z), 0, z, z
-    h = np.asarray(dt, dtype=np.float64).reshape(B)
-    rows, cols, vals, lows, highs = [], [], [], [], []
-    n_norm = T - 1 if T >= 2 else 0
-    if n_norm:
-        diff = np.diff(q_lin, axis=1)  # (B, T-1, 7)
-        norm = np.linalg.norm(diff, axis=2, keepdims=True)
-        u = np.where(norm > 1e-9, diff / np.maximum(norm, 1e-12), 0.0)
-        nr = (T - 1) * J + np.repeat(np.arange(T - 1), 2 * J)
-        nc = (np.arange(T - 1)[:, None] * J + np.arange(2 * J)[None, :]).reshape(-1)
-        v_seg = np.full((B, T - 1), limits.v_max) if v_lim is None else np.minimum(v_lim[:, :-1], v_lim[:, 1:])
-    for b in range(B):
-        r_off, c_off = b * R, b * T * J
-        rows.append(pr + r_off)
-        cols.append(pc + c_off)
-        vals.append(pv)
-        lo, hi = [], []
-        if n_norm:
-            rows.append(nr + r_off)
-            cols.append(nc + c_off)
-            vals.append(np.concatenate([-u[b], u[b]], axis=1).reshape(-1))
-            bound = (np.minimum(limits.qd_max[None, :], v_seg[b][:, None]) * h[b]).reshape(-1)
-            lo += [-bound, np.full(T - 1, -np.inf)]
-            hi += [bound, v_seg[b] * h[b]]
-        if T >= 3:
-            acc = np.full((T - 1) * J, limits.a_max * h[b] ** 2)
-            lo.append(-acc)
-            hi.append(acc)
-            if qd0 is not None:  # qdd_0 = ((q_2 - q_0) / (2 dt) - qd0) / dt
-                lo.append(qd0[b] * h[b] - limits.a_max * h[b] ** 2)
-                hi.append(qd0[b] * h[b] + limits.a_max * h[b] ** 2)
-        lows.append(np.concatenate(lo))
-        highs.append(np.concatenate(hi))
-    trip = (np.concatenate(rows), np.concatenate(cols), np.concatenate(vals))
-    return trip, B * R, np.concatenate(lows), np.concatenate(highs)
-
-
 def build_projection_qp(
     q_ref: FloatArray,
     q_lin: FloatArray,
@@ -224,28 +129,24 @@ def build_projection_qp(
     qd0: FloatArray | None = None,
     v_lim: FloatArray | None = None,
 ) -> ProjectionQP:
-    """The QP of the module docstring for plans ``q_ref`` ``(B, T, 7)`` linearised at ``q_lin``
+    r"""The QP of the module docstring for plans ``q_ref`` ``(B, T, 7)`` linearised at ``q_lin``
     (same shape), with the collision rows of ``pairs`` (``waypoint`` flat in ``B * T``; pairs on
-    a start waypoint are dropped, since the start cannot move). With ``settings.dynamics`` and the
-    periods ``dt`` ``(B,)``, also the velocity and acceleration rows of :func:`_dynamics_rows`
-    (``qd0`` ``(B, 7)`` the start velocities, ``v_lim`` ``(B, T)`` the norm bound per waypoint).
+    a start waypoint are dropped, since the start cannot move).
 
-    ``A`` is assembled once from index triplets (``[I_{n+m}; G, I_m; A_dyn, 0]``) and ``P`` from
-    the cached objective, so a build costs a fraction of the solve."""
+    With ``settings.dynamics`` and the periods ``dt`` ``(B,)``, also velocity and acceleration
+    rows: per joint and segment :math:`|q_{k+1} - q_k| \le \min(\dot q^{max}, v_k)\, dt`; per
+    segment the norm, linearised along the current segment direction :math:`u_k`,
+    :math:`u_k^T (q_{k+1} - q_k) \le v_k\, dt` (``v_k``: ``v_max``, or the smaller of ``v_lim``
+    ``(B, T)`` at its two ends); per joint the finite-difference accelerations of
+    :func:`~cadp_gym.safety.barriers.finite_differences` (and, with ``qd0`` ``(B, 7)`` the start
+    velocities, the start's :math:`((q_2 - q_0) / (2 dt) - \dot q_0) / dt`) within
+    :math:`\pm a_{max}`.
+
+    ``A`` (``[I_{n+m}; G, I_m; A_dyn, 0]``) and the bounds are written column by column by one
+    compiled pass (:func:`cadp_gym.safety._jit.projection_rows`), ``P`` is the cached objective:
+    a build costs a small fraction of the solve."""
     B, T, J = q_ref.shape
     n = B * T * J
-
-    lo = np.maximum(limits.q_min + limits.joint_margin + settings.joint_tolerance, q_lin - settings.trust_region)
-    hi = np.minimum(limits.q_max - limits.joint_margin - settings.joint_tolerance, q_lin + settings.trust_region)
-    empty = lo > hi  # the linearisation point is further than rho outside a limit: go to the limit
-    q_lo = limits.q_min + limits.joint_margin + settings.joint_tolerance
-    q_hi = limits.q_max - limits.joint_margin - settings.joint_tolerance
-    to_limit = np.clip(q_lin, q_lo, q_hi)
-    lo = np.where(empty, to_limit, lo)
-    hi = np.where(empty, to_limit, hi)
-    lo[:, 0] = q_ref[:, 0]
-    hi[:, 0] = q_ref[:, 0]
-
     keep = pairs.waypoint % T != 0
     wp, g, d = pairs.waypoint[keep], pairs.gradient[keep], pairs.distance[keep]
     m = wp.shape[0]
@@ -257,28 +158,32 @@ def build_projection_qp(
     P = sp.csc_matrix((P0.data, P0.indices, indptr), shape=(n + m, n + m))
     c = np.concatenate([-2.0 * settings.deviation_weight * q_ref.reshape(-1), np.full(m, settings.slack_penalty)])
 
-    eye = np.arange(n + m)
-    crow = n + m + np.arange(m)
-    r_parts = [eye, np.repeat(crow, J), crow]
-    c_parts = [eye, (wp[:, None] * J + np.arange(J)[None, :]).reshape(-1), n + np.arange(m)]
-    v_parts = [np.ones(n + m), g.reshape(-1), np.ones(m)]
-    l_parts = [lo.reshape(-1), np.zeros(m), lo_c]
-    u_parts = [hi.reshape(-1), np.full(2 * m, np.inf)]
-    n_rows = n + 2 * m
-    if settings.dynamics and dt is not None:
-        (dr, dc, dv), R, ld, ud = _dynamics_rows(q_lin, np.asarray(dt), limits, qd0, v_lim)
-        r_parts.append(dr + n_rows)
-        c_parts.append(dc)
-        v_parts.append(dv)
-        l_parts.append(ld)
-        u_parts.append(ud)
-        n_rows += R
-    A = sp.csc_matrix(
-        (np.concatenate(v_parts), (np.concatenate(r_parts), np.concatenate(c_parts))), shape=(n_rows, n + m)
+    dynamics = bool(settings.dynamics and dt is not None)
+    h = np.ones(B) if dt is None else np.array(np.broadcast_to(np.asarray(dt, np.float64).reshape(-1), (B,)))
+    if v_lim is None:
+        v_seg = np.full((B, max(T - 1, 0)), limits.v_max)
+    else:
+        v_seg = np.minimum(v_lim[:, :-1], v_lim[:, 1:])
+    c64 = np.ascontiguousarray
+    data, indices, a_ptr, l, u = projection_rows(
+        c64(q_ref, np.float64),
+        c64(q_lin, np.float64),
+        c64(wp, np.int64),
+        c64(g, np.float64).reshape(m, J),
+        c64(lo_c, np.float64),
+        limits.q_min + limits.joint_margin + settings.joint_tolerance,
+        limits.q_max - limits.joint_margin - settings.joint_tolerance,
+        float(settings.trust_region),
+        dynamics,
+        h,
+        c64(limits.qd_max, np.float64),
+        c64(v_seg, np.float64),
+        float(limits.a_max),
+        np.zeros((B, J)) if qd0 is None else c64(np.broadcast_to(qd0, (B, J)), np.float64),
+        qd0 is not None,
     )
-    return ProjectionQP(
-        P=P, c=c, A=A, l=np.concatenate(l_parts), u=np.concatenate(u_parts), shape=(B, T, J), n_collision=m
-    )
+    A = sp.csc_matrix((data, indices, a_ptr), shape=(len(l), n + m))
+    return ProjectionQP(P=P, c=c, A=A, l=l, u=u, shape=(B, T, J), n_collision=m)
 
 
 def osqp_settings(settings: ProjectionSettings) -> dict[str, Any]:
@@ -289,7 +194,8 @@ def osqp_settings(settings: ProjectionSettings) -> dict[str, Any]:
         "eps_rel": settings.osqp_eps,
         "max_iter": settings.osqp_max_iter,
         "rho": settings.osqp_rho,
-        "polishing": True,
+        "scaling": settings.osqp_scaling,
+        "polishing": settings.osqp_polishing,
         "warm_starting": True,
     }
 
@@ -381,6 +287,32 @@ def _compiled_osqp() -> Any:
 _EXT = _compiled_osqp()
 
 
+def _piqp(qp: ProjectionQP) -> _Solution:
+    """The slack QP solved by PIQP's sparse proximal interior-point method (Schwan et al., 2023).
+
+    OSQP's form ``l <= A x <= u`` becomes PIQP's: the first ``n + m`` rows of ``A`` are the
+    identity (module docstring), so they are the bounds ``x_l <= x <= x_u``; the rest are the
+    general rows ``h_l <= G x <= h_u`` (infinite bounds are PIQP's "no bound"), cut from the CSC
+    arrays without scipy's row slicing. An interior point converges in a few tens of iterations
+    whatever the multipliers, where ADMM takes thousands to raise the violated rows' to ``mu``."""
+    import piqp  # on first use (a dependency, but only this path needs it loaded)
+
+    k = qp.A.shape[1]  # n + m columns, and as many identity rows first
+    idx = qp.A.indices
+    keep = idx >= k
+    counts = np.diff(qp.A.indptr) - 1  # one identity entry per column
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(qp.A.indptr.dtype)
+    G = sp.csc_matrix((qp.A.data[keep], idx[keep] - k, indptr), shape=(qp.A.shape[0] - k, k))
+    # PIQP's binding takes writeable arrays only; P shares the cached objective's read-only ones
+    P = sp.csc_matrix((qp.P.data.copy(), qp.P.indices.copy(), qp.P.indptr.copy()), shape=qp.P.shape)
+    solver = piqp.SparseSolver()
+    solver.settings.verbose = False
+    solver.setup(P, qp.c, None, None, G, qp.l[k:], qp.u[k:], qp.l[:k], qp.u[:k])
+    status = solver.solve()
+    name = "solved" if status == piqp.PIQP_SOLVED else f"piqp: {status.name}"
+    return _Solution(name, np.array(solver.result.x), None)
+
+
 def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSettings) -> tuple[FloatArray, str]:
     r"""Solve with OSQP, warm-started at ``x0`` ``(B, T, 7)``: the waypoints (same shape) and
     OSQP's status text (``"solved"`` on success; anything else means the result is unusable).
@@ -391,10 +323,14 @@ def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSetti
     L1 slacks), which is checked from OSQP's duals. Only where it does not hold (the linearised safe
     set is out of reach within the trust region, or a multiplier reaches :math:`\mu`) is the slack
     QP solved. The slacks' large multipliers (:math:`\mu` on every violated row) are what makes
-    ADMM slow; the hard QP takes about a quarter of the iterations."""
+    ADMM slow; the hard QP takes about a quarter of the iterations. The slack QP goes to OSQP too,
+    or with ``settings.slack_solver="piqp"`` to PIQP's interior point (:func:`_piqp`): on 53 slack
+    QPs of the wrapper in the dynamic scene 2.2 ms against ADMM's 13.1 ms (means) and 19 iterations
+    against 1,475 (medians), the largest row violation 1e-11 against ADMM's 3e-4. PIQP's status reads
+    ``"solved"`` on success, ``"piqp: <its status>"`` otherwise."""
     n, m = int(np.prod(qp.shape)), qp.n_collision
     opts = osqp_settings(settings)
-    res = None
+    res: _Solution | None = None
     if settings.hard_first:
         P, c, A, lo, hi = _without_slacks(qp)
         hard = _osqp(P, c, A, lo, hi, x0.reshape(-1), **{**opts, "max_iter": settings.hard_iterations})
@@ -407,7 +343,9 @@ def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSetti
             and (m == 0 or float(np.max(-hard.y[n : n + m])) < settings.slack_penalty)
         ):
             res = hard
-    if res is None:
+    if res is None and settings.slack_solver == "piqp":
+        res = _piqp(qp)
+    elif res is None:
         res = _osqp(qp.P, qp.c, qp.A, qp.l, qp.u, np.concatenate([x0.reshape(-1), np.zeros(m)]), **opts)
     status = res.status
     if res.x is None or not np.all(np.isfinite(res.x)):

@@ -8,6 +8,7 @@ from safety_testlib import random_scene, random_trajectories
 
 from cadp_gym.robot import fr3
 from cadp_gym.safety import Barriers, ObstacleField, RobotModel, SafetyLimits, SpeedLimitZone, finite_differences
+from cadp_gym.safety.barriers import CollisionPairs
 from cadp_gym.safety.sequential import SequentialVerifier
 from cadp_gym.scene import Obstacle, Scene
 
@@ -180,3 +181,62 @@ def test_compiled_barrier_pass_equals_the_numpy_evaluation(model: RobotModel, st
         np.testing.assert_allclose(a.qdd, r.qdd, rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(a.tau, r.tau, rtol=1e-12, atol=1e-9)
         assert np.all(np.isinf(a.values["collision"][:, :start]))
+
+
+def _pair_table(p: CollisionPairs) -> dict[tuple[int, int, int], tuple[float, np.ndarray]]:
+    """CollisionPairs as {(waypoint, sphere, obstacle): (distance, gradient)}."""
+    return {
+        (int(w), int(s), int(o)): (float(d), g)
+        for w, s, o, d, g in zip(p.waypoint, p.sphere, p.obstacle, p.distance, p.gradient, strict=True)
+    }
+
+
+@pytest.mark.parametrize("per_waypoint", [1, 3, 8, 10**6])
+def test_compiled_collision_pairs_are_the_numpy_pairs(model: RobotModel, per_waypoint: int) -> None:
+    """The compiled near pairs against the numpy reference: the same (waypoint, sphere, obstacle)
+    set, distances and gradients, closest first within a waypoint; every shape, the table on and
+    off, moving and late obstacles, configurations near and in contact."""
+    rng = np.random.default_rng(per_waypoint % 97)
+    n_pairs = 0
+    for i in range(30):
+        obstacles = [*random_scene(rng, n=int(rng.integers(0, 7)), moving=bool(i % 2)).obstacles]
+        if i % 5 == 0 and obstacles:  # one appears later
+            o = obstacles[0]
+            obstacles[0] = Obstacle(o.type, o.pos, o.size, o.quat, o.velocity, appear_time=0.5)
+        scene = Scene(obstacles, table_height=0.0 if i % 4 else None)
+        bar = Barriers(model, ObstacleField(scene), SafetyLimits(check_table=bool(i % 3)))
+        q = random_trajectories(rng, 2, 8, 0.1).reshape(-1, 7)
+        t = rng.uniform(0, 1, len(q))
+        cutoff = float(rng.uniform(0.02, 0.3))
+        got = bar.collision_pairs(q, t, cutoff, per_waypoint)
+        ref = bar.collision_pairs_reference(q, t, cutoff, per_waypoint)
+        a, b = _pair_table(got), _pair_table(ref)
+        assert a.keys() == b.keys()
+        for k, (d, g) in a.items():
+            assert d == pytest.approx(b[k][0], abs=1e-12)
+            np.testing.assert_allclose(g, b[k][1], atol=1e-12)
+        assert np.all(got.distance < cutoff)
+        for w in np.unique(got.waypoint):  # closest first, at most per_waypoint of them
+            d = got.distance[got.waypoint == w]
+            assert len(d) <= per_waypoint and np.all(np.diff(d) >= 0)
+        n_pairs += len(a)
+    assert n_pairs > 50  # the scenes do come near
+
+
+def test_compiled_sdf_gradients_are_the_numpy_gradients_on_faces_axes_and_centres() -> None:
+    """The compiled local SDF gradient (in the pairs' linearisation) against
+    ``field._local_gradient`` where the subgradient is chosen: inside a box (the nearest face,
+    ties to the first axis), on a cylinder's and a capsule's axis, at a sphere's centre."""
+    from cadp_gym.safety._jit import _local_gradient
+    from cadp_gym.safety.field import _local_gradient as numpy_gradient
+
+    rng = np.random.default_rng(3)
+    pts = [rng.normal(0.0, 0.2, 3) for _ in range(200)]
+    pts += [np.zeros(3), np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.0, -0.02]), np.array([0.01, 0.01, 0.0])]
+    pts += [np.array([0.05, 0.05, 0.0]), np.array([0.1, 0.0, 0.0])]  # box: a tie of two faces
+    for kind in range(4):
+        size = np.array([0.1, 0.1, 0.1]) if kind == 0 else np.array([0.08, 0.12, 0.0])
+        for p in pts:
+            want = numpy_gradient(np.array([kind]), p[None], size[None])[0]
+            got = np.array(_local_gradient(kind, *p, *size))
+            np.testing.assert_allclose(got, want, atol=1e-12, err_msg=f"kind {kind} at {p}")

@@ -262,3 +262,29 @@ def test_the_compiled_solver_object_gives_the_interfaces_iterates(
     public = projection.solve_projection(qp, q, st)
     assert fast[1] == public[1] == "solved"
     np.testing.assert_array_equal(fast[0], public[0])
+
+
+@pytest.mark.parametrize("demand,penalty", [(2.0, 1000.0), (0.05, 1e-3), (0.05, 1000.0)])
+def test_piqp_solves_the_slack_qp_that_osqp_solves(demand: float, penalty: float) -> None:
+    """The slack QP through PIQP's interior point (``slack_solver="piqp"``) against OSQP's ADMM at
+    a tight tolerance: the same waypoints, and every row of ``l <= A x <= u`` held to PIQP's own
+    tolerance (ADMM's 1e-6 leaves 1e-6). Out of reach, below the penalty, and in reach with the
+    hard QP skipped."""
+    from cadp_gym.safety.projection import _piqp, solve_projection
+
+    admm = ProjectionSettings(dynamics=True, osqp_eps=1e-7, slack_penalty=penalty, hard_first=False)
+    ip = replace(admm, slack_solver="piqp")
+    qp, q = _one_pair_qp(demand, admm)
+    a, sa = solve_projection(qp, q, admm)
+    b, sb = solve_projection(qp, q, ip)
+    assert sa == sb == "solved"
+    np.testing.assert_allclose(b, a, atol=1e-4)
+    x = _piqp(qp).x
+    assert x is not None
+    Ax = qp.A @ x
+    assert np.all(Ax >= qp.l - 1e-7) and np.all(Ax <= qp.u + 1e-7)
+
+
+def test_the_slack_solver_is_checked() -> None:
+    with pytest.raises(ValueError, match="slack_solver"):
+        ProjectionSettings(slack_solver="cvxopt")  # type: ignore[arg-type]
