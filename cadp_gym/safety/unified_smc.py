@@ -85,20 +85,25 @@ class UnifiedSlidingMode:
         self.terms = RobotTerms()
         self.barriers: Barriers | None = None
         self.t0 = 0.0
+        self._key_time = 0.0  # the env time of key_barriers
         self.key_configurations: FloatArray | None = None  # (n, 7), see set_key_configurations
         self.key_barriers = np.zeros(0)  # (n,) their B_e at rest in the current scene
         self._V: deque[float] = deque(maxlen=window)
         self._B: deque[float] = deque(maxlen=window)
         self.reset()
 
-    def set_scene(self, barriers: Barriers | None, t0: float) -> None:
+    def set_scene(self, barriers: Barriers | None, t0: float, now: float | None = None) -> None:
         """The obstacles from now on (``t0``: the env time of the scene's ``t = 0``). The key
-        configurations' barriers are those at the scene's ``t = 0``: recomputed only for a new
-        scene (the wrapper passes the same one with a later ``t0`` while nothing moves)."""
+        configurations' barriers at rest are those at env time ``now`` (default ``t0``):
+        recomputed for a new scene, and for a moving one whenever ``now`` changes (the wrapper
+        passes the same scene at every decision while its obstacles move as observed)."""
         new_scene = barriers is not self.barriers
         self.barriers = barriers
         self.t0 = float(t0)
-        if new_scene:
+        at = self.t0 if now is None else float(now)
+        moved = barriers is not None and barriers.field.moving and at != self._key_time
+        if new_scene or moved:
+            self._key_time = at
             self._key_barriers()
 
     def set_key_configurations(self, q: ArrayLike | None) -> None:
@@ -116,7 +121,8 @@ class UnifiedSlidingMode:
     def _key_barriers(self) -> None:
         k = self.key_configurations
         zero = np.zeros(7)
-        self.key_barriers = np.zeros(0) if k is None else np.array([self._barrier(q, zero, self.t0)[0] for q in k])
+        at = self._key_time
+        self.key_barriers = np.zeros(0) if k is None else np.array([self._barrier(q, zero, at)[0] for q in k])
 
     def reset(self) -> None:
         self.beta = self.beta0

@@ -79,9 +79,14 @@ ControllerName = Literal["smc", "clf_cbf_qp", "nominal", "unified_smc"]
 _TYPES: tuple[ObstacleType, ...] = ("box", "sphere", "cylinder", "capsule")
 # The wrapper's projection QPs: velocity and acceleration rows (dynamics=True) keep the timing that
 # moving obstacles were checked at; a looser OSQP tolerance with a stiffer initial rho takes a
-# quarter of the default's ADMM iterations (975 -> 300 median, greedy agent, Cluttered). Accuracy
-# costs no safety here: every projected plan is verified densely before it is used.
-_PROJECTION = ProjectionSettings(dynamics=True, osqp_eps=1e-4, osqp_rho=1.0)
+# quarter of the default's ADMM iterations (975 -> 300 median, greedy agent, Cluttered), and 3
+# scaling iterations without polishing a fifth less time again (1.15 -> 0.96 ms a QP, 536 QPs of the
+# dynamic scene; the 99th percentile of the rows' violation 6e-5 against 4e-5, the largest 3e-4 as
+# before). Accuracy costs no safety here: every projected plan is verified densely before it is
+# used. The slack QPs go to PIQP's interior point (see ProjectionSettings.slack_solver).
+_PROJECTION = ProjectionSettings(
+    dynamics=True, osqp_eps=1e-4, osqp_rho=1.0, osqp_scaling=3, osqp_polishing=False, slack_solver="piqp"
+)
 _V_FLOOR = 1e-3  # rad/s: a planned speed limit the disturbance's kick has used up (the plans stop)
 
 
@@ -196,7 +201,11 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         u.controller = self.controller
         self._plan = np.zeros((0, 2, 7))  # committed waypoints after the reference state: (q, qd)
         self._verifier: BatchVerifier | None = None
-        self._scene_key: tuple[bytes, bytes] | None = None  # the observed obstacles the verifier holds
+        self._scene_key: tuple[bytes, bytes] | None = None  # the last observed obstacles (bytes)
+        # the observation the verifier's scene was built from, and its env time (the scene's t = 0)
+        self._scene_rows = np.zeros((0, 17))
+        self._scene_mask = np.zeros(0)
+        self._scene_time = 0.0
         self._limits: SafetyLimits | None = None
         self._keys: FloatArray | None = None  # (K, 7) key configurations, see set_key_configurations
         self._n_critical = 4
@@ -205,7 +214,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
 
     @property
     def verifier(self) -> BatchVerifier | None:
-        """The batch verifier of the current episode (its scene: the last observation's obstacles)."""
+        """The batch verifier of the current episode. Its scene holds the obstacles of the last
+        observation, posed at the env time of the observation it was built from; its ``t0`` is the
+        time since then (0 unless the obstacles have moved exactly as that observation predicted,
+        see :meth:`step`)."""
         return self._verifier
 
     def set_key_configurations(self, keys: KeyConfigurations | ArrayLike | None, n_critical: int = 4) -> None:
@@ -249,7 +261,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             if take is not None:
                 take(None)
             return
-        enc = encode_scene(self._keys, self._verifier.barriers, 0.0, self._n_critical)
+        enc = encode_scene(self._keys, self._verifier.barriers, self._verifier.t0, self._n_critical)
         self._critical = enc.critical
         self._critical_sdf = float(enc.sdf[enc.critical[0]])
         if take is not None:
@@ -294,7 +306,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._encode_keys()
         self._plan = np.zeros((0, 2, 7))
         self._obs = obs
-        self._scene_key = (np.asarray(obs["obstacles"]).tobytes(), np.asarray(obs["obstacle_mask"]).tobytes())
+        self._keep_scene_of(obs, u.time)
         info["cadp"] = self._cadp_info(False, 0.0, None, "not needed", 0.0, 0.0, float("nan"))
         return obs, info
 
@@ -306,11 +318,18 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if a.shape != shape:
             raise InvalidActionError(f"action must have shape {shape}, got {a.shape}")
         tic = time.perf_counter()
-        key = (np.asarray(self._obs["obstacles"]).tobytes(), np.asarray(self._obs["obstacle_mask"]).tobytes())
+        rows, mask = np.asarray(self._obs["obstacles"]), np.asarray(self._obs["obstacle_mask"])
+        key = (rows.tobytes(), mask.tobytes())
         if key != self._scene_key:  # a static scene is built once, not at every decision
-            self._verifier.update_scene(scene_from_observation(self._obs, self._table), t0=0.0)
-            self._scene_key = key
-            self._encode_keys()
+            if self._moved_as_predicted(rows, mask, u.time):
+                self._verifier.t0 = u.time - self._scene_time
+                self._scene_key = key
+                if self._keys is not None:
+                    self._encode_keys()  # where the obstacles are now
+            else:
+                self._verifier.update_scene(scene_from_observation(self._obs, self._table), t0=0.0)
+                self._keep_scene_of(self._obs, u.time)
+                self._encode_keys()
         q0, v0 = u.reference_state
         fallback: str | None = None
         status = "not needed"
@@ -335,6 +354,29 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
                     f"CADPSafetyWrapper: {fallback}; continuing the verified plan", RuntimeWarning, stacklevel=2
                 )
         return self._execute(u, a, q0, chosen, intervened, fallback, status, min_b, tic)
+
+    def _keep_scene_of(self, obs: dict[str, NDArray[Any]], t: float) -> None:
+        """Remember the observation the verifier's scene was built from, at env time ``t``."""
+        rows, mask = np.asarray(obs["obstacles"]), np.asarray(obs["obstacle_mask"])
+        self._scene_key = (rows.tobytes(), mask.tobytes())
+        self._scene_rows = np.array(rows, dtype=np.float64)
+        self._scene_mask = np.array(mask)
+        self._scene_time = float(t)
+
+    def _moved_as_predicted(self, rows: NDArray[Any], mask: NDArray[Any], t: float) -> bool:
+        r"""Whether the observed obstacles ``rows`` (masked by ``mask``) at env time ``t`` are those
+        of the verifier's scene, each where its constant velocity has taken it,
+        :math:`p = p_s + v (t - t_s)` within ``1e-9`` m, with the same shape, pose, size and
+        velocity otherwise. Then the scene still holds, evaluated from ``t0 = t - t_s``: a moving
+        scene is not rebuilt at every decision (a new, gone or turned obstacle rebuilds it)."""
+        if mask.shape != self._scene_mask.shape or not np.array_equal(mask, self._scene_mask):
+            return False
+        on = np.flatnonzero(mask)
+        now, then = np.asarray(rows, dtype=np.float64)[on], self._scene_rows[on]
+        if not (np.array_equal(now[:, :4], then[:, :4]) and np.array_equal(now[:, 7:], then[:, 7:])):
+            return False
+        predicted = then[:, 4:7] + then[:, 14:17] * (t - self._scene_time)
+        return bool(np.all(np.abs(now[:, 4:7] - predicted) <= 1e-9))
 
     def _decide(
         self, a: FloatArray, q0: FloatArray, v0: FloatArray
@@ -388,8 +430,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
     ) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """Commit ``chosen``, run the env's step along its first segment, report."""
         assert self._verifier is not None
-        if isinstance(self.controller, CLFCBFQP | UnifiedSlidingMode):
-            self.controller.set_scene(self._verifier.barriers, u.time)
+        if isinstance(self.controller, CLFCBFQP):
+            self.controller.set_scene(self._verifier.barriers, self._scene_time)
+        elif isinstance(self.controller, UnifiedSlidingMode):
+            self.controller.set_scene(self._verifier.barriers, self._scene_time, now=u.time)
         verification_ms = 1e3 * (time.perf_counter() - tic)
         q1, v1 = chosen[0]
         wanted = self._target(np.clip(np.nan_to_num(a), -1, 1), q0)[0] if np.all(np.isfinite(a)) else q1
@@ -534,13 +578,17 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         return self._verifier.verify(batch, self._dt / self._n, qd0=np.broadcast_to(v0, (len(plans), 7)))
 
     def _contact_scores(self, rep: VerificationReport) -> FloatArray:
-        """Per verified plan, how long it stays clear: the time (s) of its first predicted
-        collision (``inf`` if none), ``-inf`` if it breaks a joint, velocity or torque barrier
-        anywhere (such a plan is never a best effort)."""
-        coll = rep.barriers["collision"]  # (B, T)
+        """Per verified plan, how long it stays clear of contact: the time (s) of its first sample
+        whose sphere cover touches an obstacle (``sdf < 0``; the collision margin ``delta_safe``
+        already broken, which every best effort is, says nothing about how close contact is), or
+        deeper than the start sample if that is in contact already; the plan's whole span if none.
+        ``-inf`` if it breaks a joint, velocity or torque barrier anywhere (such a plan is never a
+        best effort)."""
+        sdf = rep.details.sdf  # (B, T), the cover's signed distance, before the margin
         other = np.min(np.stack([rep.barriers[n] for n in BARRIER_NAMES if n != "collision"]), axis=(0, 2))
-        hit = coll < 0
-        first = np.where(hit.any(axis=1), np.argmax(hit, axis=1) * self._dt / self._n, np.inf)
+        hit = sdf < np.minimum(sdf[:, :1], 0.0)
+        span = (sdf.shape[1] - 1) * self._dt / self._n
+        first = np.where(hit.any(axis=1), np.argmax(hit, axis=1) * self._dt / self._n, span)
         return np.where(other >= 0, first, -np.inf)
 
     def _project(
@@ -643,7 +691,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if bad.size == 0:
             return None
         k = int(bad[0])
-        _, g = self._verifier.barriers.collision_gradient(dense[k : k + 1], np.array([k * self._dt / self._n]))
+        t = self._verifier.t0 + k * self._dt / self._n  # the scene's time of sample k
+        _, g = self._verifier.barriers.collision_gradient(dense[k : k + 1], np.array([t]))
         norm = float(np.linalg.norm(g[0]))
         dirs = [g[0] / norm] if norm > 1e-9 else []
         J = tcp_jacobian(q0)  # (3, 7)

@@ -70,7 +70,7 @@ def test_key_configurations_are_encoded_and_the_critical_ones_reach_the_controll
         # (the paper's scalar law does not hold the arm: only the hand-over is checked here)
         info = env.step(np.zeros(7, dtype=np.float32))[-1]
         assert env.verifier is not None  # it holds the scene this decision was made in
-        enc = encode_scene(keys, env.verifier.barriers, 0.0, 3)
+        enc = encode_scene(keys, env.verifier.barriers, env.verifier.t0, 3)  # the scene now
         assert info["cadp"]["critical_keys"] == [int(i) for i in enc.critical]
         assert info["cadp"]["critical_key_sdf"] == pytest.approx(float(enc.sdf[enc.critical[0]]))
         crit = env.critical_key_configurations
@@ -154,6 +154,32 @@ def test_scene_from_observation_matches_the_env() -> None:
     assert len(scene) == len(u.scene)
     for a, b in zip(scene.obstacles, u.scene.obstacles, strict=True):
         assert a.type == b.type and np.allclose(a.pos, b.pos) and np.allclose(a.size, b.size)
+
+
+def test_a_moving_scene_is_kept_while_it_moves_as_observed_and_checks_as_if_rebuilt() -> None:
+    """Obstacles that move as their observed velocities predicted keep the verifier's scene (its
+    ``t0`` advances); the barriers it gives are those of the scene rebuilt from the observation. A
+    changed velocity rebuilds it."""
+    from cadp_gym.safety import BatchVerifier
+
+    env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"))
+    obs, _ = env.reset(seed=4)
+    built = env.verifier
+    assert built is not None and built.barriers.field.moving
+    agent = GreedyAgent()
+    for _ in range(3):
+        obs, *_ = env.step(agent.act(obs))
+    env.step(agent.act(obs))  # the decision that sees obs
+    v = env.verifier
+    assert v is not None and v.barriers is built.barriers and v.t0 > 0.0
+    fresh = BatchVerifier(scene_from_observation(obs, v.scene.table_height), v.limits, model=v.model, t0=0.0)
+    q0 = env.unwrapped.reference_state[0]
+    q = q0 + np.linspace(0.0, 0.3, 20)[:, None] * np.ones(7)
+    kept, rebuilt = v.verify(q, 0.05), fresh.verify(q, 0.05)
+    np.testing.assert_allclose(kept.barriers["collision"], rebuilt.barriers["collision"], atol=1e-12)
+    rows = np.array(obs["obstacles"])
+    rows[np.flatnonzero(obs["obstacle_mask"])[0], 14:17] += 0.1  # an obstacle turns
+    assert not env._moved_as_predicted(rows, np.asarray(obs["obstacle_mask"]), env.unwrapped.time)
 
 
 @pytest.mark.parametrize("controller", ["clf_cbf_qp", "nominal"])
