@@ -55,6 +55,29 @@ def _local_distance(kind: int, x: float, y: float, z: float, sx: float, sy: floa
     return math.sqrt(x * x + y * y + ez * ez) - sx
 
 
+@numba.njit(cache=True, inline="always")
+def _to_local(rot: FloatArray, k: int, qx: float, qy: float, qz: float) -> tuple[float, float, float]:
+    """``R_k^T q``: a world offset in obstacle ``k``'s axes (``rot`` columns = local axes)."""
+    return (
+        rot[k, 0, 0] * qx + rot[k, 1, 0] * qy + rot[k, 2, 0] * qz,
+        rot[k, 0, 1] * qx + rot[k, 1, 1] * qy + rot[k, 2, 1] * qz,
+        rot[k, 0, 2] * qx + rot[k, 1, 2] * qy + rot[k, 2, 2] * qz,
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def _sphere_centers(frames: FloatArray, n: int, link: NDArray[np.int64], local: FloatArray, out: FloatArray) -> None:
+    """``out[s] = T_{link[s]} (local[s], 1)`` for configuration ``n`` of ``frames``: the sphere
+    centres ``(S, 3)`` in the world."""
+    for s in range(link.shape[0]):
+        lk = link[s]
+        c0, c1, c2 = local[s, 0], local[s, 1], local[s, 2]
+        for i in range(3):
+            out[s, i] = (
+                frames[n, lk, i, 0] * c0 + frames[n, lk, i, 1] * c1 + frames[n, lk, i, 2] * c2 + frames[n, lk, i, 3]
+            )
+
+
 @numba.njit(cache=True, fastmath=False)
 def closest_pairs(
     centers: FloatArray,  # (N, S, 3)
@@ -97,9 +120,7 @@ def closest_pairs(
                 lb = bound[k] + r + best[n]
                 if lb > 0.0 and qx * qx + qy * qy + qz * qz >= lb * lb:
                     continue
-                x = rot[k, 0, 0] * qx + rot[k, 1, 0] * qy + rot[k, 2, 0] * qz  # R^T q
-                y = rot[k, 0, 1] * qx + rot[k, 1, 1] * qy + rot[k, 2, 1] * qz
-                z = rot[k, 0, 2] * qx + rot[k, 1, 2] * qy + rot[k, 2, 2] * qz
+                x, y, z = _to_local(rot, k, qx, qy, qz)
                 d = _local_distance(kinds[k], x, y, z, sizes[k, 0], sizes[k, 1], sizes[k, 2]) - r
                 if d < best[n]:
                     best[n], best_s[n], best_o[n] = d, s, k
@@ -203,13 +224,8 @@ def near_pairs(
     for n in range(N):
         t = times[n]
         nb = 0
+        _sphere_centers(frames, n, sphere_link, sphere_center, centers)
         for s in range(S):
-            lk = sphere_link[s]
-            c0, c1, c2 = sphere_center[s, 0], sphere_center[s, 1], sphere_center[s, 2]
-            for i in range(3):
-                centers[s, i] = (
-                    frames[n, lk, i, 0] * c0 + frames[n, lk, i, 1] * c1 + frames[n, lk, i, 2] * c2 + frames[n, lk, i, 3]
-                )
             px, py, pz = centers[s, 0], centers[s, 1], centers[s, 2]
             r = radii[s]
             for k in range(K + 1):  # the obstacles, then the table (the reference's column order)
@@ -223,9 +239,7 @@ def near_pairs(
                     lb = bound[k] + r + limit  # no nearer than the ball that holds the obstacle
                     if lb > 0.0 and qx * qx + qy * qy + qz * qz >= lb * lb:
                         continue
-                    x = rot[k, 0, 0] * qx + rot[k, 1, 0] * qy + rot[k, 2, 0] * qz  # R^T q
-                    y = rot[k, 0, 1] * qx + rot[k, 1, 1] * qy + rot[k, 2, 1] * qz
-                    z = rot[k, 0, 2] * qx + rot[k, 1, 2] * qy + rot[k, 2, 2] * qz
+                    x, y, z = _to_local(rot, k, qx, qy, qz)
                     d = _local_distance(kinds[k], x, y, z, sizes[k, 0], sizes[k, 1], sizes[k, 2]) - r
                     o = k
                 else:
@@ -250,9 +264,7 @@ def near_pairs(
                 qx = px - pos[o, 0] - t * vel[o, 0]
                 qy = py - pos[o, 1] - t * vel[o, 1]
                 qz = pz - pos[o, 2] - t * vel[o, 2]
-                x = rot[o, 0, 0] * qx + rot[o, 1, 0] * qy + rot[o, 2, 0] * qz
-                y = rot[o, 0, 1] * qx + rot[o, 1, 1] * qy + rot[o, 2, 1] * qz
-                z = rot[o, 0, 2] * qx + rot[o, 1, 2] * qy + rot[o, 2, 2] * qz
+                x, y, z = _to_local(rot, o, qx, qy, qz)
                 lx, ly, lz = _local_gradient(kinds[o], x, y, z, sizes[o, 0], sizes[o, 1], sizes[o, 2])
                 nx = rot[o, 0, 0] * lx + rot[o, 0, 1] * ly + rot[o, 0, 2] * lz  # R g
                 ny = rot[o, 1, 0] * lx + rot[o, 1, 1] * ly + rot[o, 1, 2] * lz
@@ -648,13 +660,7 @@ def barrier_pass(
     n_sph = sphere_link.shape[0]
     centers = np.empty((N, n_sph, 3))
     for n in range(N):
-        for s in range(n_sph):
-            lk = sphere_link[s]
-            c0, c1, c2 = sphere_center[s, 0], sphere_center[s, 1], sphere_center[s, 2]
-            for i in range(3):
-                centers[n, s, i] = (
-                    frames[n, lk, i, 0] * c0 + frames[n, lk, i, 1] * c1 + frames[n, lk, i, 2] * c2 + frames[n, lk, i, 3]
-                )
+        _sphere_centers(frames, n, sphere_link, sphere_center, centers[n])
     sdf, sph, obs = closest_pairs(
         centers, times, radii, table_spheres, table_height, kinds, pos, vel, rot, sizes, appear, bound
     )
