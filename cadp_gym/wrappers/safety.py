@@ -215,9 +215,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
     @property
     def verifier(self) -> BatchVerifier | None:
         """The batch verifier of the current episode. Its scene holds the obstacles of the last
-        observation, posed at the env time of the observation it was built from; its ``t0`` is the
-        time since then (0 unless the obstacles have moved exactly as that observation predicted,
-        see :meth:`step`)."""
+        observation, posed at the env time of the observation it was built from, and its ``t0`` is
+        the time since then: 0 after a rebuild; a moving scene is kept, its ``t0`` advanced, while
+        every observed obstacle is where its observed velocity predicted (within 1e-9 m)."""
         return self._verifier
 
     def set_key_configurations(self, keys: KeyConfigurations | ArrayLike | None, n_critical: int = 4) -> None:
