@@ -8,6 +8,11 @@ pair that attains it. A pair whose bounding balls are no nearer than the best pa
 skipped (its distance cannot be smaller), so most pairs cost one squared norm. Numpy needs one
 temporary array per operation over all ``N S K`` pairs, which is memory traffic this loop does not
 make.
+
+The other kernels follow the same pattern, each tested against the numpy code it stands for: the
+barrier pass, the DH chain and the inverse dynamics, the projection's near pairs with their
+gradients (:func:`near_pairs`) and its QP matrices (:func:`projection_rows`), the SMC tick, the
+Hermite samples and the wrapper's segment shaping and stops.
 """
 
 from __future__ import annotations
@@ -23,12 +28,12 @@ __all__ = [
     "closest_pairs",
     "hermite_batch",
     "link_frames_batch",
+    "near_pairs",
     "position_estimate",
     "projection_rows",
     "report_reductions",
     "rnea_batch",
     "shape_segments",
-    "near_pairs",
     "smc_tick",
     "stop_segments",
     "zone_speed_limit",
