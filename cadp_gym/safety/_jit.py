@@ -307,9 +307,9 @@ def projection_rows(
 ) -> tuple[FloatArray, NDArray[np.int32], NDArray[np.int32], FloatArray, FloatArray]:
     """``A`` as CSC arrays ``(data, indices, indptr)`` with the bounds ``l, u`` of
     :func:`cadp_gym.safety.projection.build_projection_qp`: the rows ``[I_{n+m}; G, I_m; A_dyn, 0]``
-    (identity, collision, then per plan the velocity, norm, acceleration, end and start rows of
-    ``_dynamics_rows``), written column by column in ascending row order, the explicit zeros of the
-    triplet assembly kept: the same canonical matrix (tested)."""
+    (identity, collision, then per plan the velocity, norm, acceleration, end and start rows that
+    its docstring states), written column by column in ascending row order, explicit zeros kept:
+    the canonical matrix of the blockwise assembly (tested against it)."""
     B, T, J = q_ref.shape
     n = B * T * J
     m = wp.shape[0]

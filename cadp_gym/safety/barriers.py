@@ -209,6 +209,7 @@ class Barriers:
         self.limits = limits
         self._pass_args: tuple[Any, ...] | None = None
         self._near_args: tuple[Any, ...] | None = None
+        self._field_cache: tuple[Any, ...] | None = None
         # evaluate finite waypoints by the compiled pass (False: the numpy reference)
         self.compiled = True
 
@@ -216,20 +217,20 @@ class Barriers:
         """The model, scene and limit arrays of :func:`~cadp_gym.safety._jit.barrier_pass` (built
         once: a Barriers' model, field and limits do not change)."""
         if self._pass_args is None:
-            m, f, lim = self.model, self.field, self.limits
-            h = f.table_height if (f.table_height is not None and lim.check_table) else math.nan
-            robot, limits = _robot_and_limit_args(m, lim)
-            field = (f.kinds, f.pos, f.vel, f.rot, f.sizes, f.appear, f.radius)
-            # fresh, writable, C-ordered copies of one dtype each: numba compiles one
-            # specialisation per combination of array layouts and flags
-            self._pass_args = (
-                *robot[:4],
-                float(h),
-                *(_plain(x) for x in field),
-                *robot[4:],
-                *limits,
-            )
+            robot, limits = _robot_and_limit_args(self.model, self.limits)
+            self._pass_args = (*robot[:4], *self._field_args(), *robot[4:], *limits)
         return self._pass_args
+
+    def _field_args(self) -> tuple[Any, ...]:
+        """The table height (``nan``: none, or not checked) and the obstacle field's arrays of the
+        compiled passes, as fresh, writable, C-ordered copies of one dtype each (numba compiles one
+        specialisation per combination of array layouts and flags); built once."""
+        if self._field_cache is None:
+            f, lim = self.field, self.limits
+            h = f.table_height if (f.table_height is not None and lim.check_table) else math.nan
+            field = (f.kinds, f.pos, f.vel, f.rot, f.sizes, f.appear, f.radius)
+            self._field_cache = (float(h), *(_plain(x) for x in field))
+        return self._field_cache
 
     # ------------------------------------------------------------------ distances
     def sphere_distances(self, centers: FloatArray, times: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -447,11 +448,9 @@ class Barriers:
         if not (self.compiled and np.all(np.isfinite(q))):
             return self.collision_pairs_reference(q, times, cutoff, per_waypoint)
         if self._near_args is None:
-            m, f, lim = self.model, self.field, self.limits
-            h = f.table_height if (f.table_height is not None and lim.check_table) else math.nan
-            robot, _ = _robot_and_limit_args(m, lim)
-            field = tuple(_plain(x) for x in (f.kinds, f.pos, f.vel, f.rot, f.sizes, f.appear, f.radius))
-            self._near_args = (*robot[:4], float(h), _plain(m.chain), *field, *robot[4:8])
+            robot, _ = _robot_and_limit_args(self.model, self.limits)
+            h, *field = self._field_args()
+            self._near_args = (*robot[:4], h, _plain(self.model.chain), *field, *robot[4:8])
         t = np.ascontiguousarray(np.broadcast_to(np.asarray(times, dtype=np.float64), (q.shape[0],)))
         wp, sphere, obstacle, dist, grad = near_pairs(
             np.ascontiguousarray(q), t, float(cutoff), int(per_waypoint), *self._near_args

@@ -314,8 +314,9 @@ def _piqp(qp: ProjectionQP) -> _Solution:
 
 
 def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSettings) -> tuple[FloatArray, str]:
-    r"""Solve with OSQP, warm-started at ``x0`` ``(B, T, 7)``: the waypoints (same shape) and
-    OSQP's status text (``"solved"`` on success; anything else means the result is unusable).
+    r"""Solve with OSQP (the slack QP optionally with PIQP, below), warm-started at ``x0``
+    ``(B, T, 7)``: the waypoints (same shape) and the solver's status text (``"solved"`` on
+    success; anything else means the result is unusable).
 
     With ``settings.hard_first`` (default) the QP without slacks is tried first, for at most
     ``hard_iterations`` ADMM iterations. Its solution is the slack QP's whenever it exists and every
@@ -343,10 +344,11 @@ def solve_projection(qp: ProjectionQP, x0: FloatArray, settings: ProjectionSetti
             and (m == 0 or float(np.max(-hard.y[n : n + m])) < settings.slack_penalty)
         ):
             res = hard
-    if res is None and settings.slack_solver == "piqp":
-        res = _piqp(qp)
-    elif res is None:
-        res = _osqp(qp.P, qp.c, qp.A, qp.l, qp.u, np.concatenate([x0.reshape(-1), np.zeros(m)]), **opts)
+    if res is None:
+        if settings.slack_solver == "piqp":
+            res = _piqp(qp)
+        else:
+            res = _osqp(qp.P, qp.c, qp.A, qp.l, qp.u, np.concatenate([x0.reshape(-1), np.zeros(m)]), **opts)
     status = res.status
     if res.x is None or not np.all(np.isfinite(res.x)):
         return x0.copy(), status if status != "solved" else "non-finite solution"

@@ -369,7 +369,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         :math:`p = p_s + v (t - t_s)` within ``1e-9`` m, with the same shape, pose, size and
         velocity otherwise. Then the scene still holds, evaluated from ``t0 = t - t_s``: a moving
         scene is not rebuilt at every decision (a new, gone or turned obstacle rebuilds it)."""
-        if mask.shape != self._scene_mask.shape or not np.array_equal(mask, self._scene_mask):
+        if not np.array_equal(mask, self._scene_mask):  # (a new shape is not equal either)
             return False
         on = np.flatnonzero(mask)
         now, then = np.asarray(rows, dtype=np.float64)[on], self._scene_rows[on]
