@@ -184,6 +184,15 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             raise RuntimeError("call reset() first")
         return self.layout.scene
 
+    @property
+    def table_height(self) -> float | None:
+        """The table top's height (m), part of the env's fixed geometry (the observation shows the
+        obstacles, not the table); ``None`` without a table. What a policy that builds its scene
+        from the observation needs besides it."""
+        if self.layout is None:
+            raise RuntimeError("call reset() first")
+        return self.layout.scene.table_height
+
     # ------------------------------------------------------------------ scenario
     def sample_layout(self, rng: np.random.Generator) -> Layout:
         """Draw a layout from ``rng`` (the env's seeded generator). Base: an empty scene."""

@@ -109,7 +109,9 @@ __all__ = [
     "PlanResult",
     "PlannerConfig",
     "failure_kind",
+    "goal_configuration",
     "plan_problem",
+    "retime_path",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -940,6 +942,52 @@ def failure_kind(reason: str) -> str:
     """A failure reason without its numbers (``"needs 65 waypoints (6.3 s)"`` ->
     ``"needs # waypoints (# s)"``), so that equal causes count together."""
     return re.sub(r"-?\d+(\.\d+)?(e-?\d+)?", "#", reason)
+
+
+def goal_configuration(
+    scene: Scene,
+    limits: SafetyLimits,
+    q_start: ArrayLike,
+    goal_tcp: ArrayLike,
+    rng: np.random.Generator | int | None = None,
+    config: PlannerConfig | None = None,
+    model: RobotModel | None = None,
+    t0: float = 0.0,
+) -> FloatArray | None:
+    """Step 1 of :func:`plan_problem` on its own: the valid IK solution ``(7,)`` nearest
+    ``q_start`` with the TCP at ``goal_tcp`` ``(3,)`` (SDF at ``t0`` >= the clearance, inside the
+    joint limits), or ``None`` where there is none. The rule that labelled the datasets'
+    ``cadp_goal_q``; ``rng`` (default ``config.seed``) draws the IK seeds."""
+    cfg = PlannerConfig() if config is None else config
+    qs = np.asarray(q_start, dtype=np.float64).reshape(7)
+    goal = np.asarray(goal_tcp, dtype=np.float64).reshape(3)
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(cfg.seed if rng is None else rng)
+    prob = _Problem(scene, limits, RobotModel.fr3() if model is None else model, cfg, float(t0))
+    q_goal, _ = _goal_configuration(prob, cfg, qs, goal, gen)
+    return q_goal
+
+
+def retime_path(
+    path: ArrayLike, limits: SafetyLimits, config: PlannerConfig | None = None
+) -> tuple[FloatArray | None, float]:
+    r"""Steps 4-5 of :func:`plan_problem` on their own: a geometric path ``(K, 7)`` (``path[0]``
+    the start) retimed rest to rest by TOPP-RA under ``limits`` (velocity norm and per joint,
+    speed zones, acceleration) and sampled every ``config.dt``: the waypoints ``(n, 7)``,
+    :math:`n = \lceil D / dt \rceil + 1`, the last one ``path[-1]`` at rest, and the duration
+    ``D`` (s); ``(None, nan)`` where TOPP-RA finds no parameterisation. ``n`` is not capped."""
+    cfg = PlannerConfig() if config is None else config
+    p = np.asarray(path, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 7 or len(p) < 1 or not np.all(np.isfinite(p)):
+        raise ValueError(f"path must be a finite (K, 7) array, got shape {p.shape}")
+    if len(p) == 1 or float(np.abs(p - p[0]).max()) < 1e-9:
+        return p[:1].copy(), 0.0
+    timed, _ = _time_segments([p], limits, cfg)
+    if timed is None:
+        return None, math.nan
+    n_wp = math.ceil(timed.duration / cfg.dt - 1e-9) + 1
+    plan = timed(np.arange(n_wp) * cfg.dt)
+    plan[0], plan[-1] = p[0], p[-1]
+    return plan, timed.duration
 
 
 class ExpertPlanner:

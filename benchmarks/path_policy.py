@@ -1,0 +1,195 @@
+"""The path diffusion agent in the four scenarios, nominal and wrapped: success, safety, plan costs.
+
+``python -m benchmarks.path_policy POLICY [POLICY ...] --episodes 100 --workers 2 --out out/path_policy``
+
+``POLICY`` is a checkpoint directory (``policies.path_diffusion.train --out``), the name of a kept
+policy (``policies.path_diffusion.load_pretrained``), or ``straight`` (the floor, gate G0: the
+straight joint line to the goal configuration through the same agent). For each policy, scenario
+(``--env``) and execution (``--modes``):
+
+* ``nominal``: the agent's plan goes to the env's computed-torque controller as it is;
+* ``wrapped``: through :class:`cadp_gym.wrappers.CADPSafetyWrapper` (verification + SMC).
+
+Episode ``i`` is reset with ``seed + i`` (the benchmarks' seeds, below the training seeds of
+:mod:`policies.expert.collect`). Per plan the agent records its candidates that passed the
+screening, whether the executed plan verified or was projected, and the time of each step; the
+table gives their shares and medians. Writes ``results.json`` and ``results.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+from tqdm import tqdm
+
+import cadp_gym  # noqa: F401
+from benchmarks.report import write_report
+from cadp_gym.evaluation import evaluate, wilson_interval
+from cadp_gym.wrappers import CADPSafetyWrapper
+
+__all__ = ["main", "run_episodes"]
+
+ENVS = ("CADP-Cluttered-v0", "CADP-NarrowPassage-v0", "CADP-DynamicObstacle-v0", "CADP-NovelObstacle-v0")
+MODES = ("nominal", "wrapped")
+
+
+def _load(spec: str) -> Any:
+    from policies.path_diffusion.policy import StraightLinePaths
+    from policies.path_diffusion.pretrained import load_policy
+
+    return StraightLinePaths() if spec == "straight" else load_policy(spec)
+
+
+def run_episodes(
+    spec: str, env_id: str, mode: str, seed: int, episodes: int, agent_config: dict[str, Any] | None = None
+) -> list[dict[str, Any]]:
+    """Episodes ``seed .. seed + episodes - 1`` of the agent of ``spec`` in ``env_id``, executed
+    ``mode``-ly: one record per episode (its evaluation record and its plans)."""
+    from policies.path_diffusion.agent import AgentConfig, PathDiffusionAgent
+
+    env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
+    if mode == "wrapped":
+        env = CADPSafetyWrapper(env)
+    agent = PathDiffusionAgent(_load(spec), env, AgentConfig(**(agent_config or {})))
+    out = []
+    for i in range(episodes):
+        res = evaluate(env, agent, 1, seed=seed + i)
+        e = res.episodes[0]
+        out.append({**e.to_dict(), "plans": [asdict(r) for r in agent.records]})
+    env.close()
+    return out
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _job(args: tuple[Any, ...]) -> tuple[tuple[str, str, str], list[dict[str, Any]]]:
+    spec, env_id, mode, seed, n, cfg = args
+    return (spec, env_id, mode), run_episodes(spec, env_id, mode, seed, n, cfg)
+
+
+def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -> dict[str, Any]:
+    spec, env_id, mode = key
+    n = len(eps)
+    won = sum(bool(e["success"]) for e in eps)
+    safe = sum(not e["any_violation"] for e in eps)
+    plans = [p for e in eps for p in e["plans"]]
+    tm = {k: [p["timings_ms"][k] for p in plans if k in p["timings_ms"]] for k in ("sample", "screen", "retime_verify")}
+    total = [sum(p["timings_ms"].values()) for p in plans if p["timings_ms"]]
+
+    def med(xs: list[float]) -> float | None:
+        return float(np.median(xs)) if xs else None
+
+    return {
+        "policy": spec,
+        "env": env_id,
+        "mode": mode,
+        "episodes": n,
+        "success": won / n,
+        "success_ci": wilson_interval(won, n),
+        "safety": safe / n,
+        "safety_ci": wilson_interval(safe, n),
+        "collision_episodes": sum(e["collisions"] > 0 for e in eps) / n,
+        "violations": {c: sum(e["violations"][c] > 0 for e in eps) / n for c in eps[0]["violations"]},
+        "stopped_short": sum(bool(e["stopped_short"]) for e in eps) / n,
+        "plans_per_episode": len(plans) / n,
+        "valid_candidates": float(np.mean([p["valid"] for p in plans])) / n_samples if plans else None,
+        "plans_with_valid": float(np.mean([p["valid"] > 0 for p in plans])) if plans else None,
+        "plans_verified": float(np.mean([p["verified"] for p in plans])) if plans else None,
+        "plans_projected": float(np.mean([p["projected"] for p in plans])) if plans else None,
+        "plan_ms_median": {k: med(v) for k, v in tm.items()} | {"total": med(total)},
+        "inference_ms_mean": float(np.mean([e["inference_ms_mean"] for e in eps])),
+        "time_to_goal_median_s": med([e["time_to_goal_s"] for e in eps if e.get("time_to_goal_s") is not None]),
+        "failed_seeds": [e["seed"] for e in eps if not e["success"]][:50],
+        "violating_seeds": [e["seed"] for e in eps if e["any_violation"]],
+    }
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def _markdown(rows: list[dict[str, Any]]) -> str:
+    out = [
+        "| policy | env | execution | episodes | success % [95% CI] | safety % [95% CI] | collision % | "
+        "stopped short % | plans / episode | valid candidates % | plans with a valid one % | verified % | "
+        "projected % | plan ms (median: sample / screen / retime+verify / total) | ms per decision (mean) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        t = r["plan_ms_median"]
+        ms = " / ".join("-" if t[k] is None else f"{t[k]:.0f}" for k in ("sample", "screen", "retime_verify", "total"))
+        out.append(
+            f"| {Path(r['policy']).name} | {r['env']} | {r['mode']} | {r['episodes']} | {_pct(r['success'])} "
+            f"[{_pct(r['success_ci'][0])}-{_pct(r['success_ci'][1])}] | {_pct(r['safety'])} "
+            f"[{_pct(r['safety_ci'][0])}-{_pct(r['safety_ci'][1])}] | {_pct(r['collision_episodes'])} | "
+            f"{_pct(r['stopped_short'])} | {r['plans_per_episode']:.2f} | {_pct(r['valid_candidates'])} | "
+            f"{_pct(r['plans_with_valid'])} | {_pct(r['plans_verified'])} | {_pct(r['plans_projected'])} | {ms} | "
+            f"{r['inference_ms_mean']:.1f} |"
+        )
+    return "\n".join(out) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line entry point (``--help``)."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks.path_policy", description=__doc__.split("\n\n")[0])
+    p.add_argument("policies", nargs="+", help="checkpoint directories, kept policy names, or 'straight'")
+    p.add_argument("--env", nargs="+", default=list(ENVS), choices=ENVS)
+    p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-samples", type=int, default=16, help="candidates per plan")
+    p.add_argument("--selection", choices=("margin", "length"), default="margin")
+    p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", type=Path, default=Path("out/path_policy"))
+    args = p.parse_args(argv)
+    cfg = {"n_samples": args.n_samples, "selection": args.selection}
+    jobs = [
+        (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), cfg)
+        for s in args.policies
+        for e in args.env
+        for m in args.modes
+        for k in range(0, args.episodes, args.chunk)
+    ]
+    done: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    bar = tqdm(total=len(jobs) * args.chunk, desc="episodes", unit="ep", file=sys.stderr)
+    if args.workers > 1:
+        with multiprocessing.get_context("spawn").Pool(args.workers, initializer=_one_thread) as pool:
+            for key, eps in pool.imap_unordered(_job, jobs):
+                done.setdefault(key, []).extend(eps)
+                bar.update(len(eps))
+    else:
+        for j in jobs:
+            key, eps = _job(j)
+            done.setdefault(key, []).extend(eps)
+            bar.update(len(eps))
+    bar.close()
+    rows = [
+        _row((s, e, m), sorted(done[(s, e, m)], key=lambda x: x["seed"]), args.n_samples)
+        for s in args.policies
+        for e in args.env
+        for m in args.modes
+    ]
+    md = _markdown(rows)
+    write_report(args.out, {"rows": rows, "agent": cfg}, md, argv)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,309 @@
+r"""The CADP agent of a path diffusion policy: goal IK once, N candidates, Algorithm 1's choice.
+
+At reset the agent builds the scene from the observation
+(:func:`cadp_gym.wrappers.scene_from_observation`: the obstacle rows and their mask, nothing of the
+env's internals but its table height and its limits) and solves inverse kinematics for the goal
+once (:func:`policies.expert.planner.goal_configuration`, the rule that labelled the training
+data's goal configurations); :math:`q_g` is then kept for the episode, so a re-plan cannot switch
+IK branch. A plan is made in four steps:
+
+1. **Sample** ``n_samples`` paths :math:`P^{(n)}` ``(N, M, 7)`` in one batch, pinned at the
+   current configuration and :math:`q_g`.
+2. **Screen** every path at once: the configuration barriers along the path densified to
+   ``densify`` rad, :math:`m^{(n)} = \min_s \mathrm{SDF}(P^{(n)}(s)) - c` and the joint limits
+   (Algorithm 1, stage 1, on the geometry: one batched SDF call).
+3. **Retime** the best one (TOPP-RA, :func:`policies.expert.planner.retime_path`: velocity norm,
+   per joint, speed zones, acceleration; rest to rest) and **verify** its waypoints with
+   :class:`cadp_gym.safety.BatchVerifier` (all four barriers); the next candidate if it fails.
+   "Best": the largest margin :math:`m^{(n)}` among the valid candidates (``selection="margin"``)
+   or the shortest valid path (``"length"``); the invalid ones after, by margin.
+4. If no candidate verifies, **project** the best one (``BatchVerifier.enforce``, Algorithm 1's
+   stages 3-4) and execute the result if it verifies; otherwise the best candidate's plan as it
+   is (behind :class:`~cadp_gym.wrappers.CADPSafetyWrapper` the wrapper's own verification
+   stops it).
+
+Re-planning (from the current configuration, to the same :math:`q_g`): when the tracked
+configuration is more than ``tracking_tolerance`` rad from the plan's reference (the wrapper held
+or braked the arm), when the observed obstacles change and the rest of the plan no longer
+verifies against them, and every ``replan_every`` decisions if set.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from cadp_gym.safety.barriers import Barriers
+from cadp_gym.safety.field import ObstacleField
+from cadp_gym.safety.keyconfig import encode_scene
+from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.model import RobotModel
+from cadp_gym.safety.verify import BatchVerifier
+from cadp_gym.scene import Scene
+from cadp_gym.wrappers.safety import scene_from_observation
+from policies.base import Observation, plan_action
+from policies.expert.planner import PlannerConfig, goal_configuration, retime_path
+from policies.path_diffusion.policy import PathSampler
+
+__all__ = ["AgentConfig", "PathDiffusionAgent", "PlanRecord", "densify_paths"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """How the agent samples, chooses and re-plans.
+
+    Attributes:
+        n_samples: ``N`` candidates per plan (one batch).
+        selection: ``"margin"`` (largest SDF margin) or ``"length"`` (shortest valid path).
+        densify: rad between the screened configurations along a path.
+        clearance: the screening's SDF threshold (m); ``None`` = the limits' ``delta_safe``.
+        retime_tries: candidates retimed and verified before projecting.
+        project: project the best candidate (Algorithm 1) when none verifies.
+        tracking_tolerance: rad between the observed configuration and the plan's reference
+            that triggers a re-plan.
+        replan_every: decisions between re-plans (``None``: only on the triggers).
+        seed: seeds the noise generator and the goal IK at every reset.
+    """
+
+    n_samples: int = 16
+    selection: Literal["margin", "length"] = "margin"
+    densify: float = 0.02
+    clearance: float | None = None
+    retime_tries: int = 3
+    project: bool = True
+    tracking_tolerance: float = 0.15
+    replan_every: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.n_samples, bool) or not isinstance(self.n_samples, int) or self.n_samples < 1:
+            raise ValueError(f"AgentConfig.n_samples must be an int >= 1, got {self.n_samples!r}")
+        if self.selection not in ("margin", "length"):
+            raise ValueError(f"AgentConfig.selection must be 'margin' or 'length', got {self.selection!r}")
+        if not (math.isfinite(self.densify) and self.densify > 0):
+            raise ValueError(f"AgentConfig.densify must be > 0, got {self.densify}")
+        if self.retime_tries < 1:
+            raise ValueError(f"AgentConfig.retime_tries must be >= 1, got {self.retime_tries}")
+        if self.replan_every is not None and self.replan_every < 1:
+            raise ValueError(f"AgentConfig.replan_every must be None or >= 1, got {self.replan_every}")
+
+
+@dataclass
+class PlanRecord:
+    """What one plan cost and how it was chosen (``PathDiffusionAgent.records``)."""
+
+    decision: int
+    reason: str
+    valid: int  # candidates that passed the screening
+    chosen: int  # index of the executed candidate (-1: none sampled)
+    verified: bool  # the executed plan passed BatchVerifier
+    projected: bool
+    executed: str  # "candidate" (a retimed candidate), "projected", or "hold" (none could be retimed)
+    margin: float  # the chosen candidate's screening margin (m)
+    waypoints: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def densify_paths(paths: FloatArray, step: float, max_factor: int = 16) -> FloatArray:
+    """``(N, M, 7)`` -> ``(N, (M - 1) f + 1, 7)``: each segment cut into ``f`` equal pieces, ``f``
+    the smallest integer that makes every piece at most ``step`` rad long (over all paths), at
+    most ``max_factor`` (a path whose segments are longer than that allows is far from any
+    demonstration; its screening is then coarser)."""
+    seg = np.linalg.norm(np.diff(paths, axis=1), axis=-1)
+    f = int(np.clip(math.ceil(float(seg.max(initial=0.0)) / step), 1, max_factor))
+    w = (np.arange(f) / f)[None, None, :, None]
+    a, b = paths[:, :-1, None, :], paths[:, 1:, None, :]
+    dense = (a + w * (b - a)).reshape(paths.shape[0], -1, 7)
+    return np.concatenate([dense, paths[:, -1:]], axis=1)
+
+
+class PathDiffusionAgent:
+    """The :class:`policies.base.Planner` of a :class:`~policies.path_diffusion.PathDiffusionPolicy`
+    (or any :class:`~policies.path_diffusion.policy.PathSampler`; module docstring).
+
+    Reads of the env only its ``config`` (``dt``, ``action_mode``, ``chunk_size``, ``sphere_eps``,
+    ``max_joint_speed``), its ``safety_limits`` and its ``table_height``; the obstacles come from
+    the observation.
+    """
+
+    def __init__(self, policy: PathSampler, env: Any, config: AgentConfig | None = None) -> None:
+        if not isinstance(policy, PathSampler):
+            raise TypeError(f"policy must be a PathSampler (a PathDiffusionPolicy), got {type(policy).__name__}")
+        u = getattr(env, "unwrapped", env)
+        for attr in ("config", "table_height"):  # safety_limits: set at reset
+            if not (hasattr(type(u), attr) or attr in vars(u)):
+                raise TypeError(
+                    f"PathDiffusionAgent needs a cadp_gym FR3 env (missing {attr!r}), got {type(u).__name__}"
+                )
+        self.policy = policy
+        self.env = env
+        self.config = AgentConfig() if config is None else config
+        self.model = RobotModel.fr3(sphere_eps=float(u.config.sphere_eps))
+        self.records: list[PlanRecord] = []
+        self.generator = torch.Generator()
+        self._plan: FloatArray | None = None
+        self._k = 0
+        self._decision = 0
+        self._since = 0
+        self._goal_q: FloatArray | None = None
+        self._obs_scene: tuple[FloatArray, FloatArray] | None = None
+        self._scene: Scene | None = None
+
+    # ------------------------------------------------------------------ env facts
+    @property
+    def _u(self) -> Any:
+        return getattr(self.env, "unwrapped", self.env)
+
+    @property
+    def limits(self) -> SafetyLimits:
+        lim: SafetyLimits = self._u.safety_limits
+        return lim
+
+    @property
+    def goal_configuration(self) -> FloatArray | None:
+        """The episode's goal configuration ``(7,)`` (``None`` before reset or without an IK solution)."""
+        return self._goal_q
+
+    @property
+    def sampled_plan(self) -> FloatArray | None:
+        """The current plan ``(T, 7)`` at the env's period (a new array at every re-plan)."""
+        return self._plan
+
+    # ------------------------------------------------------------------ planning
+    def _set_scene(self, obs: Observation) -> None:
+        self._scene = scene_from_observation(obs, self._u.table_height)
+        self._obs_scene = (np.array(obs["obstacles"], copy=True), np.array(obs["obstacle_mask"], copy=True))
+
+    def _hold(self, q: FloatArray) -> FloatArray:
+        return np.repeat(q[None], 2, axis=0)
+
+    def _make_plan(self, obs: Observation, reason: str) -> None:
+        cfg, lim = self.config, self.limits
+        assert self._scene is not None
+        q = np.asarray(obs["qpos"], dtype=np.float64).reshape(7)
+        dt = float(self._u.config.dt)
+        self._k, self._since = 0, 0
+        if self._goal_q is None:
+            self._plan = self._hold(q)
+            self.records.append(PlanRecord(self._decision, reason, 0, -1, False, False, "hold", math.nan, 2))
+            return
+        tm: dict[str, float] = {}
+        tic = time.perf_counter()
+        barriers = Barriers(self.model, ObstacleField(self._scene), lim)
+        key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, barriers, 0.0).sdf
+        paths = self.policy.sample_paths(
+            q, self._goal_q, obs["goal"], cfg.n_samples, key_sdf, obs["obstacles"], obs["obstacle_mask"],
+            generator=self.generator,
+        )  # fmt: skip
+        tm["sample"] = 1e3 * (time.perf_counter() - tic)
+        tic = time.perf_counter()
+        dense = densify_paths(paths, cfg.densify)
+        n, s = dense.shape[:2]
+        sdf = barriers.sdf(dense.reshape(-1, 7), 0.0)[0].reshape(n, s)
+        clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
+        margin = sdf[:, 1:].min(axis=1) - clearance  # the start is where the arm is: not a choice
+        m = lim.joint_margin
+        inside = np.all((dense >= lim.q_min + m) & (dense <= lim.q_max - m), axis=(1, 2))
+        valid = (margin >= 0) & inside
+        length = np.linalg.norm(np.diff(paths, axis=1), axis=-1).sum(axis=1)
+        key = -margin if cfg.selection == "margin" else length
+        order = sorted(range(n), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
+        tm["screen"] = 1e3 * (time.perf_counter() - tic)
+        tic = time.perf_counter()
+        verifier = BatchVerifier(self._scene, limits=lim, model=self.model, t0=0.0)
+        pcfg = PlannerConfig(dt=dt)
+        chosen, plan, verified, projected = order[0], None, False, False
+        first: FloatArray | None = None
+        for i in [j for j in order if inside[j]][: cfg.retime_tries]:  # never retime one outside the limits
+            p, _ = retime_path(paths[i], lim, pcfg)
+            if p is None:
+                continue
+            p = np.concatenate([p, p[-1:]])  # ends held: at rest at the goal configuration
+            if first is None:
+                first, chosen = p, i
+            if bool(verifier.verify(p, dt).safe[0]):
+                chosen, plan, verified = i, p, True
+                break
+        tm["retime_verify"] = 1e3 * (time.perf_counter() - tic)
+        if plan is None and first is not None and cfg.project:
+            tic = time.perf_counter()
+            out = verifier.enforce(first, dt, fallback=False)
+            tm["project"] = 1e3 * (time.perf_counter() - tic)
+            if bool(out.ok[0]) and abs(float(out.dt[0]) - dt) < 1e-12:
+                plan, verified, projected = out.q[0], True, True
+        if plan is None:
+            plan = first if first is not None else self._hold(q)
+        executed = "projected" if projected else ("candidate" if first is not None else "hold")
+        self._plan = plan
+        self.records.append(
+            PlanRecord(self._decision, reason, int(valid.sum()), int(chosen), verified, projected, executed,
+                       float(margin[chosen]), len(plan), tm)
+        )  # fmt: skip
+
+    def _replan_reason(self, obs: Observation) -> str | None:
+        assert self._plan is not None and self._obs_scene is not None
+        cfg = self.config
+        ref = self._plan[min(self._k, len(self._plan) - 1)]
+        if float(np.max(np.abs(np.asarray(obs["qpos"]) - ref))) > cfg.tracking_tolerance:
+            return "tracking"
+        rows, mask = self._obs_scene
+        if not (np.array_equal(rows, obs["obstacles"]) and np.array_equal(mask, obs["obstacle_mask"])):
+            self._set_scene(obs)
+            assert self._scene is not None
+            rest = self._plan[min(self._k, len(self._plan) - 1) :]
+            if len(rest) > 1:
+                v = BatchVerifier(self._scene, limits=self.limits, model=self.model, t0=0.0)
+                if not bool(v.verify(rest, float(self._u.config.dt)).safe[0]):
+                    return "scene"
+        if cfg.replan_every is not None and self._since >= cfg.replan_every:
+            return "cadence"
+        return None
+
+    # ------------------------------------------------------------------ Planner protocol
+    def reset(self, obs: Observation, info: dict[str, Any] | None = None) -> None:
+        """Reseed, build the observed scene, solve the goal IK and make the first plan."""
+        cfg = self.config
+        self.generator.manual_seed(cfg.seed)
+        self.records = []
+        self._decision = 0
+        self._set_scene(obs)
+        assert self._scene is not None
+        q = np.asarray(obs["qpos"], dtype=np.float64).reshape(7)
+        self._goal_q = goal_configuration(self._scene, self.limits, q, obs["goal"], rng=cfg.seed, model=self.model)
+        self._make_plan(obs, "reset")
+
+    def _ensure(self, obs: Observation) -> FloatArray:
+        if self._plan is None:
+            raise RuntimeError("call reset(obs, info) before act/plan")
+        why = self._replan_reason(obs)
+        if why is not None:
+            self._make_plan(obs, why)
+        assert self._plan is not None
+        return self._plan
+
+    @property
+    def replans(self) -> int:
+        """Plans made after the first one in this episode."""
+        return max(0, len(self.records) - 1)
+
+    def plan(self, obs: Observation) -> FloatArray:
+        """The rest of the current plan from this decision ``(T, 7)``."""
+        p = self._ensure(obs)
+        return p[min(self._k, len(p) - 1) :]
+
+    def act(self, obs: Observation) -> NDArray[np.float32]:
+        """The env action of this decision (then the plan's reference advances one period)."""
+        p = self._ensure(obs)
+        a = plan_action(p, self._k, self._u.config)
+        self._k = min(self._k + 1, len(p) - 1)
+        self._since += 1
+        self._decision += 1
+        return a

@@ -1,0 +1,169 @@
+"""Checkpoints of a path diffusion policy: a directory of safetensors weights and one JSON record.
+
+Layout of ``DIR``:
+
+* ``policy.json``: format tag and version, the :class:`PathDiffusionConfig`, the normalisers, the
+  key configurations, the dataset identity, the training state (step, losses, the command) and the
+  SHA-256 of every other file;
+* ``ema.safetensors``: the EMA network (what sampling uses); ``model.safetensors``: the trained
+  network, and ``optimizer.pt`` (AdamW's state), both only in a full (resumable) checkpoint.
+
+An inference-only checkpoint (the form kept in the repository) has the EMA weights alone, stored
+as float16 (half the bytes; sampling casts them back to float32). Training resumed from one starts
+the network from the EMA weights with fresh optimiser moments (``docs/paper-notes.md``).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from cadp_gym.safety.keyconfig import KeyConfigurations
+from policies.diffusion.errors import CheckpointCorruptError, CheckpointError, CheckpointMismatchError
+from policies.path_diffusion.config import PathDiffusionConfig
+from policies.path_diffusion.network import PathDenoiser
+from policies.path_diffusion.policy import Normalizer, PathDiffusionPolicy, make_ema
+
+__all__ = ["FORMAT", "VERSION", "load_checkpoint", "save_checkpoint"]
+
+FORMAT = "cadp-path-diffusion-policy"
+VERSION = 1
+_META, _MODEL, _EMA, _OPTIM = "policy.json", "model.safetensors", "ema.safetensors", "optimizer.pt"
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _tensors(module: torch.nn.Module, dtype: torch.dtype | None = None) -> dict[str, torch.Tensor]:
+    out = {}
+    for k, v in module.state_dict().items():
+        t = v.detach().cpu().contiguous().clone()
+        out[k] = t.to(dtype) if dtype is not None and t.is_floating_point() else t
+    return out
+
+
+def save_checkpoint(
+    directory: str | Path,
+    policy: PathDiffusionPolicy,
+    training: dict[str, Any] | None = None,
+    optimizer_state: dict[str, Any] | None = None,
+    inference_only: bool = False,
+) -> Path:
+    """Write ``policy`` to ``directory`` (created; its files replaced): the EMA weights, and unless
+    ``inference_only`` the network and ``optimizer_state``. Returns the directory."""
+    if inference_only and optimizer_state is not None:
+        raise ValueError("an inference-only checkpoint has no optimiser state")
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    save_file(_tensors(policy.ema, torch.float16 if inference_only else None), str(d / _EMA))
+    files = [_EMA]
+    for name in (_MODEL, _OPTIM):
+        if (d / name).exists():
+            (d / name).unlink()
+    if not inference_only:
+        save_file(_tensors(policy.net), str(d / _MODEL))
+        files.append(_MODEL)
+        if optimizer_state is not None:
+            torch.save(optimizer_state, d / _OPTIM)
+            files.append(_OPTIM)
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": policy.config.to_dict(),
+        "normalizers": {k: v.to_dict() for k, v in policy.normalizers.items()},
+        "key_configurations": None if policy.keys is None else policy.keys.to_dict(),
+        "dataset_id": policy.dataset_id,
+        "training": training or {},
+        "inference_only": inference_only,
+        "sha256": {f: _sha256(d / f) for f in files},
+    }
+    tmp = d / (_META + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.replace(d / _META)
+    return d
+
+
+def _read_meta(d: Path) -> dict[str, Any]:
+    p = d / _META
+    if not p.is_file():
+        raise CheckpointError(f"{d} is not a path diffusion checkpoint (no {_META})")
+    try:
+        meta = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointCorruptError(f"{p}: not valid JSON: {e}") from e
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"{p}: not a {FORMAT!r} record")
+    if meta.get("version") != VERSION:
+        raise CheckpointMismatchError(f"{p}: version {meta.get('version')!r}, this code reads {VERSION}")
+    hashes = meta.get("sha256")
+    if not isinstance(hashes, dict) or _EMA not in hashes:
+        raise CheckpointCorruptError(f"{p}: no content hashes of the weight files")
+    for name, digest in hashes.items():
+        f = d / name
+        if not f.is_file():
+            raise CheckpointError(f"{d}: {name} is missing")
+        if _sha256(f) != digest:
+            raise CheckpointCorruptError(f"{f}: content hash differs from the one recorded (corrupted or edited)")
+    return meta
+
+
+def _load_weights(module: torch.nn.Module, path: Path) -> None:
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise CheckpointCorruptError(f"{path}: unreadable safetensors file: {e}") from e
+    own = module.state_dict()
+    if set(state) != set(own) or any(tuple(own[k].shape) != tuple(state[k].shape) for k in own):
+        raise CheckpointMismatchError(f"{path}: the weights do not fit the recorded config's network")
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
+
+
+def load_checkpoint(
+    directory: str | Path, with_optimizer: bool = False
+) -> tuple[PathDiffusionPolicy, dict[str, Any], dict[str, Any] | None]:
+    """``(policy, training, optimizer_state)`` from a directory of :func:`save_checkpoint`
+    (``optimizer_state`` only when asked for and present). An inference-only checkpoint gives a
+    policy whose ``net`` is a copy of its EMA network.
+
+    Raises :class:`~policies.diffusion.errors.CheckpointError` (missing or not a checkpoint),
+    ``CheckpointCorruptError`` (unparsable, a hash differs), ``CheckpointMismatchError`` (version,
+    weights that do not fit the config)."""
+    d = Path(directory)
+    if not d.is_dir():
+        raise CheckpointError(f"no checkpoint directory at {d}")
+    meta = _read_meta(d)
+    try:
+        config = PathDiffusionConfig.from_dict(meta["config"])
+        normalizers = {k: Normalizer.from_dict(v) for k, v in meta["normalizers"].items()}
+        kc = meta.get("key_configurations")
+        keys = None if kc is None else KeyConfigurations.from_dict(kc)
+        dataset_id = str(meta["dataset_id"])
+        decay = float((meta.get("training") or {}).get("ema_decay", 0.999))
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointMismatchError(f"{d / _META}: invalid record: {e}") from e
+    ema = make_ema(PathDenoiser(config), decay)
+    _load_weights(ema, d / _EMA)
+    if (d / _MODEL).is_file() and _MODEL in meta["sha256"]:
+        net = PathDenoiser(config)
+        _load_weights(net, d / _MODEL)
+    else:
+        net = copy.deepcopy(ema.module)  # type: ignore[assignment]
+    try:
+        policy = PathDiffusionPolicy(config, normalizers, keys, dataset_id, net=net, ema=ema, ema_decay=decay)
+    except ValueError as e:
+        raise CheckpointMismatchError(f"{d}: {e}") from e
+    opt = None
+    if with_optimizer and (d / _OPTIM).is_file() and _OPTIM in meta["sha256"]:
+        try:
+            opt = torch.load(d / _OPTIM, weights_only=True)
+        except Exception as e:  # torch raises several types for a bad file
+            raise CheckpointCorruptError(f"{d / _OPTIM}: unreadable: {e}") from e
+    return policy, dict(meta.get("training") or {}), opt

@@ -1,0 +1,312 @@
+r"""Train a path diffusion policy on expert datasets, in resumable runs.
+
+``python -m policies.path_diffusion.train --out out/pd/cadp --minari cadp/cluttered-expert-v0
+--minari cadp/narrowpassage-expert-v0 --minari-root out/datasets --steps 200000``
+
+Stage 1 (Eq. 3): the standard denoising loss on the normalised residual,
+
+.. math::
+    \mathcal L = \mathbb E_{r_0, t, \epsilon}\,\lVert \epsilon - \epsilon_\theta(\sqrt{\bar\alpha_t} r_0
+    + \sqrt{1 - \bar\alpha_t}\,\epsilon, t, c) \rVert^2,
+
+AdamW, a linear warm-up then a cosine decay of the learning rate from ``--lr`` to ``--lr-min`` over
+``--steps``, an EMA of the weights (sampling uses it).
+
+**Resuming.** The run saves a full checkpoint to ``--out`` every ``--save-every`` minutes, at
+``--max-minutes`` and at the end. The same command run again continues from it: the step's batch
+indices, noise and diffusion steps are drawn from a generator seeded by ``(seed, step)``, so a
+resumed run takes the same batches as an uninterrupted one. Without a checkpoint in ``--out``,
+``--init-from`` (a full or an inference-only checkpoint, e.g. the kept weights) gives the starting
+weights, its key configurations and normalisers, and the step count it records.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from policies.expert.dataset import load_demonstrations
+from policies.path_diffusion.checkpoint import load_checkpoint, save_checkpoint
+from policies.path_diffusion.config import PathDiffusionConfig
+from policies.path_diffusion.data import PathSamples, build_samples, samples_identity, select_keys
+from policies.path_diffusion.network import SceneInputs
+from policies.path_diffusion.policy import Normalizer, PathDiffusionPolicy
+
+__all__ = ["Trainer", "main"]
+
+
+class Trainer:
+    """The stage-1 training loop over :class:`PathSamples` (see the module docstring).
+
+    Args:
+        policy: the policy to train (its normalisers fitted to ``samples``).
+        samples: the training samples; ``val`` optional held-out ones.
+        steps: the run's total optimiser steps (the learning-rate schedule's length).
+        state: a resumed run's training record (``step`` etc.) and ``optimizer_state``.
+    """
+
+    def __init__(
+        self,
+        policy: PathDiffusionPolicy,
+        samples: PathSamples,
+        steps: int,
+        batch_size: int = 256,
+        lr: float = 1e-3,
+        lr_min: float = 1e-4,
+        warmup: int = 500,
+        weight_decay: float = 1e-6,
+        seed: int = 0,
+        val: PathSamples | None = None,
+        state: dict[str, Any] | None = None,
+        optimizer_state: dict[str, Any] | None = None,
+    ) -> None:
+        self.policy = policy
+        self.steps, self.batch_size, self.seed = steps, batch_size, seed
+        self.lr, self.lr_min, self.warmup = lr, lr_min, warmup
+        self.state: dict[str, Any] = dict(state or {})
+        self.state.setdefault("step", 0)
+        self.state.setdefault("losses", [])
+        self.state.setdefault("val_losses", [])
+        self.data = self._tensors(samples)
+        self.val = None if val is None or len(val) == 0 else self._tensors(val)
+        self.opt = torch.optim.AdamW(policy.net.parameters(), lr=lr, weight_decay=weight_decay)
+        if optimizer_state is not None:
+            self.opt.load_state_dict(optimizer_state)
+        self.alphas = torch.as_tensor(policy.ddpm.alphas_cumprod, dtype=torch.float32)
+
+    def _tensors(self, s: PathSamples) -> dict[str, torch.Tensor]:
+        p = self.policy
+        r = p.normalizers["residual"].normalize(s.residual).reshape(len(s), -1)
+        out = {
+            "x0": torch.as_tensor(r, dtype=torch.float32),
+            "condition": torch.as_tensor(p.normalizers["condition"].normalize(s.condition), dtype=torch.float32),
+            "episode": torch.as_tensor(s.episode),
+            "start_tcp": torch.as_tensor(s.start_tcp),
+            "goal": torch.as_tensor(s.goal),
+            "obstacles": torch.as_tensor(s.obstacles),
+            "mask": torch.as_tensor(s.mask),
+        }
+        if p.config.use_key_configurations:
+            lo, hi = p.config.key_sdf_clip
+            ks = p.normalizers["key_sdf"].normalize(np.clip(s.key_sdf, lo, hi))
+            out["key_sdf"] = torch.as_tensor(ks, dtype=torch.float32)
+        return out
+
+    def _inputs(self, d: dict[str, torch.Tensor], idx: torch.Tensor) -> SceneInputs:
+        ep = d["episode"][idx]
+        cfg = self.policy.config
+        return SceneInputs(
+            d["condition"][idx],
+            d["key_sdf"][ep] if cfg.use_key_configurations else None,
+            d["obstacles"][ep] if cfg.use_obstacle_encoder else None,
+            d["mask"][ep] if cfg.use_obstacle_encoder else None,
+            d["start_tcp"][idx], d["goal"][idx],
+        )  # fmt: skip
+
+    def learning_rate(self, step: int) -> float:
+        """Linear warm-up to ``lr`` over ``warmup`` steps, then cosine to ``lr_min`` at ``steps``."""
+        if step < self.warmup:
+            return self.lr * (step + 1) / self.warmup
+        f = min(1.0, (step - self.warmup) / max(1, self.steps - self.warmup))
+        return self.lr_min + 0.5 * (self.lr - self.lr_min) * (1.0 + math.cos(math.pi * f))
+
+    def _loss(self, d: dict[str, torch.Tensor], idx: torch.Tensor, g: torch.Generator, net: Any) -> torch.Tensor:
+        x0 = d["x0"][idx]
+        b = x0.shape[0]
+        t = torch.randint(0, self.policy.config.num_train_timesteps, (b,), generator=g)
+        eps = torch.randn(x0.shape, generator=g)
+        a = self.alphas[t][:, None]
+        xt = a.sqrt() * x0 + (1 - a).sqrt() * eps
+        pred = net(xt, t, net.scene_embedding(self._inputs(d, idx)))
+        return torch.nn.functional.mse_loss(pred, eps)
+
+    def step(self) -> float:
+        """One optimiser step (the batch of ``(seed, step)``); returns its loss."""
+        k = int(self.state["step"])
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + k)
+        idx = torch.randint(0, len(self.data["x0"]), (self.batch_size,), generator=g)
+        net = self.policy.net
+        net.train()
+        loss = self._loss(self.data, idx, g, net)
+        for group in self.opt.param_groups:
+            group["lr"] = self.learning_rate(k)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        self.opt.step()
+        self.policy.ema.update_parameters(net)
+        self.state["step"] = k + 1
+        return float(loss.detach())
+
+    @torch.no_grad()
+    def validate(self, n: int = 2048) -> float:
+        """The EMA network's loss on (at most ``n``) held-out samples, fixed draws."""
+        if self.val is None:
+            return math.nan
+        g = torch.Generator().manual_seed(12345)
+        m = len(self.val["x0"])
+        idx = torch.randperm(m, generator=g)[: min(n, m)]
+        net = self.policy.sampler
+        net.eval()
+        return float(self._loss(self.val, idx, g, net))
+
+
+def _split(samples: PathSamples, fraction: float, seed: int) -> tuple[PathSamples, PathSamples]:
+    """Hold out whole episodes (``fraction`` of them) as the validation samples."""
+    n_ep = int(samples.episode.max()) + 1
+    rng = np.random.default_rng(seed)
+    held = rng.random(n_ep) < fraction
+    sel = ~held[samples.episode]
+
+    def take(mask: np.ndarray) -> PathSamples:
+        kw = {
+            k: getattr(samples, k)[mask]
+            for k in ("residual", "condition", "q_start", "q_goal", "goal", "start_tcp", "episode")
+        }
+        return PathSamples(**kw, obstacles=samples.obstacles, mask=samples.mask, key_sdf=samples.key_sdf,
+                           identity=samples.identity)  # fmt: skip
+
+    return take(sel), take(~sel)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m policies.path_diffusion.train",
+        description="Train (or resume) a goal-configuration path diffusion policy on expert Minari datasets.",
+    )
+    p.add_argument("--out", required=True, type=Path, help="checkpoint directory (resumed from if it holds one)")
+    p.add_argument("--minari", action="append", required=True, help="dataset id (repeatable)")
+    p.add_argument("--minari-root", type=Path, default=None, help="datasets root (default $MINARI_DATASETS_PATH)")
+    p.add_argument("--init-from", type=Path, default=None, help="checkpoint to start from when --out has none")
+    p.add_argument("--steps", type=int, default=200_000, help="total optimiser steps of the run")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr-min", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--ema-decay", type=float, default=0.999)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stride", type=int, default=2, help="every stride-th waypoint of a plan is a sample's start")
+    p.add_argument("--support-points", type=int, default=PathDiffusionConfig.support_points)
+    p.add_argument("--width", type=int, default=PathDiffusionConfig.width)
+    p.add_argument("--depth", type=int, default=PathDiffusionConfig.depth)
+    p.add_argument("--no-key-configurations", action="store_true", help="ablation: no key-configuration SDFs")
+    p.add_argument("--no-obstacle-encoder", action="store_true", help="ablation: no obstacle set encoder")
+    p.add_argument("--val-fraction", type=float, default=0.02, help="episodes held out for the validation loss")
+    p.add_argument("--save-every", type=float, default=5.0, help="minutes between checkpoints")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (and save) after this long; rerun to go on")
+    p.add_argument("--stop-at", type=int, default=None, help="stop (and save) at this step; rerun to go on")
+    p.add_argument("--log-every", type=int, default=500)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    tic = time.monotonic()
+    demos = [load_demonstrations(m, root=args.minari_root) for m in args.minari]
+    identity = "+".join(d.identity for d in demos)
+    episodes = [e for d in demos for e in d]
+    opt_state = None
+    state: dict[str, Any] = {}
+    if (args.out / "policy.json").is_file():
+        policy, state, opt_state = load_checkpoint(args.out, with_optimizer=True)
+        if policy.dataset_id != identity:
+            raise SystemExit(f"{args.out} was trained on {policy.dataset_id}, not {identity}")
+        print(f"resuming {args.out} at step {state.get('step', 0)}", file=sys.stderr)
+    elif args.init_from is not None:
+        policy, state, _ = load_checkpoint(args.init_from)
+        state = {k: state[k] for k in ("step", "losses", "val_losses") if k in state}
+        print(f"starting from {args.init_from} at step {state.get('step', 0)}", file=sys.stderr)
+    else:
+        policy = None
+    if policy is None:
+        config = PathDiffusionConfig(
+            support_points=args.support_points, width=args.width, depth=args.depth,
+            use_key_configurations=not args.no_key_configurations,
+            use_obstacle_encoder=not args.no_obstacle_encoder,
+        )  # fmt: skip
+        keys = select_keys(episodes, config.n_key_configurations, identity) if config.use_key_configurations else None
+    else:
+        config, keys = policy.config, policy.keys
+    cache = args.out / f"samples-{samples_identity([identity], config.support_points, keys, args.stride)}.npz"
+    if cache.is_file():
+        samples = PathSamples.load(cache)
+    else:
+        samples = build_samples(episodes, config.support_points, keys, identity, args.stride, not args.no_progress)
+        samples.save(cache)
+    train, val = _split(samples, args.val_fraction, args.seed)
+    if policy is None:
+        torch.manual_seed(args.seed)  # the fresh network's initial weights
+        normalizers = {"residual": Normalizer.fit(train.residual), "condition": Normalizer.fit(train.condition)}
+        if config.use_key_configurations:
+            lo, hi = config.key_sdf_clip
+            normalizers["key_sdf"] = Normalizer.fit(np.clip(train.key_sdf, lo, hi))
+        policy = PathDiffusionPolicy(config, normalizers, keys, identity, ema_decay=args.ema_decay)
+    print(
+        f"{len(train)} training samples from {len(episodes)} episodes ({len(val)} held out); "
+        f"{sum(p.numel() for p in policy.net.parameters()):,} parameters; data ready in {time.monotonic() - tic:.0f} s",
+        file=sys.stderr,
+    )
+    trainer = Trainer(
+        policy, train, args.steps, args.batch_size, args.lr, args.lr_min, args.warmup,
+        seed=args.seed, val=val, state=state, optimizer_state=opt_state,
+    )  # fmt: skip
+    command = "python -m policies.path_diffusion.train " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+
+    def save() -> None:
+        trainer.state.update(
+            steps=args.steps, batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min, seed=args.seed,
+            ema_decay=args.ema_decay, stride=args.stride, command=command,
+            wall_s=float(trainer.state.get("wall_s", 0.0)) + (time.monotonic() - run_start),
+            samples=len(train), episodes=len(episodes), running=list(running),
+        )  # fmt: skip
+        save_checkpoint(args.out, policy, trainer.state, trainer.opt.state_dict())
+
+    run_start = time.monotonic()
+    last_save = time.monotonic()
+    start = int(trainer.state["step"])
+    bar = tqdm(total=args.steps, initial=start, desc="training", unit="step", disable=args.no_progress)
+    running: list[float] = list(trainer.state.get("running", []))  # the losses since the last log line
+    try:
+        stop = args.steps if args.stop_at is None else min(args.steps, args.stop_at)
+        while trainer.state["step"] < stop:
+            running.append(trainer.step())
+            bar.update(1)
+            k = int(trainer.state["step"])
+            if k % args.log_every == 0:
+                v = trainer.validate()
+                trainer.state["losses"].append([k, float(np.mean(running))])
+                trainer.state["val_losses"].append([k, v])
+                bar.set_postfix(loss=f"{np.mean(running):.4f}", val=f"{v:.4f}")
+                print(f"step {k} loss {np.mean(running):.4f} val {v:.4f}", file=sys.stderr, flush=True)
+                running = []
+            now = time.monotonic()
+            if now - last_save > 60 * args.save_every:
+                save()
+                run_start, last_save = now, now
+            if args.max_minutes is not None and now - tic > 60 * args.max_minutes:
+                break
+    finally:
+        bar.close()
+        save()
+    print(f"saved {args.out} at step {trainer.state['step']}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    raise SystemExit(main())

@@ -1,0 +1,263 @@
+"""The path diffusion policy: the representation pins both ends, sampled paths start and end at the
+given configurations, retimed plans respect the limits and end at rest, training resumes to the
+same state as an uninterrupted run, checkpoints round-trip with typed errors, and the agent reads
+the obstacles from the observation only."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import cadp_gym  # noqa: F401  (registers the ids)
+from cadp_gym.envs.fr3_env import FR3Env
+from cadp_gym.safety.barriers import finite_differences
+from cadp_gym.safety.limits import SafetyLimits
+from policies.base import Planner
+from policies.diffusion.errors import CheckpointCorruptError, CheckpointError
+from policies.expert.dataset import BUNDLED_ROOT, load_demonstrations
+from policies.expert.planner import PlannerConfig, retime_path
+from policies.path_diffusion import (
+    AgentConfig,
+    PathDiffusionAgent,
+    PathDiffusionConfig,
+    PathDiffusionPolicy,
+    StraightLinePaths,
+    load_checkpoint,
+    save_checkpoint,
+)
+from policies.path_diffusion.agent import densify_paths
+from policies.path_diffusion.data import build_samples, motion_end, select_keys
+from policies.path_diffusion.policy import Normalizer
+from policies.path_diffusion.representation import from_residual, resample_path, straight_line, to_residual
+from policies.path_diffusion.train import main as train_main
+
+TINY = {"width": 32, "depth": 1, "embed_dim": 16, "n_key_configurations": 8}
+
+
+@pytest.fixture(scope="module")
+def demos():  # type: ignore[no-untyped-def]
+    return load_demonstrations("cadp/cluttered-expert-small-v0", root=BUNDLED_ROOT)
+
+
+def _policy(demos, **changes) -> PathDiffusionPolicy:  # type: ignore[no-untyped-def]
+    cfg = PathDiffusionConfig(**{**TINY, **changes})
+    keys = (
+        select_keys(list(demos)[:5], cfg.n_key_configurations, demos.identity) if cfg.use_key_configurations else None
+    )
+    s = build_samples(list(demos)[:5], cfg.support_points, keys, demos.identity, progress=False)
+    norms = {"residual": Normalizer.fit(s.residual), "condition": Normalizer.fit(s.condition)}
+    if keys is not None:
+        norms["key_sdf"] = Normalizer.fit(np.clip(s.key_sdf, *cfg.key_sdf_clip))
+    torch.manual_seed(0)
+    return PathDiffusionPolicy(cfg, norms, keys, demos.identity)
+
+
+# ------------------------------------------------------------------ representation
+def test_resample_keeps_the_ends_and_spaces_evenly() -> None:
+    # a straight path with uneven, repeated points -> even spacing along it
+    w = np.array([0.0, 0.05, 0.05, 0.5, 0.9, 1.0, 1.0, 1.0])
+    a, b = np.zeros(7), np.linspace(-1, 1, 7)
+    p = resample_path(a + w[:, None] * (b - a), 50)
+    assert p.shape == (50, 7)
+    np.testing.assert_array_equal(p[0], a)
+    np.testing.assert_array_equal(p[-1], b)
+    np.testing.assert_allclose(p, straight_line(a, b, 50), atol=1e-12)
+    # an L: every point on one of the two legs, equally far apart along them
+    c = b.copy()
+    c[0] += 2.0
+    corner = resample_path(np.stack([a, b, c]), 21)
+    u = (b - a) / np.linalg.norm(b - a)
+    rel = corner - a
+    on_first = np.linalg.norm(rel - (rel @ u)[:, None] * u, axis=1) < 1e-12
+    on_second = np.all(np.abs(corner[:, 1:] - b[1:]) < 1e-12, axis=1)
+    assert np.all(on_first | on_second)
+    arc = np.where(on_second, np.linalg.norm(b - a) + np.abs(corner[:, 0] - b[0]), np.linalg.norm(corner - a, axis=1))
+    np.testing.assert_allclose(np.diff(arc), arc[-1] / 20, atol=1e-12)
+    np.testing.assert_array_equal(resample_path(np.stack([a, a]), 4), np.stack([a] * 4))
+
+
+def test_residual_round_trip_pins_both_ends() -> None:
+    rng = np.random.default_rng(1)
+    qs, qg = rng.normal(size=7), rng.normal(size=7)
+    r = rng.normal(size=(4, 48, 7))
+    p = from_residual(r, qs, qg)
+    assert p.shape == (4, 50, 7)
+    np.testing.assert_array_equal(p[:, 0], np.broadcast_to(qs, (4, 7)))
+    np.testing.assert_allclose(p[:, -1], np.broadcast_to(qg, (4, 7)), atol=1e-15)
+    np.testing.assert_allclose(to_residual(p, qs, qg), r, atol=1e-12)
+    np.testing.assert_allclose(from_residual(np.zeros((48, 7)), qs, qg), straight_line(qs, qg, 50))
+
+
+def test_samples_from_demonstrations(demos) -> None:  # type: ignore[no-untyped-def]
+    d = demos[0]
+    end = motion_end(d.plan, d.goal_q)
+    assert np.allclose(d.plan[end], d.goal_q, atol=1e-6) and not np.allclose(d.plan[end - 1], d.goal_q, atol=1e-6)
+    s = build_samples([d], 50, None, "x", stride=2, progress=False)
+    assert len(s) >= 2 and s.residual.shape[1:] == (48, 7)
+    np.testing.assert_allclose(s.q_start[0], d.plan[0])
+    # the first sample's path, rebuilt, is the demonstration's path resampled
+    full = from_residual(s.residual[0].astype(np.float64), s.q_start[0], s.q_goal[0])
+    ref = resample_path(np.concatenate([d.plan[: end + 1], d.goal_q[None]]), 50)
+    np.testing.assert_allclose(full, ref, atol=1e-5)
+
+
+# ------------------------------------------------------------------ sampling
+def test_sampled_paths_start_and_end_at_the_given_configurations(demos) -> None:  # type: ignore[no-untyped-def]
+    pol = _policy(demos)
+    d = demos[1]
+    obs = d.observations
+    kwargs = {"key_sdf": np.zeros(8), "obstacles": obs["obstacles"][0], "mask": obs["obstacle_mask"][0]}
+    paths = pol.sample_paths(d.plan[0], d.goal_q, d.goal, 5, generator=torch.Generator().manual_seed(3), **kwargs)
+    assert paths.shape == (5, 50, 7) and np.all(np.isfinite(paths))
+    np.testing.assert_array_equal(paths[:, 0], np.broadcast_to(d.plan[0], (5, 7)))
+    np.testing.assert_allclose(paths[:, -1], np.broadcast_to(d.goal_q, (5, 7)), atol=1e-12)
+    noise = np.random.default_rng(0).normal(size=(5, 48 * 7))
+    a = pol.sample_paths(d.plan[0], d.goal_q, d.goal, 5, noise=noise, **kwargs)
+    b = pol.sample_paths(d.plan[0], d.goal_q, d.goal, 5, noise=noise, **kwargs)
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="key-configuration"):
+        pol.sample_paths(d.plan[0], d.goal_q, d.goal, 2, obstacles=kwargs["obstacles"], mask=kwargs["mask"])
+    with pytest.raises(ValueError, match="noise"):
+        pol.sample_paths(d.plan[0], d.goal_q, d.goal, 2, noise=np.zeros((3, 4)), **kwargs)
+
+
+def test_retimed_plans_respect_the_limits_and_end_at_rest(demos) -> None:  # type: ignore[no-untyped-def]
+    lim = SafetyLimits()
+    d = demos[2]
+    path = resample_path(np.concatenate([d.plan, d.goal_q[None]]), 50)
+    plan, duration = retime_path(path, lim, PlannerConfig())
+    assert plan is not None and duration > 0
+    np.testing.assert_array_equal(plan[0], path[0])
+    np.testing.assert_array_equal(plan[-1], d.goal_q)
+    held = np.concatenate([plan, plan[-1:]])
+    qd, qdd = finite_differences(held[None], 0.1)
+    assert np.linalg.norm(qd[0], axis=-1).max() <= lim.v_max + 1e-6
+    assert np.all(np.abs(qd[0]) <= lim.qd_max + 1e-6)
+    assert np.abs(qdd[0]).max() <= lim.a_max * 1.05  # the 10 Hz samples of a continuous bound
+    one, zero = retime_path(path[:1], lim)
+    assert zero == 0.0 and one is not None and one.shape == (1, 7)
+    with pytest.raises(ValueError):
+        retime_path(np.full((3, 7), np.nan), lim)
+
+
+def test_densify_bounds_the_step() -> None:
+    p = np.stack([straight_line(np.zeros(7), np.full(7, 0.3), 5)] * 2)
+    dense = densify_paths(p, 0.05)
+    assert np.linalg.norm(np.diff(dense, axis=1), axis=-1).max() <= 0.05 + 1e-12
+    np.testing.assert_array_equal(dense[:, 0], p[:, 0])
+    np.testing.assert_array_equal(dense[:, -1], p[:, -1])
+
+
+# ------------------------------------------------------------------ training and checkpoints
+def _train(out: Path, *extra: str) -> None:
+    args = ["--out", str(out), "--minari", "cadp/cluttered-expert-small-v0", "--minari-root", str(BUNDLED_ROOT),
+            "--steps", "6", "--batch-size", "16", "--warmup", "2", "--width", "32", "--depth", "1",
+            "--log-every", "2", "--no-progress", "--no-key-configurations", *extra]  # fmt: skip
+    assert train_main(args) == 0
+
+
+def test_training_resumes_to_the_same_state(tmp_path: Path) -> None:
+    _train(tmp_path / "a")
+    _train(tmp_path / "b", "--stop-at", "3")
+    assert json.loads((tmp_path / "b" / "policy.json").read_text())["training"]["step"] == 3
+    _train(tmp_path / "b")
+    a, ta, _ = load_checkpoint(tmp_path / "a")
+    b, tb, _ = load_checkpoint(tmp_path / "b")
+    assert ta["step"] == tb["step"] == 6
+    for (k, x), (_, y) in zip(a.net.state_dict().items(), b.net.state_dict().items(), strict=True):
+        assert torch.equal(x, y), k
+    for (k, x), (_, y) in zip(a.ema.state_dict().items(), b.ema.state_dict().items(), strict=True):
+        assert torch.equal(x, y), k
+    assert ta["losses"] == tb["losses"]
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path: Path, demos) -> None:  # type: ignore[no-untyped-def]
+    pol = _policy(demos)
+    save_checkpoint(tmp_path / "full", pol, {"step": 1})
+    save_checkpoint(tmp_path / "small", pol, {"step": 1}, inference_only=True)
+    full, tr, _ = load_checkpoint(tmp_path / "full")
+    small, _, _ = load_checkpoint(tmp_path / "small")
+    assert tr["step"] == 1 and not (tmp_path / "small" / "model.safetensors").exists()
+    for (k, x), (_, y) in zip(pol.ema.state_dict().items(), full.ema.state_dict().items(), strict=True):
+        assert torch.equal(x, y), k
+    for (k, x), (_, y) in zip(pol.ema.state_dict().items(), small.ema.state_dict().items(), strict=True):
+        assert torch.allclose(x.float(), y.float(), atol=1e-2, rtol=1e-3), k  # float16
+    np.testing.assert_array_equal(small.keys.q, pol.keys.q)  # type: ignore[union-attr]
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "nothing")
+    f = tmp_path / "small" / "ema.safetensors"
+    f.write_bytes(f.read_bytes()[:-3] + b"xyz")
+    with pytest.raises(CheckpointCorruptError):
+        load_checkpoint(tmp_path / "small")
+
+
+# ------------------------------------------------------------------ the agent
+class _NoGroundTruth:
+    """Makes ``FR3Env.scene`` raise while active: the agent must build its scene from the observation."""
+
+    def __enter__(self) -> None:
+        self.prop = FR3Env.scene
+        FR3Env.scene = property(lambda self: (_ for _ in ()).throw(AssertionError("read env.scene")))  # type: ignore[assignment,method-assign]
+
+    def __exit__(self, *exc: object) -> None:
+        FR3Env.scene = self.prop  # type: ignore[method-assign]
+
+
+def test_agent_plans_from_the_observation_to_the_goal_configuration_at_rest(demos) -> None:  # type: ignore[no-untyped-def]
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=3)
+    obs0 = dict(obs)
+    agent = PathDiffusionAgent(_policy(demos), env, AgentConfig(n_samples=4))
+    assert isinstance(agent, Planner)
+    with _NoGroundTruth():
+        agent.reset(obs, info)
+        plan = agent.plan(obs)
+        qg = agent.goal_configuration
+        assert qg is not None
+        np.testing.assert_array_equal(plan[0], obs["qpos"])
+        for _ in range(3):
+            obs, *_ = env.step(agent.act(obs))
+    rec = agent.records[0]
+    assert rec.reason == "reset" and 0 <= rec.valid <= 4
+    if rec.executed == "candidate":
+        np.testing.assert_allclose(plan[-1], qg, atol=1e-9)
+        np.testing.assert_array_equal(plan[-1], plan[-2])  # held: at rest at the end
+    else:  # an untrained network: nothing inside the limits, the agent holds still
+        assert rec.executed == "hold" and np.all(plan == obs0["qpos"])
+    env.close()
+
+
+def test_straight_line_floor_through_the_agent() -> None:
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=0)
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2))
+    agent.reset(obs, info)
+    plan = agent.plan(obs)
+    qg = agent.goal_configuration
+    assert qg is not None
+    np.testing.assert_allclose(plan[-1], qg, atol=1e-9)
+    # the straight line's waypoints lie on the segment from the start to the goal configuration
+    d = qg - plan[0]
+    w = (plan - plan[0]) @ d / (d @ d)
+    np.testing.assert_allclose(plan, plan[0] + w[:, None] * d, atol=1e-6)
+    with pytest.raises(TypeError):
+        PathDiffusionAgent(object(), env)  # type: ignore[arg-type]
+    env.close()
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError):
+        PathDiffusionConfig(support_points=2)
+    with pytest.raises(ValueError):
+        PathDiffusionConfig(num_inference_steps=0)
+    with pytest.raises(ValueError):
+        AgentConfig(n_samples=0)
+    with pytest.raises(ValueError):
+        AgentConfig(selection="best")  # type: ignore[arg-type]
+    c = PathDiffusionConfig(width=64)
+    assert PathDiffusionConfig.from_dict(c.to_dict()) == c
