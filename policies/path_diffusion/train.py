@@ -12,6 +12,11 @@ Stage 1 (Eq. 3): the standard denoising loss on the normalised residual,
 AdamW, a linear warm-up then a cosine decay of the learning rate from ``--lr`` to ``--lr-min`` over
 ``--steps``, an EMA of the weights (sampling uses it).
 
+Stage 2 (Eq. 7, from step ``--stage2-from`` on): the CADP loss of
+:mod:`policies.path_diffusion.cbf_loss` on the predicted clean path, in the sample's own scene;
+a stage-2 batch holds ``episodes_per_batch`` episodes' samples (one differentiable barrier per
+scene). ``--no-cbf-loss`` (the ablation) keeps the standard loss in stage 2.
+
 **Resuming.** The run saves a full checkpoint to ``--out`` every ``--save-every`` minutes, at
 ``--max-minutes`` and at the end. The same command run again continues from it: the step's batch
 indices, noise and diffusion steps are drawn from a generator seeded by ``(seed, step)``, so a
@@ -36,7 +41,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from cadp_gym.scene import Scene
+from policies.diffusion.losses import cadp_loss
 from policies.expert.dataset import load_demonstrations
+from policies.path_diffusion.cbf_loss import CBFSettings, PathBarriers
 from policies.path_diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.path_diffusion.config import PathDiffusionConfig
 from policies.path_diffusion.data import PathSamples, build_samples, samples_identity, select_keys
@@ -54,6 +62,9 @@ class Trainer:
         samples: the training samples; ``val`` optional held-out ones.
         steps: the run's total optimiser steps (the learning-rate schedule's length).
         state: a resumed run's training record (``step`` etc.) and ``optimizer_state``.
+        scenes: the episodes' scenes (indexed like ``samples.episode``), for stage 2.
+        stage2_from: the first step of stage 2 (``None``: stage 1 throughout).
+        cbf: Eq. 7's settings (``None`` in stage 2: the standard loss, the ablation).
     """
 
     def __init__(
@@ -70,8 +81,16 @@ class Trainer:
         val: PathSamples | None = None,
         state: dict[str, Any] | None = None,
         optimizer_state: dict[str, Any] | None = None,
+        scenes: list[Scene] | None = None,
+        stage2_from: int | None = None,
+        cbf: CBFSettings | None = None,
     ) -> None:
+        if stage2_from is not None and cbf is not None and scenes is None:
+            raise ValueError("stage 2 with the CBF loss needs the episodes' scenes")
         self.policy = policy
+        self.stage2_from, self.cbf = stage2_from, cbf
+        self.path_barriers = None if scenes is None or cbf is None else PathBarriers(scenes)
+        self.state_stats: list[float] = []
         self.steps, self.batch_size, self.seed = steps, batch_size, seed
         self.lr, self.lr_min, self.warmup = lr, lr_min, warmup
         self.state: dict[str, Any] = dict(state or {})
@@ -84,6 +103,13 @@ class Trainer:
         if optimizer_state is not None:
             self.opt.load_state_dict(optimizer_state)
         self.alphas = torch.as_tensor(policy.ddpm.alphas_cumprod, dtype=torch.float32)
+        ep = self.data["episode"]
+        self._episodes = torch.unique(ep)
+        starts = torch.searchsorted(ep, self._episodes)  # samples are grouped by episode, in order
+        self._rows = (starts, torch.searchsorted(ep, self._episodes, right=True) - starts)
+        rn = policy.normalizers["residual"]
+        self._r_mean = torch.as_tensor(rn.mean, dtype=torch.float32).reshape(-1)
+        self._r_std = torch.as_tensor(rn.std, dtype=torch.float32).reshape(-1)
 
     def _tensors(self, s: PathSamples) -> dict[str, torch.Tensor]:
         p = self.policy
@@ -94,6 +120,8 @@ class Trainer:
             "episode": torch.as_tensor(s.episode),
             "start_tcp": torch.as_tensor(s.start_tcp),
             "goal": torch.as_tensor(s.goal),
+            "q_start": torch.as_tensor(s.q_start, dtype=torch.float32),
+            "q_goal": torch.as_tensor(s.q_goal, dtype=torch.float32),
             "obstacles": torch.as_tensor(s.obstacles),
             "mask": torch.as_tensor(s.mask),
         }
@@ -121,7 +149,9 @@ class Trainer:
         f = min(1.0, (step - self.warmup) / max(1, self.steps - self.warmup))
         return self.lr_min + 0.5 * (self.lr - self.lr_min) * (1.0 + math.cos(math.pi * f))
 
-    def _loss(self, d: dict[str, torch.Tensor], idx: torch.Tensor, g: torch.Generator, net: Any) -> torch.Tensor:
+    def _loss(
+        self, d: dict[str, torch.Tensor], idx: torch.Tensor, g: torch.Generator, net: Any, cbf: bool = False
+    ) -> torch.Tensor:
         x0 = d["x0"][idx]
         b = x0.shape[0]
         t = torch.randint(0, self.policy.config.num_train_timesteps, (b,), generator=g)
@@ -129,16 +159,49 @@ class Trainer:
         a = self.alphas[t][:, None]
         xt = a.sqrt() * x0 + (1 - a).sqrt() * eps
         pred = net(xt, t, net.scene_embedding(self._inputs(d, idx)))
-        return torch.nn.functional.mse_loss(pred, eps)
+        if not cbf:
+            return torch.nn.functional.mse_loss(pred, eps)
+        assert self.cbf is not None and self.path_barriers is not None
+        mse = ((pred - eps) ** 2).mean(dim=1)
+        x0_hat = ((xt - (1 - a).sqrt() * pred) / a.sqrt()).clamp(-5.0, 5.0)
+        m = self.policy.config.support_points
+        w = torch.linspace(0.0, 1.0, m)[None, :, None]
+        qs, qg = d["q_start"][idx], d["q_goal"][idx]
+        path = qs[:, None] + w * (qg - qs)[:, None]
+        inner = (x0_hat * self._r_std + self._r_mean).reshape(b, m - 2, 7)
+        path = torch.cat([path[:, :1], path[:, 1:-1] + inner, path[:, -1:]], dim=1)
+        mask = t < self.cbf.max_timestep
+        barrier = torch.zeros(b)
+        if bool(mask.any()):
+            barrier = barrier.index_put((mask,), self.path_barriers.path_barrier(path[mask], d["episode"][idx][mask]))
+        c = self.cbf
+        terms = cadp_loss(mse, barrier, mask, c.lambda1, c.lambda2, c.gamma, c.max_weight)
+        if bool(mask.any()):
+            self.state_stats.append(float((barrier[mask] < 0).float().mean()))
+        return terms.loss
+
+    def _batch(self, g: torch.Generator, stage2: bool) -> torch.Tensor:
+        """The step's sample indices: uniform over all samples (stage 1), or
+        ``episodes_per_batch`` episodes' samples (stage 2 with the CBF loss: few scenes a batch)."""
+        n = len(self.data["x0"])
+        if not stage2 or self.cbf is None:
+            return torch.randint(0, n, (self.batch_size,), generator=g)
+        e = min(self.cbf.episodes_per_batch, len(self._episodes))
+        pick = torch.randint(0, len(self._episodes), (e,), generator=g)
+        per = -(-self.batch_size // e)
+        start, count = self._rows[0][pick], self._rows[1][pick]
+        off = (torch.rand((e, per), generator=g) * count[:, None]).long()
+        return (start[:, None] + off).reshape(-1)[: self.batch_size]
 
     def step(self) -> float:
         """One optimiser step (the batch of ``(seed, step)``); returns its loss."""
         k = int(self.state["step"])
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + k)
-        idx = torch.randint(0, len(self.data["x0"]), (self.batch_size,), generator=g)
+        stage2 = self.stage2_from is not None and k >= self.stage2_from
+        idx = self._batch(g, stage2)
         net = self.policy.net
         net.train()
-        loss = self._loss(self.data, idx, g, net)
+        loss = self._loss(self.data, idx, g, net, cbf=stage2 and self.cbf is not None)
         for group in self.opt.param_groups:
             group["lr"] = self.learning_rate(k)
         self.opt.zero_grad(set_to_none=True)
@@ -202,6 +265,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", type=int, default=PathDiffusionConfig.depth)
     p.add_argument("--no-key-configurations", action="store_true", help="ablation: no key-configuration SDFs")
     p.add_argument("--no-obstacle-encoder", action="store_true", help="ablation: no obstacle set encoder")
+    p.add_argument("--stage2-from", type=int, default=None, help="first step of stage 2 (Eq. 7); default: none")
+    p.add_argument("--no-cbf-loss", action="store_true", help="ablation: stage 2 with the standard loss")
+    p.add_argument("--lambda1", type=float, default=CBFSettings.lambda1)
+    p.add_argument("--lambda2", type=float, default=CBFSettings.lambda2)
     p.add_argument("--val-fraction", type=float, default=0.02, help="episodes held out for the validation loss")
     p.add_argument("--save-every", type=float, default=5.0, help="minutes between checkpoints")
     p.add_argument("--max-minutes", type=float, default=None, help="stop (and save) after this long; rerun to go on")
@@ -264,6 +331,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     trainer = Trainer(
         policy, train, args.steps, args.batch_size, args.lr, args.lr_min, args.warmup,
         seed=args.seed, val=val, state=state, optimizer_state=opt_state,
+        scenes=[e.scene for e in episodes], stage2_from=args.stage2_from,
+        cbf=None if args.no_cbf_loss else CBFSettings(lambda1=args.lambda1, lambda2=args.lambda2),
     )  # fmt: skip
     command = "python -m policies.path_diffusion.train " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
 
@@ -272,7 +341,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             steps=args.steps, batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min, seed=args.seed,
             ema_decay=args.ema_decay, stride=args.stride, command=command,
             wall_s=float(trainer.state.get("wall_s", 0.0)) + (time.monotonic() - run_start),
-            samples=len(train), episodes=len(episodes), running=list(running),
+            samples=len(train), episodes=len(episodes), running=list(running), stage2_from=args.stage2_from,
+            cbf_loss=not args.no_cbf_loss,
         )  # fmt: skip
         save_checkpoint(args.out, policy, trainer.state, trainer.opt.state_dict())
 
@@ -289,6 +359,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             k = int(trainer.state["step"])
             if k % args.log_every == 0:
                 v = trainer.validate()
+                if trainer.state_stats:
+                    trainer.state.setdefault("violations", []).append([k, float(np.mean(trainer.state_stats))])
+                    trainer.state_stats.clear()
                 trainer.state["losses"].append([k, float(np.mean(running))])
                 trainer.state["val_losses"].append([k, v])
                 bar.set_postfix(loss=f"{np.mean(running):.4f}", val=f"{v:.4f}")

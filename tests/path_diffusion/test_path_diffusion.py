@@ -261,3 +261,31 @@ def test_config_validation() -> None:
         AgentConfig(selection="best")  # type: ignore[arg-type]
     c = PathDiffusionConfig(width=64)
     assert PathDiffusionConfig.from_dict(c.to_dict()) == c
+
+
+# ------------------------------------------------------------------ stage 2
+def test_path_barrier_is_negative_through_an_obstacle_and_its_gradient_pushes_out() -> None:
+    from cadp_gym.robot.kinematics import tcp_position
+    from cadp_gym.scene import Obstacle, Scene
+    from policies.path_diffusion.cbf_loss import PathBarriers
+
+    q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    p = tcp_position(q[None])[0]
+    scene = Scene([Obstacle("sphere", p, [0.05, 0.0, 0.0])], table_height=None)
+    line = torch.as_tensor(straight_line(q - 0.2, q + 0.2, 9), dtype=torch.float32)[None].requires_grad_(True)
+    far = torch.as_tensor(straight_line(q - 0.2, q - 0.1, 9), dtype=torch.float32)[None]
+    pb = PathBarriers([Scene([Obstacle("sphere", p + [0, 0, 2.0], [0.05, 0, 0])], None), scene])
+    b = pb.path_barrier(line, torch.tensor([1]))
+    assert float(b.detach()) < 0
+    assert float(pb.path_barrier(far, torch.tensor([0]))) > 0
+    (torch.relu(-b) ** 2).sum().backward()
+    assert line.grad is not None and float(line.grad[0, 1:-1].abs().sum()) > 0
+    assert float(line.grad[0, [0, -1]].abs().sum()) == 0  # the pinned ends do not count
+
+
+def test_stage_two_trains_with_the_cbf_loss(tmp_path: Path) -> None:
+    _train(tmp_path / "s2", "--stage2-from", "2")
+    tr = json.loads((tmp_path / "s2" / "policy.json").read_text())["training"]
+    assert tr["step"] == 6 and tr["stage2_from"] == 2 and tr["cbf_loss"]
+    assert [k for k, _ in tr["violations"]] == [4, 6]  # the masked samples' violation rate, logged
+    assert all(0.0 <= v <= 1.0 for _, v in tr["violations"])
