@@ -274,7 +274,7 @@ def test_path_barrier_is_negative_through_an_obstacle_and_its_gradient_pushes_ou
     scene = Scene([Obstacle("sphere", p, [0.05, 0.0, 0.0])], table_height=None)
     line = torch.as_tensor(straight_line(q - 0.2, q + 0.2, 9), dtype=torch.float32)[None].requires_grad_(True)
     far = torch.as_tensor(straight_line(q - 0.2, q - 0.1, 9), dtype=torch.float32)[None]
-    pb = PathBarriers([Scene([Obstacle("sphere", p + [0, 0, 2.0], [0.05, 0, 0])], None), scene])
+    pb = PathBarriers([Scene([Obstacle("sphere", p + np.array([0.0, 0.0, 2.0]), [0.05, 0, 0])], None), scene])
     b = pb.path_barrier(line, torch.tensor([1]))
     assert float(b.detach()) < 0
     assert float(pb.path_barrier(far, torch.tensor([0]))) > 0
