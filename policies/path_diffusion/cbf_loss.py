@@ -58,20 +58,29 @@ class CBFSettings:
 
 class PathBarriers:
     """:math:`B_b` of predicted paths in their training scenes (one :class:`TorchBarriers` per
-    scene, made on first use)."""
+    scene, made on first use).
 
-    def __init__(self, scenes: Sequence[Scene], limits: SafetyLimits | None = None) -> None:
+    ``limits``: one :class:`SafetyLimits` for all scenes, or one per scene: the limits each
+    demonstration was made under (:func:`policies.diffusion.data.demonstration_limits`; the
+    narrow passage's ``delta_safe`` is 0, and judged by the default 5 cm its own demonstrations
+    would "violate" the barrier, ``docs/paper-notes.md``)."""
+
+    def __init__(self, scenes: Sequence[Scene], limits: SafetyLimits | Sequence[SafetyLimits] | None = None) -> None:
         self.scenes = tuple(scenes)
-        self.limits = SafetyLimits() if limits is None else limits
+        if limits is None or isinstance(limits, SafetyLimits):
+            self.limits: tuple[SafetyLimits, ...] = (limits or SafetyLimits(),) * len(self.scenes)
+        else:
+            self.limits = tuple(limits)
+            if len(self.limits) != len(self.scenes):
+                raise ValueError(f"{len(self.limits)} limits for {len(self.scenes)} scenes")
         self.model = RobotModel.fr3()
         self._cache: dict[int, TorchBarriers] = {}
-        self._lo = torch.tensor(self.limits.q_min, dtype=torch.float32)
-        self._hi = torch.tensor(self.limits.q_max, dtype=torch.float32)
 
     def _barriers(self, scene: int) -> TorchBarriers:
         tb = self._cache.get(scene)
         if tb is None:
-            tb = TorchBarriers(self.model, ObstacleField(self.scenes[scene]), self.limits, dtype=torch.float32)
+            lim = self.limits[scene]
+            tb = TorchBarriers(self.model, ObstacleField(self.scenes[scene]), lim, dtype=torch.float32)
             self._cache[scene] = tb
         return tb
 
@@ -80,13 +89,17 @@ class PathBarriers:
         interior points (module docstring)."""
         inner = paths[:, 1:-1]
         b, m, _ = inner.shape
-        joint = torch.minimum(inner - self._lo, self._hi - inner).amin(dim=-1) - self.limits.joint_margin  # (B, m)
-        col = torch.empty(b, m, dtype=paths.dtype)
+        out = torch.empty(b, m, dtype=paths.dtype)
         parts, rows = [], []
         for s in torch.unique(scene).tolist():
             idx = torch.nonzero(scene == s).reshape(-1)
-            sdf = self._barriers(int(s)).sdf(inner[idx].reshape(-1, 7)).reshape(len(idx), m)
-            parts.append(sdf - self.limits.delta_safe)
+            lim = self.limits[int(s)]
+            q = inner[idx]
+            lo = torch.tensor(lim.q_min, dtype=paths.dtype)
+            hi = torch.tensor(lim.q_max, dtype=paths.dtype)
+            joint = torch.minimum(q - lo, hi - q).amin(dim=-1) - lim.joint_margin  # (b_s, m)
+            sdf = self._barriers(int(s)).sdf(q.reshape(-1, 7)).reshape(len(idx), m)
+            parts.append(torch.minimum(sdf - lim.delta_safe, joint))
             rows.append(idx)
-        col = col.index_put((torch.cat(rows),), torch.cat(parts))
-        return torch.minimum(col, joint).amin(dim=1)
+        out = out.index_put((torch.cat(rows),), torch.cat(parts))
+        return out.amin(dim=1)

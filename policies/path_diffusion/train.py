@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.scene import Scene
 from policies.diffusion.losses import cadp_loss
 from policies.expert.dataset import load_demonstrations
@@ -62,7 +63,8 @@ class Trainer:
         samples: the training samples; ``val`` optional held-out ones.
         steps: the run's total optimiser steps (the learning-rate schedule's length).
         state: a resumed run's training record (``step`` etc.) and ``optimizer_state``.
-        scenes: the episodes' scenes (indexed like ``samples.episode``), for stage 2.
+        scenes: the episodes' scenes (indexed like ``samples.episode``), for stage 2; ``limits``
+            the limits each was made under (default ``SafetyLimits()`` for all).
         stage2_from: the first step of stage 2 (``None``: stage 1 throughout).
         cbf: Eq. 7's settings (``None`` in stage 2: the standard loss, the ablation).
     """
@@ -84,12 +86,13 @@ class Trainer:
         scenes: list[Scene] | None = None,
         stage2_from: int | None = None,
         cbf: CBFSettings | None = None,
+        limits: Sequence[SafetyLimits] | None = None,
     ) -> None:
         if stage2_from is not None and cbf is not None and scenes is None:
             raise ValueError("stage 2 with the CBF loss needs the episodes' scenes")
         self.policy = policy
         self.stage2_from, self.cbf = stage2_from, cbf
-        self.path_barriers = None if scenes is None or cbf is None else PathBarriers(scenes)
+        self.path_barriers = None if scenes is None or cbf is None else PathBarriers(scenes, limits)
         self.state_stats: list[float] = []
         self.steps, self.batch_size, self.seed = steps, batch_size, seed
         self.lr, self.lr_min, self.warmup = lr, lr_min, warmup
@@ -328,10 +331,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{sum(p.numel() for p in policy.net.parameters()):,} parameters; data ready in {time.monotonic() - tic:.0f} s",
         file=sys.stderr,
     )
+    limits = None
+    if args.stage2_from is not None and not args.no_cbf_loss:
+        from policies.diffusion.data import demonstration_limits
+
+        # each demonstration judged by its own env's margins (Demonstration's frozen fields vs the protocol's)
+        limits = demonstration_limits(episodes)  # type: ignore[arg-type]
     trainer = Trainer(
         policy, train, args.steps, args.batch_size, args.lr, args.lr_min, args.warmup,
         seed=args.seed, val=val, state=state, optimizer_state=opt_state,
-        scenes=[e.scene for e in episodes], stage2_from=args.stage2_from,
+        scenes=[e.scene for e in episodes], stage2_from=args.stage2_from, limits=limits,
         cbf=None if args.no_cbf_loss else CBFSettings(lambda1=args.lambda1, lambda2=args.lambda2),
     )  # fmt: skip
     command = "python -m policies.path_diffusion.train " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
