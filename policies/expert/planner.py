@@ -580,8 +580,12 @@ def _densify(path: FloatArray, step: float) -> FloatArray:
     return np.concatenate(out)
 
 
-def _retime(path: FloatArray, limits: SafetyLimits, cfg: PlannerConfig) -> tuple[Any, float, str]:
-    """TOPP-RA, rest to rest: a trajectory ``traj(t, order)`` and its duration, or ``None``."""
+def _retime(
+    path: FloatArray, limits: SafetyLimits, cfg: PlannerConfig, qd0: FloatArray | None = None
+) -> tuple[Any, float, str]:
+    """TOPP-RA, rest to rest: a trajectory ``traj(t, order)`` and its duration, or ``None``.
+    ``qd0`` (rad/s): start with the path speed of its component along the path's initial tangent
+    (rest if that is not reachable), to the goal at rest."""
     ta, algo, constraint = _toppra()
     pts = _densify(path, cfg.path_step)
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
@@ -623,7 +627,13 @@ def _retime(path: FloatArray, limits: SafetyLimits, cfg: PlannerConfig) -> tuple
         constraint.JointAccelerationConstraint(np.full(7, cfg.acceleration_scale * limits.a_max)),
     ]
     inst = algo.TOPPRA(cons, spline, gridpoints=grid, parametrizer="ParametrizeConstAccel")
-    traj = inst.compute_trajectory(0.0, 0.0)
+    sd_start = 0.0
+    if qd0 is not None:
+        d0 = np.asarray(spline(0.0, 1), dtype=np.float64).reshape(7)
+        sd_start = (max(0.0, float(np.dot(qd0, d0))) / max(float(d0 @ d0), 1e-12)) ** 2
+    traj = inst.compute_trajectory(sd_start, 0.0)
+    if traj is None and sd_start > 0:
+        traj = inst.compute_trajectory(0.0, 0.0)
     if traj is None:
         return None, 0.0, "TOPP-RA could not parameterise the path"
     return traj, float(traj.duration), "ok"
@@ -654,11 +664,14 @@ class _Timed:
         return q
 
 
-def _time_segments(paths: list[FloatArray], limits: SafetyLimits, cfg: PlannerConfig) -> tuple[_Timed | None, str]:
-    """Retime every path rest to rest (TOPP-RA, then the dense norm check and uniform slow-down)."""
+def _time_segments(
+    paths: list[FloatArray], limits: SafetyLimits, cfg: PlannerConfig, qd0: FloatArray | None = None
+) -> tuple[_Timed | None, str]:
+    """Retime every path rest to rest (TOPP-RA, then the dense norm check and uniform slow-down);
+    the first one from ``qd0`` if given (see :func:`_retime`)."""
     segments = []
-    for path in paths:
-        traj, duration, why = _retime(path, limits, cfg)
+    for i, path in enumerate(paths):
+        traj, duration, why = _retime(path, limits, cfg, qd0 if i == 0 else None)
         if traj is None:
             return None, why
         # The norm bound holds at TOPP-RA's grid points; check it densely and slow down if needed.
@@ -968,20 +981,24 @@ def goal_configuration(
 
 
 def retime_path(
-    path: ArrayLike, limits: SafetyLimits, config: PlannerConfig | None = None
+    path: ArrayLike, limits: SafetyLimits, config: PlannerConfig | None = None, qd0: ArrayLike | None = None
 ) -> tuple[FloatArray | None, float]:
     r"""Steps 4-5 of :func:`plan_problem` on their own: a geometric path ``(K, 7)`` (``path[0]``
     the start) retimed rest to rest by TOPP-RA under ``limits`` (velocity norm and per joint,
     speed zones, acceleration) and sampled every ``config.dt``: the waypoints ``(n, 7)``,
     :math:`n = \lceil D / dt \rceil + 1`, the last one ``path[-1]`` at rest, and the duration
-    ``D`` (s); ``(None, nan)`` where TOPP-RA finds no parameterisation. ``n`` is not capped."""
+    ``D`` (s); ``(None, nan)`` where TOPP-RA finds no parameterisation. ``n`` is not capped.
+    ``qd0`` ``(7,)``: the current joint velocity; the timing then starts at the path speed of its
+    component along the path's initial tangent (a re-plan of a moving arm), at rest where that
+    is not reachable within the limits."""
     cfg = PlannerConfig() if config is None else config
     p = np.asarray(path, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 7 or len(p) < 1 or not np.all(np.isfinite(p)):
         raise ValueError(f"path must be a finite (K, 7) array, got shape {p.shape}")
     if len(p) == 1 or float(np.abs(p - p[0]).max()) < 1e-9:
         return p[:1].copy(), 0.0
-    timed, _ = _time_segments([p], limits, cfg)
+    v0 = None if qd0 is None else np.asarray(qd0, dtype=np.float64).reshape(7)
+    timed, _ = _time_segments([p], limits, cfg, v0)
     if timed is None:
         return None, math.nan
     n_wp = math.ceil(timed.duration / cfg.dt - 1e-9) + 1

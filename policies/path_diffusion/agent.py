@@ -13,7 +13,8 @@ IK branch. A plan is made in four steps:
    ``densify`` rad, :math:`m^{(n)} = \min_s \mathrm{SDF}(P^{(n)}(s)) - c` and the joint limits
    (Algorithm 1, stage 1, on the geometry: one batched SDF call).
 3. **Retime** the best one (TOPP-RA, :func:`policies.expert.planner.retime_path`: velocity norm,
-   per joint, speed zones, acceleration; rest to rest) and **verify** its waypoints with
+   per joint, speed zones, acceleration; from the observed velocity's component along the path,
+   to rest) and **verify** its waypoints with
    :class:`cadp_gym.safety.BatchVerifier` (all four barriers); the next candidate if it fails.
    "Best": the largest margin :math:`m^{(n)}` among the valid candidates (``selection="margin"``)
    or the shortest valid path (``"length"``); the invalid ones after, by margin.
@@ -223,19 +224,19 @@ class PathDiffusionAgent:
         chosen, plan, verified, projected = order[0], None, False, False
         first: FloatArray | None = None
         for i in [j for j in order if inside[j]][: cfg.retime_tries]:  # never retime one outside the limits
-            p, _ = retime_path(paths[i], lim, pcfg)
+            p, _ = retime_path(paths[i], lim, pcfg, qd0=obs["qvel"])
             if p is None:
                 continue
             p = np.concatenate([p, p[-1:]])  # ends held: at rest at the goal configuration
             if first is None:
                 first, chosen = p, i
-            if bool(verifier.verify(p, dt).safe[0]):
+            if bool(verifier.verify(p, dt, qd0=obs["qvel"]).safe[0]):
                 chosen, plan, verified = i, p, True
                 break
         tm["retime_verify"] = 1e3 * (time.perf_counter() - tic)
         if plan is None and first is not None and cfg.project:
             tic = time.perf_counter()
-            out = verifier.enforce(first, dt, fallback=False)
+            out = verifier.enforce(first, dt, qd0=obs["qvel"], fallback=False)
             tm["project"] = 1e3 * (time.perf_counter() - tic)
             if bool(out.ok[0]) and abs(float(out.dt[0]) - dt) < 1e-12:
                 plan, verified, projected = out.q[0], True, True

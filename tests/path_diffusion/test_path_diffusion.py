@@ -139,6 +139,13 @@ def test_retimed_plans_respect_the_limits_and_end_at_rest(demos) -> None:  # typ
     assert np.linalg.norm(qd[0], axis=-1).max() <= lim.v_max + 1e-6
     assert np.all(np.abs(qd[0]) <= lim.qd_max + 1e-6)
     assert np.abs(qdd[0]).max() <= lim.a_max * 1.05  # the 10 Hz samples of a continuous bound
+    # from a moving start: the first period moves at the velocity's component along the path
+    u = (path[1] - path[0]) / np.linalg.norm(path[1] - path[0])
+    moving, _ = retime_path(path, lim, PlannerConfig(), qd0=0.4 * u + 0.1 * np.roll(u, 1))
+    assert moving is not None
+    v_first = np.linalg.norm(moving[1] - moving[0]) / 0.1
+    assert v_first > 2 * np.linalg.norm(plan[1] - plan[0]) / 0.1 and v_first < lim.v_max
+    np.testing.assert_array_equal(moving[-1], d.goal_q)
     one, zero = retime_path(path[:1], lim)
     assert zero == 0.0 and one is not None and one.shape == (1, 7)
     with pytest.raises(ValueError):
