@@ -11,6 +11,13 @@ record with its command) plus ``card.json`` (what it is, how it was trained, its
     policy = load_pretrained("cadp")
 
     python -m policies.path_diffusion.pretrained export out/pd/cadp --name cadp --description "..."
+    # pin the kept policies' outputs (tests/path_diffusion/test_pretrained.py compares against them):
+    python -m policies.path_diffusion.pretrained golden --out tests/path_diffusion/golden
+
+The golden outputs: for each kept policy, the paths it samples from seeded noise for the first
+state of the first bundled Cluttered and narrow-passage demonstrations, with the inputs they were
+sampled from (start, goal configuration, goal, key SDFs, obstacle rows), so the test runs the
+network alone.
 
 A training run resumed from a kept policy (``train --init-from policies/path_diffusion/weights/cadp``)
 starts from its EMA weights and step count (the optimiser's moments start afresh).
@@ -24,11 +31,23 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from policies.diffusion.errors import CheckpointError
 from policies.path_diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.path_diffusion.policy import PathDiffusionPolicy
 
-__all__ = ["WEIGHTS", "card", "export", "load_policy", "load_pretrained", "main", "pretrained_names"]
+__all__ = [
+    "WEIGHTS",
+    "card",
+    "export",
+    "golden_inputs",
+    "golden_outputs",
+    "load_policy",
+    "load_pretrained",
+    "main",
+    "pretrained_names",
+]
 
 WEIGHTS = Path(__file__).resolve().parent / "weights"
 _CARD = "card.json"
@@ -85,6 +104,53 @@ def export(
     return d
 
 
+def golden_inputs() -> list[dict[str, np.ndarray]]:
+    """The problems of the golden outputs: the first state of the first bundled Cluttered and
+    narrow-passage demonstrations, with 4 candidates of seeded noise each (``noise`` ``(4, 336)``
+    for ``M = 50``; sliced to a policy's size)."""
+    from policies.expert.dataset import BUNDLED_ROOT, load_demonstrations
+
+    out = []
+    for i, ds in enumerate(("cadp/cluttered-expert-small-v0", "cadp/narrowpassage-expert-small-v0")):
+        d = load_demonstrations(ds, root=BUNDLED_ROOT)[0]
+        out.append(
+            {
+                "q_start": d.plan[0],
+                "q_goal": d.goal_q,
+                "goal": d.goal,
+                "obstacles": d.observations["obstacles"][0],
+                "mask": d.observations["obstacle_mask"][0],
+                "noise": np.random.default_rng(i).standard_normal((4, 48 * 7)),
+                "scene": np.array(d.scene.to_json()),
+            }
+        )
+    return out
+
+
+def golden_outputs(policy: PathDiffusionPolicy) -> list[dict[str, np.ndarray]]:
+    """``policy``'s paths ``(4, M, 7)`` for each problem of :func:`golden_inputs` (and the key SDFs
+    it encoded), from the problems' noise."""
+    from cadp_gym.safety.barriers import Barriers
+    from cadp_gym.safety.field import ObstacleField
+    from cadp_gym.safety.keyconfig import encode_scene
+    from cadp_gym.safety.limits import SafetyLimits
+    from cadp_gym.safety.model import RobotModel
+    from cadp_gym.scene import Scene
+
+    res = []
+    dim = policy.config.interior_dim
+    for g in golden_inputs():
+        key_sdf = None
+        if policy.keys is not None:
+            bar = Barriers(RobotModel.fr3(), ObstacleField(Scene.from_json(str(g["scene"]))), SafetyLimits())
+            key_sdf = encode_scene(policy.keys, bar).sdf
+        paths = policy.sample_paths(
+            g["q_start"], g["q_goal"], g["goal"], 4, key_sdf, g["obstacles"], g["mask"], noise=g["noise"][:, :dim]
+        )
+        res.append({"paths": paths, "key_sdf": np.zeros(0) if key_sdf is None else key_sdf})
+    return res
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m policies.path_diffusion.pretrained export CKPT --name NAME --description TEXT``."""
     p = argparse.ArgumentParser(
@@ -97,9 +163,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     e.add_argument("--description", default="")
     e.add_argument("--root", type=Path, default=WEIGHTS)
     e.add_argument("--evaluation", type=Path, default=None, help="a benchmarks.path_policy results.json to attach")
+    gd = sub.add_parser("golden", help="write the kept policies' golden outputs")
+    gd.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
-    ev = None if args.evaluation is None else json.loads(args.evaluation.read_text())
-    print(export(args.checkpoint, args.name, args.description, args.root, ev))
+    if args.cmd == "export":
+        ev = None if args.evaluation is None else json.loads(args.evaluation.read_text())
+        print(export(args.checkpoint, args.name, args.description, args.root, ev))
+        return 0
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name in pretrained_names():
+        arrays = {}
+        for i, r in enumerate(golden_outputs(load_pretrained(name))):
+            arrays.update({f"{k}_{i}": v for k, v in r.items()})
+        np.savez_compressed(args.out / f"{name}.npz", **arrays)  # type: ignore[arg-type]  # numpy stub: allow_pickle
+        print(args.out / f"{name}.npz")
     return 0
 
 
