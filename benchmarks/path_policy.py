@@ -107,6 +107,7 @@ def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -
         "violations": {c: sum(e["violations"][c] > 0 for e in eps) / n for c in eps[0]["violations"]},
         "stopped_short": sum(bool(e["stopped_short"]) for e in eps) / n,
         "plans_per_episode": len(plans) / n,
+        "first_plan_valid": sum(e["plans"][0]["valid"] > 0 for e in eps if e["plans"]) / n,
         "valid_candidates": float(np.mean([p["valid"] for p in plans])) / n_samples if plans else None,
         "plans_with_valid": float(np.mean([p["valid"] > 0 for p in plans])) if plans else None,
         "plans_verified": float(np.mean([p["verified"] for p in plans])) if plans else None,
@@ -126,18 +127,20 @@ def _pct(x: float | None) -> str:
 def _markdown(rows: list[dict[str, Any]]) -> str:
     out = [
         "| policy | env | execution | episodes | success % [95% CI] | safety % [95% CI] | collision % | "
-        "stopped short % | plans / episode | valid candidates % | plans with a valid one % | verified % | "
+        "stopped short % | plans / episode | first plan has a valid candidate % | valid candidates % | "
+        "plans with a valid one % | verified % | "
         "projected % | plan ms (median: sample / screen / retime+verify / total) | ms per decision (mean) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         t = r["plan_ms_median"]
         ms = " / ".join("-" if t[k] is None else f"{t[k]:.0f}" for k in ("sample", "screen", "retime_verify", "total"))
         out.append(
-            f"| {Path(r['policy']).name} | {r['env']} | {r['mode']} | {r['episodes']} | {_pct(r['success'])} "
+            f"| {Path(r['policy']).name}{' (blind)' if r.get('blind') else ''} | {r['env']} | {r['mode']} | {r['episodes']} | {_pct(r['success'])} "
             f"[{_pct(r['success_ci'][0])}-{_pct(r['success_ci'][1])}] | {_pct(r['safety'])} "
             f"[{_pct(r['safety_ci'][0])}-{_pct(r['safety_ci'][1])}] | {_pct(r['collision_episodes'])} | "
-            f"{_pct(r['stopped_short'])} | {r['plans_per_episode']:.2f} | {_pct(r['valid_candidates'])} | "
+            f"{_pct(r['stopped_short'])} | {r['plans_per_episode']:.2f} | {_pct(r['first_plan_valid'])} | "
+            f"{_pct(r['valid_candidates'])} | "
             f"{_pct(r['plans_with_valid'])} | {_pct(r['plans_verified'])} | {_pct(r['plans_projected'])} | {ms} | "
             f"{r['inference_ms_mean']:.1f} |"
         )
@@ -154,11 +157,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-samples", type=int, default=16, help="candidates per plan")
     p.add_argument("--selection", choices=("margin", "length"), default="margin")
+    p.add_argument("--blind", action="store_true", help="show the network an empty scene (gate G1's check)")
     p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("out/path_policy"))
     args = p.parse_args(argv)
-    cfg = {"n_samples": args.n_samples, "selection": args.selection}
+    cfg = {"n_samples": args.n_samples, "selection": args.selection, "blind": args.blind}
     jobs = [
         (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), cfg)
         for s in args.policies
@@ -180,7 +184,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             bar.update(len(eps))
     bar.close()
     rows = [
-        _row((s, e, m), sorted(done[(s, e, m)], key=lambda x: x["seed"]), args.n_samples)
+        _row((s, e, m), sorted(done[(s, e, m)], key=lambda x: x["seed"]), args.n_samples) | {"blind": args.blind}
         for s in args.policies
         for e in args.env
         for m in args.modes

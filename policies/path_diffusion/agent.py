@@ -72,6 +72,9 @@ class AgentConfig:
             that triggers a re-plan.
         replan_every: decisions between re-plans (``None``: only on the triggers).
         seed: seeds the noise generator and the goal IK at every reset.
+        blind: show the network an empty scene (no obstacle rows; the key SDFs of the table
+            alone), while screening and verification still see the observed one: a check of
+            whether the network uses what it is shown of the scene (gate G1).
     """
 
     n_samples: int = 16
@@ -83,6 +86,7 @@ class AgentConfig:
     tracking_tolerance: float = 0.15
     replan_every: int | None = None
     seed: int = 0
+    blind: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.n_samples, bool) or not isinstance(self.n_samples, int) or self.n_samples < 1:
@@ -199,11 +203,12 @@ class PathDiffusionAgent:
         tm: dict[str, float] = {}
         tic = time.perf_counter()
         barriers = Barriers(self.model, ObstacleField(self._scene), lim)
-        key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, barriers, 0.0).sdf
+        shown = Barriers(self.model, ObstacleField(Scene([], self._scene.table_height)), lim) if cfg.blind else barriers
+        key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, shown, 0.0).sdf
+        mask = np.zeros_like(obs["obstacle_mask"]) if cfg.blind else obs["obstacle_mask"]
         paths = self.policy.sample_paths(
-            q, self._goal_q, obs["goal"], cfg.n_samples, key_sdf, obs["obstacles"], obs["obstacle_mask"],
-            generator=self.generator,
-        )  # fmt: skip
+            q, self._goal_q, obs["goal"], cfg.n_samples, key_sdf, obs["obstacles"], mask, generator=self.generator
+        )
         tm["sample"] = 1e3 * (time.perf_counter() - tic)
         tic = time.perf_counter()
         dense = densify_paths(paths, cfg.densify)
