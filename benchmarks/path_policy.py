@@ -136,7 +136,8 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
         t = r["plan_ms_median"]
         ms = " / ".join("-" if t[k] is None else f"{t[k]:.0f}" for k in ("sample", "screen", "retime_verify", "total"))
         out.append(
-            f"| {Path(r['policy']).name}{' (blind)' if r.get('blind') else ''} | {r['env']} | {r['mode']} | {r['episodes']} | {_pct(r['success'])} "
+            f"| {Path(r['policy']).name}{' (blind)' if r.get('blind') else ''} | {r['env']} | {r['mode']} | "
+            f"{r['episodes']} | {_pct(r['success'])} "
             f"[{_pct(r['success_ci'][0])}-{_pct(r['success_ci'][1])}] | {_pct(r['safety'])} "
             f"[{_pct(r['safety_ci'][0])}-{_pct(r['safety_ci'][1])}] | {_pct(r['collision_episodes'])} | "
             f"{_pct(r['stopped_short'])} | {r['plans_per_episode']:.2f} | {_pct(r['first_plan_valid'])} | "
