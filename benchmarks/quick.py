@@ -5,8 +5,8 @@ writes ``OUT/<id>.png``, rolls out ``--episodes`` short episodes with a uniforml
 and prints, per scenario, how often each constraint was violated (the cost terms) and the
 smallest robot-obstacle distance seen; then the greedy agent with and without the safety wrapper
 (success, safety, violations by constraint) in every scenario, the kept PPO checkpoint and the
-kept diffusion policies (vanilla and CADP) in Cluttered, and the expert planner in the two
-training scenarios.
+kept diffusion policies (the U-Net ones, vanilla and CADP, and the path diffusion ones) in
+Cluttered, and the expert planner in the two training scenarios.
 """
 
 from __future__ import annotations
@@ -135,6 +135,19 @@ def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
             agent = DiffusionAgent(policy, env, replan_every=REPLAN_EVERY, seed=seed)
             res = evaluate(env, agent, episodes, seed=seed, wrapper=wrapper, max_steps=steps)
             results.append(dataclasses.replace(res, policy=f"diffusion:{name}"))
+            env.close()
+    from policies.path_diffusion import PathDiffusionAgent
+    from policies.path_diffusion import load_pretrained as load_path
+    from policies.path_diffusion import pretrained_names as path_names
+
+    for name in tqdm(path_names(), desc="kept path diffusion policies, wrapped and not"):
+        path_policy = load_path(name)
+        for wrapper in (None, CADPSafetyWrapper):
+            env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+            res = evaluate(
+                env, PathDiffusionAgent(path_policy, env), episodes, seed=seed, wrapper=wrapper, max_steps=steps
+            )
+            results.append(dataclasses.replace(res, policy=f"path_diffusion:{name}"))
             env.close()
     text = table(results)
     (out / "compare.md").write_text(text + "\n")
