@@ -159,11 +159,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--n-samples", type=int, default=16, help="candidates per plan")
     p.add_argument("--selection", choices=("margin", "length"), default="margin")
     p.add_argument("--blind", action="store_true", help="show the network an empty scene (gate G1's check)")
+    p.add_argument("--smoothing", type=int, default=10, help="sine modes kept of each path's residual (0: none)")
     p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("out/path_policy"))
     args = p.parse_args(argv)
-    cfg = {"n_samples": args.n_samples, "selection": args.selection, "blind": args.blind}
+    cfg = {
+        "n_samples": args.n_samples, "selection": args.selection, "blind": args.blind,
+        "smoothing": args.smoothing or None,
+    }  # fmt: skip
     jobs = [
         (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), cfg)
         for s in args.policies
@@ -179,6 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 done.setdefault(key, []).extend(eps)
                 bar.update(len(eps))
     else:
+        _one_thread()  # as each worker of a pool: the timings compare across --workers
         for j in jobs:
             key, eps = _job(j)
             done.setdefault(key, []).extend(eps)

@@ -8,7 +8,8 @@ data's goal configurations); :math:`q_g` is then kept for the episode, so a re-p
 IK branch. A plan is made in four steps:
 
 1. **Sample** ``n_samples`` paths :math:`P^{(n)}` ``(N, M, 7)`` in one batch, pinned at the
-   current configuration and :math:`q_g`.
+   current configuration and :math:`q_g`, and low-pass them (``smoothing`` sine modes of the
+   residual: TOPP-RA slows down for every kink of a noisy path).
 2. **Screen** every path at once: the configuration barriers along the path densified to
    ``densify`` rad, :math:`m^{(n)} = \min_s \mathrm{SDF}(P^{(n)}(s)) - c` and the joint limits
    (Algorithm 1, stage 1, on the geometry: one batched SDF call).
@@ -51,6 +52,7 @@ from cadp_gym.wrappers.safety import scene_from_observation
 from policies.base import Observation, plan_action
 from policies.expert.planner import PlannerConfig, goal_configuration, retime_path
 from policies.path_diffusion.policy import PathSampler
+from policies.path_diffusion.representation import smooth_paths
 
 __all__ = ["AgentConfig", "PathDiffusionAgent", "PlanRecord", "densify_paths"]
 
@@ -71,6 +73,8 @@ class AgentConfig:
         tracking_tolerance: rad between the observed configuration and the plan's reference
             that triggers a re-plan.
         replan_every: decisions between re-plans (``None``: only on the triggers).
+        smoothing: sine modes kept of each sampled path's residual
+            (:func:`~policies.path_diffusion.representation.smooth_paths`; ``None``: as sampled).
         seed: seeds the noise generator and the goal IK at every reset.
         blind: show the network an empty scene (no obstacle rows; the key SDFs of the table
             alone), while screening and verification still see the observed one: a check of
@@ -85,6 +89,7 @@ class AgentConfig:
     project: bool = True
     tracking_tolerance: float = 0.15
     replan_every: int | None = None
+    smoothing: int | None = 10
     seed: int = 0
     blind: bool = False
 
@@ -209,6 +214,8 @@ class PathDiffusionAgent:
         paths = self.policy.sample_paths(
             q, self._goal_q, obs["goal"], cfg.n_samples, key_sdf, obs["obstacles"], mask, generator=self.generator
         )
+        if cfg.smoothing is not None:
+            paths = smooth_paths(paths, cfg.smoothing)
         tm["sample"] = 1e3 * (time.perf_counter() - tic)
         tic = time.perf_counter()
         dense = densify_paths(paths, cfg.densify)

@@ -32,6 +32,7 @@ __all__ = [
     "obstacle_features",
     "path_length",
     "resample_path",
+    "smooth_paths",
     "straight_line",
     "to_residual",
 ]
@@ -87,6 +88,25 @@ def from_residual(residual: ArrayLike, q_s: ArrayLike, q_g: ArrayLike) -> FloatA
     out = np.array(np.broadcast_to(line, np.broadcast_shapes(line.shape, (*r.shape[:-2], m, 7))))
     out[..., 1:-1, :] += r
     return out
+
+
+def smooth_paths(paths: ArrayLike, terms: int) -> FloatArray:
+    r"""Low-pass ``(..., M, 7)`` paths: the residual from each path's straight line projected (least
+    squares) onto the first ``terms`` sine modes :math:`\sin(\pi k\,i/(M-1))`, ``k = 1..terms``,
+    which vanish at both ends, so the ends stay exact. A sampled path carries a little
+    point-to-point noise, and TOPP-RA must slow down for every kink: 1 cm of noise per point
+    stretches a 3 s motion to 11 s; 10 modes remove it and move a demonstration by at most
+    0.07 rad (``docs/paper-notes.md``)."""
+    p = np.asarray(paths, dtype=np.float64)
+    m = p.shape[-2]
+    if not 1 <= terms <= m - 2:
+        raise ValueError(f"terms must be in [1, {m - 2}], got {terms}")
+    s = np.arange(1, m - 1) / (m - 1)
+    basis = np.sin(np.pi * np.outer(s, np.arange(1, terms + 1)))  # (M - 2, terms)
+    proj = basis @ np.linalg.pinv(basis)  # (M - 2, M - 2)
+    qs, qg = p[..., 0, :], p[..., -1, :]
+    r = to_residual(p, qs, qg)
+    return from_residual(proj @ r, qs, qg)
 
 
 def condition_features(q_s: ArrayLike, q_g: ArrayLike, goal: ArrayLike) -> FloatArray:

@@ -93,6 +93,25 @@ def test_residual_round_trip_pins_both_ends() -> None:
     np.testing.assert_allclose(from_residual(np.zeros((48, 7)), qs, qg), straight_line(qs, qg, 50))
 
 
+def test_smoothing_keeps_the_ends_and_the_low_modes_and_removes_noise() -> None:
+    from policies.path_diffusion.representation import smooth_paths
+
+    rng = np.random.default_rng(2)
+    qs, qg = rng.normal(size=7), rng.normal(size=7)
+    s = np.linspace(0, 1, 50)[1:-1, None]
+    low = 0.3 * np.sin(np.pi * s) + 0.1 * np.sin(3 * np.pi * s)  # (48, 1): two of the kept modes
+    smooth = from_residual(np.repeat(low, 7, axis=1), qs, qg)
+    noisy = smooth.copy()
+    noisy[1:-1] += rng.normal(0, 0.01, (48, 7))
+    out = smooth_paths(np.stack([smooth, noisy]), 10)
+    np.testing.assert_allclose(out[0], smooth, atol=1e-12)  # in the span: unchanged
+    np.testing.assert_array_equal(out[:, 0], np.stack([qs, qs]))
+    np.testing.assert_allclose(out[:, -1], np.stack([qg, qg]), atol=1e-12)
+    assert np.abs(out[1] - smooth).max() < 0.5 * np.abs(noisy - smooth).max()
+    with pytest.raises(ValueError):
+        smooth_paths(smooth, 0)
+
+
 def test_samples_from_demonstrations(demos) -> None:  # type: ignore[no-untyped-def]
     d = demos[0]
     end = motion_end(d.plan, d.goal_q)
