@@ -107,7 +107,9 @@ def test_smoothing_keeps_the_ends_and_the_low_modes_and_removes_noise() -> None:
     np.testing.assert_allclose(out[0], smooth, atol=1e-12)  # in the span: unchanged
     np.testing.assert_array_equal(out[:, 0], np.stack([qs, qs]))
     np.testing.assert_allclose(out[:, -1], np.stack([qg, qg]), atol=1e-12)
-    assert np.abs(out[1] - smooth).max() < 0.5 * np.abs(noisy - smooth).max()
+    # white noise keeps about sqrt(10 / 48) of its RMS in 10 of 48 modes
+    rms = lambda x: float(np.sqrt(np.mean(x**2)))  # noqa: E731
+    assert rms(out[1] - smooth) < 0.6 * rms(noisy - smooth)
     with pytest.raises(ValueError):
         smooth_paths(smooth, 0)
 
