@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +37,7 @@ from policies.diffusion.model import ConditionalUnet1D
 from policies.diffusion.policy import DiffusionPolicy, make_ema
 from policies.diffusion.processing import DiffusionProcessor
 
-__all__ = ["FORMAT", "VERSION", "load_checkpoint", "save_checkpoint"]
+__all__ = ["FORMAT", "VERSION", "load_checkpoint", "load_weights", "read_record", "save_checkpoint"]
 
 FORMAT = "cadp-diffusion-policy"
 VERSION = 1
@@ -46,7 +47,8 @@ _EMA = "ema.safetensors"
 _OPTIM = "optimizer.pt"
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
+    """The SHA-256 hex digest of a file's bytes."""
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
@@ -90,7 +92,7 @@ def save_checkpoint(
         "key_configurations": None if policy.keys is None else policy.keys.to_dict(),
         "training": training or {},
         "inference_only": inference_only,
-        "sha256": {f: _sha256(d / f) for f in files},
+        "sha256": {f: sha256_file(d / f) for f in files},
     }
     tmp = d / (_META + ".tmp")
     tmp.write_text(json.dumps(meta, indent=1))
@@ -98,34 +100,42 @@ def save_checkpoint(
     return d
 
 
-def _read_meta(d: Path) -> dict[str, Any]:
+def read_record(d: Path, fmt: str, version: int, required: Callable[[dict[str, Any]], Sequence[str]]) -> dict[str, Any]:
+    """The ``policy.json`` record of checkpoint directory ``d``, checked: its format tag ``fmt``
+    and ``version``, content hashes for (at least) the files ``required(record)`` names, and every
+    hashed file present with that hash. Shared by the checkpoints of :mod:`policies.path_diffusion`."""
     if not d.is_dir():
         raise CheckpointError(f"no checkpoint directory at {d}")
     p = d / _META
     if not p.is_file():
-        raise CheckpointError(f"{d} is not a CADP diffusion checkpoint (no {_META})")
+        raise CheckpointError(f"{d} is not a {fmt} checkpoint (no {_META})")
     try:
         meta = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointCorruptError(f"{p}: not valid JSON: {e}") from e
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"{p}: not a {FORMAT!r} record")
-    if meta.get("version") != VERSION:
-        raise CheckpointMismatchError(f"{p}: checkpoint version {meta.get('version')!r}, this code reads {VERSION}")
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        raise CheckpointError(f"{p}: not a {fmt!r} record")
+    if meta.get("version") != version:
+        raise CheckpointMismatchError(f"{p}: checkpoint version {meta.get('version')!r}, this code reads {version}")
     hashes = meta.get("sha256")
-    need = (_EMA,) if meta.get("inference_only") else (_MODEL, _EMA)
-    if not isinstance(hashes, dict) or any(n not in hashes for n in need):
+    if not isinstance(hashes, dict) or any(n not in hashes for n in required(meta)):
         raise CheckpointCorruptError(f"{p}: no content hashes of the weight files")
     for name, digest in hashes.items():
         f = d / name
         if not f.is_file():
             raise CheckpointError(f"{d}: {name} is missing")
-        if _sha256(f) != digest:
+        if sha256_file(f) != digest:
             raise CheckpointCorruptError(f"{f}: content hash differs from the one recorded (corrupted or edited)")
     return meta
 
 
-def _load_weights(module: torch.nn.Module, path: Path) -> None:
+def _read_meta(d: Path) -> dict[str, Any]:
+    return read_record(d, FORMAT, VERSION, lambda m: (_EMA,) if m.get("inference_only") else (_MODEL, _EMA))
+
+
+def load_weights(module: torch.nn.Module, path: Path) -> None:
+    """Load a safetensors file into ``module`` (cast to the module's dtypes, so float16 files load
+    into a float32 network); a file of other names or shapes is a ``CheckpointMismatchError``."""
     try:
         state = load_file(str(path))
     except (SafetensorError, OSError) as e:
@@ -137,7 +147,7 @@ def _load_weights(module: torch.nn.Module, path: Path) -> None:
     bad = [k for k in own if tuple(own[k].shape) != tuple(state[k].shape)]
     if bad:
         raise CheckpointMismatchError(f"{path}: shapes differ from the config's network at {bad[:3]}")
-    module.load_state_dict(state)
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
 
 
 def load_checkpoint(
@@ -161,13 +171,13 @@ def load_checkpoint(
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointMismatchError(f"{d / _META}: invalid record: {e}") from e
     ema = make_ema(ConditionalUnet1D(config), config.ema_decay)
-    _load_weights(ema, d / _EMA)
+    load_weights(ema, d / _EMA)
     net: ConditionalUnet1D
     if meta.get("inference_only"):
         net = copy.deepcopy(ema.module)  # type: ignore[assignment]  # AveragedModel.module is the EMA's net
     else:
         net = ConditionalUnet1D(config)
-        _load_weights(net, d / _MODEL)
+        load_weights(net, d / _MODEL)
     try:
         policy = DiffusionPolicy(config, processor, keys, dataset_id, net=net, ema=ema)
     except ValueError as e:

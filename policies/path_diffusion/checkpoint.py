@@ -16,17 +16,16 @@ the network from the EMA weights with fresh optimiser moments (``docs/paper-note
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from cadp_gym.safety.keyconfig import KeyConfigurations
-from policies.diffusion.errors import CheckpointCorruptError, CheckpointError, CheckpointMismatchError
+from policies.diffusion.checkpoint import load_weights, read_record, sha256_file
+from policies.diffusion.errors import CheckpointCorruptError, CheckpointMismatchError
 from policies.path_diffusion.config import PathDiffusionConfig
 from policies.path_diffusion.network import PathDenoiser
 from policies.path_diffusion.policy import Normalizer, PathDiffusionPolicy, make_ema
@@ -36,10 +35,6 @@ __all__ = ["FORMAT", "VERSION", "load_checkpoint", "save_checkpoint"]
 FORMAT = "cadp-path-diffusion-policy"
 VERSION = 1
 _META, _MODEL, _EMA, _OPTIM = "policy.json", "model.safetensors", "ema.safetensors", "optimizer.pt"
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _tensors(module: torch.nn.Module, dtype: torch.dtype | None = None) -> dict[str, torch.Tensor]:
@@ -83,7 +78,7 @@ def save_checkpoint(
         "dataset_id": policy.dataset_id,
         "training": training or {},
         "inference_only": inference_only,
-        "sha256": {f: _sha256(d / f) for f in files},
+        "sha256": {f: sha256_file(d / f) for f in files},
     }
     tmp = d / (_META + ".tmp")
     tmp.write_text(json.dumps(meta, indent=1))
@@ -92,38 +87,7 @@ def save_checkpoint(
 
 
 def _read_meta(d: Path) -> dict[str, Any]:
-    p = d / _META
-    if not p.is_file():
-        raise CheckpointError(f"{d} is not a path diffusion checkpoint (no {_META})")
-    try:
-        meta = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointCorruptError(f"{p}: not valid JSON: {e}") from e
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"{p}: not a {FORMAT!r} record")
-    if meta.get("version") != VERSION:
-        raise CheckpointMismatchError(f"{p}: version {meta.get('version')!r}, this code reads {VERSION}")
-    hashes = meta.get("sha256")
-    if not isinstance(hashes, dict) or _EMA not in hashes:
-        raise CheckpointCorruptError(f"{p}: no content hashes of the weight files")
-    for name, digest in hashes.items():
-        f = d / name
-        if not f.is_file():
-            raise CheckpointError(f"{d}: {name} is missing")
-        if _sha256(f) != digest:
-            raise CheckpointCorruptError(f"{f}: content hash differs from the one recorded (corrupted or edited)")
-    return meta
-
-
-def _load_weights(module: torch.nn.Module, path: Path) -> None:
-    try:
-        state = load_file(str(path))
-    except (SafetensorError, OSError) as e:
-        raise CheckpointCorruptError(f"{path}: unreadable safetensors file: {e}") from e
-    own = module.state_dict()
-    if set(state) != set(own) or any(tuple(own[k].shape) != tuple(state[k].shape) for k in own):
-        raise CheckpointMismatchError(f"{path}: the weights do not fit the recorded config's network")
-    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
+    return read_record(d, FORMAT, VERSION, lambda _: (_EMA,))
 
 
 def load_checkpoint(
@@ -137,8 +101,6 @@ def load_checkpoint(
     ``CheckpointCorruptError`` (unparsable, a hash differs), ``CheckpointMismatchError`` (version,
     weights that do not fit the config)."""
     d = Path(directory)
-    if not d.is_dir():
-        raise CheckpointError(f"no checkpoint directory at {d}")
     meta = _read_meta(d)
     try:
         config = PathDiffusionConfig.from_dict(meta["config"])
@@ -150,10 +112,10 @@ def load_checkpoint(
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointMismatchError(f"{d / _META}: invalid record: {e}") from e
     ema = make_ema(PathDenoiser(config), decay)
-    _load_weights(ema, d / _EMA)
+    load_weights(ema, d / _EMA)
     if (d / _MODEL).is_file() and _MODEL in meta["sha256"]:
         net = PathDenoiser(config)
-        _load_weights(net, d / _MODEL)
+        load_weights(net, d / _MODEL)
     else:
         net = copy.deepcopy(ema.module)  # type: ignore[assignment]
     try:

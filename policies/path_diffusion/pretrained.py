@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from policies.diffusion.errors import CheckpointError
+from policies.diffusion import pretrained as _diffusion
 from policies.path_diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.path_diffusion.policy import PathDiffusionPolicy
 
@@ -50,22 +50,18 @@ __all__ = [
 ]
 
 WEIGHTS = Path(__file__).resolve().parent / "weights"
-_CARD = "card.json"
+_CARD = "card.json"  # the same layout as policies.diffusion.pretrained's
 
 
 def pretrained_names(root: str | Path = WEIGHTS) -> list[str]:
     """The kept policies' names (directories of ``root`` with a ``card.json``), sorted."""
-    r = Path(root)
-    return sorted(p.name for p in r.iterdir() if (p / _CARD).is_file()) if r.is_dir() else []
+    return _diffusion.pretrained_names(root)
 
 
 def card(name: str, root: str | Path = WEIGHTS) -> dict[str, Any]:
-    """The ``card.json`` of the kept policy ``name``."""
-    d = Path(root) / name
-    if not (d / _CARD).is_file():
-        raise CheckpointError(f"no kept path diffusion policy {name!r}; kept: {pretrained_names(root)}")
-    out: dict[str, Any] = json.loads((d / _CARD).read_text())
-    return out
+    """The ``card.json`` of the kept policy ``name`` (a ``CheckpointError`` naming the kept ones if
+    there is none)."""
+    return _diffusion.card(name, root)
 
 
 def load_pretrained(name: str, root: str | Path = WEIGHTS) -> PathDiffusionPolicy:
