@@ -114,6 +114,7 @@ def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -
         "plans_projected": float(np.mean([p["projected"] for p in plans])) if plans else None,
         "plan_ms_median": {k: med(v) for k, v in tm.items()} | {"total": med(total)},
         "inference_ms_mean": float(np.mean([e["inference_ms_mean"] for e in eps])),
+        "plan_ms_per_decision": sum(total) / max(1, sum(e["steps"] for e in eps)),
         "time_to_goal_median_s": med([e["time_to_goal_s"] for e in eps if e.get("time_to_goal_s") is not None]),
         "failed_seeds": [e["seed"] for e in eps if not e["success"]][:50],
         "violating_seeds": [e["seed"] for e in eps if e["any_violation"]],
@@ -129,7 +130,7 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
         "| policy | env | execution | episodes | success % [95% CI] | safety % [95% CI] | collision % | "
         "stopped short % | plans / episode | first plan has a valid candidate % | valid candidates % | "
         "plans with a valid one % | verified % | "
-        "projected % | plan ms (median: sample / screen / retime+verify / total) | ms per decision (mean) |",
+        "projected % | plan ms (median: sample / screen / retime+verify / total) | plan ms per decision |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -143,7 +144,7 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
             f"{_pct(r['stopped_short'])} | {r['plans_per_episode']:.2f} | {_pct(r['first_plan_valid'])} | "
             f"{_pct(r['valid_candidates'])} | "
             f"{_pct(r['plans_with_valid'])} | {_pct(r['plans_verified'])} | {_pct(r['plans_projected'])} | {ms} | "
-            f"{r['inference_ms_mean']:.1f} |"
+            f"{r['plan_ms_per_decision']:.1f} |"
         )
     return "\n".join(out) + "\n"
 

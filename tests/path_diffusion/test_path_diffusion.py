@@ -317,3 +317,20 @@ def test_stage_two_trains_with_the_cbf_loss(tmp_path: Path) -> None:
     assert tr["step"] == 6 and tr["stage2_from"] == 2 and tr["cbf_loss"]
     assert [k for k, _ in tr["violations"]] == [4, 6]  # the masked samples' violation rate, logged
     assert all(0.0 <= v <= 1.0 for _, v in tr["violations"])
+
+
+def test_benchmark_runs_the_floor(tmp_path: Path) -> None:
+    from benchmarks.path_policy import main as bench
+
+    assert (
+        bench(["straight", "--env", "CADP-Cluttered-v0", "--episodes", "2", "--chunk", "1", "--out", str(tmp_path)])
+        == 0
+    )
+    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    assert [(r["env"], r["mode"], r["episodes"]) for r in rows] == [
+        ("CADP-Cluttered-v0", "nominal", 2),
+        ("CADP-Cluttered-v0", "wrapped", 2),
+    ]
+    assert rows[1]["safety"] == 1.0  # wrapped: no violation
+    assert all(0 <= r["success"] <= 1 and r["plans_per_episode"] >= 1 for r in rows)
+    assert "| straight | CADP-Cluttered-v0 | wrapped | 2 |" in (tmp_path / "results.md").read_text()
