@@ -17,8 +17,9 @@ IK branch. A plan is made in four steps:
    per joint, speed zones, acceleration; from the observed velocity's component along the path,
    to rest) and **verify** its waypoints with
    :class:`cadp_gym.safety.BatchVerifier` (all four barriers); the next candidate if it fails.
-   "Best": the largest margin :math:`m^{(n)}` among the valid candidates (``selection="margin"``)
-   or the shortest valid path (``"length"``); the invalid ones after, by margin.
+   "Best": the shortest valid path (``selection="length"``, the default: on Cluttered seeds 0-99
+   its motions reach the goal in 5.3 s median against 7.3 s) or the largest margin
+   :math:`m^{(n)}` among the valid candidates (``"margin"``); the invalid ones after, by margin.
 4. If no candidate verifies, **project** the best one (``BatchVerifier.enforce``, Algorithm 1's
    stages 3-4) and execute the result if it verifies; otherwise the best candidate's plan as it
    is (behind :class:`~cadp_gym.wrappers.CADPSafetyWrapper` the wrapper's own verification
@@ -82,7 +83,7 @@ class AgentConfig:
     """
 
     n_samples: int = 16
-    selection: Literal["margin", "length"] = "margin"
+    selection: Literal["margin", "length"] = "length"
     densify: float = 0.02
     clearance: float | None = None
     retime_tries: int = 3
