@@ -157,7 +157,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--n-samples", type=int, default=16, help="candidates per plan")
+    p.add_argument("--n-samples", type=int, default=16, help="candidates per batch")
+    p.add_argument("--batches", type=int, default=2, help="batches at most per plan (another while none is valid)")
     p.add_argument("--selection", choices=("margin", "length"), default="length")
     p.add_argument("--blind", action="store_true", help="show the network an empty scene (gate G1's check)")
     p.add_argument("--smoothing", type=int, default=10, help="sine modes kept of each path's residual (0: none)")
@@ -166,7 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/path_policy"))
     args = p.parse_args(argv)
     cfg = {
-        "n_samples": args.n_samples, "selection": args.selection, "blind": args.blind,
+        "n_samples": args.n_samples, "batches": args.batches, "selection": args.selection, "blind": args.blind,
         "smoothing": args.smoothing or None,
     }  # fmt: skip
     jobs = [

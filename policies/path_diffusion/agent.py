@@ -9,7 +9,8 @@ IK branch. A plan is made in four steps:
 
 1. **Sample** ``n_samples`` paths :math:`P^{(n)}` ``(N, M, 7)`` in one batch, pinned at the
    current configuration and :math:`q_g`, and low-pass them (``smoothing`` sine modes of the
-   residual: TOPP-RA slows down for every kink of a noisy path).
+   residual: TOPP-RA slows down for every kink of a noisy path); another batch (up to
+   ``batches``) while step 2 finds no valid one.
 2. **Screen** every path at once: the configuration barriers along the path densified to
    ``densify`` rad, :math:`m^{(n)} = \min_s \mathrm{SDF}(P^{(n)}(s)) - c` and the joint limits
    (Algorithm 1, stage 1, on the geometry: one batched SDF call).
@@ -65,7 +66,8 @@ class AgentConfig:
     """How the agent samples, chooses and re-plans.
 
     Attributes:
-        n_samples: ``N`` candidates per plan (one batch).
+        n_samples: ``N`` candidates per batch.
+        batches: batches sampled at most: another one only while no candidate is valid.
         selection: ``"margin"`` (largest SDF margin) or ``"length"`` (shortest valid path).
         densify: rad between the screened configurations along a path.
         clearance: the screening's SDF threshold (m); ``None`` = the limits' ``delta_safe``.
@@ -83,6 +85,7 @@ class AgentConfig:
     """
 
     n_samples: int = 16
+    batches: int = 2
     selection: Literal["margin", "length"] = "length"
     densify: float = 0.02
     clearance: float | None = None
@@ -97,6 +100,8 @@ class AgentConfig:
     def __post_init__(self) -> None:
         if isinstance(self.n_samples, bool) or not isinstance(self.n_samples, int) or self.n_samples < 1:
             raise ValueError(f"AgentConfig.n_samples must be an int >= 1, got {self.n_samples!r}")
+        if isinstance(self.batches, bool) or not isinstance(self.batches, int) or self.batches < 1:
+            raise ValueError(f"AgentConfig.batches must be an int >= 1, got {self.batches!r}")
         if self.selection not in ("margin", "length"):
             raise ValueError(f"AgentConfig.selection must be 'margin' or 'length', got {self.selection!r}")
         if not (math.isfinite(self.densify) and self.densify > 0):
@@ -113,7 +118,7 @@ class PlanRecord:
 
     decision: int
     reason: str
-    valid: int  # candidates that passed the screening
+    valid: int  # candidates that passed the screening (of n_samples per batch sampled)
     chosen: int  # index of the executed candidate (-1: none sampled)
     verified: bool  # the executed plan passed BatchVerifier
     projected: bool
@@ -196,6 +201,42 @@ class PathDiffusionAgent:
     def _hold(self, q: FloatArray) -> FloatArray:
         return np.repeat(q[None], 2, axis=0)
 
+    def _candidates(
+        self, obs: Observation, q: FloatArray, barriers: Barriers, tm: dict[str, float]
+    ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        """Steps 1-2: the sampled paths ``(n, M, 7)``, their screening margins ``(n,)`` (m) and
+        whether each stays inside the joint limits ``(n,)``; ``n_samples`` per batch, another batch
+        while none is valid, up to ``batches``. Adds the times to ``tm`` (ms)."""
+        cfg, lim = self.config, self.limits
+        assert self._scene is not None and self._goal_q is not None
+        shown = Barriers(self.model, ObstacleField(Scene([], self._scene.table_height)), lim) if cfg.blind else barriers
+        key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, shown, 0.0).sdf
+        mask = np.zeros_like(obs["obstacle_mask"]) if cfg.blind else obs["obstacle_mask"]
+        clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
+        lo, hi = lim.q_min + lim.joint_margin, lim.q_max - lim.joint_margin
+        out: list[tuple[FloatArray, FloatArray, NDArray[np.bool_]]] = []
+        for _ in range(cfg.batches):
+            tic = time.perf_counter()
+            paths = self.policy.sample_paths(
+                q, self._goal_q, obs["goal"], cfg.n_samples, key_sdf, obs["obstacles"], mask, generator=self.generator
+            )
+            if cfg.smoothing is not None:
+                paths = smooth_paths(paths, cfg.smoothing)
+            tm["sample"] += 1e3 * (time.perf_counter() - tic)
+            tic = time.perf_counter()
+            dense = densify_paths(paths, cfg.densify)
+            sdf = barriers.sdf(dense.reshape(-1, 7), 0.0)[0].reshape(dense.shape[:2])
+            margin = sdf[:, 1:].min(axis=1) - clearance  # the start is where the arm is: not a choice
+            out.append((paths, margin, np.all((dense >= lo) & (dense <= hi), axis=(1, 2))))
+            tm["screen"] += 1e3 * (time.perf_counter() - tic)
+            if np.any((out[-1][1] >= 0) & out[-1][2]):
+                break
+        return (
+            np.concatenate([b[0] for b in out]),
+            np.concatenate([b[1] for b in out]),
+            np.concatenate([b[2] for b in out]),
+        )
+
     def _make_plan(self, obs: Observation, reason: str) -> None:
         cfg, lim = self.config, self.limits
         assert self._scene is not None
@@ -206,31 +247,14 @@ class PathDiffusionAgent:
             self._plan = self._hold(q)
             self.records.append(PlanRecord(self._decision, reason, 0, -1, False, False, "hold", math.nan, 2))
             return
-        tm: dict[str, float] = {}
-        tic = time.perf_counter()
+        tm: dict[str, float] = {"sample": 0.0, "screen": 0.0}
         barriers = Barriers(self.model, ObstacleField(self._scene), lim)
-        shown = Barriers(self.model, ObstacleField(Scene([], self._scene.table_height)), lim) if cfg.blind else barriers
-        key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, shown, 0.0).sdf
-        mask = np.zeros_like(obs["obstacle_mask"]) if cfg.blind else obs["obstacle_mask"]
-        paths = self.policy.sample_paths(
-            q, self._goal_q, obs["goal"], cfg.n_samples, key_sdf, obs["obstacles"], mask, generator=self.generator
-        )
-        if cfg.smoothing is not None:
-            paths = smooth_paths(paths, cfg.smoothing)
-        tm["sample"] = 1e3 * (time.perf_counter() - tic)
-        tic = time.perf_counter()
-        dense = densify_paths(paths, cfg.densify)
-        n, s = dense.shape[:2]
-        sdf = barriers.sdf(dense.reshape(-1, 7), 0.0)[0].reshape(n, s)
-        clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
-        margin = sdf[:, 1:].min(axis=1) - clearance  # the start is where the arm is: not a choice
-        m = lim.joint_margin
-        inside = np.all((dense >= lim.q_min + m) & (dense <= lim.q_max - m), axis=(1, 2))
+        paths, margin, inside = self._candidates(obs, q, barriers, tm)
+        n = len(paths)
         valid = (margin >= 0) & inside
         length = np.linalg.norm(np.diff(paths, axis=1), axis=-1).sum(axis=1)
         key = -margin if cfg.selection == "margin" else length
         order = sorted(range(n), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
-        tm["screen"] = 1e3 * (time.perf_counter() - tic)
         tic = time.perf_counter()
         verifier = BatchVerifier(self._scene, limits=lim, model=self.model, t0=0.0)
         pcfg = PlannerConfig(dt=dt)

@@ -240,7 +240,7 @@ def test_agent_plans_from_the_observation_to_the_goal_configuration_at_rest(demo
     env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
     obs, info = env.reset(seed=3)
     obs0 = dict(obs)
-    agent = PathDiffusionAgent(_policy(demos), env, AgentConfig(n_samples=4))
+    agent = PathDiffusionAgent(_policy(demos), env, AgentConfig(n_samples=4, batches=3))
     assert isinstance(agent, Planner)
     with _NoGroundTruth():
         agent.reset(obs, info)
@@ -287,6 +287,8 @@ def test_config_validation() -> None:
         AgentConfig(n_samples=0)
     with pytest.raises(ValueError):
         AgentConfig(selection="best")  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        AgentConfig(batches=0)
     c = PathDiffusionConfig(width=64)
     assert PathDiffusionConfig.from_dict(c.to_dict()) == c
 
