@@ -85,8 +85,9 @@ def test_quick_benchmark_runs(tmp_path) -> None:
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results) >= {"CADP-Cluttered-v0"} and all(0 <= r["cost_collision"] <= 1 for r in results.values())
     text = (tmp_path / "compare.md").read_text()
-    assert text.count("CADPSafetyWrapper") == 9 and text.count("ExpertPlanner") == 4 and text.count("SB3Agent") == 2
-    assert text.count("diffusion:vanilla") == 2 and text.count("diffusion:cadp") == 2
+    assert text.count("CADPSafetyWrapper") == 10 and text.count("ExpertPlanner") == 4 and text.count("SB3Agent") == 2
+    assert text.count("| diffusion:vanilla") == 2 and text.count("| diffusion:cadp") == 2
+    assert text.count("| path_diffusion:cadp") == 2
 
 
 def test_throughput_benchmark_measures(tmp_path) -> None:
