@@ -984,7 +984,7 @@ def retime_path(
     path: ArrayLike, limits: SafetyLimits, config: PlannerConfig | None = None, qd0: ArrayLike | None = None
 ) -> tuple[FloatArray | None, float]:
     r"""Steps 4-5 of :func:`plan_problem` on their own: a geometric path ``(K, 7)`` (``path[0]``
-    the start) retimed rest to rest by TOPP-RA under ``limits`` (velocity norm and per joint,
+    the start) retimed by TOPP-RA (rest to rest; see ``qd0``) under ``limits`` (velocity norm and per joint,
     speed zones, acceleration) and sampled every ``config.dt``: the waypoints ``(n, 7)``,
     :math:`n = \lceil D / dt \rceil + 1`, the last one ``path[-1]`` at rest, and the duration
     ``D`` (s); ``(None, nan)`` where TOPP-RA finds no parameterisation. ``n`` is not capped.
