@@ -300,6 +300,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif args.init_from is not None:
         policy, state, _ = load_checkpoint(args.init_from)
         state = {k: state[k] for k in ("step", "losses", "val_losses") if k in state}
+        # the run trains on these data from here on (its keys and normalisers stay the start's)
+        policy.dataset_id = identity
         print(f"starting from {args.init_from} at step {state.get('step', 0)}", file=sys.stderr)
     else:
         policy = None

@@ -202,6 +202,11 @@ def test_training_resumes_to_the_same_state(tmp_path: Path) -> None:
     for (k, x), (_, y) in zip(a.ema.state_dict().items(), b.ema.state_dict().items(), strict=True):
         assert torch.equal(x, y), k
     assert ta["losses"] == tb["losses"]
+    # from kept (inference-only) weights: the step count goes on, and the run resumes itself
+    save_checkpoint(tmp_path / "kept", a, ta, inference_only=True)
+    _train(tmp_path / "c", "--init-from", str(tmp_path / "kept"), "--steps", "8", "--stop-at", "7")
+    _train(tmp_path / "c", "--steps", "8")
+    assert load_checkpoint(tmp_path / "c")[1]["step"] == 8
 
 
 def test_checkpoint_round_trip_and_errors(tmp_path: Path, demos) -> None:  # type: ignore[no-untyped-def]
