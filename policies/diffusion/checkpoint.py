@@ -37,7 +37,7 @@ from policies.diffusion.model import ConditionalUnet1D
 from policies.diffusion.policy import DiffusionPolicy, make_ema
 from policies.diffusion.processing import DiffusionProcessor
 
-__all__ = ["FORMAT", "VERSION", "load_checkpoint", "load_weights", "read_record", "save_checkpoint"]
+__all__ = ["FORMAT", "VERSION", "load_checkpoint", "load_weights", "read_record", "save_checkpoint", "write_record"]
 
 FORMAT = "cadp-diffusion-policy"
 VERSION = 1
@@ -92,10 +92,16 @@ def save_checkpoint(
         "key_configurations": None if policy.keys is None else policy.keys.to_dict(),
         "training": training or {},
         "inference_only": inference_only,
-        "sha256": {f: sha256_file(d / f) for f in files},
     }
+    return write_record(d, meta, files)
+
+
+def write_record(d: Path, meta: dict[str, Any], files: Sequence[str]) -> Path:
+    """Write ``meta`` with the SHA-256 of each of ``files`` (names in ``d``) as ``d/policy.json``,
+    atomically (a temporary file replaced); the twin of :func:`read_record`. Returns ``d``."""
+    record = {**meta, "sha256": {f: sha256_file(d / f) for f in files}}
     tmp = d / (_META + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.write_text(json.dumps(record, indent=1))
     tmp.replace(d / _META)
     return d
 

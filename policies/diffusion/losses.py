@@ -92,7 +92,7 @@ class BarrierBank:
     def __init__(
         self,
         scenes: Sequence[Scene],
-        config: DiffusionConfig,
+        config: DiffusionConfig | None = None,
         model: RobotModel | None = None,
         limits: SafetyLimits | Sequence[SafetyLimits] | None = None,
         dtype: torch.dtype = torch.float32,
@@ -128,6 +128,8 @@ class BarrierBank:
         scene_index = np.asarray(scene_index).reshape(-1)
         if scene_index.shape != (b,):
             raise ValueError(f"scene_index must be ({b},), got {scene_index.shape}")
+        if self.config is None:
+            raise ValueError("BarrierBank.composite needs the DiffusionConfig (its dt and cbf_barriers)")
         out = torch.empty(b, dtype=q.dtype, device=q.device)
         parts = []
         rows = []

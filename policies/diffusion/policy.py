@@ -68,7 +68,7 @@ def make_schedulers(config: DiffusionConfig) -> tuple[Any, Any]:
     return ddpm, ddim
 
 
-def make_ema(net: ConditionalUnet1D, decay: float) -> AveragedModel:
+def make_ema(net: torch.nn.Module, decay: float) -> AveragedModel:
     """torch's EMA of ``net``: :math:`\\bar\\theta \\leftarrow d\\,\\bar\\theta + (1 - d)\\,\\theta` per update."""
     return AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
 

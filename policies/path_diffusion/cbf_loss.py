@@ -29,11 +29,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
-from cadp_gym.safety.model import RobotModel
-from cadp_gym.safety.torch_barriers import TorchBarriers
 from cadp_gym.scene import Scene
+from policies.diffusion.losses import BarrierBank
 
 __all__ = ["CBFSettings", "PathBarriers"]
 
@@ -57,8 +55,8 @@ class CBFSettings:
 
 
 class PathBarriers:
-    """:math:`B_b` of predicted paths in their training scenes (one :class:`TorchBarriers` per
-    scene, made on first use).
+    """:math:`B_b` of predicted paths in their training scenes (the per-scene
+    :class:`TorchBarriers` of :class:`policies.diffusion.losses.BarrierBank`, made on first use).
 
     ``limits``: one :class:`SafetyLimits` for all scenes, or one per scene: the limits each
     demonstration was made under (:func:`policies.diffusion.data.demonstration_limits`; the
@@ -66,23 +64,7 @@ class PathBarriers:
     would "violate" the barrier, ``docs/paper-notes.md``)."""
 
     def __init__(self, scenes: Sequence[Scene], limits: SafetyLimits | Sequence[SafetyLimits] | None = None) -> None:
-        self.scenes = tuple(scenes)
-        if limits is None or isinstance(limits, SafetyLimits):
-            self.limits: tuple[SafetyLimits, ...] = (limits or SafetyLimits(),) * len(self.scenes)
-        else:
-            self.limits = tuple(limits)
-            if len(self.limits) != len(self.scenes):
-                raise ValueError(f"{len(self.limits)} limits for {len(self.scenes)} scenes")
-        self.model = RobotModel.fr3()
-        self._cache: dict[int, TorchBarriers] = {}
-
-    def _barriers(self, scene: int) -> TorchBarriers:
-        tb = self._cache.get(scene)
-        if tb is None:
-            lim = self.limits[scene]
-            tb = TorchBarriers(self.model, ObstacleField(self.scenes[scene]), lim, dtype=torch.float32)
-            self._cache[scene] = tb
-        return tb
+        self.bank = BarrierBank(scenes, limits=limits)
 
     def path_barrier(self, paths: Tensor, scene: Tensor) -> Tensor:
         """``paths`` ``(B, M, 7)`` (rad), ``scene`` ``(B,)`` indices -> :math:`B_b` ``(B,)`` over the
@@ -93,12 +75,12 @@ class PathBarriers:
         parts, rows = [], []
         for s in torch.unique(scene).tolist():
             idx = torch.nonzero(scene == s).reshape(-1)
-            lim = self.limits[int(s)]
+            lim = self.bank.limits[int(s)]
             q = inner[idx]
             lo = torch.tensor(lim.q_min, dtype=paths.dtype)
             hi = torch.tensor(lim.q_max, dtype=paths.dtype)
             joint = torch.minimum(q - lo, hi - q).amin(dim=-1) - lim.joint_margin  # (b_s, m)
-            sdf = self._barriers(int(s)).sdf(q.reshape(-1, 7)).reshape(len(idx), m)
+            sdf = self.bank.barriers(int(s)).sdf(q.reshape(-1, 7)).reshape(len(idx), m)
             parts.append(torch.minimum(sdf - lim.delta_safe, joint))
             rows.append(idx)
         out = out.index_put((torch.cat(rows),), torch.cat(parts))

@@ -16,7 +16,6 @@ the network from the EMA weights with fresh optimiser moments (``docs/paper-note
 from __future__ import annotations
 
 import copy
-import json
 from pathlib import Path
 from typing import Any
 
@@ -24,11 +23,12 @@ import torch
 from safetensors.torch import save_file
 
 from cadp_gym.safety.keyconfig import KeyConfigurations
-from policies.diffusion.checkpoint import load_weights, read_record, sha256_file
+from policies.diffusion.checkpoint import load_weights, read_record, write_record
 from policies.diffusion.errors import CheckpointCorruptError, CheckpointMismatchError
+from policies.diffusion.policy import make_ema
 from policies.path_diffusion.config import PathDiffusionConfig
 from policies.path_diffusion.network import PathDenoiser
-from policies.path_diffusion.policy import Normalizer, PathDiffusionPolicy, make_ema
+from policies.path_diffusion.policy import Normalizer, PathDiffusionPolicy
 
 __all__ = ["FORMAT", "VERSION", "load_checkpoint", "save_checkpoint"]
 
@@ -78,12 +78,8 @@ def save_checkpoint(
         "dataset_id": policy.dataset_id,
         "training": training or {},
         "inference_only": inference_only,
-        "sha256": {f: sha256_file(d / f) for f in files},
     }
-    tmp = d / (_META + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=1))
-    tmp.replace(d / _META)
-    return d
+    return write_record(d, meta, files)
 
 
 def _read_meta(d: Path) -> dict[str, Any]:

@@ -19,15 +19,16 @@ import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 from numpy.typing import ArrayLike, NDArray
 from torch import Tensor
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torch.optim.swa_utils import AveragedModel
 
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.safety.keyconfig import KeyConfigurations
+from policies.diffusion.policy import make_ema
 from policies.path_diffusion.config import PathDiffusionConfig
 from policies.path_diffusion.network import PathDenoiser, SceneInputs
 from policies.path_diffusion.representation import condition_features, from_residual, straight_line
 
-__all__ = ["Normalizer", "PathDiffusionPolicy", "PathSampler", "StraightLinePaths", "make_ema", "make_schedulers"]
+__all__ = ["Normalizer", "PathDiffusionPolicy", "PathSampler", "StraightLinePaths", "make_schedulers"]
 
 FloatArray = NDArray[np.float64]
 
@@ -75,11 +76,6 @@ def make_schedulers(config: PathDiffusionConfig) -> tuple[Any, Any]:
     )
     ddim.set_timesteps(config.num_inference_steps)
     return ddpm, ddim
-
-
-def make_ema(net: PathDenoiser, decay: float) -> AveragedModel:
-    r"""torch's EMA of ``net``: :math:`\bar\theta \leftarrow d\,\bar\theta + (1 - d)\,\theta`."""
-    return AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
 
 
 class PathDiffusionPolicy:
