@@ -748,6 +748,44 @@ def _insertion(
         yield _insertion_along(prob, cfg, qs, goal, seeds, corridor, gen)
 
 
+def _insertion_lines(
+    prob: _Problem,
+    cfg: PlannerConfig,
+    qs: FloatArray,
+    goal: FloatArray,
+    seeds: FloatArray,
+    corridor: Corridor,
+) -> tuple[FloatArray | None, str, FloatArray | None]:
+    """The insertions along one corridor, the fastest first: ``(lines (K', n, 7) or None, why,
+    the clearest goal configuration (7,) or None)``; ``lines[k, 0]`` is a pre-insertion and
+    ``lines[k, -1]`` a goal configuration (the tool along the corridor)."""
+    where = f"corridor {np.round(corridor.direction, 3).tolist()}"
+    q, err = solve_ik(goal, seeds, axis=-corridor.direction, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
+    q = q[err <= cfg.ik_tolerance]
+    if len(q):
+        sd = prob.sdf(q, prob.t0)
+        keep = prob.valid(q)
+        q, sd = q[keep], sd[keep]
+        q = q[np.argsort(-sd)][: cfg.insertion_goals]
+    if not len(q):
+        return None, f"{where}: no valid goal configuration with the tool along it", None
+    lines = insertion_paths(
+        goal, corridor, q, prob.valid, prob.lo, prob.hi, step=cfg.insertion_step, tolerance=cfg.ik_tolerance,
+        axis_weight=cfg.insertion_axis_weight,
+    )  # fmt: skip
+    if not len(lines):
+        why = f"{where}: the straight insertion ({corridor.length:.3f} m) fails from all {len(q)} goal configurations"
+        return None, why, q[0]
+    # The fastest candidates first, by the duration at the speed limits: the straight joint-space
+    # distance from the start to the pre-insertion configuration, then the insertion, whose steps
+    # inside a speed zone count at the zone's limit (deep in an opening the arm may need much joint
+    # motion per centimetre, and that part is slow).
+    steps = np.linalg.norm(np.diff(lines, axis=1), axis=2)  # (K', n)
+    v = prob.limits.speed_limit(tcp_position(lines[:, 1:]))  # (K', n)
+    estimate = np.linalg.norm(lines[:, 0] - qs, axis=1) / prob.limits.v_max + (steps / v).sum(axis=1)
+    return lines[np.argsort(estimate)], "ok", None
+
+
 def _insertion_along(
     prob: _Problem,
     cfg: PlannerConfig,
@@ -757,45 +795,19 @@ def _insertion_along(
     corridor: Corridor,
     gen: np.random.Generator,
 ) -> _Candidate:
-    """The insertion along one corridor (see :func:`_insertion`)."""
-    axis = -corridor.direction
-    where = f"corridor {np.round(corridor.direction, 3).tolist()}"
-    q, err = solve_ik(goal, seeds, axis=axis, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
-    q = q[err <= cfg.ik_tolerance]
-    if len(q):
-        sd = prob.sdf(q, prob.t0)
-        keep = prob.valid(q)
-        q, sd = q[keep], sd[keep]
-        q = q[np.argsort(-sd)][: cfg.insertion_goals]
-    if not len(q):
-        return _Candidate(None, f"{where}: no valid goal configuration with the tool along it")
-    lines = insertion_paths(
-        goal, corridor, q, prob.valid, prob.lo, prob.hi, step=cfg.insertion_step, tolerance=cfg.ik_tolerance,
-        axis_weight=cfg.insertion_axis_weight,
-    )  # fmt: skip
-    if not len(lines):
-        return _Candidate(
-            None,
-            f"{where}: the straight insertion ({corridor.length:.3f} m) fails from all {len(q)} goal configurations",
-            q[0],
-        )
-    # The fastest candidates first, by the duration at the speed limits: the straight joint-space
-    # distance from the start to the pre-insertion configuration, then the insertion, whose steps
-    # inside a speed zone count at the zone's limit (deep in an opening the arm may need much joint
-    # motion per centimetre, and that part is slow).
-    steps = np.linalg.norm(np.diff(lines, axis=1), axis=2)  # (K', n)
-    v = prob.limits.speed_limit(tcp_position(lines[:, 1:]))  # (K', n)
-    estimate = np.linalg.norm(lines[:, 0] - qs, axis=1) / prob.limits.v_max + (steps / v).sum(axis=1)
-    order = np.argsort(estimate)
-    why = "no attempt"
-    for i in order[:2]:
-        line = lines[i]
+    """The insertion along one corridor (see :func:`_insertion`): a search from the start to the
+    pre-insertion configuration of the fastest insertions, the first two tried."""
+    lines, why, q0 = _insertion_lines(prob, cfg, qs, goal, seeds, corridor)
+    if lines is None:
+        return _Candidate(None, why, q0)
+    for line in lines[:2]:
         pre = line[0]
         prob.padding = _padding(prob, cfg, np.stack([qs, pre]))
         path, why, _, _ = _search(prob, cfg, qs, pre, gen)
         if path is not None:
             return _Candidate([path, line], "ok", line[-1])
-    return _Candidate(None, f"{where}: to the pre-insertion configuration: {why}", lines[order[0], -1])
+    where = f"corridor {np.round(corridor.direction, 3).tolist()}"
+    return _Candidate(None, f"{where}: to the pre-insertion configuration: {why}", lines[0, -1])
 
 
 def plan_problem(
@@ -967,15 +979,37 @@ def goal_configuration(
     model: RobotModel | None = None,
     t0: float = 0.0,
 ) -> FloatArray | None:
-    """Step 1 of :func:`plan_problem` on its own: the valid IK solution ``(7,)`` nearest
-    ``q_start`` with the TCP at ``goal_tcp`` ``(3,)`` (SDF at ``t0`` >= the clearance, inside the
-    joint limits), or ``None`` where there is none. The rule that labelled the datasets'
-    ``cadp_goal_q``; ``rng`` (default ``config.seed``) draws the IK seeds."""
+    """The goal configuration ``(7,)`` that :func:`plan_problem` would plan to, on its own (no
+    search), or ``None`` where there is none: the rule that labelled the datasets' ``cadp_goal_q``.
+
+    With ``config.strategy`` ``"auto"`` (the default) and the goal TCP ``goal_tcp`` ``(3,)`` in an
+    opening (point clearance below ``opening_clearance``), or with ``"insertion"``: the goal
+    configuration of the fastest straight insertion along the first corridor that has one (the
+    tool along the corridor; the expert then searches to its pre-insertion configuration). Else,
+    and where no corridor has an insertion (``"auto"`` only): step 1, the valid IK solution
+    nearest ``q_start`` (SDF at ``t0`` >= the clearance, inside the joint limits). ``rng``
+    (default ``config.seed``) draws the IK seeds."""
     cfg = PlannerConfig() if config is None else config
     qs = np.asarray(q_start, dtype=np.float64).reshape(7)
     goal = np.asarray(goal_tcp, dtype=np.float64).reshape(3)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(cfg.seed if rng is None else rng)
     prob = _Problem(scene, limits, RobotModel.fr3() if model is None else model, cfg, float(t0))
+    insertion = cfg.strategy == "insertion" or (
+        cfg.strategy == "auto" and float(point_clearance(scene, goal, prob.t0)) < cfg.opening_clearance
+    )
+    if insertion:
+        corridors = approach_corridor(
+            scene, goal, tcp_position(qs), prob.t0, free_clearance=cfg.free_clearance, tool_radius=fr3.EE_RADIUS,
+            tilts=cfg.insertion_tilts,
+        )  # fmt: skip
+        if corridors and corridors[0].length >= cfg.insertion_step:
+            seeds = _ik_seeds(prob, cfg.insertion_ik_seeds, qs, gen)
+            for corridor in corridors[: cfg.insertion_corridors]:
+                lines, _, _ = _insertion_lines(prob, cfg, qs, goal, seeds, corridor)
+                if lines is not None:
+                    return lines[0, -1].copy()
+        if cfg.strategy == "insertion":
+            return None
     q_goal, _ = _goal_configuration(prob, cfg, qs, goal, gen)
     return q_goal
 

@@ -16,6 +16,7 @@ from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.scene import Scene
 from policies.base import chunk_action
 from policies.expert import ExpertPlanner, PlannerConfig, plan_problem
+from policies.expert.planner import goal_configuration
 from policies.expert.insertion import approach_corridor, fibonacci_sphere, point_clearance, track_point
 
 # A slot 15 cm wide and 20 cm high through a 12 cm wall whose front face is at x = 0.32.
@@ -142,3 +143,33 @@ def test_auto_uses_direct_when_the_goal_is_in_the_open() -> None:
     assert not r.success and "in no opening" in r.reason
     r = plan_problem(free, SafetyLimits(), q_a, goal, rng=0)
     assert r.success and r.strategy == "direct"
+
+
+def test_goal_configuration_follows_the_strategy_rule() -> None:
+    """In the slot the goal configuration is the insertion's the expert plans to (the tool along
+    the slot, a straight way out of it), not the IK solution nearest the start; in the open the
+    direct rule's."""
+    env = gym.make("CADP-NarrowPassage-v0")
+    obs, _ = env.reset(seed=1)  # a layout whose nearest IK solution enters the slot at a slant
+    u = env.unwrapped
+    scene, limits, q_start = u.scene, u.safety_limits, obs["qpos"].astype(np.float64)
+    env.close()
+    q_ins = goal_configuration(scene, limits, q_start, obs["goal"], rng=0)
+    q_dir = goal_configuration(scene, limits, q_start, obs["goal"], rng=0, config=PlannerConfig(strategy="direct"))
+    assert q_ins is not None and q_dir is not None
+    for q in (q_ins, q_dir):
+        np.testing.assert_allclose(tcp_position(q), obs["goal"], atol=2e-3)
+    # the configuration the expert's plan ends at (the same rule, the same IK seeds), not the direct one
+    r = plan_problem(scene, limits, q_start, obs["goal"], rng=0)
+    assert r.success and r.strategy == "insertion" and r.goal_q is not None
+    np.testing.assert_array_equal(q_ins, r.goal_q)
+    assert float(np.abs(q_ins - q_dir).max()) > 0.5
+    # with the strategy "insertion" and the goal in the open there is none; "auto" falls back to direct
+    free = Scene((), table_height=0.0)
+    goal = tcp_position(np.array([0.7, 0.4, 0.0, -2.0, 0.0, 2.4, 0.785]))
+    assert goal_configuration(free, limits, q_start, goal, rng=0, config=PlannerConfig(strategy="insertion")) is None
+    q_free = goal_configuration(free, limits, q_start, goal, rng=0)
+    assert q_free is not None
+    np.testing.assert_array_equal(
+        q_free, goal_configuration(free, limits, q_start, goal, rng=0, config=PlannerConfig(strategy="direct"))
+    )
