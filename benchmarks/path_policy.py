@@ -112,7 +112,10 @@ def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -
         "plans_with_valid": float(np.mean([p["valid"] > 0 for p in plans])) if plans else None,
         "plans_verified": float(np.mean([p["verified"] for p in plans])) if plans else None,
         "plans_projected": float(np.mean([p["projected"] for p in plans])) if plans else None,
+        "plans_path_projected": float(np.mean([p.get("chosen_path_projected", False) for p in plans]))
+        if plans else None,
         "plan_ms_median": {k: med(v) for k, v in tm.items()} | {"total": med(total)},
+        "plan_ms_p90": float(np.percentile(total, 90)) if total else None,
         "inference_ms_mean": float(np.mean([e["inference_ms_mean"] for e in eps])),
         "plan_ms_per_decision": sum(total) / max(1, sum(e["steps"] for e in eps)),
         "time_to_goal_median_s": med([e["time_to_goal_s"] for e in eps if e.get("time_to_goal_s") is not None]),
@@ -129,9 +132,10 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
     out = [
         "| policy | env | execution | episodes | success % [95% CI] | safety % [95% CI] | collision % | "
         "stopped short % | plans / episode | first plan has a valid candidate % | valid candidates % | "
-        "plans with a valid one % | verified % | "
-        "projected % | plan ms (median: sample / screen / retime+verify / total) | plan ms per decision |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "plans with a valid one % | path-projected % | verified % | "
+        "projected % | plan ms (median: sample / screen / retime+verify / total) | plan ms p90 | "
+        "plan ms per decision |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         t = r["plan_ms_median"]
@@ -143,7 +147,9 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
             f"[{_pct(r['safety_ci'][0])}-{_pct(r['safety_ci'][1])}] | {_pct(r['collision_episodes'])} | "
             f"{_pct(r['stopped_short'])} | {r['plans_per_episode']:.2f} | {_pct(r['first_plan_valid'])} | "
             f"{_pct(r['valid_candidates'])} | "
-            f"{_pct(r['plans_with_valid'])} | {_pct(r['plans_verified'])} | {_pct(r['plans_projected'])} | {ms} | "
+            f"{_pct(r['plans_with_valid'])} | {_pct(r.get('plans_path_projected'))} | {_pct(r['plans_verified'])} | "
+            f"{_pct(r['plans_projected'])} | {ms} | "
+            f"{'-' if r.get('plan_ms_p90') is None else format(r['plan_ms_p90'], '.0f')} | "
             f"{r['plan_ms_per_decision']:.1f} |"
         )
     return "\n".join(out) + "\n"
@@ -162,13 +168,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--selection", choices=("margin", "length"), default="length")
     p.add_argument("--blind", action="store_true", help="show the network an empty scene (gate G1's check)")
     p.add_argument("--smoothing", type=int, default=10, help="sine modes kept of each path's residual (0: none)")
+    p.add_argument(
+        "--path-projection", type=int, default=4,
+        help="best candidates projected as paths when none passes the screening (0: off, the raw floor for G0)",
+    )  # fmt: skip
     p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("out/path_policy"))
     args = p.parse_args(argv)
     cfg = {
         "n_samples": args.n_samples, "batches": args.batches, "selection": args.selection, "blind": args.blind,
-        "smoothing": args.smoothing or None,
+        "smoothing": args.smoothing or None, "path_projection": args.path_projection,
     }  # fmt: skip
     jobs = [
         (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), cfg)

@@ -128,6 +128,7 @@ def build_projection_qp(
     dt: FloatArray | None = None,
     qd0: FloatArray | None = None,
     v_lim: FloatArray | None = None,
+    pin_end: bool = False,
 ) -> ProjectionQP:
     r"""The QP of the module docstring for plans ``q_ref`` ``(B, T, 7)`` linearised at ``q_lin``
     (same shape), with the collision rows of ``pairs`` (``waypoint`` flat in ``B * T``; pairs on
@@ -142,12 +143,17 @@ def build_projection_qp(
     velocities, the start's :math:`((q_2 - q_0) / (2 dt) - \dot q_0) / dt`) within
     :math:`\pm a_{max}`.
 
+    ``pin_end``: the last waypoint is held at ``q_ref[:, -1]`` as the start is (a geometric path
+    to a goal configuration; its pairs are dropped too).
+
     ``A`` (``[I_{n+m}; G, I_m; A_dyn, 0]``) and the bounds are written column by column by one
     compiled pass (:func:`cadp_gym.safety._jit.projection_rows`), ``P`` is the cached objective:
     a build costs a small fraction of the solve."""
     B, T, J = q_ref.shape
     n = B * T * J
     keep = pairs.waypoint % T != 0
+    if pin_end:
+        keep &= pairs.waypoint % T != T - 1
     wp, g, d = pairs.waypoint[keep], pairs.gradient[keep], pairs.distance[keep]
     m = wp.shape[0]
     ql = q_lin.reshape(-1, J)[wp]  # (m, 7)
@@ -183,6 +189,9 @@ def build_projection_qp(
         qd0 is not None,
     )
     A = sp.csc_matrix((data, indices, a_ptr), shape=(len(l), n + m))
+    if pin_end and T > 1:  # the first n rows are the identity on the waypoints
+        rows = ((np.arange(B) * T + T - 1)[:, None] * J + np.arange(J)[None, :]).reshape(-1)
+        l[rows] = u[rows] = q_ref[:, -1].reshape(-1)
     return ProjectionQP(P=P, c=c, A=A, l=l, u=u, shape=(B, T, J), n_collision=m)
 
 

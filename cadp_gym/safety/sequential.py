@@ -40,7 +40,7 @@ from cadp_gym.safety.barriers import (
     velocity_barrier,
 )
 from cadp_gym.safety.field import TABLE
-from cadp_gym.safety.projection import osqp_settings
+from cadp_gym.safety.projection import ProjectionSettings, osqp_settings
 from cadp_gym.safety.verify import Verifier
 from cadp_gym.scene import Obstacle, Scene
 
@@ -260,9 +260,15 @@ class SequentialVerifier(Verifier):
         return solver
 
     def _project(
-        self, q_ref: FloatArray, q_lin: FloatArray, dt: FloatArray, t0: float, qd0: FloatArray | None
+        self,
+        q_ref: FloatArray,
+        q_lin: FloatArray,
+        dt: FloatArray,
+        t0: float,
+        qd0: FloatArray | None,
+        path: ProjectionSettings | None = None,
     ) -> tuple[FloatArray, str]:
-        st, lim = self.projection, self.limits
+        st, lim = (self.projection if path is None else path), self.limits
         m = st.pairs_per_waypoint
         if self._qp is None:
             self._qp = self._waypoint_qp(m)
@@ -273,7 +279,7 @@ class SequentialVerifier(Verifier):
         lo_q = lim.q_min + lim.joint_margin + st.joint_tolerance
         hi_q = lim.q_max - lim.joint_margin - st.joint_tolerance
         for b in range(B):
-            for k in range(1, T):
+            for k in range(1, T if path is None else T - 1):  # a path's end is held too
                 qk = q_lin[b, k]
                 t = t0 + k * float(dt[b])
                 cut = lim.delta_safe + st.activation

@@ -18,7 +18,7 @@ import abc
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property, partial
 from typing import Any
 
@@ -34,9 +34,12 @@ from cadp_gym.safety.projection import ProjectionSettings, build_projection_qp, 
 from cadp_gym.safety.timing import braking_trajectory, time_scale
 from cadp_gym.scene import Scene
 
-__all__ = ["Verifier", "BatchVerifier", "VerificationReport", "EnforceResult"]
+__all__ = ["Verifier", "BatchVerifier", "VerificationReport", "EnforceResult", "PathProjection"]
 
 FloatArray = NDArray[np.float64]
+# The period given to the barriers of a path without time (project_paths): every point then sits at
+# (about) the same instant of a moving scene; only the configuration barriers are read.
+_NO_TIME = 1e-9
 _UNITS = {"collision": "m", "joint": "rad", "velocity": "rad^2/s^2", "torque": "N^2 m^2"}
 
 
@@ -119,6 +122,29 @@ class EnforceResult:
     elapsed_ms: float
 
 
+@dataclass(frozen=True, eq=False)
+class PathProjection:
+    """The outcome of :meth:`Verifier.project_paths` for ``B`` geometric paths of ``M`` points.
+
+    Attributes:
+        q: ``(B, M, 7)`` the paths after projection (the input where nothing had to change); the
+            first and last points are the input's exactly.
+        ok: ``(B,)`` the collision and joint barriers hold at every point of ``q``.
+        projected: ``(B,)`` whether any point was moved.
+        margin: ``(B,)`` the smallest collision barrier of ``q`` (m, SDF less ``delta_safe``).
+        iterations: re-linearisations used; ``solver_status``: the solver's last status.
+        elapsed_ms: wall time of the call.
+    """
+
+    q: FloatArray
+    ok: NDArray[np.bool_]
+    projected: NDArray[np.bool_]
+    margin: FloatArray
+    iterations: int
+    solver_status: str
+    elapsed_ms: float
+
+
 def _limits_from_env(env: Any) -> tuple[Scene, SafetyLimits, float, float]:
     """Scene, limits, sphere margin and time of a cadp_gym env (duck-typed: no gymnasium import)."""
     u = getattr(env, "unwrapped", env)
@@ -183,9 +209,17 @@ class Verifier(abc.ABC):
 
     @abc.abstractmethod
     def _project(
-        self, q_ref: FloatArray, q_lin: FloatArray, dt: FloatArray, t0: float, qd0: FloatArray | None
+        self,
+        q_ref: FloatArray,
+        q_lin: FloatArray,
+        dt: FloatArray,
+        t0: float,
+        qd0: FloatArray | None,
+        path: ProjectionSettings | None = None,
     ) -> tuple[FloatArray, str]:
-        """One projection step of stage 3, linearised at ``q_lin``: new plans and a status."""
+        """One projection step of stage 3, linearised at ``q_lin``: new plans and a status.
+        ``path``: geometric paths projected with these settings (both ends held, no velocity or
+        acceleration rows); ``None``: plans, with the verifier's ``projection``."""
 
     # ------------------------------------------------------------------ input checks
     @staticmethod
@@ -304,6 +338,59 @@ class Verifier(abc.ABC):
         o = int(vals.closest_obstacle[b, k])
         what = "the table" if o == TABLE else f"obstacle {o} {scene.obstacles[o].name!r}".replace(" ''", "")
         return f"body {int(vals.closest_sphere[b, k])} vs {what}"
+
+    # ------------------------------------------------------------------ stage 3 on a path
+    def project_paths(
+        self,
+        paths: ArrayLike,
+        t0: float | None = None,
+        iterations: int | None = None,
+        settings: ProjectionSettings | None = None,
+    ) -> PathProjection:
+        r"""Stage 3 of Algorithm 1 on geometric paths ``(B, M, 7)`` (or ``(M, 7)``), before any
+        timing: the same QP as :meth:`enforce`'s projection (deviation plus second differences,
+        the linearised collision rows, the joint box, the trust region; no velocity rows) with both
+        ends held, re-linearised until the collision and joint barriers hold at every point or
+        ``iterations`` (default ``projection.max_iterations``) run out. The obstacles are taken
+        as they are at ``t0`` (default the verifier's): a path has no time yet. The points should
+        be dense (the barriers hold at them, not between them). ``settings`` (default the
+        verifier's ``projection``): a path wants a larger ``smoothness_weight`` than a plan (the
+        agent's 100 against 1: with 1 the held ends let single segments stretch across an obstacle
+        while every point clears it)."""
+        tic = time.perf_counter()
+        a = np.asarray(paths, dtype=np.float64)
+        if a.ndim == 2:
+            a = a[None]
+        if a.ndim != 3 or a.shape[2] != 7 or a.shape[1] < 2 or not np.all(np.isfinite(a)):
+            raise ValueError(f"paths must be finite with shape (B, M, 7) or (M, 7), M >= 2; got {np.shape(paths)}")
+        B = a.shape[0]
+        t = self.t0 if t0 is None else float(t0)
+        st = self.projection if settings is None else settings
+        n_it = st.max_iterations if iterations is None else int(iterations)
+        period = np.full(B, _NO_TIME)  # every point at t: a path has no time yet
+        out = a.copy()
+        status, used = "not needed", 0
+        projected = np.zeros(B, bool)
+        for it in range(n_it + 1):
+            vals = self._evaluate(out, period, t, None, 0).values
+            geo = (vals["collision"] < 0) | (vals["joint"] < 0)
+            need = geo.any(axis=1) & ~geo[:, 0] & ~geo[:, -1]
+            if not need.any() or it == n_it:
+                break
+            idx = np.flatnonzero(need)
+            new, status = self._project(a[idx], out[idx], period[idx], t, None, path=st)
+            used += 1
+            if status not in ("solved", "solved inaccurate"):
+                break
+            new[:, 0], new[:, -1] = a[idx, 0], a[idx, -1]  # exactly (the solver's rows hold to its tolerance)
+            out[idx] = new
+            projected[idx] = True
+        vals = self._evaluate(out, period, t, None, 0).values
+        ok = ~((vals["collision"] < 0) | (vals["joint"] < 0)).any(axis=1)
+        return PathProjection(
+            q=out, ok=ok, projected=projected, margin=vals["collision"].min(axis=1), iterations=used, solver_status=status,
+            elapsed_ms=(time.perf_counter() - tic) * 1e3,
+        )  # fmt: skip
 
     # ------------------------------------------------------------------ stages 3-4
     def enforce(
@@ -472,9 +559,15 @@ class BatchVerifier(Verifier):
         return self.barriers.evaluate(q, dt, t0, qd0, start)
 
     def _project(
-        self, q_ref: FloatArray, q_lin: FloatArray, dt: FloatArray, t0: float, qd0: FloatArray | None
+        self,
+        q_ref: FloatArray,
+        q_lin: FloatArray,
+        dt: FloatArray,
+        t0: float,
+        qd0: FloatArray | None,
+        path: ProjectionSettings | None = None,
     ) -> tuple[FloatArray, str]:
-        st = self.projection
+        st = self.projection if path is None else replace(path, dynamics=False)
         T = q_lin.shape[1]
         times = (t0 + dt[:, None] * np.arange(T)[None, :]).reshape(-1)
         pairs = self.barriers.collision_pairs(
@@ -483,5 +576,5 @@ class BatchVerifier(Verifier):
         v_lim = None
         if self.limits.speed_zones:
             v_lim = self.limits.speed_limit(self.model.tcp(self.model.frames(q_lin)))
-        qp = build_projection_qp(q_ref, q_lin, pairs, self.limits, st, dt=dt, qd0=qd0, v_lim=v_lim)
+        qp = build_projection_qp(q_ref, q_lin, pairs, self.limits, st, dt=dt, qd0=qd0, v_lim=v_lim, pin_end=path is not None)
         return solve_projection(qp, q_lin, st)

@@ -48,6 +48,7 @@ from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import encode_scene
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
+from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
 from cadp_gym.wrappers.safety import scene_from_observation
@@ -59,6 +60,14 @@ from policies.path_diffusion.representation import smooth_paths
 __all__ = ["AgentConfig", "PathDiffusionAgent", "PlanRecord", "densify_paths"]
 
 FloatArray = NDArray[np.float64]
+# The agent's projections solve the QP with slacks by PIQP: on the narrow passage's dense paths
+# OSQP's ADMM ran into its 10,000 iterations (5-10 s a plan) where PIQP converges in 0.2-1.6 s
+# (seeds 1, 5, 7). A path is projected with a hundred times the second-difference weight: with the
+# plans' weight (1) the held ends let one segment stretch across the obstacle while every point
+# clears it (Cluttered seeds 0 and 2 of the straight line: 0.3-0.4 rad segments, 1-5 cm into an
+# obstacle between the points; 0.07-0.08 rad and clear with 100).
+_PROJECTION = ProjectionSettings(slack_solver="piqp")
+_PATH_PROJECTION = ProjectionSettings(slack_solver="piqp", smoothness_weight=100.0)
 
 
 @dataclass(frozen=True)
@@ -72,7 +81,11 @@ class AgentConfig:
         densify: rad between the screened configurations along a path.
         clearance: the screening's SDF threshold (m); ``None`` = the limits' ``delta_safe``.
         retime_tries: candidates retimed and verified before projecting.
-        project: project the best candidate (Algorithm 1) when none verifies.
+        path_projection: when no candidate passes the screening, this many of the best (by
+            margin) are projected as geometric paths (:meth:`~cadp_gym.safety.BatchVerifier.project_paths`,
+            Algorithm 1's stage 3 before timing, both ends held) in one QP; those that then pass
+            join the valid ones (0: off).
+        project: project the best candidate's retimed plan (Algorithm 1) when none verifies.
         tracking_tolerance: rad between the observed configuration and the plan's reference
             that triggers a re-plan.
         replan_every: decisions between re-plans (``None``: only on the triggers).
@@ -90,6 +103,7 @@ class AgentConfig:
     densify: float = 0.02
     clearance: float | None = None
     retime_tries: int = 3
+    path_projection: int = 4
     project: bool = True
     tracking_tolerance: float = 0.15
     replan_every: int | None = None
@@ -106,6 +120,8 @@ class AgentConfig:
             raise ValueError(f"AgentConfig.selection must be 'margin' or 'length', got {self.selection!r}")
         if not (math.isfinite(self.densify) and self.densify > 0):
             raise ValueError(f"AgentConfig.densify must be > 0, got {self.densify}")
+        if isinstance(self.path_projection, bool) or not isinstance(self.path_projection, int) or self.path_projection < 0:
+            raise ValueError(f"AgentConfig.path_projection must be an int >= 0, got {self.path_projection!r}")
         if self.retime_tries < 1:
             raise ValueError(f"AgentConfig.retime_tries must be >= 1, got {self.retime_tries}")
         if self.replan_every is not None and self.replan_every < 1:
@@ -121,11 +137,13 @@ class PlanRecord:
     valid: int  # candidates that passed the screening (of n_samples per batch sampled)
     chosen: int  # index of the executed candidate (-1: none sampled)
     verified: bool  # the executed plan passed BatchVerifier
-    projected: bool
+    projected: bool  # the retimed plan was projected (stage 3-4 after timing)
     executed: str  # "candidate" (a retimed candidate), "projected", or "hold" (none could be retimed)
     margin: float  # the chosen candidate's screening margin (m)
     waypoints: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+    path_projected: int = 0  # candidates that passed the screening after the path projection
+    chosen_path_projected: bool = False  # the chosen candidate is one of them
 
 
 def densify_paths(paths: FloatArray, step: float, max_factor: int = 16) -> FloatArray:
@@ -249,14 +267,34 @@ class PathDiffusionAgent:
             return
         tm: dict[str, float] = {"sample": 0.0, "screen": 0.0}
         barriers = Barriers(self.model, ObstacleField(self._scene), lim)
-        paths, margin, inside = self._candidates(obs, q, barriers, tm)
+        sampled, margin, inside = self._candidates(obs, q, barriers, tm)
+        paths: list[FloatArray] = list(sampled)  # (M, 7) each; a projected one is denser
         n = len(paths)
         valid = (margin >= 0) & inside
-        length = np.linalg.norm(np.diff(paths, axis=1), axis=-1).sum(axis=1)
+        screened = int(valid.sum())
+        verifier = BatchVerifier(self._scene, limits=lim, model=self.model, t0=0.0, projection=_PROJECTION)
+        moved = np.zeros(n, bool)
+        if cfg.path_projection and not valid.any():
+            tic = time.perf_counter()
+            top = np.argsort(-margin, kind="stable")[: cfg.path_projection]
+            res = verifier.project_paths(densify_paths(sampled[top], cfg.densify), settings=_PATH_PROJECTION)
+            clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
+            lo, hi = lim.q_min + lim.joint_margin, lim.q_max - lim.joint_margin
+            for j, i in enumerate(top):
+                if not res.ok[j]:
+                    continue
+                # screened again as densely as the samples: the projection holds the barriers at
+                # its points, and it may have lengthened a segment between them
+                dense = densify_paths(res.q[j : j + 1], cfg.densify)[0]
+                m = float(barriers.sdf(dense[1:], 0.0)[0].min()) - clearance
+                if m >= 0 and bool(np.all((dense >= lo) & (dense <= hi))):
+                    paths[i], margin[i], moved[i], inside[i] = res.q[j], m, True, True
+            valid = valid | moved
+            tm["project_paths"] = 1e3 * (time.perf_counter() - tic)
+        length = np.array([np.linalg.norm(np.diff(p, axis=0), axis=-1).sum() for p in paths])
         key = -margin if cfg.selection == "margin" else length
         order = sorted(range(n), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
         tic = time.perf_counter()
-        verifier = BatchVerifier(self._scene, limits=lim, model=self.model, t0=0.0)
         pcfg = PlannerConfig(dt=dt)
         chosen, plan, verified, projected = order[0], None, False, False
         first: FloatArray | None = None
@@ -282,8 +320,8 @@ class PathDiffusionAgent:
         executed = "projected" if projected else ("candidate" if first is not None else "hold")
         self._plan = plan
         self.records.append(
-            PlanRecord(self._decision, reason, int(valid.sum()), int(chosen), verified, projected, executed,
-                       float(margin[chosen]), len(plan), tm)
+            PlanRecord(self._decision, reason, screened, int(chosen), verified, projected, executed,
+                       float(margin[chosen]), len(plan), tm, int(moved.sum()), bool(moved[chosen]))
         )  # fmt: skip
 
     def _replan_reason(self, obs: Observation) -> str | None:

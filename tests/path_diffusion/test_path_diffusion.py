@@ -268,7 +268,7 @@ def test_agent_plans_from_the_observation_to_the_goal_configuration_at_rest(demo
 def test_straight_line_floor_through_the_agent() -> None:
     env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
     obs, info = env.reset(seed=0)
-    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2))
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2, path_projection=0))
     agent.reset(obs, info)
     plan = agent.plan(obs)
     qg = agent.goal_configuration
@@ -283,6 +283,28 @@ def test_straight_line_floor_through_the_agent() -> None:
     env.close()
 
 
+def test_a_blocked_line_is_projected_as_a_path_and_still_ends_at_the_goal_configuration() -> None:
+    """Cluttered seed 0: the straight line to the goal configuration hits an obstacle, so no
+    candidate passes the screening; the path projection makes it pass (ends held), and its plan
+    verifies and ends at rest at the goal configuration."""
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=0)
+    raw = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2, path_projection=0))
+    raw.reset(obs, info)
+    assert raw.records[0].valid == 0 and raw.records[0].path_projected == 0  # the premise
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2))
+    agent.reset(obs, info)
+    rec, plan, qg = agent.records[0], agent.plan(obs), agent.goal_configuration
+    assert qg is not None
+    assert rec.valid == 0 and rec.path_projected >= 1 and rec.chosen_path_projected
+    assert rec.verified and rec.executed == "candidate" and rec.margin >= 0
+    np.testing.assert_array_equal(plan[0], obs["qpos"])
+    np.testing.assert_allclose(plan[-1], qg, atol=1e-9)
+    np.testing.assert_array_equal(plan[-1], plan[-2])
+    assert "project_paths" in rec.timings_ms
+    env.close()
+
+
 def test_config_validation() -> None:
     with pytest.raises(ValueError):
         PathDiffusionConfig(support_points=2)
@@ -294,6 +316,8 @@ def test_config_validation() -> None:
         AgentConfig(selection="best")  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         AgentConfig(batches=0)
+    with pytest.raises(ValueError):
+        AgentConfig(path_projection=-1)
     c = PathDiffusionConfig(width=64)
     assert PathDiffusionConfig.from_dict(c.to_dict()) == c
 
