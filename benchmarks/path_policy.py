@@ -113,7 +113,8 @@ def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -
         "plans_verified": float(np.mean([p["verified"] for p in plans])) if plans else None,
         "plans_projected": float(np.mean([p["projected"] for p in plans])) if plans else None,
         "plans_path_projected": float(np.mean([p.get("chosen_path_projected", False) for p in plans]))
-        if plans else None,
+        if plans
+        else None,
         "plan_ms_median": {k: med(v) for k, v in tm.items()} | {"total": med(total)},
         "plan_ms_p90": float(np.percentile(total, 90)) if total else None,
         "inference_ms_mean": float(np.mean([e["inference_ms_mean"] for e in eps])),

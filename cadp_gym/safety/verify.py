@@ -354,9 +354,9 @@ class Verifier(abc.ABC):
         ``iterations`` (default ``projection.max_iterations``) run out. The obstacles are taken
         as they are at ``t0`` (default the verifier's): a path has no time yet. The points should
         be dense (the barriers hold at them, not between them). ``settings`` (default the
-        verifier's ``projection``): a path wants a larger ``smoothness_weight`` than a plan (the
-        agent's 100 against 1: with 1 the held ends let single segments stretch across an obstacle
-        while every point clears it)."""
+        verifier's ``projection``): a path wants a larger ``smoothness_weight`` than a plan
+        (:class:`~policies.path_diffusion.PathDiffusionAgent` uses 100: with the plans' 1 the held
+        ends let single segments stretch across an obstacle while every point clears it)."""
         tic = time.perf_counter()
         a = np.asarray(paths, dtype=np.float64)
         if a.ndim == 2:
@@ -367,6 +367,8 @@ class Verifier(abc.ABC):
         t = self.t0 if t0 is None else float(t0)
         st = self.projection if settings is None else settings
         n_it = st.max_iterations if iterations is None else int(iterations)
+        if n_it < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations!r}")
         period = np.full(B, _NO_TIME)  # every point at t: a path has no time yet
         out = a.copy()
         status, used = "not needed", 0
@@ -388,8 +390,8 @@ class Verifier(abc.ABC):
         vals = self._evaluate(out, period, t, None, 0).values
         ok = ~((vals["collision"] < 0) | (vals["joint"] < 0)).any(axis=1)
         return PathProjection(
-            q=out, ok=ok, projected=projected, margin=vals["collision"].min(axis=1), iterations=used, solver_status=status,
-            elapsed_ms=(time.perf_counter() - tic) * 1e3,
+            q=out, ok=ok, projected=projected, margin=vals["collision"].min(axis=1), iterations=used,
+            solver_status=status, elapsed_ms=(time.perf_counter() - tic) * 1e3,
         )  # fmt: skip
 
     # ------------------------------------------------------------------ stages 3-4
@@ -576,5 +578,6 @@ class BatchVerifier(Verifier):
         v_lim = None
         if self.limits.speed_zones:
             v_lim = self.limits.speed_limit(self.model.tcp(self.model.frames(q_lin)))
-        qp = build_projection_qp(q_ref, q_lin, pairs, self.limits, st, dt=dt, qd0=qd0, v_lim=v_lim, pin_end=path is not None)
+        held = path is not None
+        qp = build_projection_qp(q_ref, q_lin, pairs, self.limits, st, dt=dt, qd0=qd0, v_lim=v_lim, pin_end=held)
         return solve_projection(qp, q_lin, st)

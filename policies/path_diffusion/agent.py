@@ -120,7 +120,8 @@ class AgentConfig:
             raise ValueError(f"AgentConfig.selection must be 'margin' or 'length', got {self.selection!r}")
         if not (math.isfinite(self.densify) and self.densify > 0):
             raise ValueError(f"AgentConfig.densify must be > 0, got {self.densify}")
-        if isinstance(self.path_projection, bool) or not isinstance(self.path_projection, int) or self.path_projection < 0:
+        pp = self.path_projection
+        if isinstance(pp, bool) or not isinstance(pp, int) or pp < 0:
             raise ValueError(f"AgentConfig.path_projection must be an int >= 0, got {self.path_projection!r}")
         if self.retime_tries < 1:
             raise ValueError(f"AgentConfig.retime_tries must be >= 1, got {self.retime_tries}")
