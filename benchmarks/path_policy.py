@@ -166,7 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-samples", type=int, default=16, help="candidates per batch")
     p.add_argument("--batches", type=int, default=2, help="batches at most per plan (another while none is valid)")
-    p.add_argument("--selection", choices=("margin", "length"), default="length")
+    p.add_argument("--selection", choices=("margin", "length", "time"), default="length")
     p.add_argument("--blind", action="store_true", help="show the network an empty scene (gate G1's check)")
     p.add_argument("--smoothing", type=int, default=10, help="sine modes kept of each path's residual (0: none)")
     p.add_argument(

@@ -19,8 +19,14 @@ IK branch. A plan is made in four steps:
    to rest) and **verify** its waypoints with
    :class:`cadp_gym.safety.BatchVerifier` (all four barriers); the next candidate if it fails.
    "Best": the shortest valid path (``selection="length"``, the default: on Cluttered seeds 0-99
-   its motions reach the goal in 5.3 s median against 7.3 s) or the largest margin
-   :math:`m^{(n)}` among the valid candidates (``"margin"``); the invalid ones after, by margin.
+   its motions reach the goal in 5.3 s median against 7.3 s), the fastest at the speed limits
+   (``"time"``: :math:`\sum_i \lVert P_{i+1} - P_i \rVert / v_i`, :math:`v_i` the velocity-norm
+   limit at the segment's TCP, so a path that lingers in a speed zone ranks behind; the same
+   order as ``"length"`` where there is no zone) or the largest margin :math:`m^{(n)}`
+   (``"margin"``) among the valid candidates; the invalid ones after, by margin.
+   Where no candidate passes step 2, the best ``path_projection`` of them (by margin) are first
+   projected as paths (:meth:`cadp_gym.safety.BatchVerifier.project_paths`, Algorithm 1's stage 3
+   before timing, both ends held) and screened again; those that pass are valid candidates.
 4. If no candidate verifies, **project** the best one (``BatchVerifier.enforce``, Algorithm 1's
    stages 3-4) and execute the result if it verifies; otherwise the best candidate's plan as it
    is (behind :class:`~cadp_gym.wrappers.CADPSafetyWrapper` the wrapper's own verification
@@ -77,7 +83,8 @@ class AgentConfig:
     Attributes:
         n_samples: ``N`` candidates per batch.
         batches: batches sampled at most: another one only while no candidate is valid.
-        selection: ``"margin"`` (largest SDF margin) or ``"length"`` (shortest valid path).
+        selection: ``"length"`` (shortest valid path), ``"time"`` (fastest at the speed
+            limits) or ``"margin"`` (largest SDF margin).
         densify: rad between the screened configurations along a path.
         clearance: the screening's SDF threshold (m); ``None`` = the limits' ``delta_safe``.
         retime_tries: candidates retimed and verified before projecting.
@@ -99,7 +106,7 @@ class AgentConfig:
 
     n_samples: int = 16
     batches: int = 2
-    selection: Literal["margin", "length"] = "length"
+    selection: Literal["margin", "length", "time"] = "length"
     densify: float = 0.02
     clearance: float | None = None
     retime_tries: int = 3
@@ -116,8 +123,8 @@ class AgentConfig:
             raise ValueError(f"AgentConfig.n_samples must be an int >= 1, got {self.n_samples!r}")
         if isinstance(self.batches, bool) or not isinstance(self.batches, int) or self.batches < 1:
             raise ValueError(f"AgentConfig.batches must be an int >= 1, got {self.batches!r}")
-        if self.selection not in ("margin", "length"):
-            raise ValueError(f"AgentConfig.selection must be 'margin' or 'length', got {self.selection!r}")
+        if self.selection not in ("margin", "length", "time"):
+            raise ValueError(f"AgentConfig.selection must be 'margin', 'length' or 'time', got {self.selection!r}")
         if not (math.isfinite(self.densify) and self.densify > 0):
             raise ValueError(f"AgentConfig.densify must be > 0, got {self.densify}")
         pp = self.path_projection
@@ -256,6 +263,15 @@ class PathDiffusionAgent:
             np.concatenate([b[2] for b in out]),
         )
 
+    def _path_time(self, path: FloatArray, lim: SafetyLimits | None) -> float:
+        """``(M, 7)`` -> its time at the velocity-norm limits (s), each segment at the smaller
+        limit of its two ends' TCPs (speed zones); ``lim=None``: its joint-space length (rad)."""
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=-1)
+        if lim is None:
+            return float(seg.sum())
+        v = lim.speed_limit(self.model.tcp(self.model.frames(path)))
+        return float((seg / np.minimum(v[:-1], v[1:])).sum())
+
     def _make_plan(self, obs: Observation, reason: str) -> None:
         cfg, lim = self.config, self.limits
         assert self._scene is not None
@@ -292,8 +308,10 @@ class PathDiffusionAgent:
                     paths[i], margin[i], moved[i], inside[i] = res.q[j], m, True, True
             valid = valid | moved
             tm["project_paths"] = 1e3 * (time.perf_counter() - tic)
-        length = np.array([np.linalg.norm(np.diff(p, axis=0), axis=-1).sum() for p in paths])
-        key = -margin if cfg.selection == "margin" else length
+        if cfg.selection == "margin":
+            key = -margin
+        else:
+            key = np.array([self._path_time(p, lim if cfg.selection == "time" else None) for p in paths])
         order = sorted(range(n), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
         tic = time.perf_counter()
         pcfg = PlannerConfig(dt=dt)

@@ -305,6 +305,25 @@ def test_a_blocked_line_is_projected_as_a_path_and_still_ends_at_the_goal_config
     env.close()
 
 
+def test_time_selection_ranks_a_path_through_a_speed_zone_behind() -> None:
+    """``selection="time"``: a path's time at the velocity-norm limits counts its segments in a
+    speed zone at the zone's limit; without a zone it is the joint-space length over ``v_max``."""
+    env = gym.make("CADP-NarrowPassage-v0", action_mode="chunk")
+    obs, info = env.reset(seed=0)
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1, selection="time"))
+    agent.reset(obs, info)
+    qg = agent.goal_configuration
+    assert qg is not None
+    lim = agent.limits
+    path = np.linspace(obs["qpos"], qg, 50)  # ends at the goal behind the wall, inside the slot's zone
+    length = agent._path_time(path, None)
+    assert length == pytest.approx(float(np.linalg.norm(qg - obs["qpos"])))
+    assert agent._path_time(path, lim.replace(speed_zones=())) == pytest.approx(length / lim.v_max)
+    assert agent._path_time(path, lim) > length / lim.v_max * 1.05  # its last part at 0.3 rad/s
+    assert agent.records[0].chosen == 0
+    env.close()
+
+
 def test_config_validation() -> None:
     with pytest.raises(ValueError):
         PathDiffusionConfig(support_points=2)
