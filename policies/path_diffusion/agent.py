@@ -73,7 +73,7 @@ FloatArray = NDArray[np.float64]
 # clears it (Cluttered seeds 0 and 2 of the straight line: 0.3-0.4 rad segments, 1-5 cm into an
 # obstacle between the points; 0.07-0.08 rad and clear with 100).
 _PROJECTION = ProjectionSettings(slack_solver="piqp")
-_PATH_PROJECTION = ProjectionSettings(slack_solver="piqp", smoothness_weight=100.0)
+_PATH_PROJECTION = ProjectionSettings(slack_solver="piqp", smoothness_weight=100.0, collision_margin=0.01)
 
 
 @dataclass(frozen=True)
