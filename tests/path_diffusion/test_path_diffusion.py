@@ -284,11 +284,11 @@ def test_straight_line_floor_through_the_agent() -> None:
 
 
 def test_a_blocked_line_is_projected_as_a_path_and_still_ends_at_the_goal_configuration() -> None:
-    """Cluttered seed 0: the straight line to the goal configuration hits an obstacle, so no
+    """Cluttered seed 1: the straight line to the goal configuration hits an obstacle, so no
     candidate passes the screening; the path projection makes it pass (ends held), and its plan
     verifies and ends at rest at the goal configuration."""
     env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
-    obs, info = env.reset(seed=0)
+    obs, info = env.reset(seed=1)
     raw = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2, path_projection=0))
     raw.reset(obs, info)
     assert raw.records[0].valid == 0 and raw.records[0].path_projected == 0  # the premise
@@ -302,6 +302,26 @@ def test_a_blocked_line_is_projected_as_a_path_and_still_ends_at_the_goal_config
     np.testing.assert_allclose(plan[-1], qg, atol=1e-9)
     np.testing.assert_array_equal(plan[-1], plan[-2])
     assert "project_paths" in rec.timings_ms
+    env.close()
+
+
+def test_a_projected_path_that_cuts_an_obstacle_between_its_points_is_not_taken() -> None:
+    """Cluttered seed 0: the projection clears every point of the straight line, but a stretched
+    segment still cuts an obstacle between two points; the agent's dense re-screen rejects it."""
+    from cadp_gym.safety import BatchVerifier
+    from policies.path_diffusion.agent import _PATH_PROJECTION
+
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=0)
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2))
+    agent.reset(obs, info)
+    qg, lim = agent.goal_configuration, agent.limits
+    assert qg is not None
+    verifier = BatchVerifier(env.unwrapped.scene, limits=lim, model=agent.model)
+    res = verifier.project_paths(densify_paths(np.linspace(obs["qpos"], qg, 50)[None], 0.02), settings=_PATH_PROJECTION)
+    dense = densify_paths(res.q, 0.02)[0]
+    assert res.ok[0] and float(verifier.barriers.sdf(dense, 0.0)[0].min()) < lim.delta_safe  # the premise
+    assert agent.records[0].valid == 0 and agent.records[0].path_projected == 0
     env.close()
 
 
