@@ -71,7 +71,9 @@ FloatArray = NDArray[np.float64]
 # (seeds 1, 5, 7). A path is projected with a hundred times the second-difference weight: with the
 # plans' weight (1) the held ends let one segment stretch across the obstacle while every point
 # clears it (Cluttered seeds 0 and 2 of the straight line: 0.3-0.4 rad segments, 1-5 cm into an
-# obstacle between the points; 0.07-0.08 rad and clear with 100).
+# obstacle between the points; 0.07-0.08 rad and clear with 100), and to 1 cm above the collision
+# margin instead of 3 mm: a path that grazes an obstacle has the wrapper correct the arm and the
+# agent re-plan (seeds 0-99 wrapped: Cluttered 91 -> 97 %, narrow passage 77 -> 83 %).
 _PROJECTION = ProjectionSettings(slack_solver="piqp")
 _PATH_PROJECTION = ProjectionSettings(slack_solver="piqp", smoothness_weight=100.0, collision_margin=0.01)
 
