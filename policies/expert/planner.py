@@ -748,6 +748,10 @@ def _insertion(
         yield _insertion_along(prob, cfg, qs, goal, seeds, corridor, gen)
 
 
+def _corridor_label(corridor: Corridor) -> str:
+    return f"corridor {np.round(corridor.direction, 3).tolist()}"
+
+
 def _insertion_lines(
     prob: _Problem,
     cfg: PlannerConfig,
@@ -759,7 +763,7 @@ def _insertion_lines(
     """The insertions along one corridor, the fastest first: ``(lines (K', n, 7) or None, why,
     the clearest goal configuration (7,) or None)``; ``lines[k, 0]`` is a pre-insertion and
     ``lines[k, -1]`` a goal configuration (the tool along the corridor)."""
-    where = f"corridor {np.round(corridor.direction, 3).tolist()}"
+    where = _corridor_label(corridor)
     q, err = solve_ik(goal, seeds, axis=-corridor.direction, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
     q = q[err <= cfg.ik_tolerance]
     if len(q):
@@ -806,8 +810,7 @@ def _insertion_along(
         path, why, _, _ = _search(prob, cfg, qs, pre, gen)
         if path is not None:
             return _Candidate([path, line], "ok", line[-1])
-    where = f"corridor {np.round(corridor.direction, 3).tolist()}"
-    return _Candidate(None, f"{where}: to the pre-insertion configuration: {why}", lines[0, -1])
+    return _Candidate(None, f"{_corridor_label(corridor)}: to the pre-insertion configuration: {why}", lines[0, -1])
 
 
 def plan_problem(

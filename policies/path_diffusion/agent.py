@@ -240,8 +240,6 @@ class PathDiffusionAgent:
         shown = Barriers(self.model, ObstacleField(Scene([], self._scene.table_height)), lim) if cfg.blind else barriers
         key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, shown, 0.0).sdf
         mask = np.zeros_like(obs["obstacle_mask"]) if cfg.blind else obs["obstacle_mask"]
-        clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
-        lo, hi = lim.q_min + lim.joint_margin, lim.q_max - lim.joint_margin
         out: list[tuple[FloatArray, FloatArray, NDArray[np.bool_]]] = []
         for _ in range(cfg.batches):
             tic = time.perf_counter()
@@ -252,10 +250,7 @@ class PathDiffusionAgent:
                 paths = smooth_paths(paths, cfg.smoothing)
             tm["sample"] += 1e3 * (time.perf_counter() - tic)
             tic = time.perf_counter()
-            dense = densify_paths(paths, cfg.densify)
-            sdf = barriers.sdf(dense.reshape(-1, 7), 0.0)[0].reshape(dense.shape[:2])
-            margin = sdf[:, 1:].min(axis=1) - clearance  # the start is where the arm is: not a choice
-            out.append((paths, margin, np.all((dense >= lo) & (dense <= hi), axis=(1, 2))))
+            out.append((paths, *self._screen(paths, barriers)))
             tm["screen"] += 1e3 * (time.perf_counter() - tic)
             if np.any((out[-1][1] >= 0) & out[-1][2]):
                 break
@@ -264,6 +259,17 @@ class PathDiffusionAgent:
             np.concatenate([b[1] for b in out]),
             np.concatenate([b[2] for b in out]),
         )
+
+    def _screen(self, paths: FloatArray, barriers: Barriers) -> tuple[FloatArray, NDArray[np.bool_]]:
+        r"""Step 2 on paths ``(n, M, 7)``: densified to ``densify`` rad, their margins ``(n,)``
+        :math:`\min_s \mathrm{SDF} - c` (m; the start is where the arm is: not a choice) and
+        whether each stays inside the joint limits ``(n,)``."""
+        cfg, lim = self.config, self.limits
+        clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
+        dense = densify_paths(paths, cfg.densify)
+        sdf = barriers.sdf(dense.reshape(-1, 7), 0.0)[0].reshape(dense.shape[:2])
+        inside = np.all((dense >= lim.q_min + lim.joint_margin) & (dense <= lim.q_max - lim.joint_margin), axis=(1, 2))
+        return sdf[:, 1:].min(axis=1) - clearance, inside
 
     def _path_time(self, path: FloatArray, lim: SafetyLimits | None) -> float:
         """``(M, 7)`` -> its time at the velocity-norm limits (s), each segment at the smaller
@@ -297,17 +303,14 @@ class PathDiffusionAgent:
             tic = time.perf_counter()
             top = np.argsort(-margin, kind="stable")[: cfg.path_projection]
             res = verifier.project_paths(densify_paths(sampled[top], cfg.densify), settings=_PATH_PROJECTION)
-            clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
-            lo, hi = lim.q_min + lim.joint_margin, lim.q_max - lim.joint_margin
             for j, i in enumerate(top):
                 if not res.ok[j]:
                     continue
                 # screened again as densely as the samples: the projection holds the barriers at
                 # its points, and it may have lengthened a segment between them
-                dense = densify_paths(res.q[j : j + 1], cfg.densify)[0]
-                m = float(barriers.sdf(dense[1:], 0.0)[0].min()) - clearance
-                if m >= 0 and bool(np.all((dense >= lo) & (dense <= hi))):
-                    paths[i], margin[i], moved[i], inside[i] = res.q[j], m, True, True
+                m, ok = self._screen(res.q[j : j + 1], barriers)
+                if m[0] >= 0 and ok[0]:
+                    paths[i], margin[i], moved[i], inside[i] = res.q[j], float(m[0]), True, True
             valid = valid | moved
             tm["project_paths"] = 1e3 * (time.perf_counter() - tic)
         if cfg.selection == "margin":
