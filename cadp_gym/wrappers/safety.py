@@ -44,17 +44,19 @@ from cadp_gym.exceptions import InvalidActionError
 from cadp_gym.robot import fr3
 from cadp_gym.robot.kinematics import tcp_jacobian
 from cadp_gym.safety._jit import shape_segments, stop_segments
-from cadp_gym.safety.barriers import BARRIER_NAMES
+from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
+from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import KeyConfigurations, encode_scene
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings
+from cadp_gym.safety.sequential import SequentialVerifier
 from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick
 from cadp_gym.safety.timing import hermite_path, resample
 from cadp_gym.safety.unified_smc import UnifiedSlidingMode
-from cadp_gym.safety.verify import BatchVerifier, VerificationReport
+from cadp_gym.safety.verify import BatchVerifier, VerificationReport, Verifier
 from cadp_gym.scene import Obstacle, ObstacleType, Scene
 
 __all__ = ["CADPSafetyWrapper", "WrapperConfig", "scene_from_observation"]
@@ -76,6 +78,7 @@ _EVADE_WITHIN = 0.5  # s: an unverified evasion only when the brake's predicted 
 
 FloatArray = NDArray[np.float64]
 ControllerName = Literal["smc", "clf_cbf_qp", "nominal", "unified_smc"]
+VerifierName = Literal["batch", "sequential"]
 _TYPES: tuple[ObstacleType, ...] = ("box", "sphere", "cylinder", "capsule")
 # The wrapper's projection QPs: velocity and acceleration rows (dynamics=True) keep the timing that
 # moving obstacles were checked at; a looser OSQP tolerance with a stiffer initial rho takes a
@@ -132,8 +135,11 @@ class WrapperConfig:
     report_timings: bool = True
     controller_kwargs: dict[str, Any] = field(default_factory=dict)
     disturbance_bound: float = 0.0  # N m per joint and control tick (0: the fault-free design)
+    verifier: VerifierName = "batch"
 
     def __post_init__(self) -> None:
+        if self.verifier not in ("batch", "sequential"):
+            raise ValueError(f"WrapperConfig.verifier must be 'batch' or 'sequential', got {self.verifier!r}")
         if self.controller not in ("smc", "clf_cbf_qp", "nominal", "unified_smc"):
             raise ValueError(
                 "WrapperConfig.controller must be 'smc', 'clf_cbf_qp', 'nominal' or 'unified_smc', "
@@ -200,7 +206,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self.controller: Controller = self._make_controller(1.0 / c.control_freq)
         u.controller = self.controller
         self._plan = np.zeros((0, 2, 7))  # committed waypoints after the reference state: (q, qd)
-        self._verifier: BatchVerifier | None = None
+        self._verifier: Verifier | None = None
+        self._field: Barriers | None = None  # the sequential verifier's scene as a sphere-cover field
         self._scene_key: tuple[bytes, bytes] | None = None  # the last observed obstacles (bytes)
         # the observation the verifier's scene was built from, and its env time (the scene's t = 0)
         self._scene_rows = np.zeros((0, 17))
@@ -213,12 +220,24 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._critical_sdf = float("nan")
 
     @property
-    def verifier(self) -> BatchVerifier | None:
-        """The batch verifier of the current episode. Its scene holds the obstacles of the last
+    def verifier(self) -> Verifier | None:
+        """The verifier of the current episode (``WrapperConfig.verifier``). Its scene holds the obstacles of the last
         observation, posed at the env time of the observation it was built from, and its ``t0`` is
         the time since then: 0 after a rebuild; a moving scene is kept, its ``t0`` advanced, while
         every observed obstacle is where its observed velocity predicted (within 1e-9 m)."""
         return self._verifier
+
+    @property
+    def _barriers(self) -> Barriers:
+        """The sphere-cover barriers of the verifier's scene: the batch verifier's own, or a field
+        made (once per scene) beside the sequential one, for the controller and the key encoding."""
+        v = self._verifier
+        assert v is not None
+        if isinstance(v, BatchVerifier):
+            return v.barriers
+        if self._field is None or self._field.field.scene is not v.scene:
+            self._field = Barriers(v.model, ObstacleField(v.scene), v.limits)
+        return self._field
 
     def set_key_configurations(self, keys: KeyConfigurations | ArrayLike | None, n_critical: int = 4) -> None:
         r"""Key configurations :math:`\bar q^k` ``(K, 7)`` (e.g. a CADP policy's, ``policy.keys``)
@@ -261,7 +280,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             if take is not None:
                 take(None)
             return
-        enc = encode_scene(self._keys, self._verifier.barriers, self._verifier.t0, self._n_critical)
+        enc = encode_scene(self._keys, self._barriers, self._verifier.t0, self._n_critical)
         self._critical = enc.critical
         self._critical_sdf = float(enc.sdf[enc.critical[0]])
         if take is not None:
@@ -291,7 +310,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         )
         self._table = u.scene.table_height
         model = RobotModel.fr3(sphere_eps=float(u.config.sphere_eps))
-        self._verifier = BatchVerifier(
+        make = BatchVerifier if cfg.verifier == "batch" else SequentialVerifier
+        self._verifier = make(
             scene_from_observation(obs, self._table),
             self._limits,
             model=model,
@@ -302,7 +322,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if isinstance(self.controller, SlidingModeController):
             self.controller.set_limits(base)
         if isinstance(self.controller, CLFCBFQP | UnifiedSlidingMode):
-            self.controller.set_scene(self._verifier.barriers, u.time)
+            self.controller.set_scene(self._barriers, u.time)
         self._encode_keys()
         self._plan = np.zeros((0, 2, 7))
         self._obs = obs
@@ -431,9 +451,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         """Commit ``chosen``, run the env's step along its first segment, report."""
         assert self._verifier is not None
         if isinstance(self.controller, CLFCBFQP):
-            self.controller.set_scene(self._verifier.barriers, self._scene_time)
+            self.controller.set_scene(self._barriers, self._scene_time)
         elif isinstance(self.controller, UnifiedSlidingMode):
-            self.controller.set_scene(self._verifier.barriers, self._scene_time, now=u.time)
+            self.controller.set_scene(self._barriers, self._scene_time, now=u.time)
         verification_ms = 1e3 * (time.perf_counter() - tic)
         q1, v1 = chosen[0]
         wanted = self._target(np.clip(np.nan_to_num(a), -1, 1), q0)[0] if np.all(np.isfinite(a)) else q1
@@ -533,7 +553,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         """The waypoints of a plan of ``n`` once :meth:`_held`: at least ``horizon`` seconds of them
         when an obstacle moves (nothing can come at a static robot), else ``n``."""
         assert self._verifier is not None
-        if not self._verifier.barriers.field.moving:
+        if not self._barriers.field.moving:
             return n
         return max(n, math.ceil(self.config.horizon / self._dt - 1e-9))
 
@@ -692,7 +712,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             return None
         k = int(bad[0])
         t = self._verifier.t0 + k * self._dt / self._n  # the scene's time of sample k
-        _, g = self._verifier.barriers.collision_gradient(dense[k : k + 1], np.array([t]))
+        _, g = self._barriers.collision_gradient(dense[k : k + 1], np.array([t]))
         norm = float(np.linalg.norm(g[0]))
         dirs = [g[0] / norm] if norm > 1e-9 else []
         J = tcp_jacobian(q0)  # (3, 7)

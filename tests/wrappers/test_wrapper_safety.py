@@ -192,6 +192,20 @@ def test_other_controllers_run_safely(controller: str) -> None:
         assert qp.ticks == 15 * 25 and 0 <= qp.infeasible <= qp.ticks
 
 
+@pytest.mark.parametrize("env_id", ["CADP-Cluttered-v0", "CADP-DynamicObstacle-v0"])
+def test_the_sequential_verifier_guards_the_wrapper_too(env_id: str) -> None:
+    """Table III's "w/o batch optimisation": the same wrapper with exact per-waypoint distances."""
+    from cadp_gym.safety.sequential import SequentialVerifier
+
+    env = CADPSafetyWrapper(gym.make(env_id), WrapperConfig(verifier="sequential"))
+    totals, infos = _run(env, GreedyAgent(), seed=3, steps=12)
+    assert isinstance(env.verifier, SequentialVerifier)
+    assert all(v == 0.0 for v in totals.values())
+    assert all(i["cadp"]["solver_status"] for i in infos)
+    with pytest.raises(ValueError, match="verifier"):
+        WrapperConfig(verifier="fast")
+
+
 def test_make_vec_and_stable_baselines3() -> None:
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
