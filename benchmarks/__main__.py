@@ -1,4 +1,12 @@
-"""``python -m benchmarks``: the quick job (see :mod:`benchmarks.quick`)."""
+"""``python -m benchmarks``: the quick job (:mod:`benchmarks.quick`); ``python -m benchmarks paper``:
+the paper's tables (:mod:`benchmarks.paper`)."""
+
+import sys
+
+if sys.argv[1:2] == ["paper"]:
+    from benchmarks.paper import main
+
+    raise SystemExit(main(sys.argv[2:]))
 
 from benchmarks.quick import main
 

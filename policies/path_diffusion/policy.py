@@ -7,10 +7,23 @@ schedulers. :meth:`PathDiffusionPolicy.sample_paths` runs DDIM (:math:`\eta = 0`
 residual ``((M - 2) * 7,)`` and maps the result back through
 :func:`~policies.path_diffusion.representation.from_residual`, so every path starts at
 :math:`q_s` and ends at :math:`q_g` exactly.
+
+With a :class:`SamplingGuidance` (a differentiable path cost :math:`c(P) \ge 0`, a scale
+:math:`s` and a number of late steps), the last steps are classifier-guided
+(:meth:`PathDiffusionPolicy.sample_residuals_guided`): with the clean estimate
+
+.. math::
+    \hat x_0 = \frac{x_t - \sqrt{1 - \bar\alpha_t}\,\epsilon_\theta}{\sqrt{\bar\alpha_t}}, \qquad
+    \hat P = \mathrm{line}(q_s, q_g) + \sigma \odot \hat x_0 + \mu \ \text{(interior)},
+
+the noise prediction becomes :math:`\epsilon \leftarrow \epsilon + s \sqrt{1 - \bar\alpha_t}\,
+\nabla_{x_t} c(\hat P)` before the DDIM step, the gradient taken through :math:`\hat x_0` alone
+(:math:`\epsilon_\theta` held constant): :math:`\nabla_{x_t} c = \nabla_{\hat x_0} c / \sqrt{\bar\alpha_t}`.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -28,7 +41,14 @@ from policies.path_diffusion.config import PathDiffusionConfig
 from policies.path_diffusion.network import PathDenoiser, SceneInputs
 from policies.path_diffusion.representation import condition_features, from_residual, straight_line
 
-__all__ = ["Normalizer", "PathDiffusionPolicy", "PathSampler", "StraightLinePaths", "make_schedulers"]
+__all__ = [
+    "Normalizer",
+    "PathDiffusionPolicy",
+    "PathSampler",
+    "SamplingGuidance",
+    "StraightLinePaths",
+    "make_schedulers",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -58,6 +78,27 @@ class Normalizer:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Normalizer:
         return cls(np.asarray(d["mean"], dtype=np.float64), np.asarray(d["std"], dtype=np.float64))
+
+
+@runtime_checkable
+class SamplingGuidance(Protocol):
+    r"""What guides the late DDIM steps of :meth:`PathDiffusionPolicy.sample_paths` (module
+    docstring): a differentiable cost :math:`c(P) \ge 0` of paths, lowered by the guidance.
+
+    Attributes:
+        scale: :math:`s \ge 0`, the guidance weight (``cost``'s units inverted).
+        last_steps: how many of the last DDIM steps are guided (all of them if more).
+    """
+
+    @property
+    def scale(self) -> float: ...
+
+    @property
+    def last_steps(self) -> int: ...
+
+    def cost(self, paths: Tensor) -> Tensor:
+        """``paths`` ``(B, M, 7)`` float64 (rad) -> :math:`c(P_b)` ``(B,)``, differentiable in ``paths``."""
+        ...
 
 
 def make_schedulers(config: PathDiffusionConfig) -> tuple[Any, Any]:
@@ -182,6 +223,73 @@ class PathDiffusionPolicy:
         net.train(was)
         return x
 
+    def residual_paths(self, x: Tensor, q_start: Tensor, q_goal: Tensor) -> Tensor:
+        r"""The differentiable twin of :meth:`sample_paths`' last step: normalised residuals ``x``
+        ``(B, (M-2)*7)`` and the ends ``q_start``, ``q_goal`` ``(B, 7)`` -> the paths ``(B, M, 7)``,
+        :math:`P_i = q_s + \tfrac{i}{M-1}(q_g - q_s) + \sigma_i \odot x_i + \mu_i` inside and the
+        ends exact (the dtype of ``x``)."""
+        m = self.config.support_points
+        rn = self.normalizers["residual"]
+        mean = torch.as_tensor(rn.mean, dtype=x.dtype, device=x.device)  # (M-2, 7)
+        std = torch.as_tensor(rn.std, dtype=x.dtype, device=x.device)
+        qs, qg = q_start.to(x.dtype)[:, None], q_goal.to(x.dtype)[:, None]  # (B, 1, 7)
+        w = torch.linspace(0.0, 1.0, m, dtype=x.dtype, device=x.device)[None, :, None]  # (1, M, 1)
+        line = qs + w * (qg - qs)  # (B, M, 7)
+        inner = line[:, 1:-1] + x.reshape(-1, m - 2, 7) * std + mean
+        return torch.cat([qs, inner, qg], dim=1)
+
+    def guidance_term(
+        self, x: Tensor, eps: Tensor, t: Tensor, q_start: Tensor, q_goal: Tensor, guidance: SamplingGuidance
+    ) -> Tensor:
+        r"""The classifier-guidance correction of the noise prediction at step ``t``:
+        :math:`s \sqrt{1 - \bar\alpha_t}\,\nabla_{x_t} c(\hat P)` ``(B, (M-2)*7)`` (dtype of ``eps``),
+        for ``x`` (:math:`x_t`) and ``eps`` (:math:`\epsilon_\theta`) ``(B, (M-2)*7)``, the ends
+        ``(B, 7)``. :math:`\hat x_0 = (x_t - \sqrt{1-\bar\alpha_t}\,\epsilon_\theta)/\sqrt{\bar\alpha_t}`
+        in float64, clipped as the DDIM step clips it (the gradient taken at the clipped point);
+        :math:`\epsilon_\theta` is a constant, so :math:`\nabla_{x_t} c = \nabla_{\hat x_0} c / \sqrt{\bar\alpha_t}`
+        and the correction is :math:`s \sqrt{1 - \bar\alpha_t} / \sqrt{\bar\alpha_t}\,\nabla_{\hat x_0} c`.
+        Works under an outer ``no_grad`` or ``inference_mode``."""
+        abar = float(self.ddim.alphas_cumprod[int(t)])
+        root, noise = math.sqrt(abar), math.sqrt(1.0 - abar)
+        lim = float(self.ddim.config.clip_sample_range) if self.ddim.config.clip_sample else math.inf
+        with torch.inference_mode(False), torch.enable_grad():
+            x0 = ((x.double() - noise * eps.double()) / root).clamp(-lim, lim).clone().requires_grad_(True)
+            cost = guidance.cost(self.residual_paths(x0, q_start.clone(), q_goal.clone())).sum()
+            (grad,) = torch.autograd.grad(cost, x0)
+        return (guidance.scale * noise / root * grad).to(eps.dtype)
+
+    def sample_residuals_guided(
+        self,
+        inputs: SceneInputs,
+        noise: Tensor,
+        q_start: Tensor,
+        q_goal: Tensor,
+        guidance: SamplingGuidance,
+        use_ema: bool = True,
+    ) -> Tensor:
+        r""":meth:`sample_residuals` with the last ``guidance.last_steps`` DDIM steps guided
+        (:meth:`guidance_term` added to :math:`\epsilon_\theta`; module docstring): ``noise``
+        ``(B, (M-2)*7)`` and the ends ``q_start``, ``q_goal`` ``(B, 7)`` -> the normalised clean
+        residuals ``(B, (M-2)*7)``. The network runs without gradients, the cost with them."""
+        net = self.sampler if use_ema else self.net
+        was = net.training
+        net.eval()
+        steps = self.ddim.timesteps
+        first = len(steps) - min(int(guidance.last_steps), len(steps))
+        with torch.no_grad():
+            scene = net.scene_embedding(inputs)
+        x = noise
+        b = x.shape[0]
+        for i, t in enumerate(steps):
+            with torch.no_grad():
+                eps = net(x, t.reshape(1).expand(b), scene)
+            if i >= first:
+                eps = eps + self.guidance_term(x, eps, t, q_start, q_goal, guidance)
+            with torch.no_grad():
+                x = self.ddim.step(eps, t, x).prev_sample
+        net.train(was)
+        return x
+
     def sample_paths(
         self,
         q_start: ArrayLike,
@@ -193,11 +301,14 @@ class PathDiffusionPolicy:
         mask: ArrayLike | None = None,
         generator: torch.Generator | None = None,
         noise: ArrayLike | None = None,
+        guidance: SamplingGuidance | None = None,
     ) -> FloatArray:
         """``n`` candidate paths ``(n, M, 7)`` for one problem (``q_start``, ``q_goal`` ``(7,)``,
         ``goal`` ``(3,)``, ``key_sdf`` ``(K,)``, ``obstacles`` ``(n_obs, 17)``, ``mask``
         ``(n_obs,)``), sampled in one batch; ``path[:, 0] = q_start``, ``path[:, -1] = q_goal``.
-        ``noise`` ``(n, (M-2)*7)`` replaces the generator's draw (reproducible outputs)."""
+        ``noise`` ``(n, (M-2)*7)`` replaces the generator's draw (reproducible outputs).
+        ``guidance``: guide the last DDIM steps (:meth:`sample_residuals_guided`); ``None`` (the
+        default) samples exactly as without the argument."""
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
         qs = np.asarray(q_start, dtype=np.float64).reshape(7)
@@ -218,7 +329,11 @@ class PathDiffusionPolicy:
             z = torch.as_tensor(np.asarray(noise, dtype=np.float32))
             if tuple(z.shape) != shape or not bool(torch.isfinite(z).all()):
                 raise ValueError(f"noise must be finite {shape}, got {tuple(z.shape)}")
-        x = self.sample_residuals(inputs, z).double().cpu().numpy()
+        if guidance is None:
+            x = self.sample_residuals(inputs, z).double().cpu().numpy()
+        else:
+            ends = (torch.as_tensor(np.repeat(qs[None], n, 0)), torch.as_tensor(np.repeat(qg[None], n, 0)))
+            x = self.sample_residuals_guided(inputs, z, *ends, guidance).double().cpu().numpy()
         r = self.normalizers["residual"].unnormalize(x.reshape(n, self.config.support_points - 2, 7))
         out: FloatArray = from_residual(r, qs, qg)
         return out
@@ -241,6 +356,7 @@ class PathSampler(Protocol):
         mask: ArrayLike | None = None,
         generator: torch.Generator | None = None,
         noise: ArrayLike | None = None,
+        guidance: SamplingGuidance | None = None,
     ) -> FloatArray: ...
 
 
@@ -265,7 +381,9 @@ class StraightLinePaths:
         mask: ArrayLike | None = None,
         generator: torch.Generator | None = None,
         noise: ArrayLike | None = None,
+        guidance: SamplingGuidance | None = None,
     ) -> FloatArray:
+        """``n`` copies of the straight line ``(n, M, 7)``; the scene, noise and ``guidance`` are ignored."""
         line = straight_line(np.asarray(q_start, np.float64).reshape(7), np.asarray(q_goal, np.float64).reshape(7),
                              self.support_points)  # fmt: skip
         return np.repeat(line[None], n, axis=0)

@@ -1,0 +1,225 @@
+"""``python -m benchmarks paper``: the paper's comparison regenerated, Tables II-VII and Fig. 6.
+
+::
+
+    python -m benchmarks paper --workers 2                     # every table at the paper's N
+    python -m benchmarks paper --tables II --methods cadp vanilla --episodes 100
+    python -m benchmarks paper --quick                         # one episode a row and scenario
+
+Each method is a pipeline of :mod:`benchmarks.methods`. The harness runs the episodes the
+requested tables need (Tables II, III and VII: ``N / 4`` seeds of each of the four scenarios, the
+paper's N = 500 a row by default; Tables IV and V: N = 100 seeds of Cluttered and of the narrow
+passage; seeds from 0, so a table's episodes are those of the others where they overlap), one
+record per episode appended to ``OUT/records.jsonl`` as it finishes
+(:mod:`benchmarks.paper.records`): run again, the same command resumes. The tables
+(:mod:`benchmarks.paper.tables`) and Fig. 6 (:mod:`benchmarks.paper.figures`) are computed from the
+records alone and written to ``OUT/tables.md``, ``OUT/results.json``, ``OUT/fig6.png`` and
+``.svg``; ``--update-docs docs/results.md`` writes the tables into that file's paper section.
+Table VI (gradient norms) is :mod:`benchmarks.gradient_norms`' table, run once and kept in
+``OUT/table6.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import math
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from tqdm import tqdm
+
+from benchmarks.methods import METHODS, missing_weights
+from benchmarks.paper.records import RecordStore, run_episodes
+from benchmarks.paper.tables import ALL, TABLES, row_stats, rows_of, table_markdown
+from benchmarks.report import write_report
+
+__all__ = ["main", "plan_jobs"]
+
+_BEGIN, _END = "<!-- paper-tables:begin -->", "<!-- paper-tables:end -->"
+
+
+def _seeds(table: str, episodes: int, scenarios: Sequence[str]) -> dict[str, list[int]]:
+    """Seeds per scenario of ``table`` at ``episodes`` a row (split over its scenarios)."""
+    spec = TABLES[table]
+    per = episodes if len(spec["envs"]) == 1 else math.ceil(episodes / len(spec["envs"]))
+    return {e: list(range(per)) for e in spec["envs"] if e in scenarios}
+
+
+def episodes_of(table: str, episodes: int | None, quick: bool) -> int:
+    """Episodes a row of ``table``: one a scenario with ``quick``, else ``episodes`` or the paper's N."""
+    if quick:
+        return len(TABLES[table]["envs"])
+    return int(TABLES[table]["episodes"] if episodes is None else episodes)
+
+
+def plan_jobs(
+    tables: Sequence[str], methods: Sequence[str], scenarios: Sequence[str], episodes: int | None, quick: bool = False
+) -> dict[str, dict[str, set[int]]]:
+    """``method -> scenario -> seeds`` the requested tables need (each table's rows among ``methods``)."""
+    need: dict[str, dict[str, set[int]]] = {}
+    for t in tables:
+        if t == "VI":
+            continue
+        for m in rows_of(t, methods):
+            for e, seeds in _seeds(t, episodes_of(t, episodes, quick), scenarios).items():
+                need.setdefault(m, {}).setdefault(e, set()).update(seeds)
+    return need
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _job(args: tuple[str, str, list[int], int | None]) -> list[dict[str, Any]]:
+    method, env_id, seeds, max_steps = args
+    return run_episodes(method, env_id, seeds, max_steps)
+
+
+def _run(store: RecordStore, jobs: list[tuple[str, str, list[int], int | None]], workers: int) -> None:
+    total = sum(len(j[2]) for j in jobs)
+    bar = tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr)
+    violations = 0
+
+    def done(recs: list[dict[str, Any]]) -> None:
+        nonlocal violations
+        store.add(recs)
+        violations += sum(bool(r["any_violation"]) for r in recs)
+        bar.set_postfix_str(f"{recs[0]['method']} {recs[0]['env'][5:-3]}, episodes with a violation {violations}")
+        bar.update(len(recs))
+
+    if workers > 1:
+        with multiprocessing.get_context("spawn").Pool(workers, initializer=_one_thread) as pool:
+            for recs in pool.imap_unordered(_job, jobs):
+                done(recs)
+    else:
+        _one_thread()
+        for j in jobs:
+            done(_job(j))
+    bar.close()
+
+
+def _table6(out: Path, rerun: bool) -> str:
+    path = out / "table6.md"
+    if path.exists() and not rerun:
+        return path.read_text()
+    from benchmarks import gradient_norms
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        gradient_norms.main(["--json", str(out / "table6.json"), "--no-progress"])
+    path.write_text(buf.getvalue())
+    return buf.getvalue()
+
+
+def _update_docs(doc: Path, text: str) -> None:
+    body = doc.read_text() if doc.exists() else ""
+    block = f"{_BEGIN}\n{text}\n{_END}"
+    if _BEGIN in body and _END in body:
+        head, rest = body.split(_BEGIN, 1)
+        body = head + block + rest.split(_END, 1)[1]
+    else:
+        body = body.rstrip("\n") + "\n\n" + block + "\n"
+    doc.write_text(body)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line entry point (``--help``)."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks paper", description=__doc__.split("\n\n")[0])
+    p.add_argument("--tables", nargs="+", default=["II", "III", "IV", "V", "VI", "VII"],
+                   choices=["II", "III", "IV", "V", "VI", "VII"])  # fmt: skip
+    p.add_argument("--figures", nargs="*", default=["6"], choices=["6"], help="'--figures' alone: none")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--scenarios", nargs="+", default=list(ALL), choices=list(ALL))
+    p.add_argument("--episodes", type=int, help="episodes a row (default: the paper's N of each table)")
+    p.add_argument("--quick", action="store_true", help="one episode a row and scenario (the README's main job)")
+    p.add_argument("--max-steps", type=int, help="decisions an episode at most (default: the env's time limit)")
+    p.add_argument("--chunk", type=int, default=5, help="episodes per worker task")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", type=Path, default=Path("out/paper"))
+    p.add_argument("--rerun-table6", action="store_true", help="measure Table VI again")
+    p.add_argument("--update-docs", type=Path, help="write the tables into this Markdown file's paper section")
+    args = p.parse_args(argv)
+    if args.episodes is not None and args.episodes < 1:
+        p.error("--episodes must be >= 1")
+    missing = {m: why for m in args.methods if (why := missing_weights(METHODS[m])) is not None}
+    runnable = [m for m in args.methods if m not in missing]
+    store = RecordStore(args.out / "records.jsonl")
+    need = plan_jobs(args.tables, runnable, args.scenarios, args.episodes, args.quick)
+    jobs: list[tuple[str, str, list[int], int | None]] = []
+    for m, by_env in need.items():
+        for e, wanted in by_env.items():
+            todo = sorted(s for s in wanted if (m, e, s) not in store)
+            jobs += [(m, e, todo[k : k + args.chunk], args.max_steps) for k in range(0, len(todo), args.chunk)]
+    for why in missing.values():
+        print(f"skipped: {why}", file=sys.stderr)
+    print(f"{len(store)} records kept in {store.path}; {sum(len(j[2]) for j in jobs)} episodes to run", file=sys.stderr)
+    tic = time.perf_counter()
+    _run(store, jobs, args.workers)
+    sections, results = [], {}
+    for t in [t for t in args.tables if t != "VI"]:
+        seeds = _seeds(t, episodes_of(t, args.episodes, args.quick), args.scenarios)
+        rows = rows_of(t, runnable)
+        stats = {m: row_stats([r for e, s in seeds.items() for r in store.select([m], [e], s)]) for m in rows}
+        n = sum(len(s) for s in seeds.values())
+        title = f"### Table {t}: {TABLES[t]['title']} ({n} episodes a row: seeds {_seed_text(seeds)})"
+        sections.append(f"{title}\n\n{table_markdown(t, stats, rows, missing)}")
+        results[t] = {m: _jsonable(s) for m, s in stats.items()}
+        if t == "II" and args.figures:
+            from benchmarks.paper.figures import figure6
+
+            figure6(stats, rows, args.out)
+    if "VI" in args.tables:
+        sections.append("### Table VI: gradient norms by distance to the constraint\n\n```\n"
+                        + _table6(args.out, args.rerun_table6).strip() + "\n```\n")  # fmt: skip
+    from cadp_gym.provenance import code_version
+
+    code = code_version()
+    commit = f"{str(code.get('git', 'unknown'))[:7]}{' (uncommitted changes)' if code.get('dirty') else ''}"
+    head = (
+        f"Generated by `python -m benchmarks paper {' '.join(argv if argv is not None else sys.argv[1:])}` "
+        f"on {time.strftime('%Y-%m-%d')}, commit {commit}, {os.cpu_count()} CPU cores. "
+        "Each cell: ours [95 % interval] (the paper's value)."
+    )
+    text = head + "\n\n" + "\n".join(sections)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "tables.md").write_text(text)
+    write_report(args.out, {"tables": results, "missing": missing}, text, argv)
+    if args.update_docs is not None:
+        _update_docs(args.update_docs, text)
+    print(text)
+    print(f"records: {store.path}; tables: {args.out / 'tables.md'}; figure: {args.out / 'fig6.png'} "
+          f"({time.perf_counter() - tic:.0f} s)", file=sys.stderr)  # fmt: skip
+    return 0
+
+
+def _seed_text(seeds: dict[str, list[int]]) -> str:
+    parts = {("0" if max(s) == 0 else f"0-{max(s)}") if s else "none" for s in seeds.values()}
+    envs = ", ".join(e[5:-3] for e in seeds)
+    return f"{' / '.join(sorted(parts))} of {envs}"
+
+
+def _jsonable(s: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in s.items():
+        if k == "tracking_per_episode":
+            continue
+        if hasattr(v, "k") and hasattr(v, "n"):
+            out[k] = {"k": v.k, "n": v.n, "value": v.value}
+        else:
+            out[k] = v
+    return out
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

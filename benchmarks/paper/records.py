@@ -1,0 +1,219 @@
+"""Per-episode records of the paper harness: how one episode of a method is run and stored.
+
+One record per (method, scenario, seed), a flat JSON object (:func:`run_episode`): the outcome
+(success, every violation type, collision steps, time to goal, tracking error), what it cost (the
+agent's whole time in ``reset`` and ``act``, its sampling and verification, the wrapper's
+verification, the controller's time, each summed over the episode in ms) and the QP's ticks and
+infeasible ticks where a QP controls the arm. :class:`RecordStore` appends them to one
+JSON-lines file as they finish, so an interrupted run resumes where it stopped (the same
+command) and nothing finished is lost or counted twice; the tables are computed from the
+records only (:mod:`benchmarks.paper.tables`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from benchmarks.methods import METHODS, build
+from cadp_gym.evaluation import evaluate
+
+__all__ = ["RecordStore", "run_episode", "run_episodes"]
+
+Key = tuple[str, str, int]
+# the agent's plan timings (PlanRecord.timings_ms keys) that are verification: the screening, the
+# retimed plan's verification, the path and plan projections and the post-hoc filter
+_VERIFY_KEYS = ("screen", "retime_verify", "project_paths", "project", "filter")
+
+
+class _Clock(gym.Wrapper[Any, Any, Any, Any]):
+    """Outermost wrapper that adds up, per episode, the wrapper's verification time and the
+    controller's time (ms; from ``info["cadp"]`` behind :class:`~cadp_gym.wrappers.CADPSafetyWrapper`,
+    else by timing the controller installed in the env). The env's own computed torque (no
+    controller installed) is inline in its physics loop and not timed: ``control_ms`` is then
+    ``None``."""
+
+    def __init__(self, env: gym.Env[Any, Any]) -> None:
+        super().__init__(env)
+        self.verification_ms = 0.0
+        self.control_ms: float | None = 0.0
+        self._own: _TimedController | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.verification_ms, self.control_ms = 0.0, 0.0
+        if "cadp" not in info:
+            u: Any = self.env.unwrapped
+            if u.controller is None:
+                self.control_ms = None
+                return obs, info
+            if not isinstance(u.controller, _TimedController):
+                u.controller = _TimedController(u.controller)
+            self._own = u.controller
+            self._own.ms = 0.0
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, r, term, trunc, info = self.env.step(action)
+        cadp = info.get("cadp")
+        if isinstance(cadp, dict):
+            self.verification_ms += float(cadp.get("verification_ms") or 0.0)
+            self.control_ms = (self.control_ms or 0.0) + float(cadp.get("control_ms") or 0.0)
+        elif self._own is not None:
+            self.control_ms = self._own.ms
+        return obs, float(r), term, trunc, info
+
+
+class _TimedController:
+    """A controller that adds up the time spent in it (ms)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.ms = 0.0
+
+    def __getattr__(self, name: str) -> Any:  # the inner controller's own attributes (e.g. a QP's ticks)
+        return getattr(self.inner, name)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def __call__(self, *args: Any) -> Any:
+        tic = time.perf_counter()
+        out = self.inner(*args)
+        self.ms += 1e3 * (time.perf_counter() - tic)
+        return out
+
+
+class _TimedAgent:
+    """The agent, its ``reset`` (where a planner makes its first plan) and ``act`` timed (ms)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.ms = 0.0
+
+    def reset(self, obs: Any, info: dict[str, Any]) -> None:
+        self.ms = 0.0
+        tic = time.perf_counter()
+        self.inner.reset(obs, info)
+        self.ms += 1e3 * (time.perf_counter() - tic)
+
+    def act(self, obs: Any) -> Any:
+        tic = time.perf_counter()
+        a = self.inner.act(obs)
+        self.ms += 1e3 * (time.perf_counter() - tic)
+        return a
+
+
+def run_episodes(
+    method: str, env_id: str, seeds: Iterable[int], max_steps: int | None = None, weights: str | None = None
+) -> list[dict[str, Any]]:
+    """The records of ``method``'s episodes in ``env_id``, one per seed (the env reset with it),
+    the env and agent built once (``weights``: :func:`benchmarks.methods.build`'s override)."""
+    seeds = list(seeds)
+    env, agent = build(method, env_id, seed=0, weights=weights)
+    clock = _Clock(env)
+    out = [run_episode(method, env_id, clock, agent, s, max_steps) for s in seeds]
+    clock.close()
+    return out
+
+
+def run_episode(
+    method: str, env_id: str, env: _Clock, agent: Any, seed: int, max_steps: int | None = None
+) -> dict[str, Any]:
+    """One episode's record (module docstring); ``env`` is :func:`run_episodes`'s clocked env."""
+    tic = time.perf_counter()
+    timed = _TimedAgent(agent)
+    e = evaluate(env, timed, 1, seed=seed, max_steps=max_steps).episodes[0]
+    plans = list(getattr(agent, "records", []))
+    sample = [float(p.timings_ms.get("sample", 0.0)) for p in plans]
+    verify = [sum(float(p.timings_ms.get(k, 0.0)) for k in _VERIFY_KEYS) for p in plans]
+    plan_total = [float(sum(p.timings_ms.values())) for p in plans]
+    u: Any = env.unwrapped
+    qp = getattr(u.controller, "inner", u.controller)
+    ticks = infeasible = None
+    if qp is not None and hasattr(qp, "infeasible"):  # a CLF-CBF-QP controlled the arm (it counts per episode)
+        ticks, infeasible = int(qp.ticks), int(qp.infeasible)
+    rec = e.to_dict()
+    return {
+        "method": method,
+        "env": env_id,
+        **rec,
+        "max_steps": max_steps,
+        "agent_ms": timed.ms,
+        "plans": len(plans),
+        "sample_ms": float(np.sum(sample)),
+        "plan_verify_ms": float(np.sum(verify)),
+        "plan_ms": [round(x, 3) for x in plan_total],
+        "wrapper_verify_ms": env.verification_ms,
+        "control_ms": env.control_ms,
+        "qp_ticks": ticks,
+        "qp_infeasible": infeasible,
+        "wall_s": time.perf_counter() - tic,
+    }
+
+
+class RecordStore:
+    """The records of one run: a JSON-lines file, appended one record a line as episodes finish.
+
+    A line cut short by a killed process is ignored (and rewritten by the resumed run); a key met
+    twice keeps its first record."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._records: dict[Key, dict[str, Any]] = {}
+        self._torn = False  # the file ends inside a line (a killed run's last write)
+        if self.path.exists():
+            text = self.path.read_text()
+            self._torn = bool(text) and not text.endswith("\n")
+            for line in text.splitlines():
+                try:
+                    r = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                self._records.setdefault((r["method"], r["env"], int(r["seed"])), r)
+
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def __contains__(self, key: Key) -> bool:
+        return key in self._records
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        return iter(self._records.values())
+
+    def add(self, records: Iterable[dict[str, Any]]) -> int:
+        """Append the records not stored yet; returns how many were new."""
+        new = [r for r in records if (r["method"], r["env"], int(r["seed"])) not in self._records]
+        if not new:
+            return 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a") as f:
+            if self._torn:
+                f.write("\n")  # after the line a killed run left unfinished
+                self._torn = False
+            for r in new:
+                f.write(json.dumps(r, default=_json_default) + "\n")
+                self._records[(r["method"], r["env"], int(r["seed"]))] = r
+        return len(new)
+
+    def select(self, methods: Iterable[str], envs: Iterable[str], seeds: Iterable[int]) -> list[dict[str, Any]]:
+        """The stored records of those methods, scenarios and seeds (missing ones skipped)."""
+        envs, seeds = list(envs), list(seeds)
+        return [self._records[k] for m in methods for e in envs for s in seeds if (k := (m, e, s)) in self._records]
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    return str(x)
+
+
+def known_methods() -> list[str]:
+    """The registry's names (for the CLI's choices)."""
+    return list(METHODS)

@@ -1,0 +1,120 @@
+"""The paper harness: every registered method runs, the records resume, the tables compute their cells."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from benchmarks.methods import METHODS, missing_weights
+from benchmarks.paper import main, plan_jobs
+from benchmarks.paper.figures import efficiency, pareto_front
+from benchmarks.paper.records import RecordStore, run_episodes
+from benchmarks.paper.tables import Rate, row_stats, table_markdown
+from cadp_gym.evaluation import CONSTRAINTS
+from cadp_gym.registration import ENV_IDS
+
+_OUTCOME = ("seed", "steps", "success", "violations", "collisions", "any_violation", "ended")
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_every_method_runs_two_short_episodes_in_each_scenario(method: str) -> None:
+    # the learned rows whose weights are not kept yet run on the CADP weights: their pipeline is tested
+    weights = "cadp" if missing_weights(METHODS[method]) else None
+    for env_id in ENV_IDS:
+        recs = run_episodes(method, env_id, [0, 1], max_steps=2, weights=weights)
+        assert [r["seed"] for r in recs] == [0, 1]
+        for r in recs:
+            assert r["method"] == method and r["env"] == env_id and r["steps"] == 2
+            assert set(r["violations"]) == set(CONSTRAINTS)
+            assert r["agent_ms"] > 0 and r["wrapper_verify_ms"] >= 0
+            if METHODS[method].agent in ("path", "baseline"):
+                assert r["plans"] >= 1 and r["sample_ms"] > 0 and len(r["plan_ms"]) == r["plans"]
+            if METHODS[method].executor == "qp":
+                assert r["qp_ticks"] > 0 and 0 <= r["qp_infeasible"] <= r["qp_ticks"]
+            if METHODS[method].executor == "wrapped":
+                assert r["control_ms"] > 0
+
+
+def _rec(method: str, seed: int, success: bool, violation: bool, env: str = "CADP-Cluttered-v0", **kw) -> dict:
+    v = dict.fromkeys(CONSTRAINTS, 0)
+    if violation:
+        v["collision"] = 3
+    return {
+        "method": method, "env": env, "seed": seed, "steps": 10, "success": success,
+        "time_to_goal_s": 4.0 + seed if success else None, "violations": v, "collisions": 3 * violation,
+        "any_violation": violation, "tracking_error_cm": 1.0 + seed, "agent_ms": 100.0, "plans": 2,
+        "sample_ms": 30.0, "plan_verify_ms": 20.0, "plan_ms": [25.0, 25.0], "wrapper_verify_ms": 10.0,
+        "control_ms": 5.0, "qp_ticks": None, "qp_infeasible": None, **kw,
+    }  # fmt: skip
+
+
+def test_the_tables_compute_their_cells_from_fixed_records() -> None:
+    recs = [_rec("cadp", s, success=s < 8, violation=False) for s in range(10)]
+    s = row_stats(recs)
+    assert (s["success"].k, s["success"].n) == (8, 10) and s["safety"].k == 10
+    assert s["time_s"] == pytest.approx(7.5)  # the median of 4..11 s
+    assert s["tracking_cm"] == pytest.approx(5.5)
+    # per decision: (100 agent + 10 wrapper + 5 control) ms over 10 decisions; sampling 3, verification 3
+    assert s["ms"]["total"] == pytest.approx(11.5) and s["ms"]["sampling"] == pytest.approx(3.0)
+    assert s["ms"]["verification"] == pytest.approx(3.0) and s["ms"]["control"] == pytest.approx(0.5)
+    assert s["plan_ms_median"] == 25.0
+    qp = [
+        _rec("clf_cbf_qp", k, success=k < 5, violation=False, qp_ticks=100, qp_infeasible=int(k % 2)) for k in range(10)
+    ]
+    q = row_stats(qp)
+    assert (q["infeasible"].k, q["infeasible"].n) == (5, 10) and q["infeasible_ticks"] == pytest.approx(0.005)
+    half = row_stats([_rec("cadp_no_smc", k, success=k < 4, violation=k < 2) for k in range(10)])
+    md = table_markdown("III", {"cadp": s, "cadp_no_smc": half}, ["cadp", "cadp_no_smc"])
+    lo, hi = Rate(8, 10).cell(), Rate(4, 10).cell()
+    assert f"| Full CADP (`cadp`) | {lo} (96.4) |" in md
+    assert f"| w/o Unified SMC (`cadp_no_smc`) | {hi} (68.7) | {Rate(8, 10).cell()} (85.2) | -50.0 (-29) |" in md
+    assert "80.0 [49.0-94.3]" == lo  # Wilson 95 % for 8 of 10
+    t2 = table_markdown("V", {"clf_cbf_qp": q}, ["clf_cbf_qp"], missing={"codig": "x"})
+    assert f"| CLF-CBF-QP (`clf_cbf_qp`) | {Rate(5, 10).cell()} (55.0) | {Rate(5, 10).cell()} (45.0) |" in t2
+
+
+def test_pareto_front_and_efficiency() -> None:
+    pts = [(90.0, 100.0), (95.0, 80.0), (80.0, 90.0), (96.0, 70.0), (50.0, 100.0)]
+    assert pareto_front(pts) == [0, 1, 3]
+    assert efficiency(48.0) == pytest.approx(52.0) and efficiency(642.0) == 0.0
+
+
+def test_the_store_resumes_after_a_torn_line_and_keeps_each_record_once(tmp_path) -> None:
+    path = tmp_path / "records.jsonl"
+    a, b, c = (_rec("cadp", s, True, False) for s in range(3))
+    store = RecordStore(path)
+    assert store.add([a, b]) == 2
+    path.write_text(path.read_text() + json.dumps(c)[:40])  # a killed run's half-written line
+    again = RecordStore(path)
+    assert len(again) == 2 and ("cadp", "CADP-Cluttered-v0", 2) not in again
+    assert again.add([b, c]) == 1
+    assert [r["seed"] for r in RecordStore(path)] == [0, 1, 2]
+    assert len(path.read_text().splitlines()) == 4  # two records, the torn line, the third record
+
+
+def test_an_interrupted_run_resumes_to_the_records_of_an_uninterrupted_one(tmp_path) -> None:
+    args = ["--tables", "II", "--methods", "ppo", "expert", "--episodes", "8", "--max-steps", "3", "--figures"]
+    main([*args, "--out", str(tmp_path / "full")])
+    full = RecordStore(tmp_path / "full" / "records.jsonl")
+    assert len(full) == 16
+    lines = (tmp_path / "full" / "records.jsonl").read_text().splitlines()
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "records.jsonl").write_text("\n".join(lines[:5]) + "\n" + lines[5][:30])
+    main([*args, "--out", str(tmp_path / "cut")])
+    cut = RecordStore(tmp_path / "cut" / "records.jsonl")
+    key = lambda r: (r["method"], r["env"], r["seed"])  # noqa: E731
+    assert sorted(map(key, cut)) == sorted(map(key, full))
+    for r in cut:
+        twin = next(x for x in full if key(x) == key(r))
+        assert {k: r[k] for k in _OUTCOME} == {k: twin[k] for k in _OUTCOME}
+    table = (tmp_path / "cut" / "tables.md").read_text()
+    assert "| PPO (`ppo`) |" in table and "8 episodes a row" in table
+
+
+def test_the_jobs_of_the_tables_overlap_in_their_seeds() -> None:
+    need = plan_jobs(["II", "IV"], ["cadp"], list(ENV_IDS), None)
+    assert need["cadp"]["CADP-Cluttered-v0"] == set(range(125))  # IV's 100 are among II's 125
+    assert need["cadp"]["CADP-NarrowPassage-v0"] == set(range(125))
+    quick = plan_jobs(["II", "V"], ["cadp", "clf_cbf_qp"], list(ENV_IDS), None, quick=True)
+    assert quick["cadp"] == {e: {0} for e in ENV_IDS}
