@@ -12,10 +12,15 @@ Stage 1 (Eq. 3): the standard denoising loss on the normalised residual,
 AdamW, a linear warm-up then a cosine decay of the learning rate from ``--lr`` to ``--lr-min`` over
 ``--steps``, an EMA of the weights (sampling uses it).
 
-Stage 2 (Eq. 7, from step ``--stage2-from`` on): the CADP loss of
-:mod:`policies.path_diffusion.cbf_loss` on the predicted clean path, in the sample's own scene;
-a stage-2 batch holds ``episodes_per_batch`` episodes' samples (one differentiable barrier per
-scene). ``--no-cbf-loss`` (the ablation) keeps the standard loss in stage 2.
+Stage 2 (from step ``--stage2-from`` on), by ``--stage2-loss``: ``cadp`` (the default, Eq. 7) the
+CADP loss of :mod:`policies.path_diffusion.cbf_loss` on the predicted clean path, in the sample's
+own scene; ``presto`` PRESTO's loss of :mod:`policies.path_diffusion.presto` (denoising, collision
+hinge, smoothness and TCP distance to the demonstration) on the same path; ``standard`` (the
+ablation; ``--no-cbf-loss`` is its old name) keeps the standard loss. A ``cadp`` or ``presto``
+stage-2 batch holds ``episodes_per_batch`` episodes' samples (one differentiable barrier per
+scene). The run's record (``policy.json``'s ``training``) says which loss stage 2 used
+(``stage2_loss``; with ``presto`` also ``presto_weights`` and ``presto_terms``, the logged means of
+the unweighted terms ``[step, denoise, collision, smoothness, fk]``).
 
 **Resuming.** The run saves a full checkpoint to ``--out`` every ``--save-every`` minutes, at
 ``--max-minutes`` and at the end. The same command run again continues from it: the step's batch
@@ -28,6 +33,7 @@ weights, its key configurations and normalisers, and the step count it records.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import shlex
@@ -35,7 +41,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -51,8 +57,12 @@ from policies.path_diffusion.config import PathDiffusionConfig
 from policies.path_diffusion.data import PathSamples, build_samples, samples_identity, select_keys
 from policies.path_diffusion.network import SceneInputs
 from policies.path_diffusion.policy import Normalizer, PathDiffusionPolicy
+from policies.path_diffusion.presto import PrestoWeights, presto_loss
 
-__all__ = ["Trainer", "main"]
+__all__ = ["STAGE2_LOSSES", "Stage2Loss", "Trainer", "main"]
+
+Stage2Loss = Literal["cadp", "standard", "presto"]
+STAGE2_LOSSES: tuple[str, ...] = get_args(Stage2Loss)
 
 
 class Trainer:
@@ -67,6 +77,7 @@ class Trainer:
             the limits each was made under (default ``SafetyLimits()`` for all).
         stage2_from: the first step of stage 2 (``None``: stage 1 throughout).
         cbf: Eq. 7's settings (``None`` in stage 2: the standard loss, the ablation).
+        presto: PRESTO's loss weights, stage 2's loss in place of Eq. 7 (then ``cbf`` must be ``None``).
     """
 
     def __init__(
@@ -87,13 +98,19 @@ class Trainer:
         stage2_from: int | None = None,
         cbf: CBFSettings | None = None,
         limits: Sequence[SafetyLimits] | None = None,
+        presto: PrestoWeights | None = None,
     ) -> None:
-        if stage2_from is not None and cbf is not None and scenes is None:
-            raise ValueError("stage 2 with the CBF loss needs the episodes' scenes")
+        if cbf is not None and presto is not None:
+            raise ValueError("stage 2 has one loss: give cbf (Eq. 7) or presto, not both")
+        if stage2_from is not None and (cbf is not None or presto is not None) and scenes is None:
+            raise ValueError(f"stage 2 with the {self._name(cbf, presto)} loss needs the episodes' scenes")
         self.policy = policy
-        self.stage2_from, self.cbf = stage2_from, cbf
-        self.path_barriers = None if scenes is None or cbf is None else PathBarriers(scenes, limits)
+        self.stage2_from, self.cbf, self.presto = stage2_from, cbf, presto
+        self.stage2_loss: Stage2Loss = self._name(cbf, presto)
+        aux = cbf is not None or presto is not None
+        self.path_barriers = None if scenes is None or not aux else PathBarriers(scenes, limits)
         self.state_stats: list[float] = []
+        self.presto_stats: list[list[float]] = []  # the PRESTO terms of the steps since the last log
         self.steps, self.batch_size, self.seed = steps, batch_size, seed
         self.lr, self.lr_min, self.warmup = lr, lr_min, warmup
         self.state: dict[str, Any] = dict(state or {})
@@ -113,6 +130,10 @@ class Trainer:
         rn = policy.normalizers["residual"]
         self._r_mean = torch.as_tensor(rn.mean, dtype=torch.float32).reshape(-1)
         self._r_std = torch.as_tensor(rn.std, dtype=torch.float32).reshape(-1)
+
+    @staticmethod
+    def _name(cbf: CBFSettings | None, presto: PrestoWeights | None) -> Stage2Loss:
+        return "presto" if presto is not None else "cadp" if cbf is not None else "standard"
 
     def _tensors(self, s: PathSamples) -> dict[str, torch.Tensor]:
         p = self.policy
@@ -152,9 +173,19 @@ class Trainer:
         f = min(1.0, (step - self.warmup) / max(1, self.steps - self.warmup))
         return self.lr_min + 0.5 * (self.lr - self.lr_min) * (1.0 + math.cos(math.pi * f))
 
+    def _paths(self, x: torch.Tensor, d: dict[str, torch.Tensor], idx: torch.Tensor) -> torch.Tensor:
+        """Normalised residuals ``(B, (M-2)*7)`` of the samples ``idx`` -> their paths ``(B, M, 7)`` (rad)."""
+        b, m = x.shape[0], self.policy.config.support_points
+        w = torch.linspace(0.0, 1.0, m)[None, :, None]
+        qs, qg = d["q_start"][idx], d["q_goal"][idx]
+        path = qs[:, None] + w * (qg - qs)[:, None]
+        inner = (x * self._r_std + self._r_mean).reshape(b, m - 2, 7)
+        return torch.cat([path[:, :1], path[:, 1:-1] + inner, path[:, -1:]], dim=1)
+
     def _loss(
-        self, d: dict[str, torch.Tensor], idx: torch.Tensor, g: torch.Generator, net: Any, cbf: bool = False
+        self, d: dict[str, torch.Tensor], idx: torch.Tensor, g: torch.Generator, net: Any, stage2: bool = False
     ) -> torch.Tensor:
+        """The batch ``idx``'s loss: the standard one, or (``stage2``) the run's stage-2 loss."""
         x0 = d["x0"][idx]
         b = x0.shape[0]
         t = torch.randint(0, self.policy.config.num_train_timesteps, (b,), generator=g)
@@ -162,17 +193,20 @@ class Trainer:
         a = self.alphas[t][:, None]
         xt = a.sqrt() * x0 + (1 - a).sqrt() * eps
         pred = net(xt, t, net.scene_embedding(self._inputs(d, idx)))
-        if not cbf:
+        if not stage2 or self.stage2_loss == "standard":
             return torch.nn.functional.mse_loss(pred, eps)
-        assert self.cbf is not None and self.path_barriers is not None
+        assert self.path_barriers is not None
         mse = ((pred - eps) ** 2).mean(dim=1)
         x0_hat = ((xt - (1 - a).sqrt() * pred) / a.sqrt()).clamp(-5.0, 5.0)
-        m = self.policy.config.support_points
-        w = torch.linspace(0.0, 1.0, m)[None, :, None]
-        qs, qg = d["q_start"][idx], d["q_goal"][idx]
-        path = qs[:, None] + w * (qg - qs)[:, None]
-        inner = (x0_hat * self._r_std + self._r_mean).reshape(b, m - 2, 7)
-        path = torch.cat([path[:, :1], path[:, 1:-1] + inner, path[:, -1:]], dim=1)
+        path = self._paths(x0_hat, d, idx)
+        if self.presto is not None:
+            pt = presto_loss(
+                mse, path, self._paths(x0, d, idx), d["episode"][idx], self.path_barriers.bank, self.presto,
+                a[:, 0] >= self.presto.min_alpha_bar,
+            )  # fmt: skip
+            self.presto_stats.append([float(x) for x in (pt.denoise, pt.collision, pt.smoothness, pt.fk)])
+            return pt.loss
+        assert self.cbf is not None
         mask = t < self.cbf.max_timestep
         barrier = torch.zeros(b)
         if bool(mask.any()):
@@ -184,12 +218,14 @@ class Trainer:
         return terms.loss
 
     def _batch(self, g: torch.Generator, stage2: bool) -> torch.Tensor:
-        """The step's sample indices: uniform over all samples (stage 1), or
-        ``episodes_per_batch`` episodes' samples (stage 2 with the CBF loss: few scenes a batch)."""
+        """The step's sample indices: uniform over all samples (stage 1, or stage 2 with the
+        standard loss), or ``episodes_per_batch`` episodes' samples (stage 2 with the CBF or
+        PRESTO loss: few scenes a batch)."""
         n = len(self.data["x0"])
-        if not stage2 or self.cbf is None:
+        settings = self.presto if self.presto is not None else self.cbf
+        if not stage2 or settings is None:
             return torch.randint(0, n, (self.batch_size,), generator=g)
-        e = min(self.cbf.episodes_per_batch, len(self._episodes))
+        e = min(settings.episodes_per_batch, len(self._episodes))
         pick = torch.randint(0, len(self._episodes), (e,), generator=g)
         per = -(-self.batch_size // e)
         start, count = self._rows[0][pick], self._rows[1][pick]
@@ -204,7 +240,7 @@ class Trainer:
         idx = self._batch(g, stage2)
         net = self.policy.net
         net.train()
-        loss = self._loss(self.data, idx, g, net, cbf=stage2 and self.cbf is not None)
+        loss = self._loss(self.data, idx, g, net, stage2=stage2)
         for group in self.opt.param_groups:
             group["lr"] = self.learning_rate(k)
         self.opt.zero_grad(set_to_none=True)
@@ -269,7 +305,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-key-configurations", action="store_true", help="ablation: no key-configuration SDFs")
     p.add_argument("--no-obstacle-encoder", action="store_true", help="ablation: no obstacle set encoder")
     p.add_argument("--stage2-from", type=int, default=None, help="first step of stage 2 (Eq. 7); default: none")
-    p.add_argument("--no-cbf-loss", action="store_true", help="ablation: stage 2 with the standard loss")
+    p.add_argument(
+        "--stage2-loss",
+        choices=STAGE2_LOSSES,
+        default=None,
+        help="stage 2's loss: cadp (Eq. 7, the default), standard (the ablation) or presto",
+    )
+    p.add_argument("--no-cbf-loss", action="store_true", help="ablation: --stage2-loss standard (the old name)")
     p.add_argument("--lambda1", type=float, default=CBFSettings.lambda1)
     p.add_argument("--lambda2", type=float, default=CBFSettings.lambda2)
     p.add_argument("--val-fraction", type=float, default=0.02, help="episodes held out for the validation loss")
@@ -282,8 +324,18 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _stage2_loss(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Stage2Loss:
+    """``--stage2-loss``, with ``--no-cbf-loss`` as the alias of ``standard``."""
+    if args.no_cbf_loss and args.stage2_loss not in (None, "standard"):
+        parser.error(f"--no-cbf-loss is --stage2-loss standard, not {args.stage2_loss}")
+    name: Stage2Loss = args.stage2_loss or ("standard" if args.no_cbf_loss else "cadp")
+    return name
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    loss = _stage2_loss(parser, args)
     if args.threads:
         torch.set_num_threads(args.threads)
     tic = time.monotonic()
@@ -296,6 +348,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy, state, opt_state = load_checkpoint(args.out, with_optimizer=True)
         if policy.dataset_id != identity:
             raise SystemExit(f"{args.out} was trained on {policy.dataset_id}, not {identity}")
+        began = state.get("stage2_from") is not None and int(state.get("step", 0)) > int(state["stage2_from"])
+        if began and state.get("stage2_loss", loss) != loss:
+            raise SystemExit(f"{args.out} trained stage 2 with the {state['stage2_loss']} loss, not {loss}")
         print(f"resuming {args.out} at step {state.get('step', 0)}", file=sys.stderr)
     elif args.init_from is not None:
         policy, state, _ = load_checkpoint(args.init_from)
@@ -334,7 +389,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         file=sys.stderr,
     )
     limits = None
-    if args.stage2_from is not None and not args.no_cbf_loss:
+    if args.stage2_from is not None and loss != "standard":
         from policies.diffusion.data import demonstration_limits
 
         # each demonstration judged by its own env's margins (Demonstration's frozen fields vs the protocol's)
@@ -343,7 +398,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy, train, args.steps, args.batch_size, args.lr, args.lr_min, args.warmup,
         seed=args.seed, val=val, state=state, optimizer_state=opt_state,
         scenes=[e.scene for e in episodes], stage2_from=args.stage2_from, limits=limits,
-        cbf=None if args.no_cbf_loss else CBFSettings(lambda1=args.lambda1, lambda2=args.lambda2),
+        cbf=CBFSettings(lambda1=args.lambda1, lambda2=args.lambda2) if loss == "cadp" else None,
+        presto=PrestoWeights() if loss == "presto" else None,
     )  # fmt: skip
     command = "python -m policies.path_diffusion.train " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
 
@@ -353,8 +409,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             ema_decay=args.ema_decay, stride=args.stride, command=command,
             wall_s=float(trainer.state.get("wall_s", 0.0)) + (time.monotonic() - run_start),
             samples=len(train), episodes=len(episodes), running=list(running), stage2_from=args.stage2_from,
-            cbf_loss=not args.no_cbf_loss,
+            cbf_loss=loss == "cadp", stage2_loss=loss,
         )  # fmt: skip
+        if trainer.presto is not None:
+            trainer.state["presto_weights"] = dataclasses.asdict(trainer.presto)
         save_checkpoint(args.out, policy, trainer.state, trainer.opt.state_dict())
 
     run_start = time.monotonic()
@@ -373,6 +431,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if trainer.state_stats:
                     trainer.state.setdefault("violations", []).append([k, float(np.mean(trainer.state_stats))])
                     trainer.state_stats.clear()
+                if trainer.presto_stats:
+                    mean = np.mean(trainer.presto_stats, axis=0).tolist()
+                    trainer.state.setdefault("presto_terms", []).append([k, *mean])
+                    trainer.presto_stats.clear()
                 trainer.state["losses"].append([k, float(np.mean(running))])
                 trainer.state["val_losses"].append([k, v])
                 bar.set_postfix(loss=f"{np.mean(running):.4f}", val=f"{v:.4f}")
