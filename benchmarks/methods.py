@@ -13,6 +13,9 @@ method                    weights      mechanism in the agent                 ex
                                        waypoint)
 ``codig``                 vanilla      one sample, barrier-gradient guidance  computed torque
                                        in the late denoising steps
+``presto``                presto       one sample, post-hoc optimisation      computed torque
+                                       (collision hinge + smoothness, 10
+                                       gradient steps) before the retiming
 ``clf_cbf_qp``            vanilla      one sample, none                       CLF-CBF-QP, unverified
 ``cadp``                  cadp         N = 16, screening, verification,       ``CADPSafetyWrapper``
                                        projection (Algorithm 1)               (verification + SMC)
@@ -79,6 +82,7 @@ class Method:
 
 
 _GUIDED: dict[str, Any] = {"guidance": {}}  # the guidance defaults of policies.path_diffusion.baselines.GuidanceConfig
+_OPTIMISED: dict[str, Any] = {"optimise": {}}  # the defaults of policies.path_diffusion.presto.OptimiserConfig
 
 METHODS: dict[str, Method] = {
     m.name: m
@@ -93,6 +97,12 @@ METHODS: dict[str, Method] = {
         Method("codig", "CoDiG", "baseline", "vanilla", _GUIDED,
                paper={"II": "CoDiG [9]", "V": "CoDiG", "VII": "CoDiG"},
                note="collision and joint barrier gradients on x0_hat guide the late denoising steps"),
+        Method("presto", "PRESTO", "baseline", "presto", _OPTIMISED,
+               paper={"II": "PRESTO [5]", "IV": "PRESTO"},
+               note="its own weights (stage 2 with PRESTO's loss on the steps with abar >= 1/2: collision hinge, "
+                    "smoothness, TCP distance to the demonstration); one sample, optimised post hoc "
+                    "(PrestoOptimiser), retimed, executed nominally; the backbone's key-configuration SDFs stand "
+                    "for PRESTO's key-configuration collision label; epsilon-, not v-prediction"),
         Method("clf_cbf_qp", "CLF-CBF-QP", "baseline", "vanilla", executor="qp",
                paper={"II": "CLF-CBF-QP [7]", "IV": "CLF-CBF-QP", "V": "CLF-CBF-QP"},
                note="the vanilla plans tracked by the CLF-CBF-QP as the controller, unverified"),
@@ -161,10 +171,13 @@ def build(
             agent = PathDiffusionAgent(policy, env, AgentConfig(**{"seed": seed, **dict(m.agent_config)}))
         else:
             from policies.path_diffusion.baselines import BaselineConfig, BaselinePathAgent, GuidanceConfig
+            from policies.path_diffusion.presto import OptimiserConfig
 
             kw = dict(m.agent_config)
             if "guidance" in kw:
                 kw["guidance"] = GuidanceConfig(**kw["guidance"])
+            if "optimise" in kw:
+                kw["optimise"] = OptimiserConfig(**kw["optimise"])
             agent = BaselinePathAgent(policy, env, BaselineConfig(**{"seed": seed, **kw}))
     elif m.agent == "expert":
         from policies.expert import ExpertPlanner

@@ -13,7 +13,11 @@ retimed, with no screening and no choice by the barriers. Then, by :class:`Basel
   stretched period re-sampled at the env's);
 * ``guidance=GuidanceConfig(...)``: **CoDiG**, barrier-gradient (classifier) guidance of the last
   DDIM steps (:class:`PathGuidance`, :meth:`PathDiffusionPolicy.sample_residuals_guided
-  <policies.path_diffusion.policy.PathDiffusionPolicy.sample_residuals_guided>`), no filter.
+  <policies.path_diffusion.policy.PathDiffusionPolicy.sample_residuals_guided>`), no filter;
+* ``optimise=OptimiserConfig(...)``: **PRESTO**, the sampled (and smoothed) paths optimised post hoc
+  before the retiming (:class:`~policies.path_diffusion.presto.PrestoOptimiser`: gradient descent
+  on a collision hinge and second differences, the ends fixed, the joint box kept), no filter; its
+  weights are trained with PRESTO's loss (:mod:`policies.path_diffusion.presto`).
 
 CoDiG's cost of a path :math:`P` ``(M, 7)`` is the squared shortfall of the configuration barrier
 below a margin :math:`m` over the interior points,
@@ -53,12 +57,13 @@ from policies.base import Observation
 from policies.expert.planner import PlannerConfig, retime_path
 from policies.path_diffusion.agent import AgentConfig, PathDiffusionAgent, PlanRecord
 from policies.path_diffusion.policy import PathSampler
+from policies.path_diffusion.presto import OptimiserConfig, PrestoOptimiser
 from policies.path_diffusion.representation import smooth_paths
 
 __all__ = ["BaselineConfig", "BaselinePathAgent", "GuidanceConfig", "PathGuidance"]
 
 FloatArray = NDArray[np.float64]
-BaselineName = Literal["vanilla", "diffusion_cbf", "codig"]
+BaselineName = Literal["vanilla", "diffusion_cbf", "codig", "presto"]
 
 
 def _is_int(v: object) -> bool:
@@ -152,6 +157,7 @@ class BaselineConfig:
         filter: ``None`` (no post-hoc filter) or ``"sequential"`` (Diffusion+CBF: the
             :class:`~cadp_gym.safety.sequential.SequentialVerifier`'s ``enforce``).
         guidance: CoDiG's sampling guidance (``None``: unguided).
+        optimise: PRESTO's post-hoc optimisation of the sampled paths (``None``: none).
         n_samples: paths sampled per plan; the first one is executed.
         resample: with the filter, a plan whose period stage 4 stretched (:math:`dt' > dt`:
             after any projection, the acceleration limit) is re-sampled at the env's period along
@@ -166,6 +172,7 @@ class BaselineConfig:
 
     filter: Literal["sequential"] | None = None
     guidance: GuidanceConfig | None = None
+    optimise: OptimiserConfig | None = None
     resample: bool = True
     n_samples: int = 1
     smoothing: int | None = AgentConfig.smoothing
@@ -178,6 +185,8 @@ class BaselineConfig:
             raise ValueError(f"BaselineConfig.filter must be None or 'sequential', got {self.filter!r}")
         if self.guidance is not None and not isinstance(self.guidance, GuidanceConfig):
             raise ValueError(f"BaselineConfig.guidance must be None or a GuidanceConfig, got {self.guidance!r}")
+        if self.optimise is not None and not isinstance(self.optimise, OptimiserConfig):
+            raise ValueError(f"BaselineConfig.optimise must be None or an OptimiserConfig, got {self.optimise!r}")
         if not isinstance(self.resample, bool):
             raise ValueError(f"BaselineConfig.resample must be a bool, got {self.resample!r}")
         if not _is_int(self.n_samples) or self.n_samples < 1:
@@ -195,21 +204,25 @@ class BaselineConfig:
     @classmethod
     def preset(cls, name: BaselineName) -> BaselineConfig:
         """The paper's rows: ``"vanilla"`` (Vanilla Diffusion), ``"diffusion_cbf"`` (Diffusion+CBF,
-        the sequential filter) and ``"codig"`` (CoDiG, the default :class:`GuidanceConfig`)."""
+        the sequential filter), ``"codig"`` (CoDiG, the default :class:`GuidanceConfig`) and
+        ``"presto"`` (PRESTO, the default :class:`~policies.path_diffusion.presto.OptimiserConfig`)."""
         if name == "vanilla":
             return cls()
         if name == "diffusion_cbf":
             return cls(filter="sequential")
         if name == "codig":
             return cls(guidance=GuidanceConfig())
-        raise ValueError(f"unknown baseline {name!r}: 'vanilla', 'diffusion_cbf' or 'codig'")
+        if name == "presto":
+            return cls(optimise=OptimiserConfig())
+        raise ValueError(f"unknown baseline {name!r}: 'vanilla', 'diffusion_cbf', 'codig' or 'presto'")
 
     @property
     def label(self) -> str:
-        """The paper's name of this baseline."""
-        if self.guidance is None:
+        """The paper's name of this baseline (``+`` joins the mechanisms of a combination)."""
+        parts = [name for name, on in (("CoDiG", self.guidance), ("PRESTO", self.optimise)) if on is not None]
+        if not parts:
             return "Vanilla Diffusion" if self.filter is None else "Diffusion+CBF"
-        return "CoDiG" if self.filter is None else "CoDiG+CBF"
+        return "+".join(parts) + ("" if self.filter is None else "+CBF")
 
     def agent_config(self) -> AgentConfig:
         """The :class:`AgentConfig` of the parent's re-planning triggers, seed and smoothing."""
@@ -224,13 +237,15 @@ class BaselineConfig:
 
 class BaselinePathAgent(PathDiffusionAgent):
     """A baseline (:class:`BaselineConfig`) as a :class:`policies.base.Planner`: the CADP agent with
-    its plan made by sampling, retiming the first path and, by the config, filtering it.
+    its plan made by sampling, by the config optimising the paths, retiming the first path and, by
+    the config, filtering it.
 
     ``records`` gets one :class:`~policies.path_diffusion.agent.PlanRecord` per plan:
-    ``timings_ms`` ``"sample"`` (guidance included), ``"retime"`` and ``"filter"`` (with the
-    sequential filter); ``executed`` ``"candidate"`` (the retimed path), ``"filtered"`` (the filter's
-    output: finite, at the env's period) or ``"hold"`` (TOPP-RA found no timing); ``verified`` only
-    where the filter's output verified; ``valid`` and ``margin`` (the CADP agent's screening of the
+    ``timings_ms`` ``"sample"`` (guidance and smoothing included), ``"optimise"`` (with PRESTO's
+    optimisation), ``"retime"`` and ``"filter"`` (with the sequential filter); ``executed``
+    ``"candidate"`` (the retimed path), ``"filtered"`` (the filter's output: finite, at the env's
+    period) or ``"hold"`` (TOPP-RA found no timing); ``verified`` only where the filter's output
+    verified; ``valid`` and ``margin`` (the CADP agent's screening of the
     sampled paths and the executed one's margin) are recorded, not used.
     """
 
@@ -241,6 +256,7 @@ class BaselinePathAgent(PathDiffusionAgent):
         super().__init__(policy, env, baseline.agent_config())
         self.baseline = baseline
         self._guidance: PathGuidance | None = None
+        self._optimiser: PrestoOptimiser | None = None
 
     def _path_guidance(self) -> PathGuidance | None:
         """The scene's :class:`PathGuidance` (built again when the observed scene changes)."""
@@ -252,10 +268,21 @@ class BaselinePathAgent(PathDiffusionAgent):
             self._guidance = PathGuidance(self._scene, self.limits, g, self.model)
         return self._guidance
 
+    def _path_optimiser(self) -> PrestoOptimiser | None:
+        """The scene's :class:`PrestoOptimiser` (built again when the observed scene changes)."""
+        o = self.baseline.optimise
+        if o is None:
+            return None
+        assert self._scene is not None
+        if self._optimiser is None or self._optimiser.scene is not self._scene:
+            self._optimiser = PrestoOptimiser(self._scene, self.limits, o, self.model)
+        return self._optimiser
+
     def _make_plan(self, obs: Observation, reason: str) -> None:
         """Sample ``n_samples`` paths ``(n, M, 7)`` from :math:`q_s` to :math:`q_g` (guided where
-        configured) and smooth them; retime the first (TOPP-RA from the observed velocity, the end
-        held at rest: ``(T, 7)`` at the env's period); filter it where configured; record it."""
+        configured), smooth them and optimise them where configured; retime the first (TOPP-RA from
+        the observed velocity, the end held at rest: ``(T, 7)`` at the env's period); filter it
+        where configured; record it."""
         cfg, lim = self.baseline, self.limits
         assert self._scene is not None
         q = np.asarray(obs["qpos"], dtype=np.float64).reshape(7)
@@ -276,6 +303,10 @@ class BaselinePathAgent(PathDiffusionAgent):
         if cfg.smoothing is not None:
             paths = smooth_paths(paths, cfg.smoothing)
         tm["sample"] = 1e3 * (time.perf_counter() - tic)
+        if (optimiser := self._path_optimiser()) is not None:
+            tic = time.perf_counter()
+            paths = optimiser.optimise(paths)
+            tm["optimise"] = 1e3 * (time.perf_counter() - tic)
         margin, inside = self._screen(paths, barriers)  # recorded, not used
         tic = time.perf_counter()
         timed, _ = retime_path(paths[0], lim, PlannerConfig(dt=dt), qd0=obs["qvel"])

@@ -2,7 +2,7 @@
 positive through an obstacle and zero far from it, the straight line the least smoothness for its
 ends, the TCP distance zero for the demonstration) and differentiable; a stage-2 run with PRESTO's
 loss trains and records its loss; the post-hoc optimiser keeps the ends and the joint box and
-never lowers the clearance on average."""
+never lowers the clearance on average; the baseline config, preset and the registered method."""
 
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ from policies.diffusion.losses import BarrierBank
 from policies.expert.dataset import BUNDLED_ROOT
 from policies.expert.planner import goal_configuration
 from policies.path_diffusion import PathDiffusionPolicy, load_pretrained
+from policies.path_diffusion.baselines import BaselineConfig, GuidanceConfig
 from policies.path_diffusion.presto import (
     OptimiserConfig,
     PrestoOptimiser,
@@ -250,3 +251,40 @@ def test_optimiser_never_lowers_the_clearance_on_average_over_seeds(cadp: PathDi
 def test_optimiser_config_rejects_bad_values(kwargs: dict[str, Any]) -> None:
     with pytest.raises(ValueError, match="OptimiserConfig"):
         OptimiserConfig(**kwargs)
+
+
+# ------------------------------------------------------------------ (d) the baseline and the method
+def test_baseline_config_presto_preset_labels_and_validation() -> None:
+    c = BaselineConfig.preset("presto")
+    assert c == BaselineConfig(optimise=OptimiserConfig()) and c.label == "PRESTO"
+    assert c.filter is None and c.guidance is None and c.n_samples == 1
+    assert BaselineConfig(optimise=OptimiserConfig(), filter="sequential").label == "PRESTO+CBF"
+    assert BaselineConfig(optimise=OptimiserConfig(), guidance=GuidanceConfig()).label == "CoDiG+PRESTO"
+    for bad in ({"step": 0.5}, True, OptimiserConfig):
+        with pytest.raises(ValueError, match=r"BaselineConfig\.optimise"):
+            BaselineConfig(optimise=bad)  # type: ignore[arg-type]
+    with pytest.raises(TypeError):
+        PrestoOptimiser(_blocked()[0], SafetyLimits(), {"step": 0.5})  # type: ignore[arg-type]
+
+
+def test_presto_method_runs_two_short_episodes_on_the_cadp_weights() -> None:
+    from benchmarks.methods import METHODS, build, missing_weights
+    from benchmarks.paper.records import run_episodes
+
+    m = METHODS["presto"]
+    assert (m.label, m.agent, m.weights, m.executor) == ("PRESTO", "baseline", "presto", "nominal")
+    assert dict(m.paper) == {"II": "PRESTO [5]", "IV": "PRESTO"}
+    weights = "cadp" if missing_weights(m) else None  # its own weights are not kept yet
+    recs = run_episodes("presto", "CADP-Cluttered-v0", [0, 1], max_steps=2, weights=weights)
+    assert [r["seed"] for r in recs] == [0, 1]
+    assert all(r["steps"] == 2 and r["plans"] >= 1 and r["sample_ms"] > 0 for r in recs)
+    env, agent = build("presto", "CADP-Cluttered-v0", weights="cadp")
+    obs, info = env.reset(seed=0)
+    agent.reset(obs, info)
+    assert agent.baseline == BaselineConfig.preset("presto")
+    rec = agent.records[0]
+    assert set(rec.timings_ms) == {"sample", "optimise", "retime"} and rec.timings_ms["optimise"] > 0
+    plan = agent.plan(obs)
+    np.testing.assert_array_equal(plan[0], obs["qpos"])
+    np.testing.assert_allclose(plan[-1], agent.goal_configuration, atol=1e-9)
+    env.close()
