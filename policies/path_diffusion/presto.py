@@ -242,7 +242,7 @@ class OptimiserConfig:
     plain descent on it is stable only for :math:`16 \eta w < 1` (checked). The defaults raise the
     smallest clearance of the kept CADP policy's paths in Cluttered by about 3 cm on average in
     10 steps, none of them lowered; a step twice as large (:math:`16 \eta w = 0.8`) lowers some,
-    and :math:`w = 0` leaves kinks that TOPP-RA pays for in time.
+    and :math:`w = 0` leaves kinks that TOPP-RA pays for in time (``python -m benchmarks.presto_optimiser``).
     """
 
     iterations: int = 10

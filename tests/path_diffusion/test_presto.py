@@ -288,3 +288,14 @@ def test_presto_method_runs_two_short_episodes_on_the_cadp_weights() -> None:
     np.testing.assert_array_equal(plan[0], obs["qpos"])
     np.testing.assert_allclose(plan[-1], agent.goal_configuration, atol=1e-9)
     env.close()
+
+
+def test_the_optimiser_benchmark_runs_short(tmp_path: Path) -> None:
+    from benchmarks.presto_optimiser import main as bench
+
+    out = tmp_path / "rows.json"
+    args = ["--seeds", "1", "--samples", "1", "--steps", "0.5", "--smoothness", "0.05", "--iterations", "0,2"]
+    assert bench([*args, "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["step"], r["smoothness"], r["iterations"]) for r in rows] == [(0.5, 0.05, 0), (0.5, 0.05, 2)]
+    assert all(np.isfinite(r["gain_cm"]) and r["ms_per_path"] > 0 for r in rows)
