@@ -204,7 +204,7 @@ class Trainer:
                 mse, path, self._paths(x0, d, idx), d["episode"][idx], self.path_barriers.bank, self.presto,
                 a[:, 0] >= self.presto.min_alpha_bar,
             )  # fmt: skip
-            self.presto_stats.append([float(x) for x in (pt.denoise, pt.collision, pt.smoothness, pt.fk)])
+            self.presto_stats.append([float(x.detach()) for x in (pt.denoise, pt.collision, pt.smoothness, pt.fk)])
             return pt.loss
         assert self.cbf is not None
         mask = t < self.cbf.max_timestep
