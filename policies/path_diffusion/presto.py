@@ -23,7 +23,9 @@ with :math:`p` the tool centre point (:meth:`TorchBarriers.tcp
 <cadp_gym.safety.torch_barriers.TorchBarriers.tcp>`), :math:`\mu` the hinge margin and
 :math:`m_b = \mathbb I[\bar\alpha_{t_b} \ge \bar\alpha_{min}]`. PRESTO's weights
 :math:`(w_d, w_c, w_s, w_f) = (1, 0.05, 0.005, 0.1)` and :math:`\mu` = 0.01 m are
-:class:`PrestoWeights`' defaults. :math:`C` is in m², :math:`S` in rad², :math:`F` in m².
+:class:`PrestoWeights`' defaults. :math:`C` is in m², :math:`S` in rad², :math:`F` in m². The
+clearance is that of the sphere cover at the ``M - 2`` support points (PRESTO sweeps the spheres
+between waypoints).
 
 The mask stands in for PRESTO's v-prediction: there :math:`\hat x_0 = \sqrt{\bar\alpha_t}\,x_t -
 \sqrt{1 - \bar\alpha_t}\,v_\theta` moves at most as much as the network's error
@@ -41,7 +43,8 @@ gradient descent on the interior points of a sampled path, the ends fixed,
     \qquad P^{k+1}_{1:M-2} = \Pi\big(P^k_{1:M-2} - \eta\, \nabla c(P^k)\big),
 
 :math:`\Pi` the clamp into :math:`[q_{min} + m_q, q_{max} - m_q]`, ``K`` steps from :math:`P^0 =
-\Pi(P)`; each path is the iterate of smallest :math:`c`, so the cost never rises.
+\Pi(P)`; each path is the iterate of smallest :math:`c`, so its cost is never above that of
+:math:`\Pi(P)`. The obstacles are those of the scene at ``t = 0`` (a moving one where it is then).
 """
 
 from __future__ import annotations
