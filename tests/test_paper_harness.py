@@ -112,6 +112,16 @@ def test_an_interrupted_run_resumes_to_the_records_of_an_uninterrupted_one(tmp_p
     assert "| PPO (`ppo`) |" in table and "8 episodes a row" in table
 
 
+def test_a_method_without_its_weights_is_listed_as_not_run(tmp_path, monkeypatch) -> None:
+    import benchmarks.paper as paper
+
+    monkeypatch.setattr(paper, "missing_weights", lambda m: "not trained" if m.name == "vanilla" else None)
+    main(["--tables", "II", "--methods", "vanilla", "--episodes", "4", "--max-steps", "1", "--out", str(tmp_path)])
+    table = (tmp_path / "tables.md").read_text()
+    assert "Not run: not trained." in table and "(`vanilla`) |" not in table
+    assert not (tmp_path / "fig6.png").exists() and len(RecordStore(tmp_path / "records.jsonl")) == 0
+
+
 def test_the_jobs_of_the_tables_overlap_in_their_seeds() -> None:
     need = plan_jobs(["II", "IV"], ["cadp"], list(ENV_IDS), None)
     assert need["cadp"]["CADP-Cluttered-v0"] == set(range(125))  # IV's 100 are among II's 125

@@ -173,9 +173,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         stats = {m: row_stats([r for e, s in seeds.items() for r in store.select([m], [e], s)]) for m in rows}
         n = sum(len(s) for s in seeds.values())
         title = f"### Table {t}: {TABLES[t]['title']} ({n} episodes a row: seeds {_seed_text(seeds)})"
-        sections.append(f"{title}\n\n{table_markdown(t, stats, rows, missing)}")
+        sections.append(f"{title}\n\n{table_markdown(t, stats, rows_of(t, args.methods), missing)}")
         results[t] = {m: _jsonable(s) for m, s in stats.items()}
-        if t == "II" and args.figures:
+        if t == "II" and args.figures and any(s.get("episodes") for s in stats.values()):
             from benchmarks.paper.figures import figure6
 
             figure6(stats, rows, args.out)

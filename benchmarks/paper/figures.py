@@ -45,6 +45,8 @@ def figure6(stats: Mapping[str, Mapping[str, Any]], methods: Sequence[str], out:
     import matplotlib.pyplot as plt
 
     names = [m for m in methods if stats.get(m, {}).get("episodes")]
+    if not names:
+        raise ValueError("figure6: no method of `methods` has records")
     labels = [METHODS[m].label for m in names]
     success = [100 * stats[m]["success"].value for m in names]
     safety = [100 * stats[m]["safety"].value for m in names]
