@@ -14,6 +14,7 @@ __all__ = [
     "InvalidResetOptionsError",
     "InvalidSceneError",
     "StartInCollisionError",
+    "StartOutsideJointLimitsError",
     "GoalUnreachableError",
     "ScenarioSamplingError",
     "DatasetError",
@@ -44,7 +45,11 @@ class InvalidResetOptionsError(CADPError, ValueError):
 
 
 class StartInCollisionError(InvalidResetOptionsError):
-    """The requested start configuration is in collision or outside the joint limits."""
+    """The requested start configuration is in contact with the scene."""
+
+
+class StartOutsideJointLimitsError(InvalidResetOptionsError):
+    """The requested start configuration has a joint outside its limits."""
 
 
 class GoalUnreachableError(InvalidResetOptionsError):

@@ -38,6 +38,7 @@ from cadp_gym.exceptions import (
     InvalidResetOptionsError,
     InvalidSceneError,
     StartInCollisionError,
+    StartOutsideJointLimitsError,
 )
 from cadp_gym.robot import fr3
 from cadp_gym.robot.collision import BASE_LINKS, CAPSULES, sphere_cover
@@ -251,6 +252,11 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             return self.sample_layout(rng)
         if "scene" in options:
             scene = options["scene"]
+            if not isinstance(scene, Scene | dict | str | bytes):
+                raise InvalidSceneError(
+                    "options['scene']: expected a Scene, a dict or a JSON string, "
+                    f"got {type(scene).__name__}: {scene!r}"
+                )
             if not isinstance(scene, Scene):
                 try:
                     scene = Scene.from_dict(scene) if isinstance(scene, dict) else Scene.from_json(scene)
@@ -287,7 +293,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         out = (q < fr3.Q_MIN) | (q > fr3.Q_MAX)
         if out.any():
             j = int(np.flatnonzero(out)[0])
-            raise StartInCollisionError(
+            raise StartOutsideJointLimitsError(
                 f"options['qpos'][{j}] = {q[j]:.4f} is outside the joint limits [{fr3.Q_MIN[j]}, {fr3.Q_MAX[j]}]"
             )
         return q

@@ -15,7 +15,9 @@ from cadp_gym.exceptions import (
     InvalidActionError,
     InvalidObstacleError,
     InvalidResetOptionsError,
+    InvalidSceneError,
     StartInCollisionError,
+    StartOutsideJointLimitsError,
 )
 from cadp_gym.robot import fr3
 from cadp_gym.robot.kinematics import tcp_position
@@ -101,8 +103,15 @@ def test_reset_option_errors() -> None:
         # The tool inside the wall.
         inside = Scene((Obstacle(type="sphere", pos=tuple(tcp_position(fr3.Q_HOME)), size=(0.1, 0, 0)),))
         env.reset(options={"scene": inside, "qpos": fr3.Q_HOME, "goal": GOAL})
-    with pytest.raises(StartInCollisionError, match="joint limits"):
+    with pytest.raises(StartOutsideJointLimitsError, match="joint limits") as limit:
+        env.reset(options={"qpos": [5.0] * 7, "goal": GOAL})
+    assert isinstance(limit.value, ValueError) and not isinstance(limit.value, StartInCollisionError)
+    with pytest.raises(StartOutsideJointLimitsError, match=r"qpos'\]\[0\]"):
         env.reset(options={"qpos": fr3.Q_MAX + 0.1, "goal": GOAL})
+    with pytest.raises(InvalidSceneError, match="expected a Scene, a dict or a JSON string, got int: 42"):
+        env.reset(options={"scene": 42})
+    with pytest.raises(InvalidSceneError, match="could not be parsed"):  # a string that is not JSON
+        env.reset(options={"scene": "{not json"})
     with pytest.raises(InvalidResetOptionsError, match="7 finite"):
         env.reset(options={"qpos": [0.0, 1.0]})
     with pytest.raises(GoalUnreachableError, match="reaches"):
