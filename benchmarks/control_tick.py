@@ -13,6 +13,8 @@ import os
 import time
 from collections.abc import Sequence
 
+from cadp_gym.cli import plain
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
@@ -76,7 +78,7 @@ def measure(rounds: int = 5, decisions: int = 40) -> dict[str, dict[str, float]]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.control_tick", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.control_tick", description=plain(__doc__))
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--decisions", type=int, default=40)
     args = parser.parse_args(argv)

@@ -19,6 +19,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from cadp_gym.cli import plain
+
 __all__ = ["main", "measure"]
 
 
@@ -51,7 +53,9 @@ def measure(policy: object, calls: int = 50, warmup: int = 5, steps: int | None 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.diffusion_inference", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.diffusion_inference", description=plain(__doc__.split("\n\n")[0])
+    )
     p.add_argument("--eager", action="store_true", help="sample with the eager network, not its torch.jit trace")
     p.add_argument(
         "--checkpoint", help="a checkpoint directory or a kept policy's name (default: a fresh default-config policy)"

@@ -28,6 +28,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from cadp_gym.cli import plain
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
@@ -209,7 +211,9 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry point (``--help``)."""
-    p = argparse.ArgumentParser(prog="python -m benchmarks.diffusion_policy", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.diffusion_policy", description=plain(__doc__.split("\n\n")[0])
+    )
     p.add_argument(
         "checkpoints", nargs="+", help="checkpoint directories (policies.diffusion.train --out) or kept policy names"
     )

@@ -19,11 +19,15 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from cadp_gym.cli import plain
+
 __all__ = ["main"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.diffusion_quality", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.diffusion_quality", description=plain(__doc__.split("\n\n")[0])
+    )
     p.add_argument("checkpoints", nargs="+", help="policy checkpoint directories")
     p.add_argument("--demos", type=int, default=32)
     p.add_argument("--data-seed", type=int, default=0)

@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 
 import cadp_gym  # noqa: F401
+from cadp_gym.cli import plain
 from cadp_gym.registration import ENV_IDS
 
 __all__ = ["measure", "main"]
@@ -71,7 +72,7 @@ def measure(env_id: str, decisions: int = 200, rounds: int = 5, resets: int = 50
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.env_throughput",
-        description=__doc__,
+        description=plain(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--env", nargs="*", default=list(ENV_IDS), choices=ENV_IDS)

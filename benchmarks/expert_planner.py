@@ -20,6 +20,8 @@ from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
+from cadp_gym.cli import plain
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
@@ -107,7 +109,7 @@ def summarise(records: list[dict[str, Any]], wall_s: float) -> dict[str, Any]:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.expert_planner",
-        description=__doc__,
+        description=plain(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--env", default="CADP-Cluttered-v0", choices=ENV_IDS)

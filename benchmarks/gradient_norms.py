@@ -39,6 +39,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from cadp_gym.cli import plain
+
 __all__ = ["BINS", "bin_windows", "gradient_norm", "main"]
 
 BINS = (("> 0.1 m (safe)", 0.1, np.inf), ("0.05-0.1 m (caution)", 0.05, 0.1), ("< 0.05 m (danger)", -np.inf, 0.05))
@@ -58,7 +60,7 @@ def gradient_norm(loss: torch.Tensor, params: list[torch.nn.Parameter], retain_g
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.gradient_norms", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.gradient_norms", description=plain(__doc__.split("\n\n")[0]))
     p.add_argument("--dataset", choices=("synthetic", "planner", "minari"), default="synthetic")
     p.add_argument("--minari", action="append", default=[], help="expert dataset id (with --dataset minari)")
     p.add_argument("--minari-root", default=None, help="datasets root of --minari ids")

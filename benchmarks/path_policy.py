@@ -27,6 +27,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from cadp_gym.cli import plain
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
@@ -158,7 +160,7 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry point (``--help``)."""
-    p = argparse.ArgumentParser(prog="python -m benchmarks.path_policy", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.path_policy", description=plain(__doc__.split("\n\n")[0]))
     p.add_argument("policies", nargs="+", help="checkpoint directories, kept policy names, or 'straight'")
     p.add_argument("--env", nargs="+", default=list(ENVS), choices=ENVS)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)

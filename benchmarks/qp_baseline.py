@@ -18,6 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from cadp_gym.cli import plain
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
@@ -90,7 +92,7 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry point (``--help``)."""
-    p = argparse.ArgumentParser(prog="python -m benchmarks.qp_baseline", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.qp_baseline", description=plain(__doc__.split("\n\n")[0]))
     p.add_argument("--env", nargs="+", default=list(ENV_IDS), choices=ENV_IDS)
     p.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS)
     p.add_argument("--episodes", type=int, default=100)

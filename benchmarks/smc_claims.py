@@ -26,6 +26,8 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
+from cadp_gym.cli import plain
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
@@ -149,7 +151,7 @@ def check_claims(name: str, ctrl: Controller, faults: bool) -> dict[str, Any]:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.smc_claims",
-        description=__doc__,
+        description=plain(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--json", help="also write the results to this JSON file")

@@ -31,6 +31,8 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from cadp_gym.cli import plain
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
@@ -231,7 +233,7 @@ def render(outs: Sequence[dict[str, Any]], tp: dict[str, dict[str, float]] | Non
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.wrapper_safety",
-        description=__doc__,
+        description=plain(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--env", nargs="*", default=list(ENV_IDS), choices=ENV_IDS)

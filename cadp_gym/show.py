@@ -11,6 +11,8 @@ import os
 import sys
 from collections.abc import Sequence
 
+from cadp_gym.cli import plain
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
@@ -36,7 +38,7 @@ def save_png(image: np.ndarray, path: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m cadp_gym.show", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m cadp_gym.show", description=plain(__doc__))
     parser.add_argument("env_id", choices=ENV_IDS, help="registered scenario id")
     parser.add_argument("--out", required=True, help="PNG file to write")
     parser.add_argument("--seed", type=int, default=0, help="reset seed (the layout)")

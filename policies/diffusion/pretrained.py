@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from cadp_gym.cli import plain
 from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.diffusion.errors import CheckpointError
 from policies.diffusion.policy import DiffusionPolicy
@@ -163,7 +164,9 @@ def golden_outputs(policy: DiffusionPolicy) -> dict[str, np.ndarray]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m policies.diffusion.pretrained", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m policies.diffusion.pretrained", description=plain(__doc__.split("\n\n")[0])
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
     e = sub.add_parser("export", help="copy a training checkpoint's EMA network into the kept weights")
     e.add_argument("checkpoint", type=Path)

@@ -39,6 +39,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from cadp_gym.cli import plain
 from cadp_gym.provenance import code_version
 from cadp_gym.safety.keyconfig import KeyConfigurations, KeySelectionSettings, select_key_configurations
 from policies.diffusion.checkpoint import load_checkpoint, save_checkpoint
@@ -382,7 +383,7 @@ def _set_changes(a: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m policies.diffusion.train", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m policies.diffusion.train", description=plain(__doc__.split("\n\n")[0]))
     p.add_argument("--out", required=True, type=Path, help="checkpoint directory")
     p.add_argument(
         "--dataset", choices=("synthetic", "planner", "minari"), default="synthetic", help="demonstration source"

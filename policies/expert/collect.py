@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 import cadp_gym
+from cadp_gym.cli import plain
 from cadp_gym.envs.fr3_env import COST_KEYS
 from cadp_gym.exceptions import DatasetError, DatasetMismatchError
 from cadp_gym.provenance import code_version
@@ -499,7 +500,7 @@ def _write_dataset(
 # ------------------------------------------------------------------ CLI
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry point (``--help``)."""
-    p = argparse.ArgumentParser(prog="python -m policies.expert.collect", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m policies.expert.collect", description=plain(__doc__.split("\n\n")[0]))
     p.add_argument("--env", required=True, choices=TRAINING_ENV_IDS, help="training scenario")
     p.add_argument("--episodes", type=int, required=True, help="kept demonstrations to collect")
     p.add_argument("--out", required=True, help="datasets root (MINARI_DATASETS_PATH layout)")

@@ -36,6 +36,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 import cadp_gym
+from cadp_gym.cli import plain
 from cadp_gym.registration import ENV_IDS
 
 __all__ = ["train", "main"]
@@ -256,7 +257,7 @@ def _dagger(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m policies.rl.train", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m policies.rl.train", description=plain(__doc__))
     parser.add_argument("--env", default="CADP-Cluttered-v0", choices=ENV_IDS)
     parser.add_argument("--algo", default="ppo", choices=("ppo", "sac"))
     parser.add_argument("--steps", type=int, default=300_000)
