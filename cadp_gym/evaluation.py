@@ -61,6 +61,7 @@ __all__ = [
     "main",
     "table",
     "wilson_interval",
+    "wrapper_name",
 ]
 
 # Constraint name -> the info key of its per-decision cost.
@@ -372,6 +373,21 @@ def _callable_name(fn: Any) -> str:
     return str(getattr(inner, "__name__", type(inner).__name__))
 
 
+def wrapper_name(env: gym.Env[Any, Any]) -> str | None:
+    """The safety layers of ``env``'s wrapper stack (the wrappers of :mod:`cadp_gym.wrappers`),
+    outermost first, each as its class name with its controller where it has one
+    (``"CADPSafetyWrapper(smc)"``), joined by ``" > "``; None without one. This is what
+    :class:`EvaluationResult` reports as ``wrapper``, however the env was wrapped."""
+    names = []
+    e: Any = env
+    while isinstance(e, gym.Wrapper):
+        if type(e).__module__.startswith("cadp_gym.wrappers"):
+            controller = getattr(getattr(e, "config", None), "controller", None)
+            names.append(type(e).__name__ + (f"({controller})" if isinstance(controller, str) else ""))
+        e = e.env
+    return " > ".join(names) or None
+
+
 def _env_name(env: gym.Env[Any, Any]) -> str:
     spec = env.spec if env.spec is not None else env.unwrapped.spec
     return spec.id if spec is not None else type(env.unwrapped).__name__
@@ -465,7 +481,9 @@ def evaluate(
     end) or an env instance, used as is (``env_kwargs`` must then be None) and left open.
     ``wrapper(env, **wrapper_kwargs)`` wraps the env (either kind) where given, e.g.
     ``wrapper=CADPSafetyWrapper, wrapper_kwargs={"config": WrapperConfig(controller="smc")}``;
-    note that ``CADPSafetyWrapper`` installs its controller in the env it wraps. An episode runs
+    note that ``CADPSafetyWrapper`` installs its controller in the env it wraps. The result's
+    ``wrapper`` names the safety layers of the env as rolled out (:func:`wrapper_name`), whether
+    ``wrapper`` added them or ``env_or_id`` came wrapped. An episode runs
     until it terminates or is truncated, or for at most ``max_steps`` decisions.
 
     The records are deterministic in ``seed`` (everything but the timings) if the policy is: a
@@ -487,13 +505,11 @@ def evaluate(
     else:
         raise TypeError(f"env_or_id must be an env id or a gymnasium.Env, got {type(env_or_id).__name__}")
     env_id = _env_name(env)
-    wrapper_name: str | None = None
     if wrapper is not None:
         env = wrapper(env, **dict(wrapper_kwargs or {}))
-        wrapper_name = _callable_name(wrapper)
-        controller = getattr(getattr(env, "config", None), "controller", None)
-        if isinstance(controller, str):
-            wrapper_name = f"{wrapper_name}({controller})"
+    layers = wrapper_name(env)
+    if wrapper is not None and layers is None:  # a wrapper of the caller's own
+        layers = _callable_name(wrapper)
     tic = time.perf_counter()
     try:
         episodes = tuple(
@@ -506,7 +522,7 @@ def evaluate(
     return EvaluationResult(
         env_id=env_id,
         policy=type(policy).__name__,
-        wrapper=wrapper_name,
+        wrapper=layers,
         seed=seed,
         episodes=episodes,
         max_steps=max_steps,

@@ -110,6 +110,22 @@ def test_stub_policy_records_and_determinism() -> None:
     assert [_untimed(e) for e in res.episodes] == [_untimed(e) for e in again.episodes]
 
 
+def test_the_wrapper_is_named_however_the_env_was_wrapped() -> None:
+    """An env that comes wrapped is named like one that ``evaluate`` wraps (the benchmarks wrap
+    their envs themselves)."""
+    from cadp_gym.evaluation import wrapper_name
+    from cadp_gym.wrappers import CLFCBFQPFilter
+
+    env = CADPSafetyWrapper(gym.make(ENV), WrapperConfig(controller="clf_cbf_qp"))
+    res = evaluate(env, StubPolicy(), 1, max_steps=1)
+    assert res.wrapper == "CADPSafetyWrapper(clf_cbf_qp)"
+    assert "| CADPSafetyWrapper(clf_cbf_qp) |" in table([res])
+    assert wrapper_name(gym.wrappers.TimeLimit(env, 5)) == "CADPSafetyWrapper(clf_cbf_qp)"  # through other wrappers
+    assert wrapper_name(CLFCBFQPFilter(gym.make(ENV))) == "CLFCBFQPFilter"
+    assert wrapper_name(gym.make(ENV)) is None
+    assert evaluate(gym.make(ENV), StubPolicy(), 1, max_steps=1).wrapper is None
+
+
 def test_wrapped_greedy_fills_cadp_counters() -> None:
     res = evaluate(
         ENV,

@@ -237,7 +237,11 @@ def test_wrapper_safety_benchmark_short_run(tmp_path) -> None:
     assert main(args) == 0
     data = json.loads((tmp_path / "results.json").read_text())
     assert len(data["runs"]) == 3 and "qp" in data["runs"][-1]
-    assert "CLF-CBF-QP" in (tmp_path / "results.md").read_text()
+    report = (tmp_path / "results.md").read_text()
+    assert "CLF-CBF-QP" in report
+    rows = [line for line in report.splitlines() if line.startswith("| CADP-Cluttered-v0 / greedy")]
+    wrapper_cells = [line.split(" | ")[3] for line in rows]  # run, env, policy, wrapper, ...
+    assert wrapper_cells == ["CADPSafetyWrapper(smc)", "-", "CADPSafetyWrapper(clf_cbf_qp)"]
 
 
 def test_record_video_of_the_wrapped_env(tmp_path) -> None:
