@@ -34,7 +34,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -59,7 +59,7 @@ from cadp_gym.safety.unified_smc import UnifiedSlidingMode
 from cadp_gym.safety.verify import BatchVerifier, VerificationReport, Verifier
 from cadp_gym.scene import Obstacle, ObstacleType, Scene
 
-__all__ = ["CADPSafetyWrapper", "WrapperConfig", "scene_from_observation"]
+__all__ = ["CONTROLLERS", "CADPSafetyWrapper", "WrapperConfig", "scene_from_observation"]
 
 # The fixed escape directions of CADPSafetyWrapper._dodge: 12 unit vectors in joint space, spread
 # by a seeded draw (deterministic: the same state always gets the same dodge).
@@ -78,6 +78,7 @@ _EVADE_WITHIN = 0.5  # s: an unverified evasion only when the brake's predicted 
 
 FloatArray = NDArray[np.float64]
 ControllerName = Literal["smc", "clf_cbf_qp", "nominal", "unified_smc"]
+CONTROLLERS: tuple[str, ...] = get_args(ControllerName)  # WrapperConfig.controller's choices
 VerifierName = Literal["batch", "sequential"]
 _TYPES: tuple[ObstacleType, ...] = ("box", "sphere", "cylinder", "capsule")
 # The wrapper's projection QPs: velocity and acceleration rows (dynamics=True) keep the timing that
@@ -140,11 +141,8 @@ class WrapperConfig:
     def __post_init__(self) -> None:
         if self.verifier not in ("batch", "sequential"):
             raise ValueError(f"WrapperConfig.verifier must be 'batch' or 'sequential', got {self.verifier!r}")
-        if self.controller not in ("smc", "clf_cbf_qp", "nominal", "unified_smc"):
-            raise ValueError(
-                "WrapperConfig.controller must be 'smc', 'clf_cbf_qp', 'nominal' or 'unified_smc', "
-                f"got {self.controller!r}"
-            )
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"WrapperConfig.controller must be one of {CONTROLLERS}, got {self.controller!r}")
         if not (0 < self.torque_headroom <= 1 and 0 < self.velocity_headroom <= 1):
             raise ValueError("WrapperConfig.torque_headroom and velocity_headroom must lie in (0, 1]")
         if self.min_clearance < 0 or self.joint_margin < 0 or self.substeps < 1:
