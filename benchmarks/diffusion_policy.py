@@ -41,14 +41,12 @@ from benchmarks.report import write_report
 from cadp_gym.evaluation import evaluate, wilson_interval
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
+from policies.diffusion.policy import REPLAN_EVERY  # (benchmarks.quick reads it here)
 
 __all__ = ["main", "run"]
 
 ENVS = ("CADP-Cluttered-v0", "CADP-NarrowPassage-v0")
 MODES = ("nominal", "wrapped")
-# Decisions between plans (receding horizon). Every 5 (0.5 s of a 5 s plan): on 10 Cluttered
-# episodes the 2026-12-15 vanilla checkpoint collided in 9 re-planning every 5 and in 10 every 25.
-REPLAN_EVERY = 5
 
 
 class _CheckedAgent:

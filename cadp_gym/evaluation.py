@@ -34,6 +34,7 @@ averaged over all decisions :math:`\sum_i \sum_t x_{i,t} / \sum_i T_i`; the inte
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -532,22 +533,34 @@ def evaluate(
 
 # ---------------------------------------------------------------------------------------------- CLI
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m cadp_gym.evaluation``: evaluate a reference agent and print the table."""
+    """``python -m cadp_gym.evaluation``: evaluate a shipped agent and print the table."""
+    # the agents are policies' (policies.catalog imports no policy package until one is built)
+    from cadp_gym.wrappers import CONTROLLERS, CADPSafetyWrapper, WrapperConfig
+    from policies.catalog import AGENTS, WEIGHTS_HELP, make_agent
+
+    width = max(map(len, AGENTS))
+    listing = []
+    for n, e in AGENTS.items():
+        listing.append(f"  {n:{width}}  {e.summary}")
+        if e.weights is not None:
+            listing.append(f"  {'':{width}}  --weights: {WEIGHTS_HELP[n]} (default {e.weights})")
     parser = argparse.ArgumentParser(
         prog="python -m cadp_gym.evaluation",
-        description="Evaluate a reference agent (policies.agents) on a cadp_gym scenario, optionally behind the "
+        description="Evaluate an agent the project ships on a cadp_gym scenario, optionally behind the\n"
         "CADP safety wrapper, and print a Markdown table of success, safety, timing and tracking.",
+        epilog="agents (--agent):\n" + "\n".join(listing),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--env", choices=ENV_IDS, default="CADP-Cluttered-v0", help="registered scenario id")
-    parser.add_argument("--agent", choices=("greedy", "random", "adversarial"), default="greedy")
+    parser.add_argument("--agent", choices=tuple(AGENTS), default="greedy", help="the agent (see below)")
+    parser.add_argument(
+        "--weights", default=None, metavar="NAME|PATH", help="a learned agent's kept policy or checkpoint"
+    )
     parser.add_argument("--episodes", type=int, default=5, help="number of episodes (default 5)")
     parser.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i; seeds the agent too")
     parser.add_argument("--wrapped", action="store_true", help="run behind cadp_gym.wrappers.CADPSafetyWrapper")
     parser.add_argument(
-        "--controller",
-        choices=("smc", "clf_cbf_qp", "nominal"),
-        default=None,
-        help="the wrapper's controller (with --wrapped; default smc)",
+        "--controller", choices=CONTROLLERS, default=None, help="the wrapper's controller (with --wrapped; default smc)"
     )
     parser.add_argument("--max-steps", type=int, default=None, help="at most this many decisions per episode")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write the result as JSON")
@@ -559,35 +572,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--episodes must be >= 1")
     if args.max_steps is not None and args.max_steps < 1:
         parser.error("--max-steps must be >= 1")
+    entry = AGENTS[args.agent]
+    if args.weights is not None and entry.weights is None:
+        parser.error(f"--weights: the {args.agent} agent has none")
 
-    from policies.agents import AdversarialAgent, GreedyAgent, RandomAgent
-
-    policy: PolicyLike
-    if args.agent == "greedy":
-        policy = GreedyAgent()
-    elif args.agent == "random":
-        policy = RandomAgent(seed=args.seed)
-    else:
-        policy = AdversarialAgent(seed=args.seed)
-
-    wrapper: Callable[..., gym.Env[Any, Any]] | None = None
-    wrapper_kwargs: dict[str, Any] | None = None
-    if args.wrapped:
-        from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
-
-        wrapper = CADPSafetyWrapper
-        wrapper_kwargs = {"config": WrapperConfig(controller=args.controller or "smc")}
-
-    result = evaluate(
-        args.env,
-        policy,
-        args.episodes,
-        seed=args.seed,
-        wrapper=wrapper,
-        wrapper_kwargs=wrapper_kwargs,
-        max_steps=args.max_steps,
-        progress=args.progress,
-    )
+    env: gym.Env[Any, Any] = gym.make(args.env, action_mode=entry.action_mode)
+    try:
+        policy = make_agent(args.agent, env, seed=args.seed, weights=args.weights)
+        wrapper: Callable[..., gym.Env[Any, Any]] | None = None
+        wrapper_kwargs: dict[str, Any] | None = None
+        if args.wrapped:
+            wrapper = CADPSafetyWrapper
+            wrapper_kwargs = {"config": WrapperConfig(controller=args.controller or "smc")}
+        result = evaluate(
+            env,
+            policy,
+            args.episodes,
+            seed=args.seed,
+            wrapper=wrapper,
+            wrapper_kwargs=wrapper_kwargs,
+            max_steps=args.max_steps,
+            progress=args.progress,
+        )
+    finally:
+        env.close()
+    if entry.weights is not None:
+        result = dataclasses.replace(result, policy=f"{args.agent}:{args.weights or entry.weights}")
     print(table([result]))
     if args.json:
         result.to_json(args.json)

@@ -305,3 +305,62 @@ def test_cli(tmp_path: Any, capsys: pytest.CaptureFixture[str]) -> None:
     assert "CADPSafetyWrapper(nominal)" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["--controller", "smc"])  # needs --wrapped
+
+
+@pytest.mark.parametrize(
+    ("agent", "policy"),
+    [
+        (["--agent", "ppo"], "ppo:ppo_cluttered"),
+        (["--agent", "expert"], "ExpertPlanner"),
+        (["--agent", "path_diffusion"], "path_diffusion:cadp"),
+        (["--agent", "path_diffusion", "--weights", "policies/path_diffusion/weights/cadp"], "path_diffusion:"),
+        (["--agent", "diffusion", "--weights", "vanilla"], "diffusion:vanilla"),
+    ],
+)
+def test_cli_offers_every_shipped_agent(
+    agent: list[str], policy: str, tmp_path: Any, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out.json"
+    assert main([*agent, "--episodes", "1", "--max-steps", "2", "--wrapped", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["policy"].startswith(policy) and d["wrapper"] == "CADPSafetyWrapper(smc)"
+    assert d["episodes"][0]["steps"] == 2
+    assert f"| {d['policy']} | CADPSafetyWrapper(smc) |" in capsys.readouterr().out
+
+
+def test_cli_offers_every_controller(capsys: pytest.CaptureFixture[str]) -> None:
+    from cadp_gym.wrappers import CONTROLLERS
+
+    assert "unified_smc" in CONTROLLERS
+    assert (
+        main(["--agent", "greedy", "--episodes", "1", "--max-steps", "2", "--wrapped", "--controller", "unified_smc"])
+        == 0
+    )
+    assert "CADPSafetyWrapper(unified_smc)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--agent", "greedy", "--weights", "cadp"])  # the greedy agent has no weights
+
+
+def test_catalog_builds_agents_for_their_action_mode() -> None:
+    from policies.catalog import AGENTS, make_agent
+
+    assert set(AGENTS) == {"greedy", "random", "adversarial", "ppo", "expert", "path_diffusion", "diffusion"}
+    with pytest.raises(ValueError, match="unknown agent 'sac'"):
+        make_agent("sac", gym.make(ENV))
+    with pytest.raises(ValueError, match="action_mode='chunk'"):
+        make_agent("expert", gym.make(ENV))  # a joint_delta env
+    with pytest.raises(ValueError, match="takes no weights"):
+        make_agent("random", gym.make(ENV), weights="cadp")
+    a, b = make_agent("random", gym.make(ENV), seed=3), make_agent("random", gym.make(ENV), seed=3)
+    obs = {}
+    np.testing.assert_array_equal(a.act(obs), b.act(obs))
+
+
+def test_evaluation_imports_no_policy_package() -> None:
+    import subprocess
+    import sys
+
+    code = "import sys, cadp_gym.evaluation, cadp_gym.wrappers\n"
+    code += "print(sorted(m for m in sys.modules if m.startswith('policies')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -45,7 +45,12 @@ from policies.diffusion.config import DiffusionConfig
 from policies.diffusion.model import ConditionalUnet1D
 from policies.diffusion.processing import DiffusionProcessor, condition_vector, from_plan_frame
 
-__all__ = ["DiffusionAgent", "DiffusionPolicy", "make_schedulers"]
+__all__ = ["REPLAN_EVERY", "DiffusionAgent", "DiffusionPolicy", "make_schedulers"]
+
+# Decisions between plans (receding horizon) where the benchmarks and the evaluation CLI run a
+# DiffusionAgent. Every 5 (0.5 s of a 5 s plan): on 10 Cluttered episodes the 2026-12-15 vanilla
+# checkpoint collided in 9 re-planning every 5 and in 10 every 25.
+REPLAN_EVERY = 5
 
 FloatArray = NDArray[np.float64]
 Observation = Mapping[str, Any]

@@ -46,7 +46,7 @@ class SB3Agent:
         the observation normalisation); ``algo`` is ``"ppo"`` or ``"sac"``."""
         from stable_baselines3 import PPO, SAC
 
-        algos = {"ppo": PPO, "sac": SAC}
+        algos: dict[str, Any] = {"ppo": PPO, "sac": SAC}
         if algo not in algos:
             raise ValueError(f"algo must be one of {sorted(algos)}, got {algo!r}")
         p = Path(path)
