@@ -4,9 +4,10 @@
 (``num_inference_steps`` DDIM steps of the EMA network, normalisation included; the scene
 encoding is not: it is computed once per scene) on one torch thread, after ``--warmup`` calls,
 and prints the median and the 95th percentile of the wall time and of the process CPU time (the
-CPU time is what the call costs on a machine shared with other jobs). ``--checkpoint DIR|NAME`` times
-a trained policy; without it a fresh policy of the default config (fitted on a few synthetic
-demonstrations: the weights do not change the cost).
+CPU time is what the call costs on a machine shared with other jobs) as a Markdown table;
+``--json`` prints the record as JSON instead, ``--json PATH`` also writes it there.
+``--checkpoint DIR|NAME`` times a trained policy; without it a fresh policy of the default config
+(fitted on a few synthetic demonstrations: the weights do not change the cost).
 """
 
 from __future__ import annotations
@@ -15,13 +16,15 @@ import argparse
 import json
 import time
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from cadp_gym.cli import plain
 
-__all__ = ["main", "measure"]
+__all__ = ["main", "measure", "table"]
 
 
 def measure(policy: object, calls: int = 50, warmup: int = 5, steps: int | None = None) -> dict[str, float]:
@@ -52,6 +55,18 @@ def measure(policy: object, calls: int = 50, warmup: int = 5, steps: int | None 
     }
 
 
+def table(record: dict[str, Any], policy: str, calls: int) -> str:
+    """:func:`main`'s record as a Markdown table: one row, its title the policy and the setting."""
+    title = (
+        f"One plan of {policy}: {int(record['steps'])} DDIM steps, {'traced' if record['jit'] else 'eager'}, "
+        f"{record['threads']} torch thread(s), hidden dims {record['hidden_dims']}, {calls} timed calls"
+    )
+    cols = ("wall median ms", "wall p95 ms", "CPU median ms", "CPU p95 ms")
+    keys = ("wall_median_ms", "wall_p95_ms", "cpu_median_ms", "cpu_p95_ms")
+    row = " | ".join(f"{record[k]:.2f}" for k in keys)
+    return f"{title}\n\n| {' | '.join(cols)} |\n|{'---|' * len(cols)}\n| {row} |"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.diffusion_inference", description=plain(__doc__.split("\n\n")[0])
@@ -64,6 +79,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=5, help="untimed calls first")
     p.add_argument("--steps", type=int, help="DDIM steps (default: the config's)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument(
+        "--json",
+        nargs="?",
+        const="-",
+        metavar="PATH",
+        help="the record as JSON: printed (no PATH) instead of the table, or also written to PATH",
+    )
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     from policies.diffusion.config import DiffusionConfig
@@ -79,7 +101,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy = prepare(demos, DiffusionConfig(), fingerprint(demos))[0]
     policy.jit = not a.eager
     res = measure(policy, a.calls, a.warmup, a.steps)
-    print(json.dumps({"threads": a.threads, "hidden_dims": list(policy.config.hidden_dims), "jit": policy.jit, **res}))
+    record = {"threads": a.threads, "hidden_dims": list(policy.config.hidden_dims), "jit": policy.jit, **res}
+    if a.json == "-":
+        print(json.dumps(record))
+        return 0
+    print(table(record, a.checkpoint or "fresh default-config policy", a.calls))
+    if a.json:
+        Path(a.json).write_text(json.dumps(record, indent=1) + "\n")
+        print(f"-> {a.json}")
     return 0
 
 

@@ -32,10 +32,20 @@ def test_bins_partition_the_distances() -> None:
     assert [b.tolist() for b in bins] == [[5, 6], [3, 4], [0, 1, 2]]
 
 
-def test_inference_benchmark_short_run(capsys: pytest.CaptureFixture[str]) -> None:
-    assert diffusion_inference.main(["--calls", "2", "--warmup", "0"]) == 0
-    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+def test_inference_benchmark_short_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "inference.json"
+    assert diffusion_inference.main(["--calls", "2", "--warmup", "0", "--json", str(out)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("One plan of fresh default-config policy: 10 DDIM steps, traced, 1 torch thread")
+    assert lines[2] == "| wall median ms | wall p95 ms | CPU median ms | CPU p95 ms |"
+    assert lines[3] == "|---|---|---|---|"
+    rec = json.loads(out.read_text())
+    cells = [float(c) for c in lines[4].strip("| ").split(" | ")]
+    assert cells == [round(rec[k], 2) for k in ("wall_median_ms", "wall_p95_ms", "cpu_median_ms", "cpu_p95_ms")]
     assert rec["steps"] == 10 and rec["wall_median_ms"] > 0
+    # --json without a path: the record alone, as JSON, for scripts
+    assert diffusion_inference.main(["--calls", "1", "--warmup", "0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["steps"] == 10
 
 
 def test_gradient_norms_of_a_trained_policy_on_the_expert_data(tmp_path: Path) -> None:
