@@ -131,9 +131,10 @@ class WrapperConfig:
     substeps: int = 5
     horizon: float = 1.5  # s: a plan is verified with its final rest held at least this long
     project: bool = True
-    # verification_ms and control_ms in info["cadp"]; False puts None there, so that two runs with one
-    # seed give equal infos (what gymnasium's check_env demands)
-    report_timings: bool = True
+    # also the step's wall-clock timings in info["cadp"] (verification_ms, control_ms; None there by
+    # default, so that two runs with one seed give equal infos, as gymnasium's check_env demands);
+    # CADPSafetyWrapper.last_timings has them either way
+    report_timings: bool = False
     controller_kwargs: dict[str, Any] = field(default_factory=dict)
     disturbance_bound: float = 0.0  # N m per joint and control tick (0: the fault-free design)
     verifier: VerifierName = "batch"
@@ -182,6 +183,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
 
     Same observation and action spaces as the wrapped env; ``info["cadp"]`` reports what the
     safety layer did (see :meth:`step`). The wrapper installs its controller in the env.
+    :attr:`last_timings` holds the wall-clock cost of the last step, which ``info`` carries only
+    with ``WrapperConfig(report_timings=True)`` (wall-clock figures differ between two runs of
+    one seed: the default ``info`` is deterministic).
     """
 
     def __init__(self, env: gym.Env[Any, Any], config: WrapperConfig | None = None) -> None:
@@ -216,6 +220,16 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._n_critical = 4
         self._critical: NDArray[np.intp] | None = None
         self._critical_sdf = float("nan")
+        self._timings = {"verification_ms": 0.0, "control_ms": 0.0}
+
+    @property
+    def last_timings(self) -> dict[str, float]:
+        """The wall-clock cost of the last step (ms; zeros after a reset), always measured:
+        ``verification_ms`` from the action's arrival to the plan handed to the env (the scene
+        update, the verification and whatever projection, slowing or fallback the step needed)
+        and ``control_ms`` the time spent in the wrapper's controller during the env's physics
+        steps. A new dict at every call."""
+        return dict(self._timings)
 
     @property
     def verifier(self) -> Verifier | None:
@@ -325,10 +339,25 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._plan = np.zeros((0, 2, 7))
         self._obs = obs
         self._keep_scene_of(obs, u.time)
-        info["cadp"] = self._cadp_info(False, 0.0, None, "not needed", 0.0, 0.0, float("nan"))
+        self._timings = {"verification_ms": 0.0, "control_ms": 0.0}
+        info["cadp"] = self._cadp_info(False, 0.0, None, "not needed", float("nan"))
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """The env's step along a verified plan (module docstring). ``info["cadp"]``:
+
+        * ``intervened``: the action was not executed as asked (slowed, projected, or replaced
+          by the committed plan);
+        * ``correction_norm``: ``||q1 - q_asked||`` (rad), the executed segment end against the
+          target the action asks for; it can be non-zero without an intervention, since even a
+          verified action's segment is shaped into the velocity and acceleration limits;
+        * ``min_barrier``: the smallest barrier value of the executed plan (NaN after reset);
+        * ``fallback``: None, or why the committed plan (or a stop) ran instead of the action;
+        * ``solver_status``: ``"not needed"``, ``"slowed"`` or the projection solver's status;
+        * ``verification_ms``, ``control_ms``: :attr:`last_timings`' with
+          ``WrapperConfig(report_timings=True)``, else None;
+        * ``critical_keys``, ``critical_key_sdf``: see :meth:`set_key_configurations`.
+        """
         u: Any = self.env.unwrapped
         assert self._verifier is not None
         a = np.asarray(action, dtype=np.float64)
@@ -467,7 +496,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         finally:
             u.controller = self.controller
         self._obs = obs
-        info["cadp"] = self._cadp_info(intervened, correction, fallback, status, verification_ms, t_ctrl.ms, min_b)
+        self._timings = {"verification_ms": float(verification_ms), "control_ms": float(t_ctrl.ms)}
+        info["cadp"] = self._cadp_info(intervened, correction, fallback, status, min_b)
         return obs, float(reward), terminated, truncated, info
 
     # ------------------------------------------------------------------ plans
@@ -759,8 +789,6 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         correction: float,
         fallback: str | None,
         status: str,
-        verification_ms: float,
-        control_ms: float,
         min_barrier: float,
     ) -> dict[str, Any]:
         timed = self.config.report_timings
@@ -768,8 +796,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             "intervened": bool(intervened),
             "correction_norm": float(correction),
             "min_barrier": float(min_barrier),
-            "verification_ms": float(verification_ms) if timed else None,
-            "control_ms": float(control_ms) if timed else None,
+            "verification_ms": self._timings["verification_ms"] if timed else None,
+            "control_ms": self._timings["control_ms"] if timed else None,
             "fallback": fallback,
             "solver_status": status,
             "critical_keys": None if self._critical is None else [int(i) for i in self._critical],

@@ -279,13 +279,38 @@ def test_chunk_planners_are_wrapped_too() -> None:
     assert np.linalg.norm(obs["qpos"] - q_start) > 0.3  # it moved along the plan where it could
 
 
-def test_gymnasium_check_env_on_the_wrapped_env() -> None:
+def test_gymnasium_and_sb3_check_env_pass_on_the_default_wrapper() -> None:
+    """The wrapper as a user makes it passes both checkers (gymnasium's compares the infos of two
+    runs with one seed: the wall-clock timings are not in the default info)."""
     from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"), WrapperConfig(report_timings=False))
+    assert WrapperConfig().report_timings is False
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        check_env(env, skip_render_check=True)
+        warnings.simplefilter("ignore", UserWarning)  # (the 2-D obstacle array, a wrapped env)
+        check_env(CADPSafetyWrapper(gym.make("CADP-Cluttered-v0")), skip_render_check=True)
+        sb3_check_env(CADPSafetyWrapper(gym.make("CADP-Cluttered-v0")), skip_render_check=True)
+
+
+def test_timings_are_attributes_and_in_the_info_only_on_request() -> None:
+    agent = GreedyAgent()
+    default = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
+    timed = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"), WrapperConfig(report_timings=True))
+    for env in (default, timed):
+        obs, info = env.reset(seed=0)
+        assert env.last_timings == {"verification_ms": 0.0, "control_ms": 0.0}
+        assert info["cadp"]["verification_ms"] == (0.0 if env is timed else None)
+        for _ in range(3):
+            obs, _, _, _, info = env.step(agent.act(obs))
+            t = env.last_timings
+            assert set(t) == {"verification_ms", "control_ms"}
+            assert t["verification_ms"] > 0 and t["control_ms"] > 0  # measured either way
+            if env is timed:
+                assert (info["cadp"]["verification_ms"], info["cadp"]["control_ms"]) == tuple(t.values())
+            else:
+                assert info["cadp"]["verification_ms"] is None and info["cadp"]["control_ms"] is None
+        env.last_timings["control_ms"] = -1.0  # a copy: the wrapper's own figures stay
+        assert env.last_timings["control_ms"] > 0
 
 
 def test_a_failing_verification_is_a_stop_not_a_crash(monkeypatch) -> None:
