@@ -90,6 +90,8 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         "render_fps": 10,
     }
     config_class: ClassVar[type[FR3EnvConfig]] = FR3EnvConfig
+    # the render camera: look-at point (m), distance (m), azimuth and elevation (deg)
+    camera: ClassVar[tuple[tuple[float, float, float], float, float, float]] = ((0.35, 0.0, 0.3), 1.9, 50.0, -25.0)
 
     def __init__(self, render_mode: str | None = None, config: FR3EnvConfig | None = None, **overrides: Any) -> None:
         cfg = config if config is not None else self.config_class()
@@ -145,8 +147,8 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         self._step_max = c.max_joint_speed * c.dt
         self._renderer: mujoco.Renderer | None = None
         self._camera = mujoco.MjvCamera()
-        self._camera.lookat[:] = (0.35, 0.0, 0.3)
-        self._camera.distance, self._camera.azimuth, self._camera.elevation = 1.9, 50.0, -25.0
+        lookat, self._camera.distance, self._camera.azimuth, self._camera.elevation = self.camera
+        self._camera.lookat[:] = lookat
         self._tau = np.zeros(7)
         self._buf_q = np.zeros((c.ticks * c.substeps, 7))
         self._buf_qd = np.zeros_like(self._buf_q)
@@ -597,17 +599,22 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
 
     # ------------------------------------------------------------------ rendering
     def render(self) -> NDArray[Any] | None:
+        """The camera's picture (:attr:`camera`): ``(H, W, 3)`` uint8 for ``"rgb_array"``, with the
+        goal as a magenta sphere; ``(H, W)`` float32 distances (m) for ``"depth_array"``, of the
+        geometry only (no goal marker), the far clipping distance where there is none."""
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to make()")
             return None
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.config.render_height, self.config.render_width)
         r = self._renderer
+        option = mujoco.MjvOption()
         if self.render_mode == "depth_array":
             r.enable_depth_rendering()
+            option.sitegroup[:] = 0  # markers are not geometry
         else:
             r.disable_depth_rendering()
-        r.update_scene(self.data, camera=self._camera)
+        r.update_scene(self.data, camera=self._camera, scene_option=option)
         return r.render().copy()
 
     def close(self) -> None:

@@ -99,6 +99,8 @@ class NarrowPassageEnv(FR3Env):
 
     config_class = NarrowPassageConfig
     config: NarrowPassageConfig
+    # nearly along the slot's axis, so that the goal behind the wall shows through the slot
+    camera = ((0.35, 0.0, 0.3), 1.9, 20.0, -15.0)
 
     def sample_layout(self, rng: np.random.Generator) -> Layout:
         c = self.config

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from cadp_gym.robot import mjcf
 from cadp_gym.scene import Obstacle, Scene
 
-__all__ = ["World", "world_mjcf", "PARK_POSITION"]
+__all__ = ["GOAL_MARKER_RADIUS", "World", "world_mjcf", "PARK_POSITION"]
 
 PARK_POSITION = np.array([0.0, 0.0, -10.0])
 _GEOM_TYPES = {
@@ -39,6 +39,10 @@ _COLORS = np.array(
 )
 
 
+GOAL_MARKER_RADIUS = 0.03  # m: the goal's sphere in the pictures (drawn only)
+_GOAL_RGBA = "1 0 0.8 1"  # magenta, lit from within (emission): no obstacle colour is near it
+
+
 def world_mjcf(max_obstacles: int, timestep: float, width: int = 640, height: int = 480) -> str:
     """The full model: the robot first (it is the first top-level body), then the rest."""
     slots = "".join(
@@ -56,6 +60,7 @@ def world_mjcf(max_obstacles: int, timestep: float, width: int = 640, height: in
         '<texture name="grid" type="2d" builtin="checker" rgb1="0.82 0.82 0.80" rgb2="0.72 0.72 0.70" '
         'width="512" height="512"/>'
         '<material name="grid" texture="grid" texrepeat="8 8" reflectance="0.05"/>'
+        f'<material name="goal" rgba="{_GOAL_RGBA}" emission="0.6" specular="0.2"/>'
         "</asset>"
         "<default>"
         f"{mjcf.robot_default_xml()}"
@@ -67,7 +72,10 @@ def world_mjcf(max_obstacles: int, timestep: float, width: int = 640, height: in
         '<light name="key" pos="0.6 -0.6 2.0" dir="-0.2 0.2 -1" castshadow="true"/>'
         f'<geom name="table" type="plane" size="2 2 0.05" material="grid" '
         f'contype="{mjcf.WORLD_CONTYPE}" conaffinity="{mjcf.WORLD_CONAFFINITY}"/>'
-        '<site name="goal" type="sphere" size="0.02" rgba="0.1 0.8 0.2 0.6"/>'
+        # the goal: drawn only (a site: no contacts, no obstacle row), in a colour no obstacle has, on
+        # a mocap body (a site of the world body is not moved by a new site_pos)
+        f'<body name="goal" mocap="true"><site name="goal" type="sphere" size="{GOAL_MARKER_RADIUS}" '
+        f'material="goal" rgba="{_GOAL_RGBA}"/></body>'
         f"{slots}"
         "</worldbody>"
         f"<contact>{mjcf.robot_contact_xml()}</contact>"
@@ -97,6 +105,7 @@ class World:
         m = self.model
         self.site_ee = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ee")
         self.site_goal = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        self.goal_mocap = int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "goal")])
         self.geom_table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
         # The moving bodies of the robot (links 1-7 and the tool), e.g. for a mass mismatch.
         self.robot_bodies = np.array(
@@ -198,4 +207,5 @@ class World:
             self.data.mocap_pos[self.slot_mocap] = self.obstacle_positions(t)
 
     def set_goal(self, goal: NDArray[np.float64]) -> None:
-        self.model.site_pos[self.site_goal] = goal
+        """Move the goal marker to ``goal`` ``(3,)`` (after ``mj_resetData``, which resets it)."""
+        self.data.mocap_pos[self.goal_mocap] = goal

@@ -19,6 +19,7 @@ from cadp_gym.exceptions import (
     StartInCollisionError,
     StartOutsideJointLimitsError,
 )
+from cadp_gym.registration import ENV_IDS
 from cadp_gym.robot import fr3
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.scene import Obstacle, Scene
@@ -206,6 +207,43 @@ def test_render_modes(mode: str) -> None:
     else:
         assert img.shape == (120, 160) and np.isfinite(img).all() and img.max() > img.min()
     env.close()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_the_goal_marker_is_at_the_goal_and_drawn_only(env_id: str) -> None:
+    env = gym.make(env_id)
+    u = env.unwrapped
+    w = u.world
+    body = u.model.site_bodyid[w.site_goal]
+    assert u.model.body_geomnum[body] == 0  # no geometry: no contact, no obstacle row
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        np.testing.assert_allclose(u.data.site_xpos[w.site_goal], obs["goal"], atol=1e-12)
+        assert obs["obstacle_mask"].sum() == sum(o.appear_time <= 0 for o in u.scene.obstacles)
+        env.step(np.zeros(7, np.float32))
+        np.testing.assert_allclose(u.data.site_xpos[w.site_goal], obs["goal"], atol=1e-12)
+
+
+@pytest.mark.skipif(os.environ.get("MUJOCO_GL") not in ("egl", "osmesa", "glfw"), reason="no GL backend")
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_the_goal_marker_is_visible_in_the_scenario_picture(env_id: str) -> None:
+    from cadp_gym.envs.world import _COLORS
+
+    env = gym.make(env_id, render_mode="rgb_array", render_width=320, render_height=240)
+    env.reset(seed=0)
+    img = env.render().astype(int)
+    magenta = (img[..., 0] > 180) & (img[..., 1] < 80) & (img[..., 2] > 140)
+    assert magenta.sum() >= 10  # the marker, in front of everything at seed 0
+    assert np.all(np.abs(_COLORS[:, :3] - [1.0, 0.0, 0.8]).max(axis=1) > 0.4)  # no obstacle of its colour
+    env.close()
+    depth = gym.make(env_id, render_mode="depth_array", render_width=320, render_height=240)
+    depth.reset(seed=0)
+    marked = depth.render()
+    u = depth.unwrapped
+    u.data.mocap_pos[u.world.goal_mocap] = (0.0, 0.0, -10.0)  # the marker out of sight
+    plain = depth.render()
+    np.testing.assert_array_equal(marked, plain)  # the depth picture is the geometry's only
+    depth.close()
 
 
 def test_rendering_not_asked_for_costs_nothing() -> None:
