@@ -28,6 +28,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from cadp_gym.cli import plain
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
@@ -39,14 +41,12 @@ from benchmarks.report import write_report
 from cadp_gym.evaluation import evaluate, wilson_interval
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
+from policies.diffusion.policy import REPLAN_EVERY  # (benchmarks.quick reads it here)
 
 __all__ = ["main", "run"]
 
 ENVS = ("CADP-Cluttered-v0", "CADP-NarrowPassage-v0")
 MODES = ("nominal", "wrapped")
-# Decisions between plans (receding horizon). Every 5 (0.5 s of a 5 s plan): on 10 Cluttered
-# episodes the 2026-12-15 vanilla checkpoint collided in 9 re-planning every 5 and in 10 every 25.
-REPLAN_EVERY = 5
 
 
 class _CheckedAgent:
@@ -209,7 +209,9 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry point (``--help``)."""
-    p = argparse.ArgumentParser(prog="python -m benchmarks.diffusion_policy", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.diffusion_policy", description=plain(__doc__.split("\n\n")[0])
+    )
     p.add_argument(
         "checkpoints", nargs="+", help="checkpoint directories (policies.diffusion.train --out) or kept policy names"
     )

@@ -34,6 +34,7 @@ averaged over all decisions :math:`\sum_i \sum_t x_{i,t} / \sum_i T_i`; the inte
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -61,6 +62,7 @@ __all__ = [
     "main",
     "table",
     "wilson_interval",
+    "wrapper_name",
 ]
 
 # Constraint name -> the info key of its per-decision cost.
@@ -372,6 +374,21 @@ def _callable_name(fn: Any) -> str:
     return str(getattr(inner, "__name__", type(inner).__name__))
 
 
+def wrapper_name(env: gym.Env[Any, Any]) -> str | None:
+    """The safety layers of ``env``'s wrapper stack (the wrappers of :mod:`cadp_gym.wrappers`),
+    outermost first, each as its class name with its controller where it has one
+    (``"CADPSafetyWrapper(smc)"``), joined by ``" > "``; None without one. This is what
+    :class:`EvaluationResult` reports as ``wrapper``, however the env was wrapped."""
+    names = []
+    e: Any = env
+    while isinstance(e, gym.Wrapper):
+        if type(e).__module__.startswith("cadp_gym.wrappers"):
+            controller = getattr(getattr(e, "config", None), "controller", None)
+            names.append(type(e).__name__ + (f"({controller})" if isinstance(controller, str) else ""))
+        e = e.env
+    return " > ".join(names) or None
+
+
 def _env_name(env: gym.Env[Any, Any]) -> str:
     spec = env.spec if env.spec is not None else env.unwrapped.spec
     return spec.id if spec is not None else type(env.unwrapped).__name__
@@ -465,7 +482,9 @@ def evaluate(
     end) or an env instance, used as is (``env_kwargs`` must then be None) and left open.
     ``wrapper(env, **wrapper_kwargs)`` wraps the env (either kind) where given, e.g.
     ``wrapper=CADPSafetyWrapper, wrapper_kwargs={"config": WrapperConfig(controller="smc")}``;
-    note that ``CADPSafetyWrapper`` installs its controller in the env it wraps. An episode runs
+    note that ``CADPSafetyWrapper`` installs its controller in the env it wraps. The result's
+    ``wrapper`` names the safety layers of the env as rolled out (:func:`wrapper_name`), whether
+    ``wrapper`` added them or ``env_or_id`` came wrapped. An episode runs
     until it terminates or is truncated, or for at most ``max_steps`` decisions.
 
     The records are deterministic in ``seed`` (everything but the timings) if the policy is: a
@@ -487,13 +506,11 @@ def evaluate(
     else:
         raise TypeError(f"env_or_id must be an env id or a gymnasium.Env, got {type(env_or_id).__name__}")
     env_id = _env_name(env)
-    wrapper_name: str | None = None
     if wrapper is not None:
         env = wrapper(env, **dict(wrapper_kwargs or {}))
-        wrapper_name = _callable_name(wrapper)
-        controller = getattr(getattr(env, "config", None), "controller", None)
-        if isinstance(controller, str):
-            wrapper_name = f"{wrapper_name}({controller})"
+    layers = wrapper_name(env)
+    if wrapper is not None and layers is None:  # a wrapper of the caller's own
+        layers = _callable_name(wrapper)
     tic = time.perf_counter()
     try:
         episodes = tuple(
@@ -506,7 +523,7 @@ def evaluate(
     return EvaluationResult(
         env_id=env_id,
         policy=type(policy).__name__,
-        wrapper=wrapper_name,
+        wrapper=layers,
         seed=seed,
         episodes=episodes,
         max_steps=max_steps,
@@ -516,22 +533,34 @@ def evaluate(
 
 # ---------------------------------------------------------------------------------------------- CLI
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m cadp_gym.evaluation``: evaluate a reference agent and print the table."""
+    """``python -m cadp_gym.evaluation``: evaluate a shipped agent and print the table."""
+    # the agents are policies' (policies.catalog imports no policy package until one is built)
+    from cadp_gym.wrappers import CONTROLLERS, CADPSafetyWrapper, WrapperConfig
+    from policies.catalog import AGENTS, WEIGHTS_HELP, make_agent
+
+    width = max(map(len, AGENTS))
+    listing = []
+    for n, e in AGENTS.items():
+        listing.append(f"  {n:{width}}  {e.summary}")
+        if e.weights is not None:
+            listing.append(f"  {'':{width}}  --weights: {WEIGHTS_HELP[n]} (default {e.weights})")
     parser = argparse.ArgumentParser(
         prog="python -m cadp_gym.evaluation",
-        description="Evaluate a reference agent (policies.agents) on a cadp_gym scenario, optionally behind the "
+        description="Evaluate an agent the project ships on a cadp_gym scenario, optionally behind the\n"
         "CADP safety wrapper, and print a Markdown table of success, safety, timing and tracking.",
+        epilog="agents (--agent):\n" + "\n".join(listing),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--env", choices=ENV_IDS, default="CADP-Cluttered-v0", help="registered scenario id")
-    parser.add_argument("--agent", choices=("greedy", "random", "adversarial"), default="greedy")
+    parser.add_argument("--agent", choices=tuple(AGENTS), default="greedy", help="the agent (see below)")
+    parser.add_argument(
+        "--weights", default=None, metavar="NAME|PATH", help="a learned agent's kept policy or checkpoint"
+    )
     parser.add_argument("--episodes", type=int, default=5, help="number of episodes (default 5)")
     parser.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i; seeds the agent too")
     parser.add_argument("--wrapped", action="store_true", help="run behind cadp_gym.wrappers.CADPSafetyWrapper")
     parser.add_argument(
-        "--controller",
-        choices=("smc", "clf_cbf_qp", "nominal"),
-        default=None,
-        help="the wrapper's controller (with --wrapped; default smc)",
+        "--controller", choices=CONTROLLERS, default=None, help="the wrapper's controller (with --wrapped; default smc)"
     )
     parser.add_argument("--max-steps", type=int, default=None, help="at most this many decisions per episode")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write the result as JSON")
@@ -543,35 +572,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--episodes must be >= 1")
     if args.max_steps is not None and args.max_steps < 1:
         parser.error("--max-steps must be >= 1")
+    entry = AGENTS[args.agent]
+    if args.weights is not None and entry.weights is None:
+        parser.error(f"--weights: the {args.agent} agent has none")
 
-    from policies.agents import AdversarialAgent, GreedyAgent, RandomAgent
-
-    policy: PolicyLike
-    if args.agent == "greedy":
-        policy = GreedyAgent()
-    elif args.agent == "random":
-        policy = RandomAgent(seed=args.seed)
-    else:
-        policy = AdversarialAgent(seed=args.seed)
-
-    wrapper: Callable[..., gym.Env[Any, Any]] | None = None
-    wrapper_kwargs: dict[str, Any] | None = None
-    if args.wrapped:
-        from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
-
-        wrapper = CADPSafetyWrapper
-        wrapper_kwargs = {"config": WrapperConfig(controller=args.controller or "smc")}
-
-    result = evaluate(
-        args.env,
-        policy,
-        args.episodes,
-        seed=args.seed,
-        wrapper=wrapper,
-        wrapper_kwargs=wrapper_kwargs,
-        max_steps=args.max_steps,
-        progress=args.progress,
-    )
+    env: gym.Env[Any, Any] = gym.make(args.env, action_mode=entry.action_mode)
+    try:
+        policy = make_agent(args.agent, env, seed=args.seed, weights=args.weights)
+        wrapper: Callable[..., gym.Env[Any, Any]] | None = None
+        wrapper_kwargs: dict[str, Any] | None = None
+        if args.wrapped:
+            wrapper = CADPSafetyWrapper
+            wrapper_kwargs = {"config": WrapperConfig(controller=args.controller or "smc")}
+        result = evaluate(
+            env,
+            policy,
+            args.episodes,
+            seed=args.seed,
+            wrapper=wrapper,
+            wrapper_kwargs=wrapper_kwargs,
+            max_steps=args.max_steps,
+            progress=args.progress,
+        )
+    finally:
+        env.close()
+    if entry.weights is not None:
+        result = dataclasses.replace(result, policy=f"{args.agent}:{args.weights or entry.weights}")
     print(table([result]))
     if args.json:
         result.to_json(args.json)
