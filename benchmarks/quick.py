@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 import cadp_gym  # noqa: F401
+from cadp_gym.cli import plain
 from cadp_gym.envs.fr3_env import COST_KEYS
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.show import save_png
@@ -61,7 +62,7 @@ def rollout_summary(env_id: str, episodes: int, steps: int, seed: int) -> dict[s
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m benchmarks", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m benchmarks", description=plain(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", default="out", help="folder for the pictures and results.json")
     parser.add_argument("--episodes", type=int, default=3)
@@ -77,7 +78,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.no_render:
             env = gym.make(env_id, render_mode="rgb_array")
             env.reset(seed=args.seed)
-            save_png(env.render(), str(out / f"{env_id}.png"))
+            save_png(env.render(), str(out / f"{env_id}.png"), label=f"{env_id}  seed {args.seed}")
             env.close()
         results[env_id] = rollout_summary(env_id, args.episodes, args.steps, args.seed)
     (out / "results.json").write_text(json.dumps(results, indent=2))

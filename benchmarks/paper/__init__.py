@@ -41,6 +41,7 @@ from benchmarks.methods import METHODS, missing_weights
 from benchmarks.paper.records import RecordStore, run_episodes
 from benchmarks.paper.tables import ALL, TABLES, row_stats, rows_of, table_markdown
 from benchmarks.report import write_report
+from cadp_gym.cli import plain
 
 __all__ = ["main", "plan_jobs"]
 
@@ -135,7 +136,7 @@ def _update_docs(doc: Path, text: str) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry point (``--help``)."""
-    p = argparse.ArgumentParser(prog="python -m benchmarks paper", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks paper", description=plain(__doc__.split("\n\n")[0]))
     p.add_argument("--tables", nargs="+", default=["II", "III", "IV", "V", "VI", "VII"],
                    choices=["II", "III", "IV", "V", "VI", "VII"])  # fmt: skip
     p.add_argument("--figures", nargs="*", default=["6"], choices=["6"], help="'--figures' alone: none")

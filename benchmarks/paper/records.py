@@ -34,7 +34,7 @@ _VERIFY_KEYS = ("screen", "retime_verify", "project_paths", "project", "filter")
 
 class _Clock(gym.Wrapper[Any, Any, Any, Any]):
     """Outermost wrapper that adds up, per episode, the wrapper's verification time and the
-    controller's time (ms; from ``info["cadp"]`` behind :class:`~cadp_gym.wrappers.CADPSafetyWrapper`,
+    controller's time (ms; the ``last_timings`` of :class:`~cadp_gym.wrappers.CADPSafetyWrapper`,
     else by timing the controller installed in the env). The env's own computed torque (no
     controller installed) is inline in its physics loop and not timed: ``control_ms`` is then
     ``None``."""
@@ -61,10 +61,10 @@ class _Clock(gym.Wrapper[Any, Any, Any, Any]):
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, r, term, trunc, info = self.env.step(action)
-        cadp = info.get("cadp")
-        if isinstance(cadp, dict):
-            self.verification_ms += float(cadp.get("verification_ms") or 0.0)
-            self.control_ms = (self.control_ms or 0.0) + float(cadp.get("control_ms") or 0.0)
+        if isinstance(info.get("cadp"), dict):  # behind CADPSafetyWrapper: its own timings of this step
+            timings = self.env.get_wrapper_attr("last_timings")
+            self.verification_ms += float(timings["verification_ms"])
+            self.control_ms = (self.control_ms or 0.0) + float(timings["control_ms"])
         elif self._own is not None:
             self.control_ms = self._own.ms
         return obs, float(r), term, trunc, info
