@@ -93,6 +93,19 @@ def test_the_store_resumes_after_a_torn_line_and_keeps_each_record_once(tmp_path
     assert len(path.read_text().splitlines()) == 4  # two records, the torn line, the third record
 
 
+def test_records_come_in_from_a_compressed_file_and_are_not_run_again(tmp_path) -> None:
+    import gzip
+
+    recs = [_rec("ppo", s, True, False, env=e) for e in ENV_IDS for s in range(2)]
+    src = tmp_path / "kept.jsonl.gz"
+    src.write_bytes(gzip.compress("".join(json.dumps(r) + "\n" for r in recs).encode()))
+    main(["--tables", "II", "--methods", "ppo", "--episodes", "8", "--figures", "--from-records", str(src),
+          "--out", str(tmp_path / "o")])  # fmt: skip
+    table = (tmp_path / "o" / "tables.md").read_text()
+    assert "| PPO (`ppo`) | 100.0 [67.6-100.0] |" in table  # the 8 kept records, none run
+    assert len(RecordStore(tmp_path / "o" / "records.jsonl")) == 8
+
+
 def test_an_interrupted_run_resumes_to_the_records_of_an_uninterrupted_one(tmp_path) -> None:
     args = ["--tables", "II", "--methods", "ppo", "expert", "--episodes", "8", "--max-steps", "3", "--figures"]
     main([*args, "--out", str(tmp_path / "full")])

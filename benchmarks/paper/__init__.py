@@ -38,7 +38,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from tqdm import tqdm
 
 from benchmarks.methods import METHODS, missing_weights
-from benchmarks.paper.records import RecordStore, run_episodes
+from benchmarks.paper.records import RecordStore, read_records, run_episodes
 from benchmarks.paper.tables import ALL, TABLES, row_stats, rows_of, table_markdown
 from benchmarks.report import write_report
 from cadp_gym.cli import plain
@@ -148,6 +148,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--chunk", type=int, default=5, help="episodes per worker task")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("out/paper"))
+    p.add_argument("--from-records", type=Path, action="append", default=[],
+                   help="records (JSON lines, .gz too) to add before running, e.g. the committed ones")  # fmt: skip
     p.add_argument("--rerun-table6", action="store_true", help="measure Table VI again")
     p.add_argument("--update-docs", type=Path, help="write the tables into this Markdown file's paper section")
     args = p.parse_args(argv)
@@ -156,6 +158,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     missing = {m: why for m in args.methods if (why := missing_weights(METHODS[m])) is not None}
     runnable = [m for m in args.methods if m not in missing]
     store = RecordStore(args.out / "records.jsonl")
+    for path in args.from_records:
+        print(f"{store.add(read_records(path))} records added from {path}", file=sys.stderr)
     need = plan_jobs(args.tables, runnable, args.scenarios, args.episodes, args.quick)
     jobs: list[tuple[str, str, list[int], int | None]] = []
     for m, by_env in need.items():

@@ -12,6 +12,7 @@ records only (:mod:`benchmarks.paper.tables`).
 
 from __future__ import annotations
 
+import gzip
 import json
 import time
 from collections.abc import Iterable, Iterator
@@ -24,12 +25,41 @@ import numpy as np
 from benchmarks.methods import METHODS, build
 from cadp_gym.evaluation import evaluate
 
-__all__ = ["RecordStore", "run_episode", "run_episodes"]
+__all__ = ["RecordStore", "code_commit", "read_records", "run_episode", "run_episodes"]
 
 Key = tuple[str, str, int]
 # the agent's plan timings (PlanRecord.timings_ms keys) that are verification: the screening, the
 # retimed plan's verification, the path and plan projections and the post-hoc filter
 _VERIFY_KEYS = ("screen", "retime_verify", "project_paths", "project", "filter")
+
+
+def code_commit() -> str:
+    """The commit of the code this process imported (short hash, ``+dirty`` with uncommitted
+    changes), stored in every record."""
+    global _COMMIT
+    if _COMMIT is None:
+        from cadp_gym.provenance import code_version
+
+        v = code_version()
+        _COMMIT = f"{str(v.get('git') or 'unknown')[:7]}{'+dirty' if v.get('dirty') else ''}"
+    return _COMMIT
+
+
+_COMMIT: str | None = None
+
+
+def read_records(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a JSON-lines file, gzip-compressed where its name ends in ``.gz`` (a line
+    that does not parse is skipped)."""
+    p = Path(path)
+    raw = gzip.decompress(p.read_bytes()).decode() if p.suffix == ".gz" else p.read_text()
+    out = []
+    for line in raw.splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
 
 
 class _Clock(gym.Wrapper[Any, Any, Any, Any]):
@@ -155,6 +185,7 @@ def run_episode(
         "qp_ticks": ticks,
         "qp_infeasible": infeasible,
         "wall_s": time.perf_counter() - tic,
+        "code": code_commit(),
     }
 
 
