@@ -168,7 +168,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-samples", type=int, default=16, help="candidates per batch")
     p.add_argument("--batches", type=int, default=2, help="batches at most per plan (another while none is valid)")
-    p.add_argument("--selection", choices=("margin", "length", "time"), default="length")
+    p.add_argument("--selection", choices=("margin", "length", "time", "duration"), default="length")
+    p.add_argument("--long-path", type=float, help="rad: a shortest valid path longer than this asks for another batch")
+    p.add_argument("--joint-margin", type=float, help="rad the plans keep off the joint limits (default: the env's)")
+    p.add_argument("--retime-tries", type=int, default=3, help="candidates retimed (and verified) at most")
     p.add_argument("--blind", action="store_true", help="show the network an empty scene (gate G1's check)")
     p.add_argument("--smoothing", type=int, default=10, help="sine modes kept of each path's residual (0: none)")
     p.add_argument(
@@ -182,6 +185,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = {
         "n_samples": args.n_samples, "batches": args.batches, "selection": args.selection, "blind": args.blind,
         "smoothing": args.smoothing or None, "path_projection": args.path_projection,
+        "long_path": args.long_path, "joint_margin": args.joint_margin, "retime_tries": args.retime_tries,
     }  # fmt: skip
     jobs = [
         (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), cfg)

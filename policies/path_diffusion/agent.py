@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -84,7 +85,12 @@ class AgentConfig:
 
     Attributes:
         n_samples: ``N`` candidates per batch.
-        batches: batches sampled at most: another one only while no candidate is valid.
+        batches: batches sampled at most: another one only while no candidate is valid (or
+            while the shortest valid one is longer than ``long_path``).
+        joint_margin: rad the plans (and the goal configuration) keep off the joint limits where
+            the env's limits keep less (``None``: the env's).
+        long_path: rad of joint-space path length above which the shortest valid candidate
+            asks for another batch (``None``: any valid candidate ends the sampling).
         selection: ``"length"`` (shortest valid path), ``"time"`` (fastest at the speed
             limits) or ``"margin"`` (largest SDF margin).
         densify: rad between the screened configurations along a path.
@@ -108,7 +114,7 @@ class AgentConfig:
 
     n_samples: int = 16
     batches: int = 2
-    selection: Literal["margin", "length", "time"] = "length"
+    selection: Literal["margin", "length", "time", "duration"] = "length"
     densify: float = 0.02
     clearance: float | None = None
     retime_tries: int = 3
@@ -119,14 +125,18 @@ class AgentConfig:
     smoothing: int | None = 10
     seed: int = 0
     blind: bool = False
+    long_path: float | None = None
+    joint_margin: float | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.n_samples, bool) or not isinstance(self.n_samples, int) or self.n_samples < 1:
             raise ValueError(f"AgentConfig.n_samples must be an int >= 1, got {self.n_samples!r}")
         if isinstance(self.batches, bool) or not isinstance(self.batches, int) or self.batches < 1:
             raise ValueError(f"AgentConfig.batches must be an int >= 1, got {self.batches!r}")
-        if self.selection not in ("margin", "length", "time"):
-            raise ValueError(f"AgentConfig.selection must be 'margin', 'length' or 'time', got {self.selection!r}")
+        if self.selection not in ("margin", "length", "time", "duration"):
+            raise ValueError(
+                f"AgentConfig.selection must be 'margin', 'length', 'time' or 'duration', got {self.selection!r}"
+            )
         if not (math.isfinite(self.densify) and self.densify > 0):
             raise ValueError(f"AgentConfig.densify must be > 0, got {self.densify}")
         pp = self.path_projection
@@ -154,6 +164,7 @@ class PlanRecord:
     timings_ms: dict[str, float] = field(default_factory=dict)
     path_projected: int = 0  # candidates that passed the screening after the path projection
     chosen_path_projected: bool = False  # the chosen candidate is one of them
+    sampled: int = 0  # candidates sampled (n_samples per batch)
 
 
 def densify_paths(paths: FloatArray, step: float, max_factor: int = 16) -> FloatArray:
@@ -208,7 +219,10 @@ class PathDiffusionAgent:
 
     @property
     def limits(self) -> SafetyLimits:
+        """The env's safety limits, their joint margin raised to ``AgentConfig.joint_margin``."""
         lim: SafetyLimits = self._u.safety_limits
+        if self.config.joint_margin is not None and self.config.joint_margin > lim.joint_margin:
+            lim = lim.replace(joint_margin=self.config.joint_margin)
         return lim
 
     @property
@@ -252,13 +266,20 @@ class PathDiffusionAgent:
             tic = time.perf_counter()
             out.append((paths, *self._screen(paths, barriers)))
             tm["screen"] += 1e3 * (time.perf_counter() - tic)
-            if np.any((out[-1][1] >= 0) & out[-1][2]):
+            ok = np.concatenate([(m >= 0) & i for _, m, i in out])
+            if ok.any() and (cfg.long_path is None or self._shortest(out, ok) <= cfg.long_path):
                 break
         return (
             np.concatenate([b[0] for b in out]),
             np.concatenate([b[1] for b in out]),
             np.concatenate([b[2] for b in out]),
         )
+
+    @staticmethod
+    def _shortest(batches: list[tuple[FloatArray, FloatArray, NDArray[np.bool_]]], ok: NDArray[np.bool_]) -> float:
+        """The joint-space length (rad) of the shortest path with ``ok`` among the batches' paths."""
+        paths = np.concatenate([b[0] for b in batches])[ok]
+        return float(np.linalg.norm(np.diff(paths, axis=1), axis=-1).sum(axis=1).min())
 
     def _screen(self, paths: FloatArray, barriers: Barriers) -> tuple[FloatArray, NDArray[np.bool_]]:
         r"""Step 2 on paths ``(n, M, 7)``: densified to ``densify`` rad, their margins ``(n,)``
@@ -279,6 +300,33 @@ class PathDiffusionAgent:
             return float(seg.sum())
         v = lim.speed_limit(self.model.tcp(self.model.frames(path)))
         return float((seg / np.minimum(v[:-1], v[1:])).sum())
+
+    def _timed(
+        self,
+        paths: list[FloatArray],
+        order: list[int],
+        inside: NDArray[np.bool_],
+        valid: NDArray[np.bool_],
+        obs: Observation,
+        pcfg: PlannerConfig,
+    ) -> Iterator[tuple[int, FloatArray]]:
+        """Step 3's retimed candidates ``(i, plan (T, 7))`` in the order they are verified: the
+        first ``retime_tries`` of ``order`` inside the joint limits (never one outside), each
+        retimed by TOPP-RA with its end held at rest; lazily in ``order``, or, with
+        ``selection="duration"``, all of them first and then the valid ones by duration."""
+        cands = [j for j in order if inside[j]][: self.config.retime_tries]
+
+        def timed(i: int) -> FloatArray | None:
+            p, _ = retime_path(paths[i], self.limits, pcfg, qd0=obs["qvel"])
+            return None if p is None else np.concatenate([p, p[-1:]])  # at rest at the goal configuration
+
+        if self.config.selection != "duration":
+            for i in cands:
+                if (p := timed(i)) is not None:
+                    yield i, p
+            return
+        done = [(i, p) for i in cands if (p := timed(i)) is not None]
+        yield from sorted(done, key=lambda x: (not valid[x[0]], len(x[1])))
 
     def _make_plan(self, obs: Observation, reason: str) -> None:
         cfg, lim = self.config, self.limits
@@ -315,18 +363,14 @@ class PathDiffusionAgent:
             tm["project_paths"] = 1e3 * (time.perf_counter() - tic)
         if cfg.selection == "margin":
             key = -margin
-        else:
+        else:  # "duration" retimes the shortest ones and takes the fastest of them
             key = np.array([self._path_time(p, lim if cfg.selection == "time" else None) for p in paths])
         order = sorted(range(n), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
         tic = time.perf_counter()
         pcfg = PlannerConfig(dt=dt)
         chosen, plan, verified, projected = order[0], None, False, False
         first: FloatArray | None = None
-        for i in [j for j in order if inside[j]][: cfg.retime_tries]:  # never retime one outside the limits
-            p, _ = retime_path(paths[i], lim, pcfg, qd0=obs["qvel"])
-            if p is None:
-                continue
-            p = np.concatenate([p, p[-1:]])  # ends held: at rest at the goal configuration
+        for i, p in self._timed(paths, order, inside, valid, obs, pcfg):
             if first is None:
                 first, chosen = p, i
             if bool(verifier.verify(p, dt, qd0=obs["qvel"]).safe[0]):
@@ -345,7 +389,7 @@ class PathDiffusionAgent:
         self._plan = plan
         self.records.append(
             PlanRecord(self._decision, reason, screened, int(chosen), verified, projected, executed,
-                       float(margin[chosen]), len(plan), tm, int(moved.sum()), bool(moved[chosen]))
+                       float(margin[chosen]), len(plan), tm, int(moved.sum()), bool(moved[chosen]), n)
         )  # fmt: skip
 
     def _replan_reason(self, obs: Observation) -> str | None:

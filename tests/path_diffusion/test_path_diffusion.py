@@ -15,7 +15,8 @@ import torch
 
 import cadp_gym  # noqa: F401  (registers the ids)
 from cadp_gym.envs.fr3_env import FR3Env
-from cadp_gym.safety.barriers import finite_differences
+from cadp_gym.safety.barriers import Barriers, finite_differences
+from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from policies.base import Planner
 from policies.diffusion.errors import CheckpointCorruptError, CheckpointError
@@ -341,6 +342,55 @@ def test_time_selection_ranks_a_path_through_a_speed_zone_behind() -> None:
     assert agent._path_time(path, lim.replace(speed_zones=())) == pytest.approx(length / lim.v_max)
     assert agent._path_time(path, lim) > length / lim.v_max * 1.05  # its last part at 0.3 rad/s
     assert agent.records[0].chosen == 0
+    env.close()
+
+
+def test_a_long_shortest_path_asks_for_another_batch() -> None:
+    """``long_path``: while the shortest valid candidate is longer than it, another batch (up to
+    ``batches``); by default any valid candidate ends the sampling."""
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=3)
+    short = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2, batches=3))
+    short.reset(obs, info)
+    assert short.records[0].valid > 0 and short.records[0].sampled == 2  # the premise: the line is valid
+    eager = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2, batches=3, long_path=0.0))
+    eager.reset(obs, info)
+    assert eager.records[0].sampled == 6
+    env.close()
+
+
+def test_duration_selection_verifies_the_fastest_retimed_candidate_first() -> None:
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=3)
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1, selection="duration"))
+    agent.reset(obs, info)
+    qg = agent.goal_configuration
+    assert qg is not None
+    line = np.linspace(obs["qpos"], qg, 50)
+    zigzag = line + 0.05 * np.sin(np.linspace(0, 20 * np.pi, 50))[:, None]  # ends kept: sin(0) = sin(20 pi) = 0
+    zigzag[-1] = qg
+    ok = np.ones(2, bool)
+    pcfg = PlannerConfig(dt=float(env.unwrapped.config.dt))
+    got = list(agent._timed([zigzag, line], [0, 1], ok, ok, obs, pcfg))
+    assert [i for i, _ in got] == [1, 0] and len(got[0][1]) < len(got[1][1])
+    lazy = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1))
+    assert [i for i, _ in lazy._timed([zigzag, line], [0, 1], ok, ok, obs, pcfg)] == [0, 1]
+    env.close()
+
+
+def test_the_joint_margin_keeps_the_goal_configuration_and_the_plans_off_the_limits() -> None:
+    env = gym.make("CADP-NarrowPassage-v0", action_mode="chunk")
+    obs, info = env.reset(seed=0)
+    assert env.unwrapped.safety_limits.joint_margin < 0.03  # the premise
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1, joint_margin=0.03))
+    agent.reset(obs, info)
+    lim, qg = agent.limits, agent.goal_configuration
+    assert lim.joint_margin == 0.03 and qg is not None
+    assert np.all(qg >= lim.q_min + 0.03) and np.all(qg <= lim.q_max - 0.03)
+    near = np.linspace(obs["qpos"], qg, 50)
+    near[20, 0] = lim.q_max[0] - 0.02  # 2 cm of joint 1 from its limit: inside the env's margin, not the agent's
+    _, inside = agent._screen(near[None], Barriers(agent.model, ObstacleField(agent._scene), lim))
+    assert not inside[0]
     env.close()
 
 
