@@ -392,6 +392,15 @@ class PathDiffusionAgent:
                        float(margin[chosen]), len(plan), tm, int(moved.sum()), bool(moved[chosen]), n)
         )  # fmt: skip
 
+    def _goal_blocked(self) -> bool:
+        """Whether the kept goal configuration is no longer clear of the observed scene (an
+        obstacle has appeared on it or moved into it)."""
+        assert self._scene is not None and self._goal_q is not None
+        lim = self.limits
+        clearance = lim.delta_safe if self.config.clearance is None else self.config.clearance
+        barriers = Barriers(self.model, ObstacleField(self._scene), lim)
+        return bool(barriers.sdf(self._goal_q[None], 0.0)[0][0] < clearance)
+
     def _replan_reason(self, obs: Observation) -> str | None:
         assert self._plan is not None and self._obs_scene is not None
         cfg = self.config
@@ -399,9 +408,16 @@ class PathDiffusionAgent:
         if float(np.max(np.abs(np.asarray(obs["qpos"]) - ref))) > cfg.tracking_tolerance:
             return "tracking"
         rows, mask = self._obs_scene
-        if not (np.array_equal(rows, obs["obstacles"]) and np.array_equal(mask, obs["obstacle_mask"])):
+        changed = not (np.array_equal(rows, obs["obstacles"]) and np.array_equal(mask, obs["obstacle_mask"]))
+        if changed:
             self._set_scene(obs)
             assert self._scene is not None
+            if self._goal_q is not None and self._goal_blocked():
+                q = np.asarray(obs["qpos"], dtype=np.float64).reshape(7)
+                new = goal_configuration(self._scene, self.limits, q, obs["goal"], rng=cfg.seed, model=self.model)
+                if new is not None:
+                    self._goal_q = new
+                    return "goal"
             rest = self._plan[min(self._k, len(self._plan) - 1) :]
             if len(rest) > 1:
                 v = BatchVerifier(self._scene, limits=self.limits, model=self.model, t0=0.0)

@@ -394,6 +394,30 @@ def test_the_joint_margin_keeps_the_goal_configuration_and_the_plans_off_the_lim
     env.close()
 
 
+def test_an_obstacle_on_the_goal_configuration_makes_the_agent_solve_the_goal_again() -> None:
+    """An obstacle that appears on the kept goal configuration's elbow (the dynamic scenario's
+    appearing obstacles can): the re-plan solves the goal IK again, clear of it, same goal."""
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=3)
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1))
+    agent.reset(obs, info)
+    qg = agent.goal_configuration
+    assert qg is not None
+    elbow = agent.model.frames(qg[None])[0, 4, :3, 3]  # the origin of link 4
+    free = int(np.flatnonzero(~obs["obstacle_mask"].astype(bool))[0])
+    rows, mask = np.array(obs["obstacles"]), np.array(obs["obstacle_mask"])
+    rows[free] = 0.0
+    rows[free, 1], rows[free, 4:7], rows[free, 7], rows[free, 11:14] = 1.0, elbow, 1.0, 0.06  # a sphere, r 6 cm
+    mask[free] = 1
+    seen = {**obs, "obstacles": rows, "obstacle_mask": mask}
+    assert agent._replan_reason(seen) == "goal"
+    new = agent.goal_configuration
+    assert new is not None and not np.allclose(new, qg)
+    np.testing.assert_allclose(agent.model.tcp(agent.model.frames(new[None]))[0], obs["goal"], atol=0.01)
+    assert not agent._goal_blocked()
+    env.close()
+
+
 def test_config_validation() -> None:
     with pytest.raises(ValueError):
         PathDiffusionConfig(support_points=2)
