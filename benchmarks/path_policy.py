@@ -46,6 +46,15 @@ ENVS = ("CADP-Cluttered-v0", "CADP-NarrowPassage-v0", "CADP-DynamicObstacle-v0",
 MODES = ("nominal", "wrapped")
 
 
+def _agent_defaults() -> Any:
+    from policies.path_diffusion.agent import AgentConfig
+
+    return AgentConfig()
+
+
+_DEFAULTS = _agent_defaults()
+
+
 def _load(spec: str) -> Any:
     from policies.path_diffusion.policy import StraightLinePaths
     from policies.path_diffusion.pretrained import load_policy
@@ -167,11 +176,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-samples", type=int, default=16, help="candidates per batch")
-    p.add_argument("--batches", type=int, default=2, help="batches at most per plan (another while none is valid)")
+    p.add_argument("--batches", type=int, default=_DEFAULTS.batches,
+                   help="batches at most per plan (another while none is valid or the shortest is long)")  # fmt: skip
     p.add_argument("--selection", choices=("margin", "length", "time", "duration"), default="length")
-    p.add_argument("--long-path", type=float, help="rad: a shortest valid path longer than this asks for another batch")
-    p.add_argument("--joint-margin", type=float, help="rad the plans keep off the joint limits (default: the env's)")
-    p.add_argument("--retime-tries", type=int, default=3, help="candidates retimed (and verified) at most")
+    p.add_argument(
+        "--long-path",
+        type=float,
+        default=_DEFAULTS.long_path,
+        help="rad: a shortest valid path longer than this asks for another batch (<= 0: off)",
+    )
+    p.add_argument(
+        "--joint-margin",
+        type=float,
+        default=_DEFAULTS.joint_margin,
+        help="rad the plans keep off the joint limits (<= 0: the env's)",
+    )
+    p.add_argument("--retime-tries", type=int, default=_DEFAULTS.retime_tries,
+                   help="candidates retimed (and verified) at most")  # fmt: skip
     p.add_argument("--blind", action="store_true", help="show the network an empty scene (gate G1's check)")
     p.add_argument("--smoothing", type=int, default=10, help="sine modes kept of each path's residual (0: none)")
     p.add_argument(
@@ -185,7 +206,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = {
         "n_samples": args.n_samples, "batches": args.batches, "selection": args.selection, "blind": args.blind,
         "smoothing": args.smoothing or None, "path_projection": args.path_projection,
-        "long_path": args.long_path, "joint_margin": args.joint_margin, "retime_tries": args.retime_tries,
+        "long_path": args.long_path if args.long_path and args.long_path > 0 else None,
+        "joint_margin": args.joint_margin if args.joint_margin and args.joint_margin > 0 else None,
+        "retime_tries": args.retime_tries,
     }  # fmt: skip
     jobs = [
         (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), cfg)

@@ -4,13 +4,17 @@ At reset the agent builds the scene from the observation
 (:func:`cadp_gym.wrappers.scene_from_observation`: the obstacle rows and their mask, nothing of the
 env's internals but its table height and its limits) and solves inverse kinematics for the goal
 once (:func:`policies.expert.planner.goal_configuration`, the rule that labelled the training
-data's goal configurations); :math:`q_g` is then kept for the episode, so a re-plan cannot switch
-IK branch. A plan is made in four steps:
+data's goal configurations), with the plans' joint margin (``joint_margin``, 0.03 rad: the
+wrapper keeps 0.02 rad off the limits, and a goal configuration inside that margin is one it
+never lets the arm reach); :math:`q_g` is then kept for the episode, so a re-plan cannot switch
+IK branch, unless an obstacle the observation shows later covers it: then the IK is solved
+again. A plan is made in four steps:
 
 1. **Sample** ``n_samples`` paths :math:`P^{(n)}` ``(N, M, 7)`` in one batch, pinned at the
    current configuration and :math:`q_g`, and low-pass them (``smoothing`` sine modes of the
    residual: TOPP-RA slows down for every kink of a noisy path); another batch (up to
-   ``batches``) while step 2 finds no valid one.
+   ``batches``) while step 2 finds no valid one, or while the shortest valid one is longer than
+   ``long_path`` (4 rad: such paths take more than the episode to execute).
 2. **Screen** every path at once: the configuration barriers along the path densified to
    ``densify`` rad, :math:`m^{(n)} = \min_s \mathrm{SDF}(P^{(n)}(s)) - c` and the joint limits
    (Algorithm 1, stage 1, on the geometry: one batched SDF call).
@@ -113,7 +117,7 @@ class AgentConfig:
     """
 
     n_samples: int = 16
-    batches: int = 2
+    batches: int = 3
     selection: Literal["margin", "length", "time", "duration"] = "length"
     densify: float = 0.02
     clearance: float | None = None
@@ -125,8 +129,8 @@ class AgentConfig:
     smoothing: int | None = 10
     seed: int = 0
     blind: bool = False
-    long_path: float | None = None
-    joint_margin: float | None = None
+    long_path: float | None = 4.0
+    joint_margin: float | None = 0.03
 
     def __post_init__(self) -> None:
         if isinstance(self.n_samples, bool) or not isinstance(self.n_samples, int) or self.n_samples < 1:

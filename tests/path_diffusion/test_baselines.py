@@ -121,8 +121,15 @@ def test_sequential_filter_does_not_lower_the_barrier_of_a_line_through_an_obsta
     np.testing.assert_array_equal(plan[-1], plan[-2])
     kept = BaselinePathAgent(StraightLinePaths(), env, BaselineConfig(filter="sequential", resample=False))
     kept.reset(obs, info)
-    assert kept.records[0].executed == "candidate" and not kept.records[0].verified
-    np.testing.assert_array_equal(kept.plan(obs), raw.plan(obs))
+    assert kept._scene is not None
+    dt = float(env.unwrapped.config.dt)  # type: ignore[attr-defined]
+    own = SequentialVerifier(kept._scene, limits=kept.limits, model=kept.model)
+    stretched = abs(float(own.enforce(raw.plan(obs), dt, qd0=obs["qvel"], fallback=False).dt[0]) - dt) >= 1e-12
+    if stretched:  # not executed without re-sampling: the plan is the unfiltered one
+        assert kept.records[0].executed == "candidate" and not kept.records[0].verified
+        np.testing.assert_array_equal(kept.plan(obs), raw.plan(obs))
+    else:
+        assert kept.records[0].executed == "filtered"
     env.close()
 
 
