@@ -3,10 +3,11 @@
 ``python -m benchmarks`` (or ``python -m benchmarks.quick``) resets every registered scenario,
 writes ``OUT/<id>.png``, rolls out ``--episodes`` short episodes with a uniformly random agent
 and prints, per scenario, how often each constraint was violated (the cost terms) and the
-smallest robot-obstacle distance seen; then the greedy agent with and without the safety wrapper
-(success, safety, violations by constraint) in every scenario, the kept PPO checkpoint and the
-kept diffusion policies (the U-Net ones, vanilla and CADP, and the path diffusion ones) in
-Cluttered, and the expert planner in the two training scenarios.
+smallest robot-obstacle distance seen; then, in whole episodes (``--compare-episodes`` a row),
+the greedy agent with and without the safety wrapper (success, safety, violations by constraint)
+in every scenario, the kept PPO checkpoint and the kept diffusion policies (the U-Net ones,
+vanilla and CADP, and the path diffusion ones) in Cluttered, and the expert planner in the two
+training scenarios. ``OUT/results.json`` holds both (``random_rollouts``, ``compare``).
 """
 
 from __future__ import annotations
@@ -65,8 +66,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m benchmarks", description=plain(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", default="out", help="folder for the pictures and results.json")
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--steps", type=int, default=30, help="decisions per episode")
+    parser.add_argument("--episodes", type=int, default=3, help="random roll-outs per scenario")
+    parser.add_argument("--steps", type=int, default=30, help="decisions per random roll-out")
+    parser.add_argument("--compare-episodes", type=int, default=2, help="episodes a row of the comparison")
+    parser.add_argument(
+        "--compare-steps", type=int, help="decisions an episode at most in the comparison (default: whole episodes)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-render", action="store_true", help="skip the pictures")
     parser.add_argument("--no-compare", action="store_true", help="skip the wrapped / unwrapped comparison")
@@ -81,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             save_png(env.render(), str(out / f"{env_id}.png"), label=f"{env_id}  seed {args.seed}")
             env.close()
         results[env_id] = rollout_summary(env_id, args.episodes, args.steps, args.seed)
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.json").write_text(json.dumps({"random_rollouts": results, "compare": None}, indent=2))
     print(
         f"\nrandom agent, {args.episodes} episodes x <= {args.steps} decisions; fraction of decisions with a violation"
     )
@@ -95,17 +100,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{r['cost_torque']:6.2f} {r['success_rate']:7.2f} {r['min_distance']:8.3f}"
         )
     if not args.no_compare:
-        print("\n" + compare(args.episodes, args.steps, args.seed, out))
-    print(f"pictures and results.json in {out}/")
+        text, rows = compare(args.compare_episodes, args.compare_steps, args.seed, out)
+        (out / "results.json").write_text(json.dumps({"random_rollouts": results, "compare": rows}, indent=2))
+        print("\n" + text)
+    outputs = [] if args.no_render else [f"{out}/<id>.png (the scenarios)"]
+    outputs += [f"{out}/results.json (the numbers)"] + ([] if args.no_compare else [f"{out}/compare.md (the table)"])
+    print("written: " + "; ".join(outputs))
     return 0
 
 
-def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
-    """The greedy agent with and without ``CADPSafetyWrapper`` in every scenario (at most ``steps``
-    decisions an episode), the kept PPO checkpoint and diffusion policies likewise in Cluttered,
-    and the expert planner (whole episodes) in the two training scenarios:
-    a Markdown table (also written to ``OUT/compare.md``; the full benchmarks are
-    ``benchmarks.wrapper_safety`` and ``benchmarks.expert_planner``)."""
+def compare(episodes: int, steps: int | None, seed: int, out: Path) -> tuple[str, list[dict[str, object]]]:
+    """The greedy agent with and without ``CADPSafetyWrapper`` in every scenario, the kept PPO
+    checkpoint and diffusion policies likewise in Cluttered, and the expert planner in the two
+    training scenarios, ``episodes`` episodes a row (seeds ``seed ..``) of at most ``steps``
+    decisions (``None``: whole episodes): a titled Markdown table (also written to
+    ``OUT/compare.md``) and its rows (``EvaluationResult.to_dict``); the full benchmarks are
+    ``benchmarks.wrapper_safety``, ``benchmarks.expert_planner`` and ``benchmarks.paper``."""
     from cadp_gym.evaluation import evaluate, table
     from cadp_gym.wrappers import CADPSafetyWrapper
     from policies.agents import GreedyAgent
@@ -123,7 +133,7 @@ def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
     for env_id in tqdm(("CADP-Cluttered-v0", "CADP-NarrowPassage-v0"), desc="expert planner, wrapped and not"):
         for wrapper in (None, CADPSafetyWrapper):
             env = gym.make(env_id, action_mode="chunk")  # the planner reads env.unwrapped only
-            results.append(evaluate(env, ExpertPlanner(env), episodes, seed=seed, wrapper=wrapper))
+            results.append(evaluate(env, ExpertPlanner(env), episodes, seed=seed, wrapper=wrapper, max_steps=steps))
             env.close()
     from benchmarks.diffusion_policy import REPLAN_EVERY
     from policies.diffusion import DiffusionAgent, pretrained_names
@@ -150,9 +160,14 @@ def compare(episodes: int, steps: int, seed: int, out: Path) -> str:
             )
             results.append(dataclasses.replace(res, policy=f"path_diffusion:{name}"))
             env.close()
-    text = table(results)
+    cap = "whole episodes" if steps is None else f"at most {steps} decisions ({steps / 10:g} s) an episode"
+    title = (
+        f"Wrapped against unwrapped: {episodes} episode{'s' if episodes > 1 else ''} a row, seeds {seed}-"
+        f"{seed + episodes - 1}, {cap}"
+    )
+    text = f"{title}\n\n{table(results)}"
     (out / "compare.md").write_text(text + "\n")
-    return text
+    return text, [r.to_dict() for r in results]
 
 
 if __name__ == "__main__":

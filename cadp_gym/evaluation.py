@@ -177,10 +177,12 @@ class EpisodeRecord:
     stopped_short: bool
     truncation_reason: str | None
     ended: str
+    inference_ms_median: float = math.nan  # the median decision: the first one carries a policy's warm-up
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        for key in ("min_distance", "inference_ms_mean", "inference_ms_max", "tracking_error_cm", "time_to_goal_s"):
+        for key in ("min_distance", "inference_ms_mean", "inference_ms_max", "inference_ms_median", "tracking_error_cm",
+                    "time_to_goal_s"):  # fmt: skip
             d[key] = _finite_or_none(d[key])
         d["violations"] = dict(self.violations)
         return d
@@ -262,6 +264,13 @@ class EvaluationResult:
         return self._per_decision(lambda e: e.inference_ms_mean)
 
     @property
+    def inference_ms_median(self) -> float:
+        """The median over the episodes of each episode's median decision (a policy's first call,
+        which carries its warm-up, does not move it)."""
+        xs = [e.inference_ms_median for e in self.episodes if e.steps > 0 and math.isfinite(e.inference_ms_median)]
+        return float(np.median(xs)) if xs else math.nan
+
+    @property
     def inference_ms_max(self) -> float:
         return max((e.inference_ms_max for e in self.episodes if e.steps > 0), default=math.nan)
 
@@ -309,6 +318,7 @@ class EvaluationResult:
             "time_to_goal_median_s": f(self.time_to_goal_median_s),
             "inference_ms_mean": f(self.inference_ms_mean),
             "inference_ms_max": f(self.inference_ms_max),
+            "inference_ms_median": f(self.inference_ms_median),
             "tracking_error_cm": f(self.tracking_error_cm),
             "intervention_rate": f(self.intervention_rate),
             "fallback_rate": f(self.fallback_rate),
@@ -336,7 +346,7 @@ _COLUMNS = (
     "velocity %",
     "torque %",
     "stopped short %",
-    "inference ms",
+    "inference ms (median)",
     "tracking cm",
 )
 
@@ -348,7 +358,8 @@ def _num(x: float, digits: int = 2) -> str:
 def table(results: Sequence[EvaluationResult]) -> str:
     """A Markdown table, one row per result: the success and safety rates (%) with their 95 % Wilson
     intervals, the share of episodes violating each constraint (%), the stopped-short share (%),
-    the mean inference time (ms per decision) and the mean tracking error (cm)."""
+    the median inference time (ms per decision: the median of the episodes' median decisions, so a
+    policy's warm-up at its first call does not count) and the mean tracking error (cm)."""
     lines = ["| " + " | ".join(_COLUMNS) + " |", "|" + "---|" * len(_COLUMNS)]
     for r in results:
         v = r.violation
@@ -361,7 +372,7 @@ def table(results: Sequence[EvaluationResult]) -> str:
             r.safety.percent(),
             *(_num(100 * v[c].value, 1) for c in CONSTRAINTS),
             _num(100 * r.stopped_short.value, 1),
-            _num(r.inference_ms_mean, 3),
+            _num(r.inference_ms_median, 3),
             _num(r.tracking_error_cm, 3),
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -456,6 +467,7 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
         min_distance=min_distance,
         inference_ms_mean=_mean(inference),
         inference_ms_max=max(inference, default=math.nan),
+        inference_ms_median=float(np.median(inference)) if inference else math.nan,
         tracking_error_cm=_mean(tracking),
         interventions=interventions,
         fallbacks=fallbacks,

@@ -27,7 +27,7 @@ from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 from policies.agents import GreedyAgent
 
 ENV = "CADP-Cluttered-v0"
-TIMINGS = {"inference_ms_mean", "inference_ms_max"}
+TIMINGS = {"inference_ms_mean", "inference_ms_max", "inference_ms_median"}
 
 
 class StubPolicy:
@@ -247,6 +247,7 @@ def test_aggregates_of_known_records() -> None:
             collisions=30,
             steps=30,
             inference_ms_mean=3.0,
+            inference_ms_median=0.5,
             interventions=6,
         ),
         _fake(success=True, success_step=9, time_to_goal_s=1.0, ended="terminated", min_distance=0.3),
@@ -259,6 +260,7 @@ def test_aggregates_of_known_records() -> None:
     assert r.collisions_mean == 7.5
     assert r.time_to_goal_median_s == pytest.approx(0.75)
     assert r.inference_ms_mean == pytest.approx((10 + 90 + 10 + 10) / 60)
+    assert r.inference_ms_median == pytest.approx(0.5)  # the only episode with a median
     assert r.intervention_rate == pytest.approx(6 / 60)
     assert r.min_distance_mean == pytest.approx(0.2)  # the episodes without an obstacle (inf) left out
     d = json.loads(r.to_json())

@@ -81,10 +81,14 @@ def test_show_cli_writes_a_png(tmp_path) -> None:
 def test_quick_benchmark_runs(tmp_path) -> None:
     from benchmarks.quick import main
 
-    assert main(["--out", str(tmp_path), "--episodes", "1", "--steps", "3", "--no-render"]) == 0
-    results = json.loads((tmp_path / "results.json").read_text())
+    args = ["--out", str(tmp_path), "--episodes", "1", "--steps", "3", "--no-render"]
+    assert main([*args, "--compare-episodes", "1", "--compare-steps", "3"]) == 0
+    saved = json.loads((tmp_path / "results.json").read_text())
+    results = saved["random_rollouts"]
     assert set(results) >= {"CADP-Cluttered-v0"} and all(0 <= r["cost_collision"] <= 1 for r in results.values())
+    assert len(saved["compare"]) >= 18 and all(r["n_episodes"] == 1 for r in saved["compare"])
     text = (tmp_path / "compare.md").read_text()
+    assert text.startswith("Wrapped against unwrapped: 1 episode a row, seeds 0-0, at most 3 decisions")
     assert text.count("CADPSafetyWrapper") == 10 and text.count("ExpertPlanner") == 4 and text.count("SB3Agent") == 2
     assert text.count("| diffusion:vanilla") == 2 and text.count("| diffusion:cadp") == 2
     assert text.count("| path_diffusion:cadp") == 2
