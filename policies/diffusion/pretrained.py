@@ -51,6 +51,9 @@ __all__ = [
 ]
 
 WEIGHTS = Path(__file__).resolve().parent / "weights"
+# where the export CLI writes by default: a user folder, so that an export neither lands in the
+# package (the git tree under an editable install) nor joins the kept policies unasked
+EXPORTS = Path("out/weights")
 _CARD = "card.json"
 
 
@@ -88,7 +91,7 @@ def load_policy(ref: str | Path) -> DiffusionPolicy:
     return load_checkpoint(ref)[0]
 
 
-def export(checkpoint: str | Path, name: str, description: str, root: str | Path = WEIGHTS) -> Path:
+def export(checkpoint: str | Path, name: str, description: str, root: str | Path = EXPORTS) -> Path:
     """Copy the EMA network of the training checkpoint ``checkpoint`` into ``root/name`` (inference
     only) and write its card. Returns the directory."""
     policy, training, _ = load_checkpoint(checkpoint)
@@ -168,11 +171,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m policies.diffusion.pretrained", description=plain(__doc__.split("\n\n")[0])
     )
     sub = p.add_subparsers(dest="cmd", required=True)
-    e = sub.add_parser("export", help="copy a training checkpoint's EMA network into the kept weights")
+    e = sub.add_parser("export", help="write a training checkpoint's EMA network and its card (default out/weights)")
     e.add_argument("checkpoint", type=Path)
     e.add_argument("--name", required=True)
     e.add_argument("--description", default="")
-    e.add_argument("--root", type=Path, default=WEIGHTS)
+    e.add_argument(
+        "--root", type=Path, default=EXPORTS,
+        help="where NAME/ is written (default out/weights, outside the package; "
+        "policies/diffusion/weights keeps it in the repository)",
+    )  # fmt: skip
     c = sub.add_parser("card", help="print a kept policy's card; --evaluation records its benchmark rows")
     c.add_argument("name")
     c.add_argument("--evaluation", type=Path, help="benchmarks.diffusion_policy results.json")

@@ -50,6 +50,9 @@ __all__ = [
 ]
 
 WEIGHTS = Path(__file__).resolve().parent / "weights"
+# where the export CLI writes by default: a user folder, so that an export neither lands in the
+# package (the git tree under an editable install) nor joins the kept policies unasked
+EXPORTS = Path("out/weights")
 _CARD = "card.json"  # the same layout as policies.diffusion.pretrained's
 
 
@@ -81,7 +84,7 @@ def load_policy(spec: str | Path) -> PathDiffusionPolicy:
 
 
 def export(
-    checkpoint: str | Path, name: str, description: str, root: str | Path = WEIGHTS, evaluation: Any = None
+    checkpoint: str | Path, name: str, description: str, root: str | Path = EXPORTS, evaluation: Any = None
 ) -> Path:
     """Write the inference-only form of ``checkpoint`` and its card to ``root/name``."""
     policy, training, _ = load_checkpoint(checkpoint)
@@ -153,11 +156,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m policies.path_diffusion.pretrained", description=__doc__.split("\n\n")[0]
     )
     sub = p.add_subparsers(dest="cmd", required=True)
-    e = sub.add_parser("export", help="keep a trained checkpoint (inference-only, float16) in the package")
+    e = sub.add_parser("export", help="write a trained checkpoint's inference-only form (float16) and its card")
     e.add_argument("checkpoint", type=Path)
     e.add_argument("--name", required=True)
     e.add_argument("--description", default="")
-    e.add_argument("--root", type=Path, default=WEIGHTS)
+    e.add_argument(
+        "--root", type=Path, default=EXPORTS,
+        help="where NAME/ is written (default out/weights, outside the package; "
+        "policies/path_diffusion/weights keeps it in the repository)",
+    )  # fmt: skip
     e.add_argument("--evaluation", type=Path, default=None, help="a benchmarks.path_policy results.json to attach")
     gd = sub.add_parser("golden", help="write the kept policies' golden outputs")
     gd.add_argument("--out", type=Path, required=True)
