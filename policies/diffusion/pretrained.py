@@ -13,7 +13,8 @@ commands, the dataset identity, the training time and, once measured, its evalua
     policy = load_pretrained("cadp")          # a DiffusionPolicy
 
     # export a trained checkpoint (and later its evaluation) into the repository:
-    python -m policies.diffusion.pretrained export out/dp/cadp --name cadp --description "..."
+    python -m policies.diffusion.pretrained export out/dp/cadp --name cadp \
+        --root policies/diffusion/weights --description "..."   # default root: out/weights
     python -m policies.diffusion.pretrained card cadp --evaluation out/diffusion_policy/results.json
     # pin the kept policies' outputs (tests/diffusion/test_pretrained.py compares against them):
     python -m policies.diffusion.pretrained golden --out tests/diffusion/golden

@@ -10,7 +10,8 @@ record with its command) plus ``card.json`` (what it is, how it was trained, its
     from policies.path_diffusion import load_pretrained
     policy = load_pretrained("cadp")
 
-    python -m policies.path_diffusion.pretrained export out/pd/cadp --name cadp --description "..."
+    python -m policies.path_diffusion.pretrained export out/pd/cadp --name cadp \
+        --root policies/path_diffusion/weights --description "..."   # default root: out/weights
     # pin the kept policies' outputs (tests/path_diffusion/test_pretrained.py compares against them):
     python -m policies.path_diffusion.pretrained golden --out tests/path_diffusion/golden
 
