@@ -104,6 +104,21 @@ def test_records_come_in_from_a_compressed_file_and_are_not_run_again(tmp_path) 
     table = (tmp_path / "o" / "tables.md").read_text()
     assert "| PPO (`ppo`) | 100.0 [67.6-100.0] |" in table  # the 8 kept records, none run
     assert len(RecordStore(tmp_path / "o" / "records.jsonl")) == 8
+    main(
+        [
+            "--tables",
+            "II",
+            "--methods",
+            "ppo",
+            "--episodes",
+            "16",
+            "--figures",
+            "--no-run",
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
+    assert len(RecordStore(tmp_path / "o" / "records.jsonl")) == 8  # --no-run: the table from what there is
 
 
 def test_an_interrupted_run_resumes_to_the_records_of_an_uninterrupted_one(tmp_path) -> None:

@@ -150,6 +150,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/paper"))
     p.add_argument("--from-records", type=Path, action="append", default=[],
                    help="records (JSON lines, .gz too) to add before running, e.g. the committed ones")  # fmt: skip
+    p.add_argument("--no-run", action="store_true", help="no episodes: the tables from the records there are")
     p.add_argument("--rerun-table6", action="store_true", help="measure Table VI again")
     p.add_argument("--update-docs", type=Path, help="write the tables into this Markdown file's paper section")
     args = p.parse_args(argv)
@@ -168,9 +169,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             jobs += [(m, e, todo[k : k + args.chunk], args.max_steps) for k in range(0, len(todo), args.chunk)]
     for why in missing.values():
         print(f"skipped: {why}", file=sys.stderr)
-    print(f"{len(store)} records kept in {store.path}; {sum(len(j[2]) for j in jobs)} episodes to run", file=sys.stderr)
+    todo = 0 if args.no_run else sum(len(j[2]) for j in jobs)
+    print(f"{len(store)} records kept in {store.path}; {todo} episodes to run", file=sys.stderr)
     tic = time.perf_counter()
-    _run(store, jobs, args.workers)
+    if not args.no_run:
+        _run(store, jobs, args.workers)
     sections, results = [], {}
     for t in [t for t in args.tables if t != "VI"]:
         seeds = _seeds(t, episodes_of(t, args.episodes, args.quick), args.scenarios)
