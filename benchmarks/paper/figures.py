@@ -73,7 +73,8 @@ def figure6(stats: Mapping[str, Mapping[str, Any]], methods: Sequence[str], out:
     for (sx, sy), lab in zip(pts, labels, strict=True):
         ax[2].annotate(lab, (sx, sy), fontsize=7, xytext=(3, 3), textcoords="offset points")
     front = pareto_front(pts)
-    ax[2].plot([pts[i][0] for i in front], [pts[i][1] for i in front], "--", color="gray", label="Pareto front")
+    ax[2].plot([pts[i][0] for i in front], [pts[i][1] for i in front], "--D", color="gray", mfc="none", ms=10,
+               label="Pareto front")  # fmt: skip
     ax[2].set_xlabel("success %")
     ax[2].set_ylabel("safety %")
     ax[2].legend(fontsize=8)
