@@ -96,7 +96,8 @@ class AgentConfig:
         long_path: rad of joint-space path length above which the shortest valid candidate
             asks for another batch (``None``: any valid candidate ends the sampling).
         selection: ``"length"`` (shortest valid path), ``"time"`` (fastest at the speed
-            limits) or ``"margin"`` (largest SDF margin).
+            limits), ``"margin"`` (largest SDF margin) or ``"duration"`` (the shortest
+            ``retime_tries`` retimed, the fastest of them verified first).
         densify: rad between the screened configurations along a path.
         clearance: the screening's SDF threshold (m); ``None`` = the limits' ``delta_safe``.
         retime_tries: candidates retimed and verified before projecting.
@@ -146,6 +147,10 @@ class AgentConfig:
         pp = self.path_projection
         if isinstance(pp, bool) or not isinstance(pp, int) or pp < 0:
             raise ValueError(f"AgentConfig.path_projection must be an int >= 0, got {self.path_projection!r}")
+        for name in ("long_path", "joint_margin"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"AgentConfig.{name} must be None or a finite number >= 0, got {v!r}")
         if self.retime_tries < 1:
             raise ValueError(f"AgentConfig.retime_tries must be >= 1, got {self.retime_tries}")
         if self.replan_every is not None and self.replan_every < 1:

@@ -431,6 +431,10 @@ def test_config_validation() -> None:
         AgentConfig(batches=0)
     with pytest.raises(ValueError):
         AgentConfig(path_projection=-1)
+    with pytest.raises(ValueError, match="long_path"):
+        AgentConfig(long_path=float("nan"))
+    with pytest.raises(ValueError, match="joint_margin"):
+        AgentConfig(joint_margin=-0.1)
     c = PathDiffusionConfig(width=64)
     assert PathDiffusionConfig.from_dict(c.to_dict()) == c
 
