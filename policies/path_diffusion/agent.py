@@ -65,6 +65,7 @@ from cadp_gym.scene import Scene
 from cadp_gym.wrappers.safety import scene_from_observation
 from policies.base import Observation, plan_action
 from policies.expert.planner import PlannerConfig, goal_configuration, retime_path
+from policies.path_diffusion.checks import is_int, is_number
 from policies.path_diffusion.policy import PathSampler
 from policies.path_diffusion.representation import smooth_paths
 
@@ -134,9 +135,9 @@ class AgentConfig:
     joint_margin: float | None = 0.03
 
     def __post_init__(self) -> None:
-        if isinstance(self.n_samples, bool) or not isinstance(self.n_samples, int) or self.n_samples < 1:
+        if not is_int(self.n_samples) or self.n_samples < 1:
             raise ValueError(f"AgentConfig.n_samples must be an int >= 1, got {self.n_samples!r}")
-        if isinstance(self.batches, bool) or not isinstance(self.batches, int) or self.batches < 1:
+        if not is_int(self.batches) or self.batches < 1:
             raise ValueError(f"AgentConfig.batches must be an int >= 1, got {self.batches!r}")
         if self.selection not in ("margin", "length", "time", "duration"):
             raise ValueError(
@@ -145,11 +146,11 @@ class AgentConfig:
         if not (math.isfinite(self.densify) and self.densify > 0):
             raise ValueError(f"AgentConfig.densify must be > 0, got {self.densify}")
         pp = self.path_projection
-        if isinstance(pp, bool) or not isinstance(pp, int) or pp < 0:
+        if not is_int(pp) or pp < 0:
             raise ValueError(f"AgentConfig.path_projection must be an int >= 0, got {self.path_projection!r}")
         for name in ("long_path", "joint_margin"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            if v is not None and not is_number(v):
                 raise ValueError(f"AgentConfig.{name} must be None or a finite number >= 0, got {v!r}")
         if self.retime_tries < 1:
             raise ValueError(f"AgentConfig.retime_tries must be >= 1, got {self.retime_tries}")
@@ -337,15 +338,22 @@ class PathDiffusionAgent:
         done = [(i, p) for i in cands if (p := timed(i)) is not None]
         yield from sorted(done, key=lambda x: (not valid[x[0]], len(x[1])))
 
-    def _make_plan(self, obs: Observation, reason: str) -> None:
-        cfg, lim = self.config, self.limits
-        assert self._scene is not None
+    def _start_plan(self, obs: Observation, reason: str) -> FloatArray | None:
+        """A new plan's start: its counters reset; the current configuration ``(7,)``, or ``None``
+        where there is no goal configuration (then the plan holds the arm where it is, recorded)."""
         q = np.asarray(obs["qpos"], dtype=np.float64).reshape(7)
-        dt = float(self._u.config.dt)
         self._k, self._since = 0, 0
         if self._goal_q is None:
             self._plan = self._hold(q)
             self.records.append(PlanRecord(self._decision, reason, 0, -1, False, False, "hold", math.nan, 2))
+            return None
+        return q
+
+    def _make_plan(self, obs: Observation, reason: str) -> None:
+        cfg, lim = self.config, self.limits
+        assert self._scene is not None
+        dt = float(self._u.config.dt)
+        if (q := self._start_plan(obs, reason)) is None:
             return
         tm: dict[str, float] = {"sample": 0.0, "screen": 0.0}
         barriers = Barriers(self.model, ObstacleField(self._scene), lim)

@@ -34,7 +34,6 @@ with :math:`B_{joint}(q) = \min_j \min(q_j - q^{min}_j, q^{max}_j - q_j) - m_q` 
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -56,6 +55,7 @@ from cadp_gym.scene import Scene
 from policies.base import Observation
 from policies.expert.planner import PlannerConfig, retime_path
 from policies.path_diffusion.agent import AgentConfig, PathDiffusionAgent, PlanRecord
+from policies.path_diffusion.checks import is_int, is_number
 from policies.path_diffusion.policy import PathSampler
 from policies.path_diffusion.presto import OptimiserConfig, PrestoOptimiser
 from policies.path_diffusion.representation import smooth_paths
@@ -64,10 +64,6 @@ __all__ = ["BaselineConfig", "BaselinePathAgent", "GuidanceConfig", "PathGuidanc
 
 FloatArray = NDArray[np.float64]
 BaselineName = Literal["vanilla", "diffusion_cbf", "codig", "presto"]
-
-
-def _is_int(v: object) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -91,14 +87,14 @@ class GuidanceConfig:
     margin: float = 0.05
 
     def __post_init__(self) -> None:
-        if isinstance(self.scale, bool) or not isinstance(self.scale, int | float) or not math.isfinite(self.scale):
+        if not is_number(self.scale, lo=None):
             raise ValueError(f"GuidanceConfig.scale must be a finite number, got {self.scale!r}")
         if self.scale <= 0:
             raise ValueError(f"GuidanceConfig.scale must be > 0 (no guidance: guidance=None), got {self.scale}")
-        if not _is_int(self.last_steps) or self.last_steps < 1:
+        if not is_int(self.last_steps) or self.last_steps < 1:
             raise ValueError(f"GuidanceConfig.last_steps must be an int >= 1, got {self.last_steps!r}")
         m = self.margin
-        if isinstance(m, bool) or not isinstance(m, int | float) or not (math.isfinite(m) and m >= 0):
+        if not is_number(m):
             raise ValueError(f"GuidanceConfig.margin must be a finite number >= 0, got {self.margin!r}")
 
 
@@ -189,16 +185,16 @@ class BaselineConfig:
             raise ValueError(f"BaselineConfig.optimise must be None or an OptimiserConfig, got {self.optimise!r}")
         if not isinstance(self.resample, bool):
             raise ValueError(f"BaselineConfig.resample must be a bool, got {self.resample!r}")
-        if not _is_int(self.n_samples) or self.n_samples < 1:
+        if not is_int(self.n_samples) or self.n_samples < 1:
             raise ValueError(f"BaselineConfig.n_samples must be an int >= 1, got {self.n_samples!r}")
-        if self.smoothing is not None and (not _is_int(self.smoothing) or self.smoothing < 1):
+        if self.smoothing is not None and (not is_int(self.smoothing) or self.smoothing < 1):
             raise ValueError(f"BaselineConfig.smoothing must be None or an int >= 1, got {self.smoothing!r}")
         tol = self.tracking_tolerance
-        if isinstance(tol, bool) or not isinstance(tol, int | float) or not (math.isfinite(tol) and tol > 0):
+        if not is_number(tol, strict=True):
             raise ValueError(f"BaselineConfig.tracking_tolerance must be finite and > 0, got {tol!r}")
-        if self.replan_every is not None and (not _is_int(self.replan_every) or self.replan_every < 1):
+        if self.replan_every is not None and (not is_int(self.replan_every) or self.replan_every < 1):
             raise ValueError(f"BaselineConfig.replan_every must be None or an int >= 1, got {self.replan_every!r}")
-        if not _is_int(self.seed):
+        if not is_int(self.seed):
             raise ValueError(f"BaselineConfig.seed must be an int, got {self.seed!r}")
 
     @classmethod
@@ -285,12 +281,8 @@ class BaselinePathAgent(PathDiffusionAgent):
         where configured; record it."""
         cfg, lim = self.baseline, self.limits
         assert self._scene is not None
-        q = np.asarray(obs["qpos"], dtype=np.float64).reshape(7)
         dt = float(self._u.config.dt)
-        self._k, self._since = 0, 0
-        if self._goal_q is None:
-            self._plan = self._hold(q)
-            self.records.append(PlanRecord(self._decision, reason, 0, -1, False, False, "hold", math.nan, 2))
+        if (q := self._start_plan(obs, reason)) is None:
             return
         tm: dict[str, float] = {}
         barriers = Barriers(self.model, ObstacleField(self._scene), lim)

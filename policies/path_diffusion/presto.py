@@ -63,6 +63,7 @@ from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.torch_barriers import TorchBarriers
 from cadp_gym.scene import Scene
 from policies.diffusion.losses import BarrierBank
+from policies.path_diffusion.checks import is_int, is_number
 
 __all__ = [
     "OptimiserConfig",
@@ -79,16 +80,6 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-
-
-def _finite(v: object, lo: float = 0.0, strict: bool = False) -> bool:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        return False
-    return v > lo if strict else v >= lo
-
-
-def _is_int(v: object) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -114,11 +105,11 @@ class PrestoWeights:
 
     def __post_init__(self) -> None:
         for name in ("denoise", "collision", "smoothness", "fk", "margin"):
-            if not _finite(getattr(self, name)):
+            if not is_number(getattr(self, name)):
                 raise ValueError(f"PrestoWeights.{name} must be a finite number >= 0, got {getattr(self, name)!r}")
-        if not _finite(self.min_alpha_bar) or self.min_alpha_bar > 1:
+        if not is_number(self.min_alpha_bar) or self.min_alpha_bar > 1:
             raise ValueError(f"PrestoWeights.min_alpha_bar must be in [0, 1], got {self.min_alpha_bar!r}")
-        if not _is_int(self.episodes_per_batch) or self.episodes_per_batch < 1:
+        if not is_int(self.episodes_per_batch) or self.episodes_per_batch < 1:
             raise ValueError(f"PrestoWeights.episodes_per_batch must be an int >= 1, got {self.episodes_per_batch!r}")
 
 
@@ -254,12 +245,12 @@ class OptimiserConfig:
     smoothness: float = 0.05
 
     def __post_init__(self) -> None:
-        if not _is_int(self.iterations) or self.iterations < 0:
+        if not is_int(self.iterations) or self.iterations < 0:
             raise ValueError(f"OptimiserConfig.iterations must be an int >= 0, got {self.iterations!r}")
-        if not _finite(self.step, strict=True):
+        if not is_number(self.step, strict=True):
             raise ValueError(f"OptimiserConfig.step must be a finite number > 0, got {self.step!r}")
         for name in ("margin", "smoothness"):
-            if not _finite(getattr(self, name)):
+            if not is_number(getattr(self, name)):
                 raise ValueError(f"OptimiserConfig.{name} must be a finite number >= 0, got {getattr(self, name)!r}")
         if 16.0 * self.step * self.smoothness >= 1.0:
             raise ValueError(
