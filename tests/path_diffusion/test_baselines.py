@@ -17,23 +17,15 @@ from numpy.typing import ArrayLike
 
 import cadp_gym  # noqa: F401  (registers the ids)
 from cadp_gym.safety.barriers import Barriers
-from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import encode_scene
 from cadp_gym.safety.limits import SafetyLimits
-from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.sequential import SequentialVerifier
-from cadp_gym.wrappers.safety import scene_from_observation
 from policies.base import Planner
-from policies.expert.planner import goal_configuration
-from policies.path_diffusion import PathDiffusionPolicy, StraightLinePaths, load_pretrained
+from policies.path_diffusion import PathDiffusionPolicy, StraightLinePaths
 from policies.path_diffusion.baselines import BaselineConfig, BaselinePathAgent, GuidanceConfig, PathGuidance
 from policies.path_diffusion.policy import SamplingGuidance
 
-
-@pytest.fixture(scope="module")
-def cadp() -> PathDiffusionPolicy:
-    torch.set_num_threads(1)
-    return load_pretrained("cadp")
+from .conftest import cluttered_goal_problems
 
 
 class _Spy:
@@ -161,35 +153,22 @@ class Problem:
 @pytest.fixture(scope="module")
 def problems(cadp: PathDiffusionPolicy) -> list[Problem]:
     """Cluttered seeds 0-5, the goal configuration by the agent's IK."""
-    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
-    u: Any = env.unwrapped
-    model = RobotModel.fr3(sphere_eps=float(u.config.sphere_eps))
-    out = []
-    for seed in range(6):
-        obs, _ = env.reset(seed=seed)
-        scene, lim = scene_from_observation(obs, u.table_height), u.safety_limits
-        q = np.asarray(obs["qpos"], dtype=np.float64)
-        qg = goal_configuration(scene, lim, q, obs["goal"], rng=0, model=model)
-        assert qg is not None
-        bar = Barriers(model, ObstacleField(scene), lim)
-        assert cadp.keys is not None
-        key_sdf = encode_scene(cadp.keys, bar, 0.0).sdf
-        out.append(
-            Problem(
-                q,
-                qg,
-                obs["goal"],
-                key_sdf,
-                obs["obstacles"],
-                obs["obstacle_mask"],
-                np.random.default_rng(seed).normal(size=(4, cadp.config.interior_dim)),
-                PathGuidance(scene, lim, GuidanceConfig(), model),
-                bar,
-                lim,
-            )
+    assert cadp.keys is not None
+    return [
+        Problem(
+            p.q,
+            p.qg,
+            p.obs["goal"],
+            encode_scene(cadp.keys, p.barriers, 0.0).sdf,
+            p.obs["obstacles"],
+            p.obs["obstacle_mask"],
+            np.random.default_rng(seed).normal(size=(4, cadp.config.interior_dim)),
+            PathGuidance(p.scene, p.limits, GuidanceConfig(), p.model),
+            p.barriers,
+            p.limits,
         )
-    env.close()
-    return out
+        for seed, p in enumerate(cluttered_goal_problems(range(6)))
+    ]
 
 
 def _point_barriers(paths: np.ndarray, bar: Barriers, lim: SafetyLimits) -> np.ndarray:

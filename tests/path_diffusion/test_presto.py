@@ -11,7 +11,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -24,11 +23,9 @@ from cadp_gym.safety.keyconfig import encode_scene
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.scene import Obstacle, Scene
-from cadp_gym.wrappers.safety import scene_from_observation
 from policies.diffusion.losses import BarrierBank
 from policies.expert.dataset import BUNDLED_ROOT
-from policies.expert.planner import goal_configuration
-from policies.path_diffusion import PathDiffusionPolicy, load_pretrained
+from policies.path_diffusion import PathDiffusionPolicy
 from policies.path_diffusion.baselines import BaselineConfig, GuidanceConfig
 from policies.path_diffusion.presto import (
     OptimiserConfig,
@@ -44,6 +41,8 @@ from policies.path_diffusion.presto import (
 )
 from policies.path_diffusion.representation import smooth_paths, straight_line
 from policies.path_diffusion.train import main as train_main
+
+from .conftest import cluttered_goal_problems
 
 Q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
 
@@ -206,30 +205,18 @@ def _least_clearance(paths: np.ndarray, bar: Barriers, lim: SafetyLimits) -> np.
     return sdf.min(axis=1) - lim.delta_safe
 
 
-@pytest.fixture(scope="module")
-def cadp() -> PathDiffusionPolicy:
-    return load_pretrained("cadp")
-
-
 def test_optimiser_never_lowers_the_clearance_on_average_over_seeds(cadp: PathDiffusionPolicy) -> None:
     """Cluttered seeds 0-5: the kept CADP policy's four smoothed samples and the straight line to
     the goal configuration. The smallest clearance ``SDF - delta_safe`` (the numpy barriers) of each
     path's interior rises on average, and the cost of each path does not rise."""
-    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
-    u: Any = env.unwrapped
-    model = RobotModel.fr3(sphere_eps=float(u.config.sphere_eps))
     gains = []
-    for seed in range(6):
-        obs, _ = env.reset(seed=seed)
-        scene, lim = scene_from_observation(obs, u.table_height), u.safety_limits
-        q = np.asarray(obs["qpos"], dtype=np.float64)
-        qg = goal_configuration(scene, lim, q, obs["goal"], rng=0, model=model)
-        assert qg is not None and cadp.keys is not None
-        bar = Barriers(model, ObstacleField(scene), lim)
+    for seed, p in enumerate(cluttered_goal_problems(range(6))):
+        obs, lim, q, qg, bar = p.obs, p.limits, p.q, p.qg, p.barriers
+        assert cadp.keys is not None
         paths = cadp.sample_paths(q, qg, obs["goal"], 4, encode_scene(cadp.keys, bar, 0.0).sdf, obs["obstacles"],
                                   obs["obstacle_mask"], generator=torch.Generator().manual_seed(seed))  # fmt: skip
         paths = np.concatenate([smooth_paths(paths, 10), straight_line(q, qg, 50)[None]])  # (5, M, 7)
-        opt = PrestoOptimiser(scene, lim, model=model)
+        opt = PrestoOptimiser(p.scene, lim, model=p.model)
         out = opt.optimise(paths)
         np.testing.assert_array_equal(out[:, [0, -1]], paths[:, [0, -1]])
         assert np.all((out >= lim.q_min + lim.joint_margin) & (out <= lim.q_max - lim.joint_margin))
@@ -237,7 +224,6 @@ def test_optimiser_never_lowers_the_clearance_on_average_over_seeds(cadp: PathDi
         assert bool((opt.cost(torch.as_tensor(out)) <= opt.cost(torch.as_tensor(start)) + 1e-12).all())
 
         gains.append(_least_clearance(out, bar, lim) - _least_clearance(paths, bar, lim))
-    env.close()
     g = np.concatenate(gains)
     assert g.mean() > 0.01  # m: measurably higher on average
     assert g.min() > -0.01  # and no path much lower
