@@ -409,13 +409,12 @@ class PathDiffusionAgent:
                        float(margin[chosen]), len(plan), tm, int(moved.sum()), bool(moved[chosen]), n)
         )  # fmt: skip
 
-    def _goal_blocked(self) -> bool:
+    def _goal_blocked(self, barriers: Barriers) -> bool:
         """Whether the kept goal configuration is no longer clear of the observed scene (an
-        obstacle has appeared on it or moved into it)."""
-        assert self._scene is not None and self._goal_q is not None
+        obstacle has appeared on it or moved into it); ``barriers``: the scene's."""
+        assert self._goal_q is not None
         lim = self.limits
         clearance = lim.delta_safe if self.config.clearance is None else self.config.clearance
-        barriers = Barriers(self.model, ObstacleField(self._scene), lim)
         return bool(barriers.sdf(self._goal_q[None], 0.0)[0][0] < clearance)
 
     def _replan_reason(self, obs: Observation) -> str | None:
@@ -429,7 +428,8 @@ class PathDiffusionAgent:
         if changed:
             self._set_scene(obs)
             assert self._scene is not None
-            if self._goal_q is not None and self._goal_blocked():
+            v = BatchVerifier(self._scene, limits=self.limits, model=self.model, t0=0.0)
+            if self._goal_q is not None and self._goal_blocked(v.barriers):
                 q = np.asarray(obs["qpos"], dtype=np.float64).reshape(7)
                 new = goal_configuration(self._scene, self.limits, q, obs["goal"], rng=cfg.seed, model=self.model)
                 if new is not None:
@@ -437,7 +437,6 @@ class PathDiffusionAgent:
                     return "goal"
             rest = self._plan[min(self._k, len(self._plan) - 1) :]
             if len(rest) > 1:
-                v = BatchVerifier(self._scene, limits=self.limits, model=self.model, t0=0.0)
                 if not bool(v.verify(rest, float(self._u.config.dt)).safe[0]):
                     return "scene"
         if cfg.replan_every is not None and self._since >= cfg.replan_every:

@@ -414,7 +414,8 @@ def test_an_obstacle_on_the_goal_configuration_makes_the_agent_solve_the_goal_ag
     new = agent.goal_configuration
     assert new is not None and not np.allclose(new, qg)
     np.testing.assert_allclose(agent.model.tcp(agent.model.frames(new[None]))[0], obs["goal"], atol=0.01)
-    assert not agent._goal_blocked()
+    assert agent._scene is not None
+    assert not agent._goal_blocked(Barriers(agent.model, ObstacleField(agent._scene), agent.limits))
     env.close()
 
 
