@@ -4,7 +4,7 @@ Optionally rolls the episode out for ``--steps`` decisions with a random or zero
 ``--depth`` writes the depth image instead of the colour one: near bright, far dark, normalised
 over the depth range of what the camera sees (the background, at the far clipping plane, black).
 The picture is labelled with the scenario id and the seed (``--no-label``: not). The goal is the
-magenta sphere.
+magenta sphere. A whole episode of any shipped agent as a GIF: ``python -m benchmarks.video``.
 """
 
 from __future__ import annotations
