@@ -54,7 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from cadp_gym.safety.field import ObstacleField
     from cadp_gym.safety.keyconfig import encode_scene
     from cadp_gym.safety.model import RobotModel
-    from cadp_gym.wrappers.safety import scene_from_observation
+    from cadp_gym.scene.observation import scene_from_observation
     from policies.expert.planner import PlannerConfig, goal_configuration, retime_path
     from policies.path_diffusion.agent import AgentConfig, densify_paths
     from policies.path_diffusion.presto import OptimiserConfig, PrestoOptimiser

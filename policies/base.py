@@ -17,7 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from cadp_gym.robot import fr3
+from cadp_gym.envs.actions import encode_chunk, encode_joint_delta
 
 __all__ = ["Policy", "Planner", "chunk_action", "plan_action"]
 
@@ -41,11 +41,9 @@ class Planner(Policy, Protocol):
 
 
 def chunk_action(q: NDArray[np.float64]) -> NDArray[np.float32]:
-    """Joint positions ``(..., 7)`` -> the ``"chunk"`` action
-    :math:`a = 2 (q - q_{min}) / (q_{max} - q_{min}) - 1`, clipped to ``[-1, 1]`` (the inverse of
-    the env's decoding)."""
-    a = 2.0 * (q - fr3.Q_MIN) / (fr3.Q_MAX - fr3.Q_MIN) - 1.0
-    return np.clip(a, -1.0, 1.0).astype(np.float32)
+    """Joint positions ``(..., 7)`` -> the ``"chunk"`` action (the env's codec,
+    :func:`cadp_gym.envs.actions.encode_chunk`)."""
+    return encode_chunk(q)
 
 
 def plan_action(plan: NDArray[np.float64], k: int, config: Any) -> NDArray[np.float32]:
@@ -58,7 +56,7 @@ def plan_action(plan: NDArray[np.float64], k: int, config: Any) -> NDArray[np.fl
     second shapes its velocity)."""
     if config.action_mode == "joint_delta":
         nxt, cur = plan[min(k + 1, len(plan) - 1)], plan[min(k, len(plan) - 1)]
-        return np.clip((nxt - cur) / (config.max_joint_speed * config.dt), -1.0, 1.0).astype(np.float32)
+        return encode_joint_delta(nxt, cur, config)
     rest = plan[k + 1 : k + 1 + config.chunk_size]
     if len(rest) == 0:
         rest = plan[-1:]

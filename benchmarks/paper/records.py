@@ -164,8 +164,8 @@ def run_episode(
     sample = [float(p.timings_ms.get("sample", 0.0)) for p in plans]
     verify = [sum(float(p.timings_ms.get(k, 0.0)) for k in _VERIFY_KEYS) for p in plans]
     plan_total = [float(sum(p.timings_ms.values())) for p in plans]
-    u: Any = env.unwrapped
-    qp = getattr(u.controller, "inner", u.controller)
+    ctrl = env.get_wrapper_attr("controller")  # a CADPSafetyWrapper's own, else the one installed in the env
+    qp = getattr(ctrl, "inner", ctrl)
     ticks = infeasible = None
     if qp is not None and hasattr(qp, "infeasible"):  # a CLF-CBF-QP controlled the arm (it counts per episode)
         ticks, infeasible = int(qp.ticks), int(qp.infeasible)

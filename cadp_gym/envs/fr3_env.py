@@ -25,6 +25,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from cadp_gym.envs.actions import decode_action
 from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.envs.layout import (
     Layout,
@@ -47,14 +48,12 @@ from cadp_gym.robot.mjcf import MECHANICAL_STOP_MARGIN
 from cadp_gym.safety.barriers import joint_barrier, torque_barrier, velocity_barrier
 from cadp_gym.safety.control import Controller
 from cadp_gym.safety.limits import SafetyLimits
-from cadp_gym.scene import PackedScene, Scene
+from cadp_gym.scene import OBSTACLE_TYPES, PackedScene, Scene
+from cadp_gym.scene.observation import OBSTACLE_FEATURES, obstacle_rows
 
 __all__ = ["COST_KEYS", "FR3Env", "OBSTACLE_FEATURES", "OBSTACLE_TYPES"]
 
 FloatArray = NDArray[np.float64]
-OBSTACLE_TYPES = ("box", "sphere", "cylinder", "capsule")
-# Per obstacle row: one-hot type (4), position (3), quaternion wxyz (4), size (3), velocity (3).
-OBSTACLE_FEATURES = 17
 # The per-step cost terms of info (each 0 or 1; info["cost"] is their sum).
 COST_KEYS: tuple[str, ...] = ("cost_collision", "cost_joint_limit", "cost_velocity", "cost_torque")
 _RESET_KEYS = {"scene", "qpos", "goal"}
@@ -188,6 +187,14 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         return self.layout.scene
 
     @property
+    def safety_limits(self) -> SafetyLimits:
+        """The limits the env judges its constraints by (Table I of the paper, the episode's speed
+        zones), set at reset."""
+        if self.layout is None:
+            raise RuntimeError("call reset() first")
+        return self._safety_limits
+
+    @property
     def table_height(self) -> float | None:
         """The table top's height (m), part of the env's fixed geometry (the observation shows the
         obstacles, not the table); ``None`` without a table. What a policy that builds its scene
@@ -234,7 +241,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             raise StartInCollisionError(f"start configuration {layout.q_start.tolist()} is in contact with the scene")
         self.layout = layout
         c = self.config
-        self.safety_limits = SafetyLimits(
+        self._safety_limits = SafetyLimits(
             delta_safe=c.delta_safe, v_max=c.v_max, a_max=c.a_max, speed_zones=layout.speed_zones
         )
         self._q_target = layout.q_start.copy()
@@ -355,17 +362,11 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             q_over, v_over = self._override
             self._override = None
             return q0, np.clip(q_over, _Q_LO, _Q_HI), self._v_target, v_over
-        if c.action_mode == "joint_delta":
-            q1 = q0 + a * self._step_max
-            v1 = None
-        else:
-            wp = fr3.Q_MIN + (a + 1.0) * 0.5 * (fr3.Q_MAX - fr3.Q_MIN)  # (H, 7)
-            q1 = wp[0]
-            v1 = (wp[1] - q0) / (2 * c.dt) if len(wp) > 1 else np.zeros(7)
+        q1, v1 = decode_action(a, q0, c)  # (the codec: cadp_gym.envs.actions)
         # Keep the target near the arm (no wind-up against an obstacle) and inside the stops.
         q1 = np.clip(q1, q - 2 * self._step_max, q + 2 * self._step_max)
         q1 = np.clip(q1, _Q_LO, _Q_HI)
-        if v1 is None:
+        if c.action_mode == "joint_delta":  # a constant velocity through the clipped step
             v1 = (q1 - q0) / c.dt
             v0 = v1
         else:
@@ -510,17 +511,8 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
     def _obs(self) -> dict[str, NDArray[Any]]:
         d = self.data
         n = self.config.max_obstacles
-        rows = np.zeros((n, OBSTACLE_FEATURES))
-        mask = self.world.present(d.time)
         assert self.layout is not None
-        for k, ob in enumerate(self.layout.scene.obstacles):
-            if not mask[k]:
-                continue
-            rows[k, OBSTACLE_TYPES.index(ob.type)] = 1.0
-            rows[k, 4:7] = ob.position_at(d.time)
-            rows[k, 7:11] = ob.quat
-            rows[k, 11:14] = ob.size
-            rows[k, 14:17] = ob.velocity
+        rows, mask = obstacle_rows(self.layout.scene, d.time, self.world.present(d.time), n)  # the codec
         noise = self.config.fault_sensor_noise
         return {
             "qpos": np.array(d.qpos[:7]) + (self.np_random.normal(0.0, noise, 7) if noise else 0.0),
@@ -528,7 +520,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             "ee_pos": self._ee(),
             "goal": np.array(self.layout.goal, dtype=np.float64),
             "obstacles": rows,
-            "obstacle_mask": mask.astype(np.int8),
+            "obstacle_mask": mask,
         }
 
     def distances(self) -> tuple[float, float]:

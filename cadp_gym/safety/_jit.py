@@ -11,8 +11,9 @@ make.
 
 The other kernels follow the same pattern, each tested against the numpy code it stands for: the
 barrier pass, the DH chain and the inverse dynamics, the projection's near pairs with their
-gradients (:func:`near_pairs`) and its QP matrices (:func:`projection_rows`), the SMC tick, the
-Hermite samples and the wrapper's segment shaping and stops.
+gradients (:func:`near_pairs`) and its QP matrices (:func:`projection_rows`), the SMC tick and the
+Hermite samples. (The segment shaping and stops live with their numpy twins in
+:mod:`cadp_gym.safety.segments`.)
 """
 
 from __future__ import annotations
@@ -33,9 +34,7 @@ __all__ = [
     "projection_rows",
     "report_reductions",
     "rnea_batch",
-    "shape_segments",
     "smc_tick",
-    "stop_segments",
     "zone_speed_limit",
 ]
 
@@ -877,80 +876,6 @@ def hermite_batch(
                         h00[i] * q[b, k, j] + c10[i] * v[b, k, j] + h01[i] * q[b, k + 1, j] + c11[i] * v[b, k + 1, j]
                     )
     return out
-
-
-@numba.njit(cache=True)
-def shape_segments(
-    q0: FloatArray,  # (B, 7)
-    v0: FloatArray,  # (B, 7)
-    q1: FloatArray,  # (B, 7) the targets
-    v_lim: FloatArray,  # (B,) the speed limit (norm) of each segment
-    qd_max: FloatArray,  # (7,)
-    a_max: float,
-    dt: float,
-) -> tuple[FloatArray, FloatArray]:
-    """The segment ends of :meth:`cadp_gym.wrappers.CADPSafetyWrapper._shape_batch` once the
-    speed limits are known, in numpy's order of operations there (the same bits): ``(q1', v1)``."""
-    B = q0.shape[0]
-    q_out, v_out = np.empty((B, 7)), np.empty((B, 7))
-    keep = 1.0 - 1e-6
-    a_keep = a_max * keep * dt
-    vd, dv = np.empty(7), np.empty(7)
-    for b in range(B):
-        sq, kj = 0.0, -np.inf
-        for j in range(7):
-            vd[j] = (q1[b, j] - q0[b, j]) / dt
-            sq += vd[j] * vd[j]  # numpy's norm of a row of 7: the same sequential sum
-            kj = max(kj, abs(vd[j]) / (qd_max[j] * keep))
-        k = max(max(math.sqrt(sq) / (v_lim[b] * keep), kj), 1.0)
-        ka = -np.inf
-        for j in range(7):
-            dv[j] = vd[j] / k - v0[b, j]
-            ka = max(ka, abs(dv[j]) / a_keep)
-        ka = max(ka, 1.0)
-        for j in range(7):
-            v1 = v0[b, j] + dv[j] / ka
-            v_out[b, j] = v1
-            q_out[b, j] = q0[b, j] + 0.5 * (v0[b, j] + v1) * dt
-    return q_out, v_out
-
-
-@numba.njit(cache=True)
-def stop_segments(
-    q: FloatArray,  # (B, 7)
-    v: FloatArray,  # (B, 7)
-    a_max: float,
-    dt: float,
-    q_min: FloatArray,
-    q_max: FloatArray,
-) -> tuple[FloatArray, NDArray[np.int64]]:
-    """:meth:`cadp_gym.wrappers.CADPSafetyWrapper._stop_batch` in numpy's order of operations
-    there (the same bits): waypoints ``(B, K, 2, 7)`` and counts ``(B,)``."""
-    B = q.shape[0]
-    t_stop = np.empty(B)
-    n = np.empty(B, dtype=np.int64)
-    K = 0
-    for b in range(B):
-        m = 0.0
-        for j in range(7):
-            m = max(m, abs(v[b, j]))
-        t_stop[b] = m / a_max
-        n[b] = max(1, math.ceil(t_stop[b] / dt)) + 1
-        K = max(K, n[b])
-    out = np.empty((B, K, 2, 7))
-    for b in range(B):
-        moving = t_stop[b] > 0
-        ts = t_stop[b] if moving else 1.0
-        cap = t_stop[b] if moving else 0.0
-        for k in range(K):
-            t = dt * (k + 1)
-            tc = min(t, cap)
-            s = tc - tc * tc / (2 * ts)
-            f = min(max(1.0 - t / ts, 0.0), 1.0)
-            for j in range(7):
-                out[b, k, 0, j] = min(max(q[b, j] + v[b, j] * s, q_min[j]), q_max[j])
-                out[b, k, 1, j] = v[b, j] * f if moving else 0.0
-    return out, n
 
 
 @numba.njit(cache=True)

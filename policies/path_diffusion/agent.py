@@ -1,7 +1,7 @@
 r"""The CADP agent of a path diffusion policy: goal IK once, N candidates, Algorithm 1's choice.
 
 At reset the agent builds the scene from the observation
-(:func:`cadp_gym.wrappers.scene_from_observation`: the obstacle rows and their mask, nothing of the
+(:func:`cadp_gym.scene.observation.scene_from_observation`: the obstacle rows and their mask, nothing of the
 env's internals but its table height and its limits) and solves inverse kinematics for the goal
 once (:func:`policies.expert.planner.goal_configuration`, the rule that labelled the training
 data's goal configurations), with the plans' joint margin (``joint_margin``, 0.03 rad: the
@@ -62,7 +62,7 @@ from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
-from cadp_gym.wrappers.safety import scene_from_observation
+from cadp_gym.scene.observation import scene_from_observation
 from policies.base import Observation, plan_action
 from policies.expert.planner import PlannerConfig, goal_configuration, retime_path
 from policies.path_diffusion.checks import is_int, is_number

@@ -18,7 +18,7 @@ from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.scene import Scene
-from cadp_gym.wrappers.safety import scene_from_observation
+from cadp_gym.scene.observation import scene_from_observation
 from policies.expert.planner import goal_configuration
 from policies.path_diffusion import PathDiffusionPolicy, load_pretrained
 

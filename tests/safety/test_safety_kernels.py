@@ -9,8 +9,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cadp_gym.safety._jit import position_estimate, shape_segments, stop_segments
+from cadp_gym.safety._jit import position_estimate
 from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.segments import shape_segments, stop_segments
 
 LIM = SafetyLimits()
 

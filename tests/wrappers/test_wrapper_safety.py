@@ -179,7 +179,9 @@ def test_a_moving_scene_is_kept_while_it_moves_as_observed_and_checks_as_if_rebu
     np.testing.assert_allclose(kept.barriers["collision"], rebuilt.barriers["collision"], atol=1e-12)
     rows = np.array(obs["obstacles"])
     rows[np.flatnonzero(obs["obstacle_mask"])[0], 14:17] += 0.1  # an obstacle turns
-    assert not env._moved_as_predicted(rows, np.asarray(obs["obstacle_mask"]), env.unwrapped.time)
+    turned = scene_from_observation({"obstacles": rows, "obstacle_mask": obs["obstacle_mask"]}, v.scene.table_height)
+    assert env.shield is not None and env.shield.observe(turned, env.unwrapped.time)  # rebuilt
+    assert env.verifier is not None and env.verifier.t0 == 0.0 and env.verifier.barriers is not built.barriers
 
 
 @pytest.mark.parametrize("controller", ["clf_cbf_qp", "nominal"])
@@ -321,7 +323,7 @@ def test_a_failing_verification_is_a_stop_not_a_crash(monkeypatch) -> None:
     def broken(*args, **kwargs):
         raise RuntimeError("solver exploded")
 
-    monkeypatch.setattr(env, "_decide", broken)
+    monkeypatch.setattr(env.shield, "_plan_for", broken)
     with pytest.warns(RuntimeWarning, match="solver exploded"):
         _, _, _, _, info = env.step(np.full(7, 0.5, np.float32))
     assert "verification error" in info["cadp"]["fallback"] and info["cost"] == 0.0
@@ -502,8 +504,13 @@ def test_batched_plan_verification_equals_one_plan_at_a_time() -> None:
     """The wrapper verifies candidates of different lengths in one padded batch (and builds its
     stops as arrays): each plan's verdict, first violation and smallest barrier are the ones it
     gets alone, and a batched stop is the single-state stop."""
+    from cadp_gym.safety import segments
+
     env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"))
     obs, _ = env.reset(seed=4)
+    shield = env.shield
+    assert shield is not None
+    dt = shield.config.dt
     q0 = np.asarray(obs["qpos"], dtype=np.float64)
     rng = np.random.default_rng(2)
     plans = []
@@ -511,13 +518,14 @@ def test_batched_plan_verification_equals_one_plan_at_a_time() -> None:
         d = rng.normal(0.0, 1.0, 7)
         q, v, heads = q0, np.zeros(7), []
         for _ in range(cruise):
-            q, v = env._shape(q, v, q + d * env._dt)
+            qs, vs = segments.shape(q[None], v[None], (q + d * dt)[None], shield.limits, dt)
+            q, v = qs[0], vs[0]
             heads.append(np.stack([q, v]))
-        plans.append(np.concatenate([np.stack(heads), env._stop(q, v)]))
+        plans.append(np.concatenate([np.stack(heads), shield.stop(q, v)]))
     assert len({len(p) for p in plans}) > 1
-    batch = env._verify_batch(q0, np.zeros(7), plans)
+    batch = shield.verify_plans(q0, np.zeros(7), plans)
     for i, p in enumerate(plans):
-        alone = env._verify_batch(q0, np.zeros(7), [p])
+        alone = shield.verify_plans(q0, np.zeros(7), [p])
         assert batch.safe[i] == alone.safe[0]
         n = alone.barriers["collision"].shape[1]
         for name in ("collision", "joint", "velocity", "torque"):
@@ -525,9 +533,9 @@ def test_batched_plan_verification_equals_one_plan_at_a_time() -> None:
     qs = rng.normal(0.0, 0.5, (4, 7)) + q0
     vs = rng.normal(0.0, 0.4, (4, 7))
     vs[1] = 0.0  # at rest: a stop of one waypoint at rest
-    stops, n = env._stop_batch(qs, vs)
+    stops, n = segments.stop(qs, vs, shield.limits, dt)
     for i in range(4):
-        one = env._stop(qs[i], vs[i])
+        one = shield.stop(qs[i], vs[i])
         np.testing.assert_array_equal(stops[i, : n[i]], one)
         assert np.all(one[-1, 1] == 0.0)
     env.close()

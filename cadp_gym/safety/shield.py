@@ -1,0 +1,535 @@
+r"""The shield: every executed segment is the head of a verified plan that ends at rest.
+
+Arrays in, arrays out (no MuJoCo, no gymnasium): the shield is told the observed scene
+(:meth:`Shield.observe`) and, once a decision, the reference state and the target an agent asks
+for (:meth:`Shield.decide`); it answers with the plan to execute (:class:`Decision`).
+
+The invariant. After every decision the shield holds a *committed plan*: waypoints
+:math:`(q_k, \dot q_k)` a decision period apart, starting at the reference state and ending at
+rest, every dense sample of which (the cubic segments the env will execute, ``substeps`` per
+period) passed the verifier with the shield's limits. Each decision:
+
+1. the target becomes *candidates* (:meth:`Shield.candidates`): one shaped segment towards it,
+   followed by a stop at ``a_max`` (:mod:`cadp_gym.safety.segments`), and the same direction
+   at half and a quarter of the step;
+2. the first candidate is verified (Algorithm 1, stages 1-2) against the observed obstacles,
+   moving ones at their predicted positions, then the slower ones; :meth:`Shield.choose` picks
+   the first safe one. If none is, the first one's target is projected (stages 3-4) and the
+   candidate rebuilt and verified again;
+3. a verified candidate becomes the committed plan; otherwise the shield keeps the previous
+   committed plan, whose next segment is the start of its verified stop, after re-verifying its
+   rest against the current scene (if an obstacle has moved into it, the shield dodges
+   (:mod:`cadp_gym.safety.dodge`), projects its waypoints, or brakes along its current path, each
+   verified; if none verifies, it takes the plan whose first predicted contact comes latest:
+   ``Decision.fallback`` says so).
+
+By induction from the rest state at reset, the executed reference is always the head of a
+verified plan that ends at rest. The guarantee is as strong as the verifier's model: the sphere
+cover (sound while clear), the dense sampling of the segments (``substeps``), and obstacles that
+move as observed. A non-finite target or a failing solver never reaches the robot: the
+committed plan continues, with a ``RuntimeWarning`` and the reason in ``Decision.fallback``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cadp_gym.safety import segments
+from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers
+from cadp_gym.safety.dodge import dodge
+from cadp_gym.safety.field import ObstacleField
+from cadp_gym.safety.keyconfig import encode_scene
+from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.projection import ProjectionSettings
+from cadp_gym.safety.verify import BatchVerifier, VerificationReport, Verifier
+from cadp_gym.scene import Scene
+
+__all__ = ["PROJECTION", "Decision", "Shield", "ShieldConfig"]
+
+FloatArray = NDArray[np.float64]
+# An unverified evasion only when the brake's predicted contact is this near (s): the predictions
+# are renewed every decision, and an unverified motion taken early can lead into a corner.
+EVADE_WITHIN = 0.5
+# The projection QPs of a shield's verifier (pass them to it): velocity and acceleration rows
+# (dynamics=True) keep the timing that moving obstacles were checked at; a looser OSQP tolerance,
+# a stiffer initial rho and fewer scaling iterations, without polishing, since every projected
+# plan is verified densely before it is used (what this saves and costs: docs/performance.md).
+# The slack QPs go to PIQP's interior point (see ProjectionSettings.slack_solver).
+PROJECTION = ProjectionSettings(
+    dynamics=True, osqp_eps=1e-4, osqp_rho=1.0, osqp_scaling=3, osqp_polishing=False, slack_solver="piqp"
+)
+_SLOWER = (0.5, 0.25)  # the slower candidates: fractions of the shaped step
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """The shield's resolution.
+
+    Attributes:
+        dt: the decision period (s), the env's.
+        substeps: dense samples of each segment the verifier checks.
+        horizon: s; with moving obstacles a plan is verified with its final rest held at least
+            this long (obstacles coming at the stopped robot are seen early enough to dodge).
+        project: whether unsafe targets are projected (Algorithm 1's stages 3-4) before the
+            committed plan is kept instead.
+    """
+
+    dt: float
+    substeps: int = 5
+    horizon: float = 1.5
+    project: bool = True
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"ShieldConfig.dt must be a finite period > 0 (s), got {self.dt!r}")
+        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ValueError(f"ShieldConfig.substeps must be an int >= 1, got {self.substeps!r}")
+        if not self.horizon >= 0:
+            raise ValueError(f"ShieldConfig.horizon must be >= 0 (s), got {self.horizon!r}")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the shield decided for one target.
+
+    Attributes:
+        plan: ``(K, 2, 7)`` the plan to execute: ``plan[0]`` the end ``(q1, v1)`` of the next
+            segment, the rest committed (it ends at rest).
+        intervened: the target was not executed as asked (slowed, projected, or replaced by the
+            committed plan).
+        fallback: None, or why the committed plan (or a stop) runs instead of the target.
+        solver_status: ``"not needed"``, ``"slowed"`` or the projection solver's status.
+        min_barrier: the smallest barrier value of the plan (as verified).
+        elapsed_ms: wall time of the decision.
+    """
+
+    plan: FloatArray
+    intervened: bool
+    fallback: str | None
+    solver_status: str
+    min_barrier: float
+    elapsed_ms: float
+
+    @property
+    def segment(self) -> tuple[FloatArray, FloatArray]:
+        """The next segment's end ``(q1, v1)``, ``(7,)`` each."""
+        return self.plan[0, 0], self.plan[0, 1]
+
+
+@dataclass(frozen=True)
+class _Observed:
+    """A scene as arrays, for exact comparison: names, types, positions ``(n, 3)``, the rest
+    (quaternion, size, velocity) ``(n, 10)``."""
+
+    names: tuple[str, ...]
+    types: tuple[str, ...]
+    pos: FloatArray
+    rest: FloatArray
+    vel: FloatArray
+
+    @classmethod
+    def of(cls, scene: Scene) -> _Observed:
+        obs = scene.obstacles
+        rest = np.array([[*o.quat, *o.size, *o.velocity] for o in obs], dtype=np.float64).reshape(-1, 10)
+        return cls(
+            tuple(o.name for o in obs),
+            tuple(o.type for o in obs),
+            np.array([o.pos for o in obs], dtype=np.float64).reshape(-1, 3),
+            rest,
+            rest[:, 7:10],
+        )
+
+    def same(self, other: _Observed) -> bool:
+        return (
+            self.names == other.names
+            and self.types == other.types
+            and self.pos.tobytes() == other.pos.tobytes()
+            and self.rest.tobytes() == other.rest.tobytes()
+        )
+
+
+class Shield:
+    """The committed-plan shield over a verifier (module docstring).
+
+    Args:
+        verifier: verifies the dense plans; its scene is the one observed at env time ``t``
+            (``t0 = 0``), and the shield updates it (:meth:`observe`).
+        limits: the limits the plans are shaped and stopped within (the verifier's).
+        config: the decision period and resolution.
+        t: the env time at which the verifier's scene was observed.
+    """
+
+    def __init__(self, verifier: Verifier, limits: SafetyLimits, config: ShieldConfig, t: float = 0.0) -> None:
+        if not isinstance(verifier, Verifier):
+            raise TypeError(f"verifier must be a cadp_gym.safety.verify.Verifier, got {type(verifier).__name__}")
+        if not isinstance(limits, SafetyLimits):
+            raise TypeError(f"limits must be SafetyLimits, got {type(limits).__name__}")
+        if not isinstance(config, ShieldConfig):
+            raise TypeError(f"config must be a ShieldConfig, got {type(config).__name__}")
+        self.verifier = verifier
+        self.limits = limits
+        self.config = config
+        self._dt, self._n = float(config.dt), int(config.substeps)
+        self._plan = np.zeros((0, 2, 7))  # committed waypoints after the reference state: (q, qd)
+        self._field: Barriers | None = None  # the sequential verifier's scene as a sphere-cover field
+        self._observed = _Observed.of(verifier.scene)  # the last observed scene
+        self._base = self._observed  # the scene the verifier holds, observed at _scene_time
+        self._scene_time = float(t)
+        self._keys: FloatArray | None = None
+        self._n_critical = 4
+        self._critical: NDArray[np.intp] | None = None
+        self._critical_sdf = float("nan")
+
+    # ------------------------------------------------------------------ the scene
+    @property
+    def scene_time(self) -> float:
+        """The env time (s) at which the verifier's scene was observed (its ``t = 0``)."""
+        return self._scene_time
+
+    @property
+    def barriers(self) -> Barriers:
+        """The sphere-cover barriers of the verifier's scene: the batch verifier's own, or a field
+        made (once per scene) beside a sequential one, for the controllers and the key encoding."""
+        v = self.verifier
+        if isinstance(v, BatchVerifier):
+            return v.barriers
+        if self._field is None or self._field.field.scene is not v.scene:
+            self._field = Barriers(v.model, ObstacleField(v.scene), v.limits)
+        return self._field
+
+    @property
+    def committed(self) -> FloatArray:
+        """The committed plan after the reference state, ``(K, 2, 7)`` (a copy; empty at rest)."""
+        return self._plan.copy()
+
+    def commit(self, plan: FloatArray) -> None:
+        """Make ``plan`` ``(K, 2, 7)`` (after the reference state, ending at rest) the committed
+        plan: a state restored from elsewhere. :meth:`decide` commits its own plans."""
+        p = np.array(plan, dtype=np.float64).reshape(-1, 2, 7)
+        if not np.all(np.isfinite(p)) or (len(p) and np.any(p[-1, 1] != 0.0)):
+            raise ValueError("a committed plan must be finite (K, 2, 7) and end at rest")
+        self._plan = p
+
+    def observe(self, scene: Scene, t: float) -> bool:
+        r"""The scene observed at env time ``t`` (its ``t = 0``: obstacles posed then, moving at
+        their observed velocities).
+
+        A scene equal to the last observed one changes nothing. One whose obstacles are those of
+        the verifier's scene, each where its constant velocity has taken it,
+        :math:`p = p_s + v (t - t_s)` within ``1e-9`` m, with the same type, pose, size and
+        velocity otherwise, keeps the verifier's scene, evaluated from ``t0 = t - t_s`` (a moving
+        scene is not rebuilt at every decision); any other (a new, gone or turned obstacle)
+        replaces it.
+
+        Returns:
+            Whether the key-configuration encoding was renewed (hand
+            :attr:`critical_key_configurations` on).
+        """
+        now = _Observed.of(scene)
+        if now.same(self._observed):
+            return False
+        if self._moved_as_predicted(now, t):
+            self.verifier.t0 = t - self._scene_time
+            self._observed = now
+            if self._keys is None:
+                return False
+            self._encode_keys()
+            return True
+        self.verifier.update_scene(scene, t0=0.0)
+        self._observed = self._base = now
+        self._scene_time = float(t)
+        self._encode_keys()
+        return True
+
+    def _moved_as_predicted(self, now: _Observed, t: float) -> bool:
+        base = self._base
+        if now.names != base.names or now.types != base.types or not np.array_equal(now.rest, base.rest):
+            return False
+        predicted = base.pos + base.vel * (t - self._scene_time)
+        return bool(np.all(np.abs(now.pos - predicted) <= 1e-9))
+
+    # ------------------------------------------------------------------ key configurations
+    def set_key_configurations(self, keys: ArrayLike | None, n_critical: int = 4) -> None:
+        r"""Key configurations :math:`\bar q^k` ``(K, 7)`` (None: none). The scene is encoded at
+        them now and whenever it changes (:func:`~cadp_gym.safety.keyconfig.encode_scene`), and
+        the ``n_critical`` closest are :attr:`critical_key_configurations`. The decisions do not
+        depend on them: every plan is checked against the whole scene.
+
+        Raises:
+            ValueError: keys not finite ``(K, 7)`` with ``K >= 1``, or ``n_critical < 1``.
+        """
+        self._keys = self.check_keys(keys, n_critical)
+        self._n_critical = n_critical
+        self._encode_keys()
+
+    @staticmethod
+    def check_keys(keys: ArrayLike | None, n_critical: int) -> FloatArray | None:
+        """Validated key configurations: a copy ``(K, 7)``, or None.
+
+        Raises:
+            ValueError: keys not finite ``(K, 7)`` with ``K >= 1``, or ``n_critical`` not an int >= 1.
+        """
+        if isinstance(n_critical, bool) or not isinstance(n_critical, int) or n_critical < 1:
+            raise ValueError(f"n_critical must be an int >= 1, got {n_critical!r}")
+        if keys is None:
+            return None
+        q = np.asarray(keys, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != 7 or len(q) == 0 or not np.all(np.isfinite(q)):
+            raise ValueError(f"key configurations must be finite (K, 7) with K >= 1, got shape {q.shape}")
+        return np.array(q, dtype=np.float64)
+
+    @property
+    def critical_keys(self) -> NDArray[np.intp] | None:
+        """Indices of the critical key configurations, closest first (None without keys)."""
+        return None if self._critical is None else self._critical.copy()
+
+    @property
+    def critical_key_sdf(self) -> float:
+        """The smallest signed distance (m) of a key configuration in the scene (NaN without keys)."""
+        return self._critical_sdf
+
+    @property
+    def critical_key_configurations(self) -> FloatArray | None:
+        """The critical key configurations ``(n, 7)``, closest first (None without keys)."""
+        if self._keys is None or self._critical is None:
+            return None
+        return self._keys[self._critical].copy()
+
+    def _encode_keys(self) -> None:
+        if self._keys is None:
+            self._critical, self._critical_sdf = None, float("nan")
+            return
+        enc = encode_scene(self._keys, self.barriers, self.verifier.t0, self._n_critical)
+        self._critical = enc.critical
+        self._critical_sdf = float(enc.sdf[enc.critical[0]])
+
+    # ------------------------------------------------------------------ one decision
+    def decide(self, q: FloatArray, qd: FloatArray, target: FloatArray) -> Decision:
+        """The plan to execute from the reference state ``(q, qd)`` towards the joint target
+        ``target`` (all ``(7,)``); it becomes the committed plan (module docstring).
+
+        A non-finite target, or a verification that fails with an exception, continues the
+        committed plan (a ``RuntimeWarning``; the reason in ``Decision.fallback``)."""
+        tic = time.perf_counter()
+        q0, v0 = np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64)
+        target = np.asarray(target, dtype=np.float64)
+        fallback: str | None = None
+        status = "not needed"
+        min_b = float("nan")
+        intervened = False
+        chosen: FloatArray | None = None
+        if not np.all(np.isfinite(target)):
+            fallback = "non-finite target"
+        else:
+            try:
+                chosen, intervened, status, fallback, min_b = self._plan_for(q0, v0, target)
+            except Exception as e:  # a verification or solver failure must not reach the robot
+                chosen, intervened, fallback = None, True, f"verification error: {type(e).__name__}: {e}"
+                warnings.warn(f"Shield: {fallback}", RuntimeWarning, stacklevel=2)
+        if chosen is None:
+            intervened = True
+            chosen, why, min_b = self._continue_committed(q0, v0)
+            if why:
+                fallback = f"{fallback}; {why}" if fallback else why
+            if fallback and "non-finite" in fallback:
+                warnings.warn(f"Shield: {fallback}; continuing the verified plan", RuntimeWarning, stacklevel=2)
+        self._plan = chosen[1:]
+        return Decision(chosen, bool(intervened), fallback, status, float(min_b), 1e3 * (time.perf_counter() - tic))
+
+    def candidates(self, q: FloatArray, qd: FloatArray, target: FloatArray) -> list[FloatArray]:
+        """The plans ``(K_i, 2, 7)`` for ``target`` in order of preference: the segment shaped
+        towards it (:func:`~cadp_gym.safety.segments.shape`), then the same direction at
+        half and a quarter of that step, each followed by its stop."""
+        q1, v1 = self._shape(q, qd, target)
+        asked = self._candidate(q1, v1)
+        return [asked, *(self._candidate(*self._shape(q, qd, q + s * (q1 - q))) for s in _SLOWER)]
+
+    @staticmethod
+    def choose(report: VerificationReport) -> int | None:
+        """The first verified plan of ``report`` (its index), or None."""
+        safe = np.flatnonzero(report.safe)
+        return int(safe[0]) if safe.size else None
+
+    def _plan_for(
+        self, q0: FloatArray, v0: FloatArray, target: FloatArray
+    ) -> tuple[FloatArray | None, bool, str, str | None, float]:
+        """The plan for ``target``: verified as asked, slower, or projected; or None with the
+        reason. Returns ``(plan, intervened, solver status, fallback reason, min barrier)``."""
+        intervened, status, fallback = False, "not needed", None
+        chosen: FloatArray | None = None
+        cands = self.candidates(q0, v0, target)
+        q1, v1 = cands[0][0]
+        first = self.verify_plans(q0, v0, cands[:1])
+        min_b = float(first.min_barrier[0].min())
+        if self.choose(first) is not None:
+            chosen = cands[0]
+        else:  # the same direction, slower: cheap, and often enough next to an obstacle
+            intervened = True
+            slow = self.verify_plans(q0, v0, cands[1:])
+            i = self.choose(slow)
+            min_b = float(slow.min_barrier.min(axis=1)[-1 if i is None else i])
+            if i is not None:
+                chosen, status = cands[1 + i], "slowed"
+        if chosen is None and self.config.project:
+            intervened = True
+            try:
+                # the candidate's waypoints are every n-th of its dense samples: their configuration
+                # barriers are known, and the projection need not verify them again
+                at_waypoints = first.barriers["collision"][0, :: self._n] < 0
+                at_waypoints |= first.barriers["joint"][0, :: self._n] < 0
+                proj, status = self._project(q0, v0, q1, v1, at_waypoints)
+            except Exception as e:  # a solver failure must not reach the robot
+                proj, status = None, f"projection error: {type(e).__name__}: {e}"
+                warnings.warn(f"Shield: {status}", RuntimeWarning, stacklevel=3)
+            if proj is not None:
+                chosen, min_b = proj
+            else:
+                fallback = f"unsafe action, projection failed ({status})"
+        elif chosen is None:
+            fallback = "unsafe action"
+        return chosen, intervened, status, fallback, min_b
+
+    # ------------------------------------------------------------------ plans
+    def _shape(self, q0: FloatArray, v0: FloatArray, q1: FloatArray) -> tuple[FloatArray, FloatArray]:
+        q, v = segments.shape(q0[None], v0[None], q1[None], self.limits, self._dt)
+        return q[0], v[0]
+
+    def _candidate(self, q1: FloatArray, v1: FloatArray) -> FloatArray:
+        """Waypoints ``(K, 2, 7)``: the segment end ``(q1, v1)``, then its stop."""
+        return np.concatenate([np.stack([q1, v1])[None], self.stop(q1, v1)], axis=0)
+
+    def stop(self, q: FloatArray, v: FloatArray) -> FloatArray:
+        """The waypoints ``(K, 2, 7)`` after ``(q, v)`` ``(7,)`` of a stop at ``a_max`` along the
+        current path (:func:`~cadp_gym.safety.segments.stop`), the last one at rest."""
+        stops, n = segments.stop(q[None], v[None], self.limits, self._dt)
+        return stops[0, : n[0]]
+
+    def held_length(self, n: int) -> int:
+        """The waypoints of a plan of ``n`` once :meth:`held`: at least ``horizon`` seconds of them
+        when an obstacle moves (nothing can come at a static robot), else ``n``."""
+        if not self.barriers.field.moving:
+            return n
+        return max(n, math.ceil(self.config.horizon / self._dt - 1e-9))
+
+    def held(self, plan: FloatArray) -> FloatArray:
+        """``plan`` ``(K, 2, 7)`` with its last waypoint held at rest up to :meth:`held_length`."""
+        need = self.held_length(len(plan)) - len(plan)
+        if need == 0:
+            return plan
+        rest = np.stack([plan[-1, 0], np.zeros(7)])[None].repeat(need, axis=0)
+        return np.concatenate([plan, rest], axis=0)
+
+    def verify_plans(self, q0: FloatArray, v0: FloatArray, plans: list[FloatArray]) -> VerificationReport:
+        """The verifier's report on ``plans`` (each ``(K_i, 2, 7)``, held by :meth:`held`) from the
+        reference state ``(q0, v0)``, sampled ``substeps`` times a period, in one padded batch
+        (:func:`~cadp_gym.safety.segments.dense_plans`): barriers ``(B, 1 + K n)``."""
+        lengths = np.array([self.held_length(len(p)) for p in plans])  # at rest after each plan
+        batch = segments.dense_plans(q0, v0, plans, lengths, self._dt, self._n)
+        return self.verifier.verify(batch, self._dt / self._n, qd0=np.broadcast_to(v0, (len(plans), 7)))
+
+    def _verify(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[bool, float]:
+        rep = self.verify_plans(q0, v0, [plan])
+        return bool(rep.safe[0]), float(rep.min_barrier.min())
+
+    def contact_scores(self, rep: VerificationReport) -> FloatArray:
+        """Per verified plan ``(B,)``, how long it stays clear of contact: the time (s) of its
+        first sample whose sphere cover touches an obstacle (``sdf < 0``; the collision margin
+        ``delta_safe`` already broken, which every best effort is, says nothing about how close
+        contact is), or deeper than the start sample if that is in contact already; the plan's
+        whole span if none. ``-inf`` if it breaks a joint, velocity or torque barrier anywhere
+        (such a plan is never a best effort)."""
+        sdf = rep.details.sdf  # (B, T), the cover's signed distance, before the margin
+        other = np.min(np.stack([rep.barriers[n] for n in BARRIER_NAMES if n != "collision"]), axis=(0, 2))
+        hit = sdf < np.minimum(sdf[:, :1], 0.0)
+        span = (sdf.shape[1] - 1) * self._dt / self._n
+        first = np.where(hit.any(axis=1), np.argmax(hit, axis=1) * self._dt / self._n, span)
+        return np.where(other >= 0, first, -np.inf)
+
+    def _project(
+        self,
+        q0: FloatArray,
+        v0: FloatArray,
+        q1: FloatArray,
+        v1: FloatArray,
+        configuration_unsafe: NDArray[np.bool_] | None = None,
+    ) -> tuple[tuple[FloatArray, float] | None, str]:
+        """Algorithm 1 on the candidate's waypoints; the projected segment end, rebuilt with its
+        own stop and verified densely (with its smallest barrier), or None.
+        ``configuration_unsafe`` ``(T,)``: where the candidate's (held) waypoints, ``q0`` first,
+        are known to break the collision or joint barrier (see ``BatchVerifier.enforce``)."""
+        cand = self.held(self._candidate(q1, v1))
+        coarse = np.concatenate([q0[None], cand[:, 0]], axis=0)
+        known = None
+        if configuration_unsafe is not None and len(configuration_unsafe) == len(coarse):
+            known = np.asarray(configuration_unsafe, dtype=bool)[None]
+        res = self.verifier.enforce(coarse, self._dt, qd0=v0, fallback=False, configuration_unsafe=known)
+        if res.ok[0]:  # the whole projected plan, e.g. a dodge of a moving obstacle
+            alt = segments.plan_from_waypoints(res.q[0], float(res.dt[0]), self._dt)
+            ok, b = self._verify(q0, v0, alt)
+            if ok:
+                return (alt, b), res.solver_status
+        if not res.projected[0]:
+            return None, res.solver_status
+        q1p = res.q[0, 1]
+        # the projected target, then slower versions of it
+        alts = [self._candidate(*self._shape(q0, v0, q0 + scale * (q1p - q0))) for scale in (1.0, *_SLOWER)]
+        rep = self.verify_plans(q0, v0, alts)
+        i = self.choose(rep)
+        return (
+            ((alts[i], float(rep.min_barrier.min(axis=1)[i])), res.solver_status)
+            if i is not None
+            else (
+                None,
+                res.solver_status,
+            )
+        )
+
+    def _continue_committed(self, q0: FloatArray, v0: FloatArray) -> tuple[FloatArray, str | None, float]:
+        """The committed plan's rest (its verified stop), re-verified now; an evasive or a bare
+        stop if the scene has changed under it."""
+        plan = self._plan
+        if len(plan) == 0:
+            plan = np.stack([q0, np.zeros(7)])[None]  # at rest: hold
+        committed = self.verify_plans(q0, v0, [plan])
+        if committed.safe[0]:
+            return plan, None, float(committed.min_barrier.min())
+        brake = self.stop(q0, v0) if np.any(v0) else np.stack([q0, np.zeros(7)])[None]
+        escape = None
+        try:
+            escape = dodge(self, q0, v0, plan, committed.barriers["collision"][0])
+            if escape is not None and escape.contact_time == math.inf:
+                return escape.plan, "the committed stop became unsafe; dodge", escape.min_barrier
+            if self.config.project:
+                coarse = np.concatenate([q0[None], self.held(plan)[:, 0]], axis=0)
+                res = self.verifier.enforce(coarse, self._dt, qd0=v0, fallback=False)
+                if res.ok[0]:
+                    alt = segments.plan_from_waypoints(res.q[0], float(res.dt[0]), self._dt)
+                    ok2, b2 = self._verify(q0, v0, alt)
+                    if ok2:
+                        return alt, "the committed stop became unsafe; evasive stop", b2
+        except Exception as e:  # a solver failure must not reach the robot
+            warnings.warn(f"Shield: evasive planning failed ({e}); braking", RuntimeWarning, stacklevel=3)
+        rep = self.verify_plans(q0, v0, [brake])
+        b3 = float(rep.min_barrier.min())
+        if rep.safe[0]:
+            return brake, "the committed stop became unsafe; braking from here", b3
+        # Nothing verifies: an obstacle is predicted to reach the robot whatever it does within the
+        # horizon. Once the brake's contact is imminent, take the plan that stays clear longest (the
+        # next decision plans again from there); until then hold on.
+        t_brake = float(self.contact_scores(rep)[0])
+        if escape is not None and escape.contact_time > t_brake and t_brake < EVADE_WITHIN:
+            return (
+                escape.plan,
+                (
+                    "the committed stop became unsafe and no stop verified; evading "
+                    f"(first predicted contact in {escape.contact_time:.2f} s, braking: {t_brake:.2f} s)"
+                ),
+                escape.min_barrier,
+            )
+        return brake, "the committed stop became unsafe and no stop verified; braking (unverified)", b3

@@ -1,0 +1,113 @@
+"""The configuration of :class:`~cadp_gym.wrappers.CADPSafetyWrapper` and its controllers by name.
+
+:data:`CONTROLLERS` is the one list of the controller names (the wrapper's ``controller`` choices,
+the evaluation CLI's ``--controller``); :func:`make_controller` builds one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal, get_args
+
+import numpy as np
+
+from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
+from cadp_gym.safety.control import ComputedTorque, Controller
+from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick
+from cadp_gym.safety.unified_smc import UnifiedSlidingMode
+
+__all__ = ["CONTROLLERS", "ControllerName", "VerifierName", "WrapperConfig", "make_controller"]
+
+ControllerName = Literal["smc", "clf_cbf_qp", "nominal", "unified_smc"]
+CONTROLLERS: tuple[str, ...] = get_args(ControllerName)  # WrapperConfig.controller's choices
+VerifierName = Literal["batch", "sequential"]
+_V_FLOOR = 1e-3  # rad/s: a planned speed limit the disturbance's kick has used up (the plans stop)
+
+
+@dataclass(frozen=True)
+class WrapperConfig:
+    """Margins, resolution and controller of :class:`CADPSafetyWrapper`.
+
+    ``min_clearance`` (m) is the collision margin where the env's ``delta_safe`` is smaller (the
+    narrow passage uses 0); ``joint_margin`` (rad) keeps the plan off the joint limits;
+    ``torque_headroom`` and ``velocity_headroom`` scale the limits the plan is verified against,
+    leaving the rest to the controller's feedback and to the tracking error.
+
+    ``controller``: ``"smc"`` (the default vector sliding-mode tracker,
+    :class:`~cadp_gym.safety.smc.SlidingModeController`), ``"clf_cbf_qp"`` (the baseline QP),
+    ``"nominal"`` (computed torque) or ``"unified_smc"`` (the paper's scalar manifold,
+    :class:`~cadp_gym.safety.unified_smc.UnifiedSlidingMode`, for the ablations; it takes the
+    critical key configurations, :meth:`CADPSafetyWrapper.set_key_configurations`). Only
+    ``"smc"`` keeps the arm within the tube the margins assume: the paper's scalar law leaves six
+    of the seven error directions uncontrolled and does not hold the arm against gravity
+    (``docs/paper-notes.md``), so with it the wrapper's plans are safe and the executed motion
+    is not.
+
+    ``disturbance_bound`` (N m, per joint and control tick) is the torque disturbance the wrapper
+    is designed for: the ``"smc"`` controller sizes its switching gain and its velocity barrier
+    from it (:mod:`cadp_gym.safety.smc`), and the plan is verified against limits lowered by what
+    such a disturbance can do within one control tick: the velocity limits by the FR3's velocity
+    kick ``kappa = dt || |M^-1| d_max 1 ||_2`` (rad/s)
+    (:func:`~cadp_gym.safety.smc.fr3_velocity_kick`; ``v_max -> headroom (v_max - kappa)``, the
+    speed zones and ``qd_max`` alike) and the torque limits by ``d_max`` itself
+    (``tau_max -> headroom tau_max - d_max``), the torque the controller needs to reject it.
+    """
+
+    controller: ControllerName = "smc"
+    min_clearance: float = 0.01
+    joint_margin: float = 0.02
+    torque_headroom: float = 0.8
+    velocity_headroom: float = 0.9
+    substeps: int = 5
+    horizon: float = 1.5  # s: a plan is verified with its final rest held at least this long
+    project: bool = True
+    # also the step's wall-clock timings in info["cadp"] (verification_ms, control_ms; None there by
+    # default, so that two runs with one seed give equal infos, as gymnasium's check_env demands);
+    # CADPSafetyWrapper.last_timings has them either way
+    report_timings: bool = False
+    controller_kwargs: dict[str, Any] = field(default_factory=dict)
+    disturbance_bound: float = 0.0  # N m per joint and control tick (0: the fault-free design)
+    verifier: VerifierName = "batch"
+
+    def __post_init__(self) -> None:
+        if self.verifier not in ("batch", "sequential"):
+            raise ValueError(f"WrapperConfig.verifier must be 'batch' or 'sequential', got {self.verifier!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"WrapperConfig.controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if not (0 < self.torque_headroom <= 1 and 0 < self.velocity_headroom <= 1):
+            raise ValueError("WrapperConfig.torque_headroom and velocity_headroom must lie in (0, 1]")
+        if self.min_clearance < 0 or self.joint_margin < 0 or self.substeps < 1:
+            raise ValueError("WrapperConfig: min_clearance, joint_margin >= 0 and substeps >= 1")
+        if not self.disturbance_bound >= 0:
+            raise ValueError(f"WrapperConfig.disturbance_bound must be >= 0, got {self.disturbance_bound!r}")
+
+    def planned_limits(self, base: SafetyLimits, dt_control: float) -> SafetyLimits:
+        """``base`` with the velocity and torque limits the plans are verified against (see the
+        class docstring); the margins and zones as ``base``'s otherwise."""
+        kick = fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
+        h = self.velocity_headroom
+        return base.replace(
+            v_max=max(h * (base.v_max - kick), _V_FLOOR),
+            qd_max=np.maximum(h * (base.qd_max - kick), _V_FLOOR),
+            tau_max=np.maximum(self.torque_headroom * base.tau_max - self.disturbance_bound, 1e-3),
+            speed_zones=tuple(
+                z.__class__(z.center, z.half_extents, max(h * (z.v_max - kick), _V_FLOOR)) for z in base.speed_zones
+            ),
+        )
+
+
+def make_controller(config: WrapperConfig, dt: float) -> Controller:
+    """The controller ``config.controller`` names, with ``config.controller_kwargs``, for the
+    control period ``dt`` (s)."""
+    kw = config.controller_kwargs
+    name = config.controller
+    if name == "smc":
+        smc = dict(kw)
+        smc.setdefault("config", SMCConfig(disturbance_bound=config.disturbance_bound, dt=dt))
+        return SlidingModeController(**smc)
+    if name == "nominal":
+        return ComputedTorque(**kw)
+    if name == "unified_smc":
+        return UnifiedSlidingMode(**{"control_period": dt, **kw})
+    return CLFCBFQP(**kw)
