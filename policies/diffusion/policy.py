@@ -16,8 +16,8 @@ sampled waypoint-0 offset if ``anchor_start``), are the plan
 ``(H, 7)``. The same initial noise gives the same plan (pass ``noise``).
 
 :class:`DiffusionAgent` is the :class:`policies.base.Planner` for a cadp_gym env: at reset (and
-whenever the observed obstacles change) it encodes ``env.unwrapped.scene`` at the env's time by
-the key configurations and samples a plan from ``obs["qpos"]``, ``obs["qvel"]``, ``obs["goal"]``;
+whenever the observed obstacles change) it encodes the scene the observation shows (never the
+env's ground truth) by the key configurations and samples a plan from ``obs["qpos"]``, ``obs["qvel"]``, ``obs["goal"]``;
 ``act`` then returns the plan's next waypoints like :class:`policies.expert.ExpertPlanner`.
 """
 
@@ -40,6 +40,7 @@ from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import KeyConfigurations, encode_scene
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
+from cadp_gym.scene.observation import scene_from_observation
 from policies.base import plan_action
 from policies.diffusion.config import DiffusionConfig
 from policies.diffusion.model import ConditionalUnet1D
@@ -253,12 +254,15 @@ class DiffusionPolicy:
 class DiffusionAgent:
     """The :class:`policies.base.Planner` of a :class:`DiffusionPolicy` in a cadp_gym env.
 
-    Reads ``env.unwrapped.scene``, ``.time`` and ``.config`` (``dt``, ``chunk_size``,
-    ``action_mode``, ``sphere_eps``, ``max_joint_speed``). ``act`` at decision ``k`` of the current
-    plan: ``chunk`` mode, the normalised ``plan[k+1 : k+1+chunk_size]`` padded with its last
-    waypoint; ``joint_delta`` mode, ``(plan[k+1] - plan[k]) / (max_joint_speed dt)`` clipped. It
-    re-plans when ``obs["obstacles"]`` or ``obs["obstacle_mask"]`` change (``replan_on_change``),
-    and every ``replan_every`` decisions if that is set (receding horizon). ``seed`` reseeds the
+    Sees the obstacles the observation shows
+    (:func:`cadp_gym.scene.observation.scene_from_observation`) and reads the env's documented
+    ``env.unwrapped.table_height``, ``.safety_limits`` and ``.config`` (``dt``, ``chunk_size``,
+    ``action_mode``, ``sphere_eps``, ``max_joint_speed``). ``act`` at decision ``k`` of the
+    current plan: ``chunk`` mode, the normalised ``plan[k+1 : k+1+chunk_size]`` padded with its
+    last waypoint; ``joint_delta`` mode, ``(plan[k+1] - plan[k]) / (max_joint_speed dt)``
+    clipped. It re-plans when ``obs["obstacles"]`` or ``obs["obstacle_mask"]`` change
+    (``replan_on_change``), and every ``replan_every`` decisions if that is set (receding
+    horizon). ``seed`` reseeds the
     policy's noise generator at every reset, so episodes are reproducible.
     """
 
@@ -273,7 +277,7 @@ class DiffusionAgent:
         if not isinstance(policy, DiffusionPolicy):
             raise TypeError(f"policy must be a DiffusionPolicy, got {type(policy).__name__}")
         u = getattr(env, "unwrapped", env)
-        if not hasattr(u, "config") or not hasattr(type(u), "scene"):
+        if not hasattr(u, "config") or not hasattr(type(u), "table_height"):
             raise TypeError(f"DiffusionAgent needs a cadp_gym FR3 env, got {type(env).__name__}")
         if abs(float(u.config.dt) - policy.config.dt) > 1e-12:
             raise ValueError(f"policy dt {policy.config.dt} differs from the env's decision period {u.config.dt}")
@@ -298,8 +302,10 @@ class DiffusionAgent:
 
     def _replan(self, obs: Observation) -> None:
         u = getattr(self.env, "unwrapped", self.env)
-        bar = Barriers(self.model, ObstacleField(u.scene), getattr(u, "safety_limits", self.limits))
-        o = {"qpos": obs["qpos"], "qvel": obs["qvel"], "goal": obs["goal"], "key_sdf": self.policy.encode(bar, u.time)}
+        # the scene the observation shows, posed now (its t = 0): an obstacle that has not appeared is unknown
+        scene = scene_from_observation(obs, u.table_height)
+        bar = Barriers(self.model, ObstacleField(scene), getattr(u, "safety_limits", self.limits))
+        o = {"qpos": obs["qpos"], "qvel": obs["qvel"], "goal": obs["goal"], "key_sdf": self.policy.encode(bar, 0.0)}
         self._plan = self.policy.predict_action_chunk(o)
         self._k = 0
         self._obstacles = (np.array(obs["obstacles"], copy=True), np.array(obs["obstacle_mask"], copy=True))

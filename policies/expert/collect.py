@@ -123,7 +123,7 @@ def run_attempt(seed: int, env: Any | None = None, planner_config: PlannerConfig
     cfg = (_WORKER["planner"] if planner_config is None else planner_config).replace(seed=int(seed))
     t0 = time.perf_counter()
     obs, info = env.reset(seed=int(seed))
-    expert = ExpertPlanner(env, cfg)
+    expert = ExpertPlanner(env, cfg, oracle=True)  # data collection: the expert as an oracle, ground truth
     expert.reset(obs, info)
     res = expert.result
     assert res is not None

@@ -97,6 +97,7 @@ from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.timing import hermite_path
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
+from cadp_gym.scene.observation import scene_from_observation
 from policies.base import plan_action
 from policies.expert.insertion import Corridor, approach_corridor, insertion_paths, point_clearance
 
@@ -1047,12 +1048,16 @@ def retime_path(
 class ExpertPlanner:
     r"""The :class:`policies.base.Planner` of :func:`plan_problem` for a cadp_gym env.
 
-    ``ExpertPlanner(env, config)`` reads, at every (re-)plan, the env's documented attributes
-    ``env.unwrapped.scene``, ``.safety_limits``, ``.config`` (``dt``, ``chunk_size``,
+    ``ExpertPlanner(env, config)``, an evaluated agent, plans at every (re-)plan in the scene the
+    observation shows (:func:`cadp_gym.scene.observation.scene_from_observation`: an obstacle that
+    has not appeared is unknown to it) and reads the env's documented attributes
+    ``env.unwrapped.table_height``, ``.safety_limits``, ``.config`` (``dt``, ``chunk_size``,
     ``action_mode``, ``sphere_eps``, ``max_episode_steps``; ``env.spec.max_episode_steps`` when
-    set) and ``.time``; start and goal come
-    from the observation (``qpos``, ``goal``). ``ExpertPlanner(config=...)`` without an env only
-    offers :meth:`plan_problem`.
+    set) and ``.time``; start and goal come from the observation (``qpos``, ``goal``).
+    ``ExpertPlanner(env, config, oracle=True)`` plans in the env's ground truth
+    ``env.unwrapped.scene`` instead: the expert as the oracle of data collection
+    (:mod:`policies.expert.collect`), never an evaluated agent. ``ExpertPlanner(config=...)``
+    without an env only offers :meth:`plan_problem`.
 
     Plans are as long as the motion needs: with ``max_waypoints=None`` a (re-)plan at episode
     time :math:`t` may need up to :math:`N - \mathrm{round}(t / dt) -` :data:`SETTLE_DECISIONS`
@@ -1074,18 +1079,19 @@ class ExpertPlanner:
     decision and is not a dynamic-obstacle planner.
     """
 
-    def __init__(self, env: Any | None = None, config: PlannerConfig | None = None) -> None:
+    def __init__(self, env: Any | None = None, config: PlannerConfig | None = None, oracle: bool = False) -> None:
         if isinstance(env, PlannerConfig) and config is None:
             env, config = None, env
         self.config = PlannerConfig() if config is None else config
         if not isinstance(self.config, PlannerConfig):
             raise TypeError(f"config must be a PlannerConfig, got {type(config).__name__}")
         self.env = env
+        self.oracle = bool(oracle)
         eps = 0.01
         self.episode_steps = 0  # decisions per episode (the env's; 0 without one)
         if env is not None:
             u = getattr(env, "unwrapped", env)
-            if not hasattr(u, "config") or not hasattr(type(u), "scene"):
+            if not hasattr(u, "config") or not hasattr(type(u), "scene" if oracle else "table_height"):
                 raise TypeError(f"ExpertPlanner needs a cadp_gym FR3 env, got {type(env).__name__}")
             env_dt = float(u.config.dt)
             if abs(env_dt - self.config.dt) > 1e-12:
@@ -1130,7 +1136,11 @@ class ExpertPlanner:
         if cfg.max_waypoints is None:
             elapsed = round(float(u.time) / float(u.config.dt))
             cfg = cfg.replace(max_waypoints=max(2, self.episode_steps - elapsed - SETTLE_DECISIONS))
-        self.result = plan_problem(u.scene, u.safety_limits, q, obs["goal"], self._rng, cfg, self.model, float(u.time))
+        if self.oracle:  # the ground truth, obstacles yet to appear included (data collection only)
+            scene, t0 = u.scene, float(u.time)
+        else:  # what the observation shows, posed now (its t = 0)
+            scene, t0 = scene_from_observation(obs, u.table_height), 0.0
+        self.result = plan_problem(scene, u.safety_limits, q, obs["goal"], self._rng, cfg, self.model, t0)
         if self.result.success and self.result.plan is not None:
             self._plan = np.array(self.result.plan)
         else:
