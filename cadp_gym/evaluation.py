@@ -494,7 +494,7 @@ def evaluate(
     end) or an env instance, used as is (``env_kwargs`` must then be None) and left open.
     ``wrapper(env, **wrapper_kwargs)`` wraps the env (either kind) where given, e.g.
     ``wrapper=CADPSafetyWrapper, wrapper_kwargs={"config": WrapperConfig(controller="smc")}``;
-    note that ``CADPSafetyWrapper`` installs its controller in the env it wraps. The result's
+    ``CADPSafetyWrapper`` runs its controller in the env during its own steps. The result's
     ``wrapper`` names the safety layers of the env as rolled out (:func:`wrapper_name`), whether
     ``wrapper`` added them or ``env_or_id`` came wrapped. An episode runs
     until it terminates or is truncated, or for at most ``max_steps`` decisions.

@@ -11,20 +11,25 @@ import numpy as np
 import pytest
 
 import cadp_gym  # noqa: F401
-from cadp_gym.scene import Scene
+from cadp_gym.robot.kinematics import tcp_position
+from cadp_gym.scene import Obstacle, Scene
 
 
 def _twin_envs(seed: int) -> tuple[Any, Any, dict[str, Any], dict[str, Any], float]:
     """Two chunk-mode dynamic envs at one start and goal: one with the seed's scene (its
-    appearing obstacles last), one without the appearing obstacles; their first observations."""
+    appearing obstacles last, and a sphere that appears after 0.2 s three quarters of the way
+    from the start's tool to the goal, in the way), one without the appearing obstacles; their
+    first observations. (The old ExpertPlanner, which planned in env.unwrapped.scene, failed
+    the first and planned the second.)"""
     probe = gym.make("CADP-DynamicObstacle-v0", action_mode="chunk")
     obs, _ = probe.reset(seed=seed)
     u: Any = probe.unwrapped
     scene, q, goal = u.scene, np.array(obs["qpos"]), np.array(obs["goal"])
     probe.close()
     now = [o for o in scene.obstacles if o.appear_time == 0.0]
+    mid = 0.25 * tcp_position(q) + 0.75 * goal
     later = [o for o in scene.obstacles if o.appear_time > 0.0]
-    assert later, "the seed's scene has no appearing obstacle"
+    later.append(Obstacle("sphere", mid, (0.05, 0.0, 0.0), appear_time=0.2, name="in_the_way"))
     full = Scene(now + later, table_height=scene.table_height)
     seen = Scene(now, table_height=scene.table_height)
     envs, first = [], []

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -181,7 +182,7 @@ def test_a_moving_scene_is_kept_while_it_moves_as_observed_and_checks_as_if_rebu
     rows[np.flatnonzero(obs["obstacle_mask"])[0], 14:17] += 0.1  # an obstacle turns
     turned = scene_from_observation({"obstacles": rows, "obstacle_mask": obs["obstacle_mask"]}, v.scene.table_height)
     assert env.shield is not None and env.shield.observe(turned, env.unwrapped.time)  # rebuilt
-    assert env.verifier is not None and env.verifier.t0 == 0.0 and env.verifier.barriers is not built.barriers
+    assert env.verifier is not None and env.verifier.t0 == 0.0 and env.verifier.scene is turned
 
 
 @pytest.mark.parametrize("controller", ["clf_cbf_qp", "nominal"])
@@ -539,3 +540,24 @@ def test_batched_plan_verification_equals_one_plan_at_a_time() -> None:
         np.testing.assert_array_equal(stops[i, : n[i]], one)
         assert np.all(one[-1, 1] == 0.0)
     env.close()
+
+
+def test_wrapping_leaves_the_base_env_stepping_as_before() -> None:
+    """The wrapper's controller runs the env only during the wrapper's steps: after
+    ``CADPSafetyWrapper(env)`` and a wrapped step, ``env.unwrapped`` steps as an env never
+    wrapped (two runs from one seed match each other and the unwrapped twin exactly)."""
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
+    env.reset(seed=0)
+    env.step(np.full(7, 0.3, np.float32))
+    actions = np.random.default_rng(0).uniform(-1.0, 1.0, (12, 7)).astype(np.float32)
+
+    def run(u: Any) -> np.ndarray:
+        u.reset(seed=0)
+        for a in actions:
+            obs, *_ = u.step(a)
+        return np.array(obs["qpos"])
+
+    wrapped = [run(env.unwrapped), run(env.unwrapped)]
+    twin = run(gym.make("CADP-Cluttered-v0").unwrapped)
+    np.testing.assert_array_equal(wrapped[0], wrapped[1])
+    np.testing.assert_array_equal(wrapped[0], twin)
