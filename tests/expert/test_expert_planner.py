@@ -226,9 +226,9 @@ def test_adapter_replans_when_the_obstacles_change(env: gym.Env) -> None:
     planner.reset(obs, info)
     first = planner.plan(obs)
     assert planner.replans == 0
-    moved = dict(obs)
-    moved["obstacle_mask"] = obs["obstacle_mask"].copy()
-    moved["obstacle_mask"][-1] = 1 - moved["obstacle_mask"][-1]
+    moved = dict(obs)  # an obstacle observed 1 mm higher (the planner sees the observation, nothing else)
+    moved["obstacles"] = obs["obstacles"].copy()
+    moved["obstacles"][int(np.flatnonzero(obs["obstacle_mask"])[0]), 6] += 1e-3
     planner.plan(moved)
     assert planner.replans == 1
     planner.plan(moved)
