@@ -15,8 +15,10 @@ record per episode appended to ``OUT/records.jsonl`` as it finishes
 (:mod:`benchmarks.paper.tables`) and Fig. 6 (:mod:`benchmarks.paper.figures`) are computed from the
 records alone and written to ``OUT/tables.md``, ``OUT/results.json``, ``OUT/fig6.png`` and
 ``.svg``; ``--update-docs docs/results.md`` writes the tables into that file's paper section.
-Table VI (gradient norms) is :mod:`benchmarks.gradient_norms`' table, run once and kept in
-``OUT/table6.json``.
+Table VI (gradient norms of the two losses by distance to the constraint) is
+:mod:`benchmarks.path_gradient_norms`' table on the kept ``cadp`` weights and the bundled
+demonstrations, run once and kept in ``OUT/table6.md`` and ``OUT/table6.json``
+(``--rerun-table6`` measures it again).
 """
 
 from __future__ import annotations
@@ -114,11 +116,11 @@ def _table6(out: Path, rerun: bool) -> str:
     path = out / "table6.md"
     if path.exists() and not rerun:
         return path.read_text()
-    from benchmarks import gradient_norms
+    from benchmarks import path_gradient_norms
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        gradient_norms.main(["--json", str(out / "table6.json"), "--no-progress"])
+        path_gradient_norms.main(["--json", str(out / "table6.json"), "--no-progress"])
     path.write_text(buf.getvalue())
     return buf.getvalue()
 

@@ -183,12 +183,20 @@ class Trainer:
         return torch.cat([path[:, :1], path[:, 1:-1] + inner, path[:, -1:]], dim=1)
 
     def _loss(
-        self, d: dict[str, torch.Tensor], idx: torch.Tensor, g: torch.Generator, net: Any, stage2: bool = False
+        self,
+        d: dict[str, torch.Tensor],
+        idx: torch.Tensor,
+        g: torch.Generator,
+        net: Any,
+        stage2: bool = False,
+        t: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The batch ``idx``'s loss: the standard one, or (``stage2``) the run's stage-2 loss."""
+        """The batch ``idx``'s loss: the standard one, or (``stage2``) the run's stage-2 loss;
+        ``t`` ``(B,)`` the diffusion steps (default: drawn uniformly from ``g``, then the noise)."""
         x0 = d["x0"][idx]
         b = x0.shape[0]
-        t = torch.randint(0, self.policy.config.num_train_timesteps, (b,), generator=g)
+        if t is None:
+            t = torch.randint(0, self.policy.config.num_train_timesteps, (b,), generator=g)
         eps = torch.randn(x0.shape, generator=g)
         a = self.alphas[t][:, None]
         xt = a.sqrt() * x0 + (1 - a).sqrt() * eps
@@ -216,6 +224,14 @@ class Trainer:
         if bool(mask.any()):
             self.state_stats.append(float((barrier[mask] < 0).float().mean()))
         return terms.loss
+
+    def batch_loss(
+        self, idx: torch.Tensor, g: torch.Generator, stage2: bool = False, t: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The loss of the training samples ``idx`` ``(B,)`` under the training network, as
+        :meth:`step` would take it (the standard loss, or with ``stage2`` the run's stage-2 loss),
+        with the diffusion steps ``t`` ``(B,)`` where given; differentiable in the parameters."""
+        return self._loss(self.data, idx, g, self.policy.net, stage2=stage2, t=t)
 
     def _batch(self, g: torch.Generator, stage2: bool) -> torch.Tensor:
         """The step's sample indices: uniform over all samples (stage 1, or stage 2 with the
