@@ -21,6 +21,8 @@ __all__ = [
     "DatasetNotFoundError",
     "DatasetFormatError",
     "DatasetMismatchError",
+    "ExecutorError",
+    "WorkerDiedError",
 ]
 
 
@@ -74,3 +76,11 @@ class DatasetFormatError(DatasetError, ValueError):
 
 class DatasetMismatchError(DatasetError, ValueError):
     """A dataset is valid but not what the caller asked for (another env, a held-out scenario)."""
+
+
+class ExecutorError(CADPError, RuntimeError):
+    """A batch of episodes could not be run: an unknown executor, or workers that kept dying."""
+
+
+class WorkerDiedError(ExecutorError):
+    """The worker processes died more often than the executor retries (e.g. out of memory every time)."""
