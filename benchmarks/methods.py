@@ -39,13 +39,18 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
 
 import gymnasium as gym
 
 import cadp_gym  # noqa: F401
 
-__all__ = ["METHODS", "Method", "build", "missing_weights"]
+if TYPE_CHECKING:
+    from cadp_gym.execution import Executor as TaskExecutor
+    from cadp_gym.execution import SharedFiles
+
+__all__ = ["METHODS", "Method", "SharedWeights", "build", "missing_weights", "share_weights"]
 
 Executor = Literal["nominal", "wrapped", "qp"]
 
@@ -138,28 +143,84 @@ def missing_weights(method: Method) -> str | None:
     return f"{method.name}: the kept path diffusion policy {method.weights!r} is not trained yet"
 
 
+@dataclass(frozen=True)
+class SharedWeights:
+    """A method's weights as the workers of an executor see them: the shared directory and the
+    file in it that the agent loads (``None``: the directory is the checkpoint)."""
+
+    files: SharedFiles
+    member: str | None = None
+
+    def path(self) -> Path:
+        """On the worker: the checkpoint directory or file."""
+        root = self.files.path()
+        return root if self.member is None else root / self.member
+
+
+def _weights_source(m: Method) -> tuple[Path, str | None] | None:
+    """Where ``m``'s kept weights are on this machine: (directory, file in it or None)."""
+    if m.agent in ("path", "baseline") and m.weights is not None:
+        from policies.path_diffusion.pretrained import WEIGHTS
+
+        return WEIGHTS / m.weights, None
+    if m.agent == "ppo":
+        from policies.rl.agent import CHECKPOINTS
+
+        return CHECKPOINTS, "ppo_cluttered.zip"  # the .zip and the .json of its normalisation beside it
+    return None
+
+
+def share_weights(method: Method | str, executor: TaskExecutor) -> SharedWeights | None:
+    """``method``'s kept weights shared with ``executor``'s workers (through Ray's object store
+    for the Ray executor), for :func:`build`'s ``weights``; None for a method without weights."""
+    m = METHODS[method] if isinstance(method, str) else method
+    source = _weights_source(m)
+    if source is None or (m.agent != "ppo" and missing_weights(m) is not None):
+        return None
+    return SharedWeights(executor.share_files(source[0]), source[1])
+
+
 def build(
-    method: Method | str, env_id: str, seed: int = 0, weights: str | None = None
+    method: Method | str,
+    env_id: str,
+    seed: int = 0,
+    weights: str | Path | SharedWeights | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    wrapper_kwargs: Mapping[str, Any] | None = None,
 ) -> tuple[gym.Env[Any, Any], Any]:
     """The env (with its executor) and the agent of ``method`` in ``env_id``.
 
-    ``weights`` overrides the method's kept policy (a kept name or a checkpoint directory). The
-    path agents are seeded with ``seed``; the env is reset by the caller."""
+    Args:
+        method: a :data:`METHODS` entry or its name.
+        env_id: the scenario.
+        seed: seeds the path agents (the env is reset by the caller).
+        weights: overrides the method's kept weights: a kept name or a checkpoint directory (a
+            learned path row), an SB3 ``.zip`` (the PPO rows), or :func:`share_weights`' handle.
+        env_kwargs: more keyword arguments of the env (e.g. the faults of ``FR3EnvConfig``).
+        wrapper_kwargs: more :class:`~cadp_gym.wrappers.WrapperConfig` arguments of a wrapped row.
+
+    Returns:
+        ``(env, agent)``."""
     from cadp_gym.wrappers import CADPSafetyWrapper, CLFCBFQPFilter, WrapperConfig
 
     m = METHODS[method] if isinstance(method, str) else method
+    if isinstance(weights, SharedWeights):
+        weights = weights.path()
     chunk = m.agent in ("path", "baseline", "expert")
-    env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk") if chunk else gym.make(env_id)
+    env_kw = dict(env_kwargs or {})
+    env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk", **env_kw) if chunk else gym.make(env_id, **env_kw)
     inner = env
     if m.executor == "wrapped":
-        env = CADPSafetyWrapper(env, WrapperConfig(**dict(m.wrapper)))
+        env = CADPSafetyWrapper(env, WrapperConfig(**{**dict(m.wrapper), **dict(wrapper_kwargs or {})}))
+    elif wrapper_kwargs:
+        raise ValueError(f"{m.name}: wrapper_kwargs for a method without the wrapper")
     elif m.executor == "qp":
         env = CLFCBFQPFilter(env)
     agent: Any
     if m.agent in ("path", "baseline"):
         from policies.path_diffusion.pretrained import load_policy
 
-        spec = weights or m.weights
+        spec = str(weights) if weights is not None else m.weights
         if spec is None:
             raise ValueError(f"{m.name}: a learned method needs weights")
         if weights is None and (why := missing_weights(m)) is not None:
@@ -183,6 +244,10 @@ def build(
         from policies.expert import ExpertPlanner
 
         agent = ExpertPlanner(inner)
+    elif weights is not None:
+        from policies.rl import SB3Agent
+
+        agent = SB3Agent.load(weights, algo="ppo")
     else:
         from policies.rl import load_pretrained
 

@@ -25,7 +25,6 @@ import argparse
 import contextlib
 import io
 import math
-import multiprocessing
 import os
 import sys
 import time
@@ -35,13 +34,13 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from tqdm import tqdm
-
-from benchmarks.methods import METHODS, missing_weights
+from benchmarks.methods import METHODS, SharedWeights, missing_weights, share_weights
 from benchmarks.paper.records import RecordStore, read_records, run_episodes
 from benchmarks.paper.tables import ALL, TABLES, row_stats, rows_of, table_markdown
 from benchmarks.report import write_report
+from cadp_gym import execution
 from cadp_gym.cli import plain
+from cadp_gym.execution import EpisodeBar, Executor
 
 __all__ = ["main", "plan_jobs"]
 
@@ -76,38 +75,21 @@ def plan_jobs(
     return need
 
 
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
+Job = tuple[str, str, list[int], int | None, SharedWeights | None]  # method, scenario, seeds, max steps, weights
 
 
-def _job(args: tuple[str, str, list[int], int | None]) -> list[dict[str, Any]]:
-    method, env_id, seeds, max_steps = args
-    return run_episodes(method, env_id, seeds, max_steps)
+def _job(job: Job) -> list[dict[str, Any]]:
+    """One task: the records of a chunk of one method's seeds in one scenario (built in the worker)."""
+    method, env_id, seeds, max_steps, weights = job
+    return run_episodes(method, env_id, seeds, max_steps, weights=weights)
 
 
-def _run(store: RecordStore, jobs: list[tuple[str, str, list[int], int | None]], workers: int) -> None:
-    total = sum(len(j[2]) for j in jobs)
-    bar = tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr)
-    violations = 0
-
-    def done(recs: list[dict[str, Any]]) -> None:
-        nonlocal violations
-        store.add(recs)
-        violations += sum(bool(r["any_violation"]) for r in recs)
-        bar.set_postfix_str(f"{recs[0]['method']} {recs[0]['env'][5:-3]}, episodes with a violation {violations}")
-        bar.update(len(recs))
-
-    if workers > 1:
-        with multiprocessing.get_context("spawn").Pool(workers, initializer=_one_thread) as pool:
-            for recs in pool.imap_unordered(_job, jobs):
-                done(recs)
-    else:
-        _one_thread()
-        for j in jobs:
-            done(_job(j))
-    bar.close()
+def _run(store: RecordStore, jobs: list[Job], executor: Executor) -> None:
+    """The jobs on ``executor``, each chunk's records appended to ``store`` as it finishes."""
+    with EpisodeBar(sum(len(j[2]) for j in jobs)) as bar:
+        for _, recs in executor.map(_job, jobs):
+            store.add(recs)
+            bar.add(recs, note=f"{recs[0]['method']} {recs[0]['env'][5:-3]}")
 
 
 def _table6(out: Path, rerun: bool) -> str:
@@ -146,7 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="one episode a row and scenario (the README's main job)")
     p.add_argument("--max-steps", type=int, help="decisions an episode at most (default: the env's time limit)")
     p.add_argument("--chunk", type=int, default=5, help="episodes per worker task")
-    p.add_argument("--workers", type=int, default=1)
+    execution.add_arguments(p)
     p.add_argument("--out", type=Path, default=Path("out/paper"))
     p.add_argument("--from-records", type=Path, action="append", default=[],
                    help="records (JSON lines, .gz too) to add before running, e.g. the committed ones")  # fmt: skip
@@ -162,18 +144,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     for path in args.from_records:
         print(f"{store.add(read_records(path))} records added from {path}", file=sys.stderr)
     need = plan_jobs(args.tables, runnable, args.scenarios, args.episodes, args.quick)
-    jobs: list[tuple[str, str, list[int], int | None]] = []
+    pending: list[tuple[str, str, list[int]]] = []
     for m, by_env in need.items():
         for e, wanted in by_env.items():
             todo = sorted(s for s in wanted if (m, e, s) not in store)
-            jobs += [(m, e, todo[k : k + args.chunk], args.max_steps) for k in range(0, len(todo), args.chunk)]
+            pending += [(m, e, todo[k : k + args.chunk]) for k in range(0, len(todo), args.chunk)]
     for why in missing.values():
         print(f"skipped: {why}", file=sys.stderr)
-    todo = 0 if args.no_run else sum(len(j[2]) for j in jobs)
+    todo = 0 if args.no_run else sum(len(j[2]) for j in pending)
     print(f"{len(store)} records kept in {store.path}; {todo} episodes to run", file=sys.stderr)
     tic = time.perf_counter()
-    if not args.no_run:
-        _run(store, jobs, args.workers)
+    if todo:
+        with execution.from_args(args) as executor:
+            weights = {m: share_weights(m, executor) for m in {j[0] for j in pending}}
+            _run(store, [(m, e, seeds, args.max_steps, weights[m]) for m, e, seeds in pending], executor)
     sections, results = [], {}
     for t in [t for t in args.tables if t != "VI"]:
         seeds = _seeds(t, episodes_of(t, args.episodes, args.quick), args.scenarios)

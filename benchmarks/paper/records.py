@@ -22,12 +22,27 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from benchmarks.methods import METHODS, build
+from benchmarks.methods import METHODS, SharedWeights, build
 from cadp_gym.evaluation import evaluate
 
-__all__ = ["RecordStore", "code_commit", "read_records", "run_episode", "run_episodes"]
+__all__ = [
+    "TIMING_KEYS",
+    "RecordStore",
+    "code_commit",
+    "outcome",
+    "read_records",
+    "run_built",
+    "run_episode",
+    "run_episodes",
+]
 
-Key = tuple[str, str, int]
+Key = tuple[Any, ...]
+# the fields of a record that are measured times: all others are a function of the code, the
+# method, the scenario and the seed (whichever executor, worker or machine ran the episode)
+TIMING_KEYS = (
+    "wall_s", "agent_ms", "sample_ms", "plan_verify_ms", "plan_ms", "wrapper_verify_ms", "control_ms",
+    "inference_ms_mean", "inference_ms_max", "inference_ms_median",
+)  # fmt: skip
 # the agent's plan timings (PlanRecord.timings_ms keys) that are verification: the screening, the
 # retimed plan's verification, the path and plan projections and the post-hoc filter
 _VERIFY_KEYS = ("screen", "retime_verify", "project_paths", "project", "filter")
@@ -46,6 +61,11 @@ def code_commit() -> str:
 
 
 _COMMIT: str | None = None
+
+
+def outcome(record: dict[str, Any]) -> dict[str, Any]:
+    """``record`` without its :data:`TIMING_KEYS`: what the same seed must reproduce exactly."""
+    return {k: v for k, v in record.items() if k not in TIMING_KEYS}
 
 
 def read_records(path: str | Path) -> list[dict[str, Any]]:
@@ -141,16 +161,31 @@ class _TimedAgent:
 
 
 def run_episodes(
-    method: str, env_id: str, seeds: Iterable[int], max_steps: int | None = None, weights: str | None = None
+    method: str,
+    env_id: str,
+    seeds: Iterable[int],
+    max_steps: int | None = None,
+    weights: str | Path | SharedWeights | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    wrapper_kwargs: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """The records of ``method``'s episodes in ``env_id``, one per seed (the env reset with it),
-    the env and agent built once (``weights``: :func:`benchmarks.methods.build`'s override)."""
-    seeds = list(seeds)
-    env, agent = build(method, env_id, seed=0, weights=weights)
+    the env and agent built once (``weights``, ``env_kwargs``, ``wrapper_kwargs``: those of
+    :func:`benchmarks.methods.build`)."""
+    env, agent = build(method, env_id, seed=0, weights=weights, env_kwargs=env_kwargs, wrapper_kwargs=wrapper_kwargs)
+    return run_built(method, env_id, env, agent, seeds, max_steps)
+
+
+def run_built(
+    method: str, env_id: str, env: gym.Env[Any, Any], agent: Any, seeds: Iterable[int], max_steps: int | None = None
+) -> list[dict[str, Any]]:
+    """The records of the episodes of ``agent`` in ``env`` (already built, e.g. by
+    :func:`benchmarks.methods.build`), one per seed; ``method`` names them. Closes ``env``."""
     clock = _Clock(env)
-    out = [run_episode(method, env_id, clock, agent, s, max_steps) for s in seeds]
-    clock.close()
-    return out
+    try:
+        return [run_episode(method, env_id, clock, agent, s, max_steps) for s in seeds]
+    finally:
+        clock.close()
 
 
 def run_episode(
@@ -192,11 +227,13 @@ def run_episode(
 class RecordStore:
     """The records of one run: a JSON-lines file, appended one record a line as episodes finish.
 
-    A line cut short by a killed process is ignored (and rewritten by the resumed run); a key met
-    twice keeps its first record."""
+    A record's key is its values of ``key_fields`` (the paper's: method, scenario, seed). A line
+    cut short by a killed process is ignored (and rewritten by the resumed run); a key met twice
+    keeps its first record."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, key_fields: tuple[str, ...] = ("method", "env", "seed")) -> None:
         self.path = Path(path)
+        self.key_fields = key_fields
         self._records: dict[Key, dict[str, Any]] = {}
         self._torn = False  # the file ends inside a line (a killed run's last write)
         if self.path.exists():
@@ -207,7 +244,11 @@ class RecordStore:
                     r = json.loads(line)
                 except json.JSONDecodeError:
                     continue
-                self._records.setdefault((r["method"], r["env"], int(r["seed"])), r)
+                self._records.setdefault(self.key(r), r)
+
+    def key(self, record: dict[str, Any]) -> Key:
+        """The record's key: its values of ``key_fields``."""
+        return tuple(record[k] for k in self.key_fields)
 
     def __len__(self) -> int:
         return len(self._records)
@@ -215,12 +256,19 @@ class RecordStore:
     def __contains__(self, key: Key) -> bool:
         return key in self._records
 
+    def get(self, key: Key) -> dict[str, Any]:
+        """The record of ``key`` (``KeyError`` where there is none)."""
+        return self._records[key]
+
     def __iter__(self) -> Iterator[dict[str, Any]]:
         return iter(self._records.values())
 
     def add(self, records: Iterable[dict[str, Any]]) -> int:
         """Append the records not stored yet; returns how many were new."""
-        new = [r for r in records if (r["method"], r["env"], int(r["seed"])) not in self._records]
+        new: dict[Key, dict[str, Any]] = {}
+        for r in records:
+            if (k := self.key(r)) not in self._records:
+                new.setdefault(k, r)
         if not new:
             return 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -228,9 +276,9 @@ class RecordStore:
             if self._torn:
                 f.write("\n")  # after the line a killed run left unfinished
                 self._torn = False
-            for r in new:
+            for k, r in new.items():
                 f.write(json.dumps(r, default=_json_default) + "\n")
-                self._records[(r["method"], r["env"], int(r["seed"]))] = r
+                self._records[k] = r
         return len(new)
 
     def select(self, methods: Iterable[str], envs: Iterable[str], seeds: Iterable[int]) -> list[dict[str, Any]]:
