@@ -2,7 +2,8 @@
 
 ``workers == 1`` runs the tasks in the calling process, one after the other (nothing to retry:
 the driver is the worker). ``workers > 1`` runs them in a pool of ``spawn``-ed processes
-(:class:`concurrent.futures.ProcessPoolExecutor`): a worker that dies (killed, out of memory)
+(:class:`concurrent.futures.ProcessPoolExecutor`, started at the first batch and kept until
+:meth:`LocalExecutor.close`): a worker that dies (killed, out of memory)
 breaks the pool, so the executor starts a new one and submits again the tasks that had not
 finished, at most ``max_retries`` times in a batch. A task's result is yielded once, when it
 finished; the results finished before the break are yielded, not run again.
@@ -57,6 +58,7 @@ class LocalExecutor(Executor):
         if max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {max_retries}")
         self.workers, self.max_retries, self.setup = workers, max_retries, setup
+        self._pool: ProcessPoolExecutor | None = None  # started at the first batch, kept for the next
 
     @property
     def parallelism(self) -> int:
@@ -70,11 +72,21 @@ class LocalExecutor(Executor):
             return ((i, run_in_worker(self.setup, fn, item)) for i, item in enumerate(items))
         return self._pooled(fn, items)
 
+    def _get_pool(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+        return self._pool
+
+    def _drop_pool(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
     def _pooled(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[tuple[int, R]]:
         pending = dict(enumerate(items))
         breaks = 0
         while pending:
-            pool = ProcessPoolExecutor(min(self.workers, len(pending)), mp_context=multiprocessing.get_context("spawn"))
+            pool = self._get_pool()
             futures: dict[Future[Any], int] = {
                 pool.submit(run_in_worker, self.setup, fn, item): i for i, item in pending.items()
             }
@@ -94,7 +106,10 @@ class LocalExecutor(Executor):
                             del pending[i]
                             yield i, f.result()
             finally:
-                pool.shutdown(wait=not broken and not pending, cancel_futures=True)
+                for f in futures:  # a batch left early (or failed): its queued tasks do not run
+                    f.cancel()
+                if broken:
+                    self._drop_pool()
             if broken:
                 breaks += 1
                 if breaks > self.max_retries:
@@ -108,3 +123,7 @@ class LocalExecutor(Executor):
                     RuntimeWarning,
                     stacklevel=2,
                 )
+
+    def close(self) -> None:
+        """Stop the worker processes (a batch in flight is cancelled)."""
+        self._drop_pool()

@@ -1,0 +1,159 @@
+"""The executor contract (cadp_gym.execution): each task's result once, whichever executor ran it;
+a killed worker's task retried; the same records from the local and the Ray executor; the
+driver's resume. The Ray tests share one local cluster of 2 CPUs (no dashboard)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from cadp_gym.exceptions import ExecutorError
+from cadp_gym.execution import Executor, LocalExecutor, make_executor
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------------------------------- task functions
+# module-level: the workers import them by reference (this module imports nothing heavy)
+def square(x: int) -> int:
+    return x * x
+
+
+def die_once(item: tuple[str, int, int]) -> dict[str, Any]:
+    """A record; the first attempt at ``victim`` kills its own worker process (as the OOM killer would)."""
+    marker, i, victim = item
+    if i == victim and not os.path.exists(marker):
+        Path(marker).write_text(str(os.getpid()))
+        os.kill(os.getpid(), signal.SIGKILL)
+    return {"method": "m", "env": "e", "seed": i, "pid": os.getpid()}
+
+
+def fail(x: int) -> int:
+    raise KeyError(f"bad item {x}")
+
+
+def read_shared(handle: Any) -> tuple[str, str]:
+    p = handle.path()
+    return p.name, (p / "a.txt").read_text() + (p / "sub" / "b.txt").read_text()
+
+
+# ---------------------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def ray_cluster() -> Iterator[Any]:
+    """One local Ray cluster for the module's Ray tests; its workers import this checkout."""
+    ray = pytest.importorskip("ray")
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), old) if p)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+        if old is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = old
+
+
+def _executor(kind: str, request: pytest.FixtureRequest) -> Executor:
+    """No worker setup: these tasks need no torch."""
+    if kind == "ray":
+        request.getfixturevalue("ray_cluster")
+        from cadp_gym.execution.ray_tasks import RayExecutor
+
+        return RayExecutor(setup=None)  # joins the fixture's cluster, leaves it running at close
+    return LocalExecutor(workers=1 if kind == "inline" else 2, setup=None)
+
+
+# ---------------------------------------------------------------------------------------------- the contract
+@pytest.mark.parametrize("kind", ["inline", "pool", "ray"])
+def test_each_task_result_comes_once_and_files_are_shared(kind: str, request, tmp_path) -> None:
+    (tmp_path / "w" / "sub").mkdir(parents=True)
+    (tmp_path / "w" / "a.txt").write_text("weights ")
+    (tmp_path / "w" / "sub" / "b.txt").write_text("and more")
+    with _executor(kind, request) as ex:
+        out = list(ex.map(square, list(range(7))))
+        assert sorted(i for i, _ in out) == list(range(7)) and all(r == i * i for i, r in out)
+        handle = ex.share_files(tmp_path / "w")
+        assert [r for _, r in ex.map(read_shared, [handle, handle])] == [("w", "weights and more")] * 2
+        with pytest.raises(KeyError, match="bad item"):  # a task's own exception, as raised
+            list(ex.map(fail, [1]))
+        with pytest.raises(FileNotFoundError):
+            ex.share_files(tmp_path / "absent")
+
+
+@pytest.mark.parametrize("kind", ["pool", "ray"])
+def test_a_killed_workers_task_is_retried_and_recorded_once(kind: str, request, tmp_path) -> None:
+    from benchmarks.paper.records import RecordStore
+
+    store = RecordStore(tmp_path / "records.jsonl")
+    marker = str(tmp_path / "killed")
+    with pytest.warns(RuntimeWarning) if kind == "pool" else contextlib.nullcontext(), _executor(kind, request) as ex:
+        for _, rec in ex.map(die_once, [(marker, i, 2) for i in range(5)]):
+            store.add([rec])
+    assert Path(marker).exists()  # the worker was killed once
+    lines = (tmp_path / "records.jsonl").read_text().splitlines()
+    assert sorted(json.loads(x)["seed"] for x in lines) == [0, 1, 2, 3, 4]  # every record, each once
+    assert int(Path(marker).read_text()) != store.get(("m", "e", 2))["pid"]  # retried in another process
+
+
+def test_make_executor_refuses_what_it_does_not_know() -> None:
+    with pytest.raises(ExecutorError, match="unknown executor"):
+        make_executor("spark")
+    with pytest.raises(ExecutorError, match="--address"):
+        make_executor("local", address="auto")
+    with pytest.raises(ValueError):
+        LocalExecutor(workers=0)
+
+
+# ---------------------------------------------------------------------------------------------- records
+_SHORT = ["--agents", "greedy", "--other-episodes", "6", "--fault-share", "0.34", "--max-steps", "2", "--chunk", "2",
+          "--no-progress"]  # fmt: skip
+
+
+def _outcomes(path: Path) -> dict[tuple[Any, ...], str]:
+    from benchmarks.paper.records import outcome, read_records
+
+    return {
+        (r["pipeline"], r["fault"], r["env"], r["seed"]): json.dumps(outcome(r), sort_keys=True)
+        for r in read_records(path)
+    }
+
+
+def test_the_cadp_pipeline_gives_the_same_records_on_ray_as_locally(ray_cluster, tmp_path) -> None:
+    from benchmarks.methods import share_weights
+    from benchmarks.paper.records import outcome
+    from benchmarks.soak import run_task, seed_of
+
+    seeds = [seed_of("none", "CADP-Cluttered-v0", j) for j in (0, 1)]
+    runs = {}
+    for kind in ("local", "ray"):
+        with make_executor(kind) as ex:
+            task = ("cadp", "none", "CADP-Cluttered-v0", seeds, 2, share_weights("cadp", ex))
+            runs[kind] = [json.dumps(outcome(r), sort_keys=True) for _, recs in ex.map(run_task, [task]) for r in recs]
+    assert runs["ray"] == runs["local"] and len(runs["ray"]) == 2  # byte-equal, timings aside
+
+
+def test_the_soak_resumes_after_its_driver_died_on_another_executor(ray_cluster, tmp_path) -> None:
+    from benchmarks.soak import main
+
+    main([*_SHORT, "--out", str(tmp_path / "full")])
+    full = _outcomes(tmp_path / "full" / "records.jsonl")
+    assert len(full) == 6 and {k[1] for k in full} >= {"none", "torque disturbance +-3 N m"}
+    # a driver killed while writing: three records and a torn fourth line
+    lines = (tmp_path / "full" / "records.jsonl").read_text().splitlines()
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "records.jsonl").write_text("\n".join(lines[:3]) + "\n" + lines[3][:40])
+    main([*_SHORT, "--out", str(tmp_path / "cut"), "--executor", "ray"])  # the same command, resumed on Ray
+    cut = _outcomes(tmp_path / "cut" / "records.jsonl")
+    assert cut == full  # nothing lost, nothing twice, the same records
+    assert len((tmp_path / "cut" / "records.jsonl").read_text().splitlines()) == 7  # 6 and the torn line
+    md = (tmp_path / "cut" / "results.md").read_text()
+    assert "| greedy / none | 4 |" in md and "6 of 6 episodes recorded (3 run now" in md
