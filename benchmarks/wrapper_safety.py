@@ -17,7 +17,8 @@
 
 Agents: uniform random, greedy, adversarial, and the PPO checkpoint of ``policies/rl`` (trained in
 Cluttered; elsewhere it shows how the wrapper holds a policy outside its training distribution).
-``--workers`` runs the jobs in parallel processes.
+``--workers N`` runs the jobs in N local processes, ``--executor ray [--address ...]`` as Ray tasks
+(:mod:`cadp_gym.execution`; the PPO weights reach the workers through Ray's object store).
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ import json
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +40,9 @@ import numpy as np
 
 import cadp_gym  # noqa: F401
 from benchmarks.report import write_report
+from cadp_gym import execution
 from cadp_gym.evaluation import evaluate, table, wilson_interval
+from cadp_gym.execution import EpisodeBar
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
@@ -56,7 +58,8 @@ FAULTS = {
 }
 
 
-def _agent(name: str, seed: int) -> Any:
+def _agent(name: str, seed: int, weights: Any = None) -> Any:
+    """The agent ``name``; the PPO agent from ``weights`` (a shared ``SharedWeights``) where given."""
     from policies.agents import AdversarialAgent, GreedyAgent, RandomAgent
 
     if name == "random":
@@ -65,9 +68,9 @@ def _agent(name: str, seed: int) -> Any:
         return GreedyAgent()
     if name == "adversarial":
         return AdversarialAgent(seed)
-    from policies.rl import load_pretrained
+    from policies.rl import SB3Agent, load_pretrained
 
-    return load_pretrained("ppo_cluttered")
+    return load_pretrained("ppo_cluttered") if weights is None else SB3Agent.load(weights.path(), algo="ppo")
 
 
 class _Probe:
@@ -93,18 +96,19 @@ class _Probe:
 
 
 def run_job(job: dict[str, Any]) -> dict[str, Any]:
-    """One (scenario, agent, wrapped?, controller, faults) row."""
+    """One (scenario, agent, wrapped?, controller, faults) row: a task of the executor, the env,
+    the wrapper and the agent built here from the job's names and settings (plain data)."""
     env = gym.make(job["env"], **job.get("env_kwargs", {}))
     if job["wrapped"]:
         env = CADPSafetyWrapper(
             env, WrapperConfig(controller=job.get("controller", "smc"), **job.get("wrapper_kwargs", {}))
         )
-    agent = _agent(job["agent"], job["seed"])
+    agent = _agent(job["agent"], job["seed"], job.get("weights"))
     probe = None
     if job["wrapped"] and job.get("controller") == "clf_cbf_qp":
         probe = agent = _Probe(agent, env.controller)  # type: ignore[attr-defined]
     res = evaluate(env, agent, job["episodes"], seed=job["seed"], max_steps=job.get("max_steps"))
-    out = {"job": job, "result": res.to_dict()}
+    out = {"job": {k: v for k, v in job.items() if k != "weights"}, "result": res.to_dict()}
     if probe is not None:
         probe._flush()
         eps = probe.per_episode
@@ -250,7 +254,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--max-steps", type=int, default=None, help="cut episodes short (for quick runs)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=1)
+    execution.add_arguments(parser)
     parser.add_argument("--no-throughput", action="store_true")
     parser.add_argument("--out", type=Path, help="directory for results.json and results.md")
     parser.add_argument(
@@ -265,13 +269,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             write_report(args.out, None, text, argv)
         return 0
     jobs = _jobs(args)
-    from tqdm import tqdm
+    found: dict[int, dict[str, Any]] = {}
+    with execution.from_args(args) as executor, EpisodeBar(sum(j["episodes"] for j in jobs)) as bar:
+        if any(j["agent"] == "ppo" for j in jobs):
+            from benchmarks.methods import share_weights
 
-    if args.workers > 1:
-        with ProcessPoolExecutor(args.workers) as pool:
-            outs = list(tqdm(pool.map(run_job, jobs), total=len(jobs), desc="runs"))
-    else:
-        outs = [run_job(j) for j in tqdm(jobs, desc="runs")]
+            ppo = share_weights("ppo", executor)
+            jobs = [{**j, "weights": ppo} if j["agent"] == "ppo" else j for j in jobs]
+        for i, out in executor.map(run_job, jobs):
+            found[i] = out
+            bar.add(out["result"]["episodes"], note=_row_label(out["job"]))
+    outs = [found[i] for i in range(len(jobs))]
     tp = None if args.no_throughput else {env_id: throughput(env_id, rounds=5) for env_id in args.env}
     text = render(outs, tp)
     print(text)

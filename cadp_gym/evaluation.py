@@ -2,8 +2,11 @@ r"""Evaluate a policy on a cadp_gym scenario: success, safety, timing and tracki
 
 ``evaluate(env_or_id, policy, n_episodes)`` rolls the policy out for ``n_episodes`` episodes,
 episode ``i`` reset with ``seed + i``, and returns an :class:`EvaluationResult`: one
-:class:`EpisodeRecord` per episode and the aggregates over them. ``table(results)`` renders results
-as a Markdown table; ``python -m cadp_gym.evaluation --help`` is the command line.
+:class:`EpisodeRecord` per episode and the aggregates over them. ``evaluate_agent(env_id, name,
+n_episodes, executor=...)`` does the same for a shipped agent named in :mod:`policies.catalog`, its
+episodes in chunks on an executor (:mod:`cadp_gym.execution`: local processes or Ray tasks), each
+chunk's env, agent and wrapper built in the worker. ``table(results)`` renders results as a
+Markdown table; ``python -m cadp_gym.evaluation --help`` is the command line.
 
 Per episode (``T`` decisions, ``info_t`` the step's info, ``obs_t`` the observation after it):
 
@@ -43,7 +46,7 @@ from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -53,12 +56,16 @@ from tqdm import tqdm
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.robot.kinematics import tcp_position
 
+if TYPE_CHECKING:
+    from cadp_gym.execution import Executor, SharedFiles
+
 __all__ = [
     "CONSTRAINTS",
     "EpisodeRecord",
     "EvaluationResult",
     "Rate",
     "evaluate",
+    "evaluate_agent",
     "main",
     "table",
     "wilson_interval",
@@ -543,6 +550,104 @@ def evaluate(
     )
 
 
+# ---------------------------------------------------------------------------------------------- on an executor
+@dataclass(frozen=True)
+class _Chunk:
+    """One task of :func:`evaluate_agent`: consecutive seeds, and what the worker builds from."""
+
+    env_id: str
+    agent: str
+    agent_seed: int
+    weights: tuple[SharedFiles, str | None] | str | None
+    controller: str | None
+    first_seed: int
+    episodes: int
+    max_steps: int | None
+
+
+def _run_chunk(c: _Chunk) -> tuple[str, str | None, tuple[EpisodeRecord, ...]]:
+    """Worker side: the env, the agent (seeded ``agent_seed``) and the wrapper built from their
+    names, ``c.episodes`` episodes from ``c.first_seed``; (policy class, layers, records)."""
+    from policies.catalog import AGENTS, make_agent
+
+    env: gym.Env[Any, Any] = gym.make(c.env_id, action_mode=AGENTS[c.agent].action_mode)
+    try:
+        weights: str | Path | None
+        if isinstance(c.weights, tuple):
+            root = c.weights[0].path()
+            weights = root if c.weights[1] is None else root / c.weights[1]
+        else:
+            weights = c.weights
+        policy = make_agent(c.agent, env, seed=c.agent_seed, weights=weights)
+        wrapper: Callable[..., gym.Env[Any, Any]] | None = None
+        kwargs: dict[str, Any] | None = None
+        if c.controller is not None:
+            from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
+
+            wrapper, kwargs = CADPSafetyWrapper, {"config": WrapperConfig(controller=c.controller)}  # type: ignore[arg-type]
+        r = evaluate(env, policy, c.episodes, seed=c.first_seed, wrapper=wrapper, wrapper_kwargs=kwargs,
+                     max_steps=c.max_steps)  # fmt: skip
+    finally:
+        env.close()
+    return r.policy, r.wrapper, r.episodes
+
+
+def evaluate_agent(
+    env_id: str,
+    agent: str,
+    n_episodes: int,
+    seed: int = 0,
+    controller: str | None = None,
+    weights: str | Path | None = None,
+    max_steps: int | None = None,
+    executor: Executor | None = None,
+    chunk: int = 5,
+    progress: bool = False,
+) -> EvaluationResult:
+    """:func:`evaluate` for the shipped agent ``agent`` (a key of ``policies.catalog.AGENTS``), its
+    episodes in chunks of ``chunk`` consecutive seeds on ``executor`` (default: this process).
+
+    Each chunk is one task: the worker makes the env, the agent (seeded with ``seed``, as the
+    command line's one agent is) and, where ``controller`` is given, the
+    :class:`~cadp_gym.wrappers.CADPSafetyWrapper` with that controller; the weights (a learned
+    agent's, ``weights`` or the kept default) are shared through the executor. An agent that
+    reseeds at every reset (all but the random and adversarial ones) gives the records of
+    :func:`evaluate`; the random and adversarial agents draw afresh in each chunk. The records do
+    not depend on the executor, only on ``chunk``.
+
+    Returns:
+        The :class:`EvaluationResult`, episodes in seed order.
+    """
+    from cadp_gym.execution import EpisodeBar, LocalExecutor
+    from policies.catalog import weights_files
+
+    if n_episodes < 1 or chunk < 1:
+        raise ValueError(f"n_episodes and chunk must be >= 1, got {n_episodes}, {chunk}")
+    ex = executor if executor is not None else LocalExecutor()
+    where = weights_files(agent, weights)
+    shared: tuple[SharedFiles, str | None] | None = None if where is None else (ex.share_files(where[0]), where[1])
+    chunks = [
+        _Chunk(env_id, agent, seed, shared, controller, seed + k, min(chunk, n_episodes - k), max_steps)
+        for k in range(0, n_episodes, chunk)
+    ]
+    tic = time.perf_counter()
+    found: dict[int, tuple[str, str | None, tuple[EpisodeRecord, ...]]] = {}
+    with EpisodeBar(n_episodes, desc=f"{env_id} {agent}", disable=not progress) as bar:
+        for i, out in ex.map(_run_chunk, chunks):
+            found[i] = out
+            bar.add([{"any_violation": e.any_violation} for e in out[2]])
+    policy, layers = found[0][0], found[0][1]
+    return EvaluationResult(
+        env_id=env_id,
+        policy=policy,
+        wrapper=layers,
+        seed=seed,
+        episodes=tuple(e for i in range(len(chunks)) for e in found[i][2]),
+        max_steps=max_steps,
+        wall_s=time.perf_counter() - tic,
+    )
+
+
 # ---------------------------------------------------------------------------------------------- CLI
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m cadp_gym.evaluation``: evaluate a shipped agent and print the table."""
@@ -577,6 +682,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--max-steps", type=int, default=None, help="at most this many decisions per episode")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write the result as JSON")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
+    from cadp_gym import execution
+
+    execution.add_arguments(parser)
+    parser.add_argument(
+        "--chunk", type=int, default=5, help="episodes a task with --workers > 1 or --executor ray (default 5)"
+    )
     args = parser.parse_args(argv)
     if args.controller is not None and not args.wrapped:
         parser.error("--controller needs --wrapped")
@@ -587,6 +698,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     entry = AGENTS[args.agent]
     if args.weights is not None and entry.weights is None:
         parser.error(f"--weights: the {args.agent} agent has none")
+    if args.executor == "ray" or args.workers > 1:  # chunks of episodes as tasks
+        with execution.from_args(args) as executor:
+            result = evaluate_agent(
+                args.env, args.agent, args.episodes, seed=args.seed,
+                controller=(args.controller or "smc") if args.wrapped else None, weights=args.weights,
+                max_steps=args.max_steps, executor=executor, chunk=args.chunk, progress=args.progress,
+            )  # fmt: skip
+        return _report(result, args, entry.weights)
 
     env: gym.Env[Any, Any] = gym.make(args.env, action_mode=entry.action_mode)
     try:
@@ -608,8 +727,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     finally:
         env.close()
-    if entry.weights is not None:
-        result = dataclasses.replace(result, policy=f"{args.agent}:{args.weights or entry.weights}")
+    return _report(result, args, entry.weights)
+
+
+def _report(result: EvaluationResult, args: argparse.Namespace, default_weights: str | None) -> int:
+    if default_weights is not None:
+        result = dataclasses.replace(result, policy=f"{args.agent}:{args.weights or default_weights}")
     print(table([result]))
     if args.json:
         result.to_json(args.json)

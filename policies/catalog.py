@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from policies.base import Policy
 
-__all__ = ["AGENTS", "WEIGHTS_HELP", "AgentEntry", "make_agent"]
+__all__ = ["AGENTS", "WEIGHTS_HELP", "AgentEntry", "make_agent", "weights_files"]
 
 ActionMode = Literal["joint_delta", "chunk"]
 
@@ -50,6 +50,35 @@ WEIGHTS_HELP = {
     "path_diffusion": "a kept policy name (policies/path_diffusion/weights) or a checkpoint directory",
     "diffusion": "a kept policy name (policies/diffusion/weights) or a checkpoint directory",
 }  # what --weights may be, per learned agent
+
+
+def weights_files(name: str, weights: str | Path | None = None) -> tuple[Path, str | None] | None:
+    """Where the weights ``make_agent(name, ..., weights=weights)`` loads are on this machine, for
+    an executor to share with its workers: ``(directory, member)``, the agent then loading
+    ``directory / member`` (``member`` None: the directory itself); None for an agent without weights.
+
+    A kept name is its directory of the package (PPO: the checkpoints directory, the ``.zip`` with
+    the ``.json`` of its normalisation beside it); a path is itself (an SB3 ``.zip``: its directory).
+    """
+    entry = AGENTS[name]
+    if entry.weights is None:
+        return None
+    spec = Path(str(entry.weights if weights is None else weights))
+    if name == "ppo":
+        if spec.is_file():
+            return spec.parent.resolve(), spec.name
+        from policies.rl.agent import CHECKPOINTS
+
+        return CHECKPOINTS, f"{spec}.zip"
+    if spec.is_dir():
+        return spec.resolve(), None
+    if name == "path_diffusion":
+        from policies.path_diffusion.pretrained import WEIGHTS as PATH_WEIGHTS
+
+        return PATH_WEIGHTS / str(spec), None
+    from policies.diffusion.pretrained import WEIGHTS as DIFFUSION_WEIGHTS
+
+    return DIFFUSION_WEIGHTS / str(spec), None
 
 
 def make_agent(name: str, env: Any, seed: int = 0, weights: str | Path | None = None) -> Policy:

@@ -18,6 +18,7 @@ from cadp_gym.evaluation import (
     EpisodeRecord,
     EvaluationResult,
     evaluate,
+    evaluate_agent,
     main,
     table,
     wilson_interval,
@@ -307,6 +308,20 @@ def test_cli(tmp_path: Any, capsys: pytest.CaptureFixture[str]) -> None:
     assert "CADPSafetyWrapper(nominal)" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["--controller", "smc"])  # needs --wrapped
+
+
+@pytest.mark.parametrize("agent", ["greedy", "ppo"])
+def test_evaluate_agent_in_chunks_gives_the_records_of_evaluate(agent: str) -> None:
+    from cadp_gym.execution import LocalExecutor
+    from policies.catalog import make_agent
+
+    got = evaluate_agent(ENV, agent, 3, seed=4, controller="smc", max_steps=3, executor=LocalExecutor(), chunk=2)
+    env = gym.make(ENV)
+    ref = evaluate(env, make_agent(agent, env), 3, seed=4, wrapper=CADPSafetyWrapper, max_steps=3)
+    env.close()
+    assert [_untimed(e) for e in got.episodes] == [_untimed(e) for e in ref.episodes]
+    assert [e.seed for e in got.episodes] == [4, 5, 6]
+    assert got.wrapper == ref.wrapper == "CADPSafetyWrapper(smc)" and got.policy == ref.policy
 
 
 @pytest.mark.parametrize(

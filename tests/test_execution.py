@@ -157,3 +157,19 @@ def test_the_soak_resumes_after_its_driver_died_on_another_executor(ray_cluster,
     assert len((tmp_path / "cut" / "records.jsonl").read_text().splitlines()) == 7  # 6 and the torn line
     md = (tmp_path / "cut" / "results.md").read_text()
     assert "| greedy / none | 4 |" in md and "6 of 6 episodes recorded (3 run now" in md
+
+
+def test_the_evaluation_cli_runs_on_ray_as_in_one_process(ray_cluster, tmp_path, capsys) -> None:
+    from cadp_gym.evaluation import main
+
+    args = ["--agent", "ppo", "--wrapped", "--episodes", "3", "--max-steps", "2", "--seed", "7"]
+    assert main([*args, "--json", str(tmp_path / "one.json")]) == 0
+    assert main([*args, "--executor", "ray", "--chunk", "2", "--json", str(tmp_path / "ray.json")]) == 0
+    one, on_ray = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("one", "ray"))
+    timings = ("inference_ms_mean", "inference_ms_max", "inference_ms_median")
+    assert [{k: v for k, v in e.items() if k not in timings} for e in on_ray["episodes"]] == [
+        {k: v for k, v in e.items() if k not in timings} for e in one["episodes"]
+    ]
+    assert (
+        on_ray["policy"] == one["policy"] == "ppo:ppo_cluttered" and "| ppo:ppo_cluttered |" in capsys.readouterr().out
+    )
