@@ -3,6 +3,7 @@
 ::
 
     python -m benchmarks paper --workers 2                     # every table at the paper's N
+    python -m benchmarks paper --executor ray --address auto   # the same on a Ray cluster
     python -m benchmarks paper --tables II --methods cadp vanilla --episodes 100
     python -m benchmarks paper --quick                         # one episode a row and scenario
 
@@ -11,7 +12,9 @@ requested tables need (Tables II, III and VII: ``N / 4`` seeds of each of the fo
 paper's N = 500 a row by default; Tables IV and V: N = 100 seeds of Cluttered and of the narrow
 passage; seeds from 0, so a table's episodes are those of the others where they overlap), one
 record per episode appended to ``OUT/records.jsonl`` as it finishes
-(:mod:`benchmarks.paper.records`): run again, the same command resumes. The tables
+(:mod:`benchmarks.paper.records`): run again, the same command resumes. Chunks of ``--chunk``
+episodes are the tasks of the executor (:mod:`cadp_gym.execution`: local processes, or Ray
+tasks with the weights in Ray's object store); the records do not depend on which. The tables
 (:mod:`benchmarks.paper.tables`) and Fig. 6 (:mod:`benchmarks.paper.figures`) are computed from the
 records alone and written to ``OUT/tables.md``, ``OUT/results.json``, ``OUT/fig6.png`` and
 ``.svg``; ``--update-docs docs/results.md`` writes the tables into that file's paper section.

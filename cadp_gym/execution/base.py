@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import importlib.util
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import ClassVar, TypeVar
@@ -75,7 +75,7 @@ class Executor(ABC):
         """How many tasks run at once (the local workers, or the Ray cluster's CPUs)."""
 
     @abstractmethod
-    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[tuple[int, R]]:
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Generator[tuple[int, R], None, None]:
         """``(i, fn(items[i]))`` for every ``i``, as the tasks finish, each ``i`` once.
 
         Args:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import multiprocessing
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -67,7 +67,7 @@ class LocalExecutor(Executor):
     def share_files(self, path: str | Path) -> SharedFiles:
         return LocalFiles(check_exists(path))
 
-    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[tuple[int, R]]:
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Generator[tuple[int, R], None, None]:
         if self.workers == 1:
             return ((i, run_in_worker(self.setup, fn, item)) for i, item in enumerate(items))
         return self._pooled(fn, items)
@@ -82,7 +82,7 @@ class LocalExecutor(Executor):
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
 
-    def _pooled(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[tuple[int, R]]:
+    def _pooled(self, fn: Callable[[T], R], items: Sequence[T]) -> Generator[tuple[int, R], None, None]:
         pending = dict(enumerate(items))
         breaks = 0
         while pending:

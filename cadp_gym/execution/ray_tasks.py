@@ -21,7 +21,7 @@ import os
 import shutil
 import tempfile
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -129,7 +129,7 @@ class RayExecutor(Executor):
         files = _read_tree(p)
         return RayFiles(p.name, _digest(files), p.is_dir(), ray.put(files))
 
-    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Iterator[tuple[int, R]]:
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Generator[tuple[int, R], None, None]:
         import ray
         from ray.exceptions import RayError, RayTaskError
 

@@ -29,7 +29,6 @@ import argparse
 import dataclasses
 import json
 import math
-import multiprocessing as mp
 import os
 import shutil
 import sys
@@ -39,11 +38,12 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 import cadp_gym
+from cadp_gym import execution
 from cadp_gym.cli import plain
 from cadp_gym.envs.fr3_env import COST_KEYS
 from cadp_gym.exceptions import DatasetError, DatasetMismatchError
@@ -57,6 +57,9 @@ from policies.expert.dataset import (
     load_demonstrations,
 )
 from policies.expert.planner import ExpertPlanner, PlannerConfig, failure_kind
+
+if TYPE_CHECKING:
+    from cadp_gym.execution import Executor
 
 # Training layouts come from seeds >= TRAINING_SEED; the benchmarks evaluate on seeds 0, 1, ...
 # (far below it), so no evaluation layout is a training layout.
@@ -164,6 +167,19 @@ def run_attempt(seed: int, env: Any | None = None, planner_config: PlannerConfig
     return Attempt(seed, True, "ok", res.planning_time_s, time.perf_counter() - t0, len(rewards), arrays)
 
 
+_Init = tuple[str, dict[str, Any], dict[str, Any]]  # env id, env kwargs, planner config
+
+
+def _attempt_task(task: tuple[_Init, int]) -> Attempt:
+    """An executor's task: the attempt of one seed, the worker's env and planner config made
+    from ``init`` (names and plain settings) at its first task of these settings."""
+    init, seed = task
+    if _WORKER.get("init") != init:
+        _worker_init(*init)
+        _WORKER["init"] = init
+    return _attempt_in_worker(seed)
+
+
 def _attempt_in_worker(seed: int) -> Attempt:
     """:func:`run_attempt`, an exception recorded as the seed's failure (deterministic, so a
     resumed run does not stop at the same seed again)."""
@@ -258,6 +274,7 @@ def collect(
     dataset_id: str | None = None,
     seed: int = TRAINING_SEED,
     workers: int = 1,
+    executor: Executor | None = None,
     planner_config: PlannerConfig | None = None,
     env_kwargs: dict[str, Any] | None = None,
     max_attempts: int | None = None,
@@ -271,6 +288,9 @@ def collect(
     ``dataset_id`` under the root ``out`` (see the module docstring).
 
     Args:
+        workers: processes of the local executor (when ``executor`` is None).
+        executor: where the attempts run (:mod:`cadp_gym.execution`; e.g. Ray tasks); default a
+            local executor of ``workers`` processes. The dataset does not depend on it.
         max_attempts: seeds tried at most (default ``2 * episodes + 20``); fewer kept ones is a
             :class:`~cadp_gym.exceptions.DatasetError` (the shards stay for a resumed run).
         restart: discard the shards of an earlier run of this dataset.
@@ -352,17 +372,13 @@ def collect(
     bar = tqdm(total=episodes, initial=n_kept, desc=f"{env_id} demos", unit="demo", disable=not progress)
     pending = [s for s in seeds if s not in done]
     if n_kept < episodes and pending:
-        init = (env_id, env_kwargs, dataclasses.asdict(cfg))
-        if workers > 1:  # a bad env or planner setting fails here, not as respawning workers
-            _worker_init(*init)
-        pool = mp.get_context("spawn").Pool(workers, _worker_init, init) if workers > 1 else None
+        init: _Init = (env_id, env_kwargs, dataclasses.asdict(cfg))
+        _worker_init(*init)  # a bad env or planner setting fails here, not in every worker
+        _WORKER["init"] = init  # and this process, as the local executor's one worker, keeps it
+        ex = executor if executor is not None else execution.LocalExecutor(workers)
+        results = ex.map(_attempt_task, [(init, s) for s in pending])
         try:
-            if pool is None:
-                _worker_init(*init)
-                results: Iterator[Attempt] = map(_attempt_in_worker, pending)
-            else:
-                results = pool.imap(_attempt_in_worker, pending)
-            for a in results:
+            for _, a in results:  # in any order: the dataset is the seed prefix, whatever came first
                 _write_shard(shards, a)
                 done[a.seed] = a
                 used, now = prefix()
@@ -372,9 +388,9 @@ def collect(
                 if n_kept >= episodes:
                     break
         finally:
-            if pool is not None:
-                pool.terminate()
-                pool.join()
+            results.close()  # the attempts not finished are cancelled
+            if executor is None:
+                ex.close()
     bar.close()
     if n_kept < episodes:
         raise DatasetError(
@@ -512,6 +528,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help=f"first episode seed (default {TRAINING_SEED}: see the module doc)",
     )
     p.add_argument("--workers", type=int, default=1, help="parallel processes")
+    execution.add_arguments(p, workers=False)
     p.add_argument("--max-attempts", type=int, default=None, help="seeds tried at most (default 2N + 20)")
     p.add_argument("--time-budget", type=float, default=None, help="planner search budget per attempt (s)")
     p.add_argument("--restart", action="store_true", help="discard the shards of an earlier run")
@@ -524,11 +541,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = PlannerConfig() if args.time_budget is None else PlannerConfig(time_budget_s=args.time_budget)
     cmd = ["python", "-m", "policies.expert.collect", *(sys.argv[1:] if argv is None else argv)]
     try:
-        s = collect(
-            args.env, args.episodes, args.out, dataset_id=args.dataset_id, seed=args.seed, workers=args.workers,
-            planner_config=cfg, max_attempts=args.max_attempts, restart=args.restart, overwrite=args.overwrite,
-            progress=not args.quiet, command=cmd, allow_evaluation_seeds=args.allow_evaluation_seeds,
-        )  # fmt: skip
+        with execution.from_args(args) as executor:
+            s = collect(
+                args.env, args.episodes, args.out, dataset_id=args.dataset_id, seed=args.seed, executor=executor,
+                planner_config=cfg, max_attempts=args.max_attempts, restart=args.restart, overwrite=args.overwrite,
+                progress=not args.quiet, command=cmd, allow_evaluation_seeds=args.allow_evaluation_seeds,
+            )  # fmt: skip
     except (DatasetError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
