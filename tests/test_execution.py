@@ -35,6 +35,11 @@ def die_once(item: tuple[str, int, int]) -> dict[str, Any]:
     return {"method": "m", "env": "e", "seed": i, "pid": os.getpid()}
 
 
+def bump(item: dict[str, Any]) -> dict[str, Any]:
+    item["q"] += 1.0  # in place: a task owns its item
+    return item
+
+
 def fail(x: int) -> int:
     raise KeyError(f"bad item {x}")
 
@@ -81,6 +86,13 @@ def test_each_task_result_comes_once_and_files_are_shared(kind: str, request, tm
     with _executor(kind, request) as ex:
         out = list(ex.map(square, list(range(7))))
         assert sorted(i for i, _ in out) == list(range(7)) and all(r == i * i for i, r in out)
+        import numpy as np
+
+        items = [{"q": np.zeros(3)}, {"q": np.ones(3)}]
+        got = dict(ex.map(bump, items))
+        got[0]["q"] *= 2.0  # the driver's result is its own too
+        assert got[0]["q"].tolist() == [2.0] * 3 and got[1]["q"].tolist() == [2.0] * 3
+        assert items[0]["q"].tolist() == [0.0] * 3  # and the caller's items are not the task's
         handle = ex.share_files(tmp_path / "w")
         assert [r for _, r in ex.map(read_shared, [handle, handle])] == [("w", "weights and more")] * 2
         with pytest.raises(KeyError, match="bad item"):  # a task's own exception, as raised
@@ -102,6 +114,25 @@ def test_a_killed_workers_task_is_retried_and_recorded_once(kind: str, request, 
     lines = (tmp_path / "records.jsonl").read_text().splitlines()
     assert sorted(json.loads(x)["seed"] for x in lines) == [0, 1, 2, 3, 4]  # every record, each once
     assert int(Path(marker).read_text()) != store.get(("m", "e", 2))["pid"]  # retried in another process
+
+
+def test_a_function_of_a_python_m_main_goes_by_reference(monkeypatch) -> None:
+    import importlib.machinery
+    import sys
+    import types
+
+    from cadp_gym.execution.base import by_reference
+
+    main = types.ModuleType("__main__")
+    main.__spec__ = importlib.machinery.ModuleSpec("tests.test_execution", None)
+    monkeypatch.setitem(sys.modules, "__main__", main)
+
+    def twin(x: int) -> int:
+        return x
+
+    twin.__module__, twin.__qualname__ = "__main__", "square"  # as `python -m tests.test_execution` defines it
+    assert by_reference(twin) is square
+    assert by_reference(fail) is fail  # an importable module's function as it is
 
 
 def test_make_executor_refuses_what_it_does_not_know() -> None:

@@ -20,14 +20,16 @@ process): the same seeds then give the same records whichever executor ran them.
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
+import sys
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Generator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import ClassVar, TypeVar
 
-__all__ = ["Executor", "SharedFiles", "check_exists", "run_in_worker", "single_thread"]
+__all__ = ["Executor", "SharedFiles", "by_reference", "check_exists", "run_in_worker", "single_thread"]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -42,6 +44,20 @@ def single_thread() -> None:
         import torch
 
         torch.set_num_threads(1)
+
+
+def by_reference(fn: Callable[[T], R]) -> Callable[[T], R]:
+    """``fn``, or where it was defined in the ``__main__`` of ``python -m package.module`` the
+    same function of ``package.module`` imported by name: a ``__main__`` function would be
+    pickled by value (with the module's globals, which Ray hands over read-only), one of an
+    importable module by reference, as the workers of a cluster need."""
+    if getattr(fn, "__module__", None) != "__main__":
+        return fn
+    spec = getattr(sys.modules["__main__"], "__spec__", None)
+    if spec is None or not spec.name or spec.name == "__main__":
+        return fn  # a script run by path: its functions go by value
+    found = getattr(importlib.import_module(spec.name), getattr(fn, "__qualname__", ""), None)
+    return found if callable(found) else fn
 
 
 def run_in_worker(setup: Callable[[], None] | None, fn: Callable[[T], R], item: T) -> R:

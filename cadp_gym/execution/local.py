@@ -11,6 +11,7 @@ finished; the results finished before the break are yielded, not run again.
 
 from __future__ import annotations
 
+import copy
 import multiprocessing
 import warnings
 from collections.abc import Callable, Generator, Sequence
@@ -20,7 +21,7 @@ from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 from cadp_gym.exceptions import WorkerDiedError
-from cadp_gym.execution.base import Executor, SharedFiles, check_exists, run_in_worker, single_thread
+from cadp_gym.execution.base import Executor, SharedFiles, by_reference, check_exists, run_in_worker, single_thread
 
 __all__ = ["LocalExecutor", "LocalFiles"]
 
@@ -69,7 +70,8 @@ class LocalExecutor(Executor):
 
     def map(self, fn: Callable[[T], R], items: Sequence[T]) -> Generator[tuple[int, R], None, None]:
         if self.workers == 1:
-            return ((i, run_in_worker(self.setup, fn, item)) for i, item in enumerate(items))
+            # a copy of the item, as a pool's worker gets: a task never changes the caller's items
+            return ((i, run_in_worker(self.setup, fn, copy.deepcopy(item))) for i, item in enumerate(items))
         return self._pooled(fn, items)
 
     def _get_pool(self) -> ProcessPoolExecutor:
@@ -83,6 +85,7 @@ class LocalExecutor(Executor):
             self._pool = None
 
     def _pooled(self, fn: Callable[[T], R], items: Sequence[T]) -> Generator[tuple[int, R], None, None]:
+        fn = by_reference(fn)
         pending = dict(enumerate(items))
         breaks = 0
         while pending:

@@ -6,7 +6,9 @@ connects to that cluster (``auto``: the one this machine belongs to, ``ray start
 ``ray://host:port``: a remote head through Ray Client) and leaves it running. A task asks for one
 CPU. A task whose worker process dies (killed, out of memory, its node lost) is retried by Ray,
 ``max_retries`` times; its exception (a bug, a bad config) is not retried but raised on the
-driver as the original exception.
+driver as the original exception. A task gets its own (writable) copy of its item and the
+driver its own copy of the result, as with a process pool (Ray itself hands numpy arrays over
+read-only).
 
 :meth:`RayExecutor.share_files` puts the bytes of a file or directory into Ray's object store
 once; the first task on each node that asks writes them to a directory named by their hash under
@@ -16,6 +18,7 @@ from the driver's bytes, not from their own copy of the package's files.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import os
 import shutil
@@ -26,7 +29,7 @@ from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 from cadp_gym.exceptions import WorkerDiedError
-from cadp_gym.execution.base import Executor, SharedFiles, check_exists, run_in_worker, single_thread
+from cadp_gym.execution.base import Executor, SharedFiles, by_reference, check_exists, run_in_worker, single_thread
 
 __all__ = ["RayExecutor", "RayFiles"]
 
@@ -46,6 +49,13 @@ def _digest(files: dict[str, bytes]) -> str:
     for name in sorted(files):
         h.update(name.encode() + b"\0" + hashlib.sha256(files[name]).digest())
     return h.hexdigest()
+
+
+def _run_copied(setup: Callable[[], None] | None, fn: Callable[[T], R], item: T) -> R:
+    """The Ray task: :func:`run_in_worker` on a copy of ``item``. Ray hands a task the numpy
+    arrays of its arguments read-only, straight from the object store; a copy makes them the
+    task's own, as a process pool's pickled arguments are."""
+    return run_in_worker(setup, fn, copy.deepcopy(item))
 
 
 class RayFiles(SharedFiles):
@@ -77,6 +87,9 @@ class RayFiles(SharedFiles):
             except OSError:
                 shutil.rmtree(staging, ignore_errors=True)
         return target
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> RayFiles:
+        return self  # a handle: the object store holds the bytes
 
     def __repr__(self) -> str:
         return f"RayFiles({self.name!r}, {self.digest[:12]})"
@@ -114,7 +127,7 @@ class RayExecutor(Executor):
                 ray.init(address=address, log_to_driver=False)
             self._owns = True
         self.setup, self.max_retries = setup, max_retries
-        self._task: Any = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(run_in_worker)
+        self._task: Any = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(_run_copied)
 
     @property
     def parallelism(self) -> int:
@@ -133,6 +146,7 @@ class RayExecutor(Executor):
         import ray
         from ray.exceptions import RayError, RayTaskError
 
+        fn = by_reference(fn)
         refs = {self._task.remote(self.setup, fn, item): i for i, item in enumerate(items)}
         try:
             while refs:
@@ -140,7 +154,7 @@ class RayExecutor(Executor):
                 for ref in done:
                     i = refs.pop(ref)
                     try:
-                        result = ray.get(ref)
+                        result = copy.deepcopy(ray.get(ref))  # writable arrays, as from a pool
                     except RayTaskError as e:  # fn raised: the original exception, on the driver
                         raise e.as_instanceof_cause() from None
                     except RayError as e:  # its worker or node died, retries spent
