@@ -13,15 +13,15 @@ straight joint line to the goal configuration through the same agent). For each 
 Episode ``i`` is reset with ``seed + i`` (the benchmarks' seeds, below the training seeds of
 :mod:`policies.expert.collect`). Per plan the agent records its candidates that passed the
 screening, whether the executed plan verified or was projected, and the time of each step; the
-table gives their shares and medians. Writes ``results.json`` and ``results.md``.
+table gives their shares and medians. Writes ``results.json`` and ``results.md``. Chunks of
+``--chunk`` episodes are the tasks of the executor (``--workers N`` local processes, or
+``--executor ray``, the weights through Ray's object store: :mod:`cadp_gym.execution`).
 """
 
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
-import sys
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -33,11 +33,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 import numpy as np
-from tqdm import tqdm
 
 import cadp_gym  # noqa: F401
 from benchmarks.report import write_report
+from cadp_gym import execution
 from cadp_gym.evaluation import evaluate, wilson_interval
+from cadp_gym.execution import EpisodeBar, Executor, SharedFiles
 from cadp_gym.wrappers import CADPSafetyWrapper
 
 __all__ = ["main", "run_episodes"]
@@ -55,24 +56,42 @@ def _agent_defaults() -> Any:
 _DEFAULTS = _agent_defaults()
 
 
-def _load(spec: str) -> Any:
+def _load(spec: str, weights: SharedFiles | None = None) -> Any:
     from policies.path_diffusion.policy import StraightLinePaths
     from policies.path_diffusion.pretrained import load_policy
 
+    if weights is not None:
+        return load_policy(weights.path())
     return StraightLinePaths() if spec == "straight" else load_policy(spec)
 
 
+def _share(spec: str, executor: Executor) -> SharedFiles | None:
+    """The checkpoint directory of ``spec`` (a directory or a kept name) shared with the workers."""
+    from policies.path_diffusion.pretrained import WEIGHTS
+
+    if spec == "straight":
+        return None
+    return executor.share_files(spec if (Path(spec) / "policy.json").is_file() else WEIGHTS / spec)
+
+
 def run_episodes(
-    spec: str, env_id: str, mode: str, seed: int, episodes: int, agent_config: dict[str, Any] | None = None
+    spec: str,
+    env_id: str,
+    mode: str,
+    seed: int,
+    episodes: int,
+    agent_config: dict[str, Any] | None = None,
+    weights: SharedFiles | None = None,
 ) -> list[dict[str, Any]]:
     """Episodes ``seed .. seed + episodes - 1`` of the agent of ``spec`` in ``env_id``, executed
-    ``mode``-ly: one record per episode (its evaluation record and its plans)."""
+    ``mode``-ly: one record per episode (its evaluation record and its plans); ``weights``: the
+    checkpoint of ``spec`` as an executor shared it."""
     from policies.path_diffusion.agent import AgentConfig, PathDiffusionAgent
 
     env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
     if mode == "wrapped":
         env = CADPSafetyWrapper(env)
-    agent = PathDiffusionAgent(_load(spec), env, AgentConfig(**(agent_config or {})))
+    agent = PathDiffusionAgent(_load(spec, weights), env, AgentConfig(**(agent_config or {})))
     out = []
     for i in range(episodes):
         res = evaluate(env, agent, 1, seed=seed + i)
@@ -82,15 +101,9 @@ def run_episodes(
     return out
 
 
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def _job(args: tuple[Any, ...]) -> tuple[tuple[str, str, str], list[dict[str, Any]]]:
-    spec, env_id, mode, seed, n, cfg = args
-    return (spec, env_id, mode), run_episodes(spec, env_id, mode, seed, n, cfg)
+    spec, env_id, mode, seed, n, cfg, weights = args
+    return (spec, env_id, mode), run_episodes(spec, env_id, mode, seed, n, cfg, weights)
 
 
 def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -> dict[str, Any]:
@@ -200,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="best candidates projected as paths when none passes the screening (0: off, the raw floor for G0)",
     )  # fmt: skip
     p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
-    p.add_argument("--workers", type=int, default=1)
+    execution.add_arguments(p)
     p.add_argument("--out", type=Path, default=Path("out/path_policy"))
     args = p.parse_args(argv)
     cfg = {
@@ -210,27 +223,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         "joint_margin": args.joint_margin if args.joint_margin and args.joint_margin > 0 else None,
         "retime_tries": args.retime_tries,
     }  # fmt: skip
-    jobs = [
-        (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), cfg)
-        for s in args.policies
-        for e in args.env
-        for m in args.modes
-        for k in range(0, args.episodes, args.chunk)
-    ]
     done: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
-    bar = tqdm(total=len(jobs) * args.chunk, desc="episodes", unit="ep", file=sys.stderr)
-    if args.workers > 1:
-        with multiprocessing.get_context("spawn").Pool(args.workers, initializer=_one_thread) as pool:
-            for key, eps in pool.imap_unordered(_job, jobs):
+    # every worker runs one torch thread (cadp_gym.execution.single_thread): the timings compare across --workers
+    with execution.from_args(args) as executor:
+        weights = {s: _share(s, executor) for s in args.policies}
+        jobs = [
+            (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), cfg, weights[s])
+            for s in args.policies
+            for e in args.env
+            for m in args.modes
+            for k in range(0, args.episodes, args.chunk)
+        ]
+        with EpisodeBar(sum(j[4] for j in jobs)) as bar:
+            for _, (key, eps) in executor.map(_job, jobs):
                 done.setdefault(key, []).extend(eps)
-                bar.update(len(eps))
-    else:
-        _one_thread()  # as each worker of a pool: the timings compare across --workers
-        for j in jobs:
-            key, eps = _job(j)
-            done.setdefault(key, []).extend(eps)
-            bar.update(len(eps))
-    bar.close()
+                bar.add(eps, note=f"{Path(key[0]).name} {key[1][5:-3]} {key[2]}")
     rows = [
         _row((s, e, m), sorted(done[(s, e, m)], key=lambda x: x["seed"]), args.n_samples) | {"blind": args.blind}
         for s in args.policies
