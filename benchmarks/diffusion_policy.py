@@ -5,7 +5,8 @@ runs, for each checkpoint, scenario (``--env``, default Cluttered and narrow pas
 execution mode, ``--episodes`` episodes (seeds ``seed + i``, far below the training seeds of
 :mod:`policies.expert.collect`) of :class:`policies.diffusion.DiffusionAgent` in
 ``action_mode="chunk"`` (a new plan every ``--replan-every`` decisions, default 5, and when the
-scene changes):
+scene changes; each row a task of the executor: ``--workers N`` local processes or ``--executor
+ray``, the checkpoint shared with the workers, :mod:`cadp_gym.execution`):
 
 * ``nominal``: the plan goes to the env's computed-torque controller as it is;
 * ``wrapped``: through :class:`cadp_gym.wrappers.CADPSafetyWrapper`.
@@ -21,9 +22,7 @@ executed before the next one, and as the median smallest collision barrier. Writ
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -34,11 +33,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 import numpy as np
-from tqdm import tqdm
 
 import cadp_gym  # noqa: F401
 from benchmarks.report import write_report
+from cadp_gym import execution
 from cadp_gym.evaluation import evaluate, wilson_interval
+from cadp_gym.execution import Executor, SharedFiles
 from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 from policies.diffusion.policy import REPLAN_EVERY  # (benchmarks.quick reads it here)
@@ -148,14 +148,17 @@ def run(
     }
 
 
-def _one_thread() -> None:
-    import torch
+def _share(ckpt: str, executor: Executor) -> SharedFiles:
+    """The checkpoint directory of ``ckpt`` (a directory or a kept name) shared with the workers."""
+    from policies.diffusion.pretrained import WEIGHTS
 
-    torch.set_num_threads(1)
+    return executor.share_files(ckpt if Path(ckpt).is_dir() else WEIGHTS / ckpt)
 
 
 def _run_job(job: tuple[Any, ...]) -> dict[str, Any]:
-    return run(*job)
+    """One row in a worker: the checkpoint loaded from the shared copy, the row labelled as asked."""
+    ckpt, weights, *rest = job
+    return {**run(str(weights.path()), *rest), "checkpoint": ckpt}
 
 
 def _execution(row: dict[str, Any]) -> str:
@@ -222,7 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--replan-every", type=int, default=REPLAN_EVERY, help="decisions between plans (receding horizon)")
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most (default: the env's)")
     p.add_argument("--out", type=Path, default=Path("out/diffusion_policy"))
-    p.add_argument("--workers", type=int, default=1, help="processes, one row each at a time")
+    execution.add_arguments(p)
     p.add_argument(
         "--controller",
         default="smc",
@@ -235,18 +238,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="do not give the policy's key configurations to the wrapper (whose controller gets the critical ones)",
     )
     args = p.parse_args(argv)
-    jobs = [
-        (c, e, m, args.episodes, args.seed, args.replan_every, args.max_steps, args.controller, not args.no_key_handoff)
-        for c in args.checkpoints
-        for e in args.env
-        for m in args.modes
-    ]
-    if args.workers > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(args.workers, len(jobs)), initializer=_one_thread) as pool:
-            rows = list(tqdm(pool.imap(_run_job, jobs), total=len(jobs), desc="rows", file=sys.stderr))
-    else:
-        rows = [_run_job(j) for j in tqdm(jobs, desc="rows", file=sys.stderr)]
+    with execution.from_args(args) as executor:
+        weights = {c: _share(c, executor) for c in args.checkpoints}
+        jobs = [
+            (c, weights[c], e, m, args.episodes, args.seed, args.replan_every, args.max_steps, args.controller,
+             not args.no_key_handoff)
+            for c in args.checkpoints
+            for e in args.env
+            for m in args.modes
+        ]  # fmt: skip
+        found: dict[int, dict[str, Any]] = {}
+        with execution.EpisodeBar(len(jobs) * args.episodes) as bar:
+            for i, row in executor.map(_run_job, jobs):
+                found[i] = row
+                n, unsafe = int(row["episodes"]), round((1.0 - float(row["safety"])) * int(row["episodes"]))
+                bar.add([{"any_violation": k < unsafe} for k in range(n)], note=f"{Path(row['checkpoint']).name}")
+        rows = [found[i] for i in range(len(jobs))]
     md = _markdown(rows)
     write_report(args.out, rows, md, argv)
     print(md)
