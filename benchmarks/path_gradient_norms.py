@@ -16,8 +16,8 @@ batches of ``--batch-size`` samples and, on the same diffusion steps :math:`t < 
 Eq. 7's barrier terms are on; ``--t-max``, default the CBF settings' ``max_timestep``) and the same
 noise, measures :math:`\lVert \nabla_\theta \mathcal{L}_{standard} \rVert_2` and
 :math:`\lVert \nabla_\theta \mathcal{L}_{CADP} \rVert_2` over all the network's parameters,
-before clipping (:meth:`policies.path_diffusion.train.Trainer.batch_loss`). Prints the table;
-``--json`` writes it.
+before clipping (:meth:`policies.path_diffusion.train.Trainer.batch_loss`). Prints the table
+with the paper's values in parentheses; ``--json`` writes it.
 
 The paper's claim (Sec. V-B, Table VI) is that the CBF-informed loss amplifies the gradients near
 the constraint; the ratio column tests it on this backbone.
@@ -42,6 +42,8 @@ from cadp_gym.cli import plain
 __all__ = ["main", "measure"]
 
 DATASETS = ("cadp/cluttered-expert-small-v0", "cadp/narrowpassage-expert-small-v0")
+# the paper's Table VI per bin: standard and CBF-informed gradient norm (mean, std), beside ours
+PAPER = (((0.82, 0.14), (0.79, 0.12)), ((0.91, 0.18), (1.43, 0.21)), ((0.88, 0.16), (2.31, 0.34)))
 
 
 def measure(
@@ -108,14 +110,15 @@ def measure(
 def table(rows: Sequence[dict[str, Any]]) -> str:
     """``rows`` of :func:`measure` as a Markdown table."""
 
-    def cell(v: dict[str, float] | None) -> str:
-        return "-" if v is None else f"{v['mean']:.3f} +- {v['std']:.3f}"
+    def cell(v: dict[str, float] | None, paper: tuple[float, float]) -> str:
+        ours = "-" if v is None else f"{v['mean']:.3f} +- {v['std']:.3f}"
+        return f"{ours} ({paper[0]:.2f} +- {paper[1]:.2f})"
 
     out = ["| distance to the constraint | samples | standard (Eq. 3) | CADP (Eq. 7) | ratio |"]
     out.append("|---|---|---|---|---|")
-    for r in rows:
-        ratio = f"{r['ratio']:.2f}" if "ratio" in r else "-"
-        out.append(f"| {r['bin']} | {r['samples']} | {cell(r['standard'])} | {cell(r['cadp'])} | {ratio} |")
+    for r, (std, cbf) in zip(rows, PAPER, strict=True):
+        ratio = (f"{r['ratio']:.2f}" if "ratio" in r else "-") + f" ({cbf[0] / std[0]:.2f})"
+        out.append(f"| {r['bin']} | {r['samples']} | {cell(r['standard'], std)} | {cell(r['cadp'], cbf)} | {ratio} |")
     return "\n".join(out)
 
 
