@@ -177,8 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             figure6(stats, rows, args.out)
     if "VI" in args.tables:
-        sections.append("### Table VI: gradient norms by distance to the constraint\n\n```\n"
-                        + _table6(args.out, args.rerun_table6).strip() + "\n```\n")  # fmt: skip
+        six = _table6(args.out, args.rerun_table6).strip()
+        sections.append(f"### Table VI: gradient norms by distance to the constraint\n\n{six}\n")
     from cadp_gym.provenance import code_version
 
     code = code_version()
