@@ -146,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     episodes = [e for m in (args.minari or DATASETS) for e in load_demonstrations(m, root=root)]
     rows = measure(load_policy(args.policy), episodes, args.batches, args.batch_size, args.t_max, args.seed,
                    not args.no_progress)  # fmt: skip
-    print(f"policy {args.policy}, {len(episodes)} demonstrations, {args.batches} batches of {args.batch_size} a bin")
+    print(f"policy {args.policy}, {len(episodes)} demonstrations, {args.batches} batches of {args.batch_size} a bin\n")
     print(table(rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
