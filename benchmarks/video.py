@@ -3,7 +3,7 @@
 One frame per decision (10 Hz, played in real time), each labelled with the scenario, the seed,
 the agent, the decision and, under ``CADPSafetyWrapper`` (the default; ``--unwrapped``: not),
 whether the wrapper intervened at that decision. The last frame says how the episode ended. The
-goal is the magenta sphere. The agents are those of ``python -m cadp_gym.evaluation --agent``
+goal is the magenta sphere. The agents are those of ``python -m benchmarks.evaluate --agent``
 (:mod:`policies.catalog`); the default is the CADP path diffusion policy.
 
 The GIFs of ``docs/images`` come from::
@@ -144,7 +144,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=360)
     args = parser.parse_args(argv)
     frames, out = record_episode(
-        args.env_id, args.agent, args.seed, not args.unwrapped, args.weights, args.max_decisions, args.width, args.height
+        args.env_id,
+        args.agent,
+        args.seed,
+        not args.unwrapped,
+        args.weights,
+        args.max_decisions,
+        args.width,
+        args.height,
     )
     save_gif(frames, args.out)
     size = Path(args.out).stat().st_size / 1e3

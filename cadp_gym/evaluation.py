@@ -3,7 +3,9 @@ r"""Evaluate a policy on a cadp_gym scenario: success, safety, timing and tracki
 ``evaluate(env_or_id, policy, n_episodes)`` rolls the policy out for ``n_episodes`` episodes,
 episode ``i`` reset with ``seed + i``, and returns an :class:`EvaluationResult`: one
 :class:`EpisodeRecord` per episode and the aggregates over them. ``table(results)`` renders results
-as a Markdown table; ``python -m cadp_gym.evaluation --help`` is the command line.
+as a Markdown table. :class:`Rate` and :func:`wilson_interval` live in :mod:`cadp_gym.stats`
+(re-exported here). The command line that evaluates a shipped agent is the application's:
+``python -m benchmarks.evaluate --help``.
 
 Per episode (``T`` decisions, ``info_t`` the step's info, ``obs_t`` the observation after it):
 
@@ -33,8 +35,6 @@ averaged over all decisions :math:`\sum_i \sum_t x_{i,t} / \sum_i T_i`; the inte
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -50,8 +50,8 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from cadp_gym.registration import ENV_IDS
 from cadp_gym.robot.kinematics import tcp_position
+from cadp_gym.stats import Rate, finite_or_none, wilson_interval
 
 __all__ = [
     "CONSTRAINTS",
@@ -59,7 +59,6 @@ __all__ = [
     "EvaluationResult",
     "Rate",
     "evaluate",
-    "main",
     "table",
     "wilson_interval",
     "wrapper_name",
@@ -87,66 +86,6 @@ class PolicyLike(Protocol):
 
 
 # ---------------------------------------------------------------------------------------------- statistics
-def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    r"""The Wilson score interval of a binomial proportion: ``k`` successes in ``n`` trials.
-
-    With :math:`\hat p = k / n`:
-
-    .. math::
-
-        \frac{\hat p + \frac{z^2}{2n}}{1 + \frac{z^2}{n}} \;\pm\;
-        \frac{z}{1 + \frac{z^2}{n}} \sqrt{\frac{\hat p (1 - \hat p)}{n} + \frac{z^2}{4 n^2}}
-
-    ``z = 1.96`` gives the 95 % interval. Unlike the normal (Wald) interval it stays inside
-    [0, 1] and is not empty at :math:`k = 0` or :math:`k = n` (e.g. 0 of 10: (0, 0.2775)).
-    ``n = 0`` (no data) gives (0.0, 1.0). Raises ``ValueError`` unless ``0 <= k <= n`` and ``z > 0``.
-    """
-    if n < 0 or k < 0 or k > n:
-        raise ValueError(f"wilson_interval needs 0 <= k <= n, got k={k}, n={n}")
-    if not z > 0:
-        raise ValueError(f"wilson_interval needs z > 0, got {z}")
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    z2 = z * z
-    denom = 1.0 + z2 / n
-    centre = (p + z2 / (2 * n)) / denom
-    half = z / denom * math.sqrt(p * (1.0 - p) / n + z2 / (4 * n * n))
-    lo = 0.0 if k == 0 else max(0.0, centre - half)
-    hi = 1.0 if k == n else min(1.0, centre + half)
-    return lo, hi
-
-
-@dataclass(frozen=True)
-class Rate:
-    """``k`` of ``n`` episodes, with the 95 % Wilson interval; ``value`` is NaN for ``n = 0``."""
-
-    k: int
-    n: int
-
-    @property
-    def value(self) -> float:
-        return self.k / self.n if self.n else math.nan
-
-    @property
-    def interval(self) -> tuple[float, float]:
-        return wilson_interval(self.k, self.n)
-
-    def to_dict(self) -> dict[str, Any]:
-        lo, hi = self.interval
-        return {"k": self.k, "n": self.n, "rate": _finite_or_none(self.value), "lo": lo, "hi": hi}
-
-    def percent(self) -> str:
-        """``"40.0 [16.8-68.7]"``: the rate and its interval in %."""
-        lo, hi = self.interval
-        return f"{100 * self.value:.1f} [{100 * lo:.1f}-{100 * hi:.1f}]"
-
-
-def _finite_or_none(x: float | None) -> float | None:
-    """JSON has no NaN or infinity: those become ``null``."""
-    return None if x is None or not math.isfinite(x) else float(x)
-
-
 def _mean(xs: Sequence[float]) -> float:
     return float(np.mean(xs)) if len(xs) else math.nan
 
@@ -183,7 +122,7 @@ class EpisodeRecord:
         d = asdict(self)
         for key in ("min_distance", "inference_ms_mean", "inference_ms_max", "inference_ms_median", "tracking_error_cm",
                     "time_to_goal_s"):  # fmt: skip
-            d[key] = _finite_or_none(d[key])
+            d[key] = finite_or_none(d[key])
         d["violations"] = dict(self.violations)
         return d
 
@@ -300,7 +239,7 @@ class EvaluationResult:
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able dict: the setting, the aggregates (rates as ``{k, n, rate, lo, hi}``; NaN and
         infinity as ``None``) and the episodes."""
-        f = _finite_or_none
+        f = finite_or_none
         return {
             "env_id": self.env_id,
             "policy": self.policy,
@@ -543,79 +482,8 @@ def evaluate(
     )
 
 
-# ---------------------------------------------------------------------------------------------- CLI
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m cadp_gym.evaluation``: evaluate a shipped agent and print the table."""
-    # the agents are policies' (policies.catalog imports no policy package until one is built)
-    from cadp_gym.wrappers import CONTROLLERS, CADPSafetyWrapper, WrapperConfig
-    from policies.catalog import AGENTS, WEIGHTS_HELP, make_agent
+if __name__ == "__main__":  # the command line moved to the application (benchmarks/evaluate.py)
+    print("cadp_gym.evaluation: the command line is python -m benchmarks.evaluate now", file=sys.stderr)
+    from benchmarks.evaluate import main  # only when run as a script: the library imports no application
 
-    width = max(map(len, AGENTS))
-    listing = []
-    for n, e in AGENTS.items():
-        listing.append(f"  {n:{width}}  {e.summary}")
-        if e.weights is not None:
-            listing.append(f"  {'':{width}}  --weights: {WEIGHTS_HELP[n]} (default {e.weights})")
-    parser = argparse.ArgumentParser(
-        prog="python -m cadp_gym.evaluation",
-        description="Evaluate an agent the project ships on a cadp_gym scenario, optionally behind the\n"
-        "CADP safety wrapper, and print a Markdown table of success, safety, timing and tracking.",
-        epilog="agents (--agent):\n" + "\n".join(listing),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--env", choices=ENV_IDS, default="CADP-Cluttered-v0", help="registered scenario id")
-    parser.add_argument("--agent", choices=tuple(AGENTS), default="greedy", help="the agent (see below)")
-    parser.add_argument(
-        "--weights", default=None, metavar="NAME|PATH", help="a learned agent's kept policy or checkpoint"
-    )
-    parser.add_argument("--episodes", type=int, default=5, help="number of episodes (default 5)")
-    parser.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i; seeds the agent too")
-    parser.add_argument("--wrapped", action="store_true", help="run behind cadp_gym.wrappers.CADPSafetyWrapper")
-    parser.add_argument(
-        "--controller", choices=CONTROLLERS, default=None, help="the wrapper's controller (with --wrapped; default smc)"
-    )
-    parser.add_argument("--max-steps", type=int, default=None, help="at most this many decisions per episode")
-    parser.add_argument("--json", default=None, metavar="PATH", help="also write the result as JSON")
-    parser.add_argument("--progress", action="store_true", help="show a progress bar")
-    args = parser.parse_args(argv)
-    if args.controller is not None and not args.wrapped:
-        parser.error("--controller needs --wrapped")
-    if args.episodes < 1:
-        parser.error("--episodes must be >= 1")
-    if args.max_steps is not None and args.max_steps < 1:
-        parser.error("--max-steps must be >= 1")
-    entry = AGENTS[args.agent]
-    if args.weights is not None and entry.weights is None:
-        parser.error(f"--weights: the {args.agent} agent has none")
-
-    env: gym.Env[Any, Any] = gym.make(args.env, action_mode=entry.action_mode)
-    try:
-        policy = make_agent(args.agent, env, seed=args.seed, weights=args.weights)
-        wrapper: Callable[..., gym.Env[Any, Any]] | None = None
-        wrapper_kwargs: dict[str, Any] | None = None
-        if args.wrapped:
-            wrapper = CADPSafetyWrapper
-            wrapper_kwargs = {"config": WrapperConfig(controller=args.controller or "smc")}
-        result = evaluate(
-            env,
-            policy,
-            args.episodes,
-            seed=args.seed,
-            wrapper=wrapper,
-            wrapper_kwargs=wrapper_kwargs,
-            max_steps=args.max_steps,
-            progress=args.progress,
-        )
-    finally:
-        env.close()
-    if entry.weights is not None:
-        result = dataclasses.replace(result, policy=f"{args.agent}:{args.weights or entry.weights}")
-    print(table([result]))
-    if args.json:
-        result.to_json(args.json)
-        print(f"-> {args.json}")
-    return 0
-
-
-if __name__ == "__main__":
     sys.exit(main())

@@ -1,4 +1,4 @@
-"""The agents the project ships, by name: what ``python -m cadp_gym.evaluation --agent`` offers.
+"""The agents the project ships, by name: what ``python -m benchmarks.evaluate --agent`` offers.
 
 Each :class:`AgentEntry` says which action mode the agent acts in (the env must be made with it)
 and, for a learned agent, which kept policy it loads unless told otherwise. :func:`make_agent`

@@ -12,7 +12,6 @@ from cadp_gym.cli import plain
 # Every module whose main(argv) builds its parser from its docstring through plain()
 # (benchmarks.quick, benchmarks.paper and policies.path_diffusion.pretrained are owned elsewhere).
 CLIS = (
-    "cadp_gym.evaluation",
     "cadp_gym.show",
     "policies.diffusion.pretrained",
     "policies.diffusion.train",
@@ -23,6 +22,7 @@ CLIS = (
     "benchmarks.diffusion_policy",
     "benchmarks.diffusion_quality",
     "benchmarks.env_throughput",
+    "benchmarks.evaluate",
     "benchmarks.expert_planner",
     "benchmarks.gradient_norms",
     "benchmarks.path_policy",

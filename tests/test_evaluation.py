@@ -1,4 +1,5 @@
-"""cadp_gym.evaluation: the Wilson interval, the roll-out records and aggregates, JSON, table, CLI."""
+"""cadp_gym.evaluation: the Wilson interval, the roll-out records and aggregates, JSON, table; the
+command line over it (benchmarks.evaluate)."""
 
 from __future__ import annotations
 
@@ -13,12 +14,12 @@ import pytest
 from numpy.typing import NDArray
 
 import cadp_gym  # noqa: F401  (registers the ids)
+from benchmarks.evaluate import main
 from cadp_gym.evaluation import (
     CONSTRAINTS,
     EpisodeRecord,
     EvaluationResult,
     evaluate,
-    main,
     table,
     wilson_interval,
 )
@@ -366,3 +367,17 @@ def test_evaluation_imports_no_policy_package() -> None:
     code += "print(sorted(m for m in sys.modules if m.startswith('policies')))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_the_library_command_points_at_the_application() -> None:
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-m", "cadp_gym.evaluation", "--help"], capture_output=True, text=True, check=True
+    )
+    assert "python -m benchmarks.evaluate" in done.stderr
+    assert done.stdout.startswith("usage: python -m benchmarks.evaluate")
+    import cadp_gym.evaluation
+
+    assert not hasattr(cadp_gym.evaluation, "main")

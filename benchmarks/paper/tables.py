@@ -1,7 +1,7 @@
 r"""The paper's Tables II-V and VII, computed from the harness' records only, with the paper's value
 beside ours in every cell.
 
-Definitions (every rate with its 95 % Wilson interval, :func:`cadp_gym.evaluation.wilson_interval`):
+Definitions (every rate with its 95 % Wilson interval, :func:`cadp_gym.stats.wilson_interval`):
 
 * **success**: the episode reached the goal; **safety**: no violation of any type (collision,
   joint, velocity, torque limit) at any physics step; **collisions** (Tables IV, V): episodes with
@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.methods import METHODS
-from cadp_gym.evaluation import wilson_interval
+from cadp_gym.stats import wilson_interval
 
 __all__ = ["ALL", "PAPER", "TABLES", "Rate", "rate", "row_stats", "rows_of", "table_markdown"]
 

@@ -1,7 +1,7 @@
 """The configuration of :class:`~cadp_gym.wrappers.CADPSafetyWrapper` and its controllers by name.
 
 :data:`CONTROLLERS` is the one list of the controller names (the wrapper's ``controller`` choices,
-the evaluation CLI's ``--controller``); :func:`make_controller` builds one.
+``python -m benchmarks.evaluate --controller``); :func:`make_controller` builds one.
 """
 
 from __future__ import annotations

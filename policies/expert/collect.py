@@ -542,7 +542,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _wilson(k: int, n: int) -> str:
-    from cadp_gym.evaluation import wilson_interval
+    from cadp_gym.stats import wilson_interval
 
     lo, hi = wilson_interval(k, n)
     return f"{100 * lo:.1f}-{100 * hi:.1f} %" if math.isfinite(lo) else "n/a"
