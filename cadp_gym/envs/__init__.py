@@ -7,6 +7,7 @@ from cadp_gym.envs.fr3_env import FR3Env
 from cadp_gym.envs.layout import Layout, SpeedZone
 from cadp_gym.envs.narrow_passage import NarrowPassageConfig, NarrowPassageEnv
 from cadp_gym.envs.novel_obstacle import NovelObstacleConfig, NovelObstacleEnv
+from cadp_gym.envs.verifier import verifier_from_env
 
 __all__ = [
     "FR3Env",
@@ -21,4 +22,5 @@ __all__ = [
     "DynamicObstacleConfig",
     "NovelObstacleEnv",
     "NovelObstacleConfig",
+    "verifier_from_env",
 ]

@@ -20,7 +20,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import cached_property, partial
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -145,17 +144,6 @@ class PathProjection:
     elapsed_ms: float
 
 
-def _limits_from_env(env: Any) -> tuple[Scene, SafetyLimits, float, float]:
-    """Scene, limits, sphere margin and time of a cadp_gym env (duck-typed: no gymnasium import)."""
-    u = getattr(env, "unwrapped", env)
-    for attr in ("config", "layout", "cover"):
-        if not hasattr(u, attr):
-            raise TypeError(f"from_env needs a cadp_gym FR3 env (missing attribute {attr!r}); got {type(env).__name__}")
-    if u.layout is None:
-        raise RuntimeError("from_env needs an env that has been reset (its scene and limits come with the layout)")
-    return u.scene, u.safety_limits, float(u.config.sphere_eps), float(u.time)
-
-
 class Verifier(abc.ABC):
     """The face shared by :class:`BatchVerifier` and ``SequentialVerifier``.
 
@@ -179,16 +167,6 @@ class Verifier(abc.ABC):
         self.t0 = float(t0)
         self.projection = ProjectionSettings() if projection is None else projection
         self.update_scene(scene)
-
-    @classmethod
-    def from_env(cls, env: Any, **kwargs: Any) -> Verifier:
-        """A verifier with the scene, Table-I limits, speed zones, sphere margin and current time
-        of a cadp_gym env (wrapped or not)."""
-        scene, limits, eps, t = _limits_from_env(env)
-        kwargs.setdefault("limits", limits)
-        kwargs.setdefault("model", RobotModel.fr3(sphere_eps=eps))
-        kwargs.setdefault("t0", t)
-        return cls(scene, **kwargs)
 
     def update_scene(self, scene: Scene, t0: float | None = None) -> None:
         """Use ``scene`` from now on (a moved, new or removed obstacle); ``t0`` updates the time of

@@ -213,14 +213,15 @@ def test_enforce_never_calls_an_unsafe_plan_ok() -> None:
     assert n_ok > 0
 
 
-def test_from_env_takes_the_envs_limits_scene_and_time() -> None:
+def test_verifier_from_env_takes_the_envs_limits_scene_and_time() -> None:
     import gymnasium as gym
 
     import cadp_gym  # noqa: F401
+    from cadp_gym.envs import verifier_from_env
 
     env = gym.make("CADP-NarrowPassage-v0")
     obs, info = env.reset(seed=0)
-    v = BatchVerifier.from_env(env)
+    v = verifier_from_env(env)
     u = env.unwrapped
     assert v.limits.delta_safe == u.config.delta_safe and len(v.limits.speed_zones) == 1
     assert v.scene is u.scene and v.t0 == u.time
@@ -231,7 +232,8 @@ def test_from_env_takes_the_envs_limits_scene_and_time() -> None:
     assert r.barriers["joint"][0, 0] == pytest.approx(info["barriers"]["joint"])
     env.close()
     with pytest.raises(TypeError):
-        BatchVerifier.from_env(object())
+        verifier_from_env(object())
+    assert isinstance(verifier_from_env(env, SequentialVerifier), SequentialVerifier)
 
 
 def test_projection_qp_rows() -> None:
@@ -281,14 +283,15 @@ def test_time_scale_braking_and_resample() -> None:
     assert len(dense) == 124
 
 
-def test_from_env_needs_a_reset_env() -> None:
+def test_verifier_from_env_needs_a_reset_env() -> None:
     import gymnasium as gym
 
     import cadp_gym  # noqa: F401
+    from cadp_gym.envs import verifier_from_env
 
     env = gym.make("CADP-Cluttered-v0")
     with pytest.raises(RuntimeError, match="reset"):
-        BatchVerifier.from_env(env)
+        verifier_from_env(env)
     env.close()
 
 
