@@ -40,7 +40,7 @@ import cadp_gym  # noqa: F401
 from benchmarks.report import write_report
 from cadp_gym.evaluation import evaluate, wilson_interval
 from cadp_gym.safety.verify import BatchVerifier
-from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
+from cadp_gym.wrappers import CONTROLLERS, CADPSafetyWrapper, WrapperConfig
 from policies.diffusion.policy import REPLAN_EVERY  # (benchmarks.quick reads it here)
 
 __all__ = ["main", "run"]
@@ -226,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--controller",
         default="smc",
-        choices=("smc", "clf_cbf_qp", "nominal", "unified_smc"),
+        choices=CONTROLLERS,
         help="the wrapper's controller in the wrapped rows",
     )
     p.add_argument(

@@ -38,6 +38,7 @@ from tqdm import tqdm
 
 import cadp_gym  # noqa: F401
 from cadp_gym.envs.cluttered import ClutteredConfig
+from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.robot import fr3
 from cadp_gym.safety import BatchVerifier
 from cadp_gym.safety.sequential import SequentialVerifier
@@ -45,7 +46,7 @@ from cadp_gym.scene import Obstacle, Scene
 
 __all__ = ["make_cases", "measure", "main"]
 
-T, DT = 50, 0.1
+T, DT = 50, FR3EnvConfig().dt  # waypoints of a plan, the env's decision period
 
 
 def make_cases(n_scenes: int, seed: int, plans: int = 1024) -> list[tuple[Scene, np.ndarray, float]]:

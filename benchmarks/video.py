@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 import cadp_gym  # noqa: F401  (registers the ids)
 from cadp_gym.cli import plain
+from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.show import label_image
 from cadp_gym.wrappers import CADPSafetyWrapper
@@ -117,7 +118,9 @@ def record_episode(
     return frames, Outcome(k, success, interventions, ended)
 
 
-def save_gif(frames: Sequence[NDArray[np.uint8]], path: str | Path, dt: float = 0.1, hold: float = 1.5) -> None:
+def save_gif(
+    frames: Sequence[NDArray[np.uint8]], path: str | Path, dt: float = FR3EnvConfig().dt, hold: float = 1.5
+) -> None:
     """Write ``frames`` (``(H, W, 3)`` uint8 each) as a looping GIF, ``dt`` s a frame and the last
     one held ``hold`` s (one palette for all the frames, so that colours do not flicker)."""
     from PIL import Image

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
+from cadp_gym.safety.limits import SafetyLimits
+
 __all__ = ["FR3EnvConfig", "ActionMode"]
 
 ActionMode = Literal["joint_delta", "chunk"]
@@ -16,7 +18,8 @@ class FR3EnvConfig:
 
     Rates: physics at ``sim_freq``, the nominal controller at ``control_freq`` (zero-order hold of
     the torque in between), one agent decision per ``1 / policy_freq`` s (the paper's waypoint
-    period, 0.1 s). Constraint margins default to the paper's Table I.
+    period, 0.1 s: :attr:`dt` is the one home of the decision period, the policies' configs
+    read it). Constraint margins default to the paper's Table I, as :class:`SafetyLimits` defines it.
     """
 
     sim_freq: int = 1000  # Hz
@@ -30,7 +33,7 @@ class FR3EnvConfig:
     # waypoint period (the rest shapes the reference's velocity).
     action_mode: ActionMode = "joint_delta"
     chunk_size: int = 50
-    max_joint_speed: float = 1.0  # rad/s per joint for a = +-1 (Table I's v_max)
+    max_joint_speed: float = SafetyLimits.v_max  # rad/s per joint for a = +-1 (Table I's v_max)
 
     # Task: the TCP within goal_tolerance of the goal and |qdot| <= rest_speed.
     goal_tolerance: float = 0.03  # m
@@ -42,10 +45,10 @@ class FR3EnvConfig:
     kp: float = 400.0  # 1/s^2
     kd: float = 40.0  # 1/s
 
-    # Constraints (Table I): the barriers and the costs use these.
-    delta_safe: float = 0.05  # m
-    v_max: float = 1.0  # rad/s, on the norm of qdot
-    a_max: float = 2.0  # rad/s^2
+    # Constraints (Table I, defined by SafetyLimits): the barriers and the costs use these.
+    delta_safe: float = SafetyLimits.delta_safe  # m
+    v_max: float = SafetyLimits.v_max  # rad/s, on the norm of qdot
+    a_max: float = SafetyLimits.a_max  # rad/s^2
 
     # Reward = sum of these terms (see FR3Env.step).
     reward_progress: float = 10.0  # per metre of TCP-goal distance closed

@@ -28,14 +28,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cadp_gym.scene import Scene
+from cadp_gym.scene import OBSTACLE_TYPES, Scene
 from cadp_gym.scene._kernels import box_local, capsule_local, cylinder_local, frames, to_local
 
 __all__ = ["ObstacleField", "TABLE"]
 
 FloatArray = NDArray[np.float64]
 TABLE = -1  # the obstacle index of the table's half-space in gradient queries
-_KINDS = ("box", "sphere", "cylinder", "capsule")
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,7 +60,7 @@ class ObstacleField:
         self.table_height = scene.table_height
         obs = scene.obstacles
         self.n = len(obs)
-        self.kinds = np.array([_KINDS.index(o.type) for o in obs], dtype=np.intp)  # (n,)
+        self.kinds = np.array([OBSTACLE_TYPES.index(o.type) for o in obs], dtype=np.intp)  # (n,)
         self.pos = np.array([o.pos for o in obs], dtype=np.float64).reshape(-1, 3)
         self.vel = np.array([o.velocity for o in obs], dtype=np.float64).reshape(-1, 3)
         self.rot = np.array([o.rotation_matrix() for o in obs], dtype=np.float64).reshape(-1, 3, 3)
@@ -70,7 +69,7 @@ class ObstacleField:
         self.moving = bool(np.any(self.vel != 0.0))
         self.radius = np.array([o.bounding_radius() for o in obs], dtype=np.float64).reshape(-1)
         self.groups: list[tuple[int, _Group]] = []  # (kind code, arrays) per shape type present
-        for code in range(len(_KINDS)):
+        for code in range(len(OBSTACLE_TYPES)):
             idx = np.flatnonzero(self.kinds == code)
             if idx.size == 0:
                 continue

@@ -28,7 +28,7 @@ import json
 import math
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any, Final, Literal, get_args
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -41,12 +41,10 @@ from cadp_gym.scene._validation import (
     quat_normalize,
     quat_to_matrix,
 )
+from cadp_gym.scene.obstacle_types import OBSTACLE_TYPES, ObstacleType
 from cadp_gym.scene.sdf import PackedScene, sdf_box, sdf_capsule, sdf_cylinder, sdf_sphere
 
 __all__ = ["OBSTACLE_TYPES", "Obstacle", "ObstacleType", "Scene"]
-
-ObstacleType = Literal["box", "sphere", "cylinder", "capsule"]
-OBSTACLE_TYPES: Final[tuple[ObstacleType, ...]] = get_args(ObstacleType)
 
 #: Per type: how many leading ``size`` entries are used (these must be > 0), and their meaning.
 _SIZES: Final[dict[str, tuple[int, str]]] = {

@@ -41,6 +41,7 @@ from cadp_gym.scene._kernels import (
     sphere_dist,
     to_local,
 )
+from cadp_gym.scene.obstacle_types import OBSTACLE_TYPES
 
 __all__ = [
     "PackedScene",
@@ -53,7 +54,6 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-_KINDS = ("box", "sphere", "cylinder", "capsule")  # PackedScene's group order
 IntArray = NDArray[np.intp]
 
 
@@ -198,8 +198,8 @@ class PackedScene:
         r = np.asarray(rotations, dtype=np.float64).reshape(k, 3, 3)
         sz = np.asarray(sizes, dtype=np.float64).reshape(k, 3)
         keep = np.ones(k, bool) if present is None else np.asarray(present, bool).reshape(k)
-        if unknown := set(kinds.tolist()) - set(_KINDS):
-            raise ValueError(f"unknown obstacle type(s) {sorted(unknown)}; expected {_KINDS}")
+        if unknown := set(kinds.tolist()) - set(OBSTACLE_TYPES):
+            raise ValueError(f"unknown obstacle type(s) {sorted(unknown)}; expected {OBSTACLE_TYPES}")
 
         def group(kind: str) -> ShapeGroup:
             idx = np.flatnonzero((kinds == kind) & keep)  # (M,)

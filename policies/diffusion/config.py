@@ -13,6 +13,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from cadp_gym.envs.config import FR3EnvConfig
+
 __all__ = ["BetaSchedule", "DiffusionConfig", "PlanFrame", "PredictionType", "TrajectoryNormalization"]
 
 BetaSchedule = Literal["linear", "scaled_linear", "squaredcos_cap_v2"]
@@ -97,7 +99,7 @@ class DiffusionConfig:
     """
 
     horizon: int = 50
-    dt: float = 0.1
+    dt: float = FR3EnvConfig().dt  # the env's decision period
     padded_horizon: int | None = None
     n_key_configurations: int = 32
     use_key_configurations: bool = True

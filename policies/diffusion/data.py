@@ -23,6 +23,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.safety.barriers import Barriers, finite_differences
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import KeyConfigurations, encode_scene
@@ -157,7 +158,7 @@ def key_candidates(
     model: RobotModel | None = None,
     limits: SafetyLimits | None = None,
     stride: int = 1,
-    dt: float = 0.1,
+    dt: float = FR3EnvConfig().dt,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
     """Candidates of :func:`cadp_gym.safety.keyconfig.select_key_configurations`: every
     ``stride``-th waypoint ``(M, 7)``, its SDF ``(M,)`` in its own scene at its own time

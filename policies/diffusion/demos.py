@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.robot import fr3
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.safety.barriers import Barriers
@@ -56,7 +57,7 @@ def synthetic_demonstrations(
     length: int = 60,
     n_obstacles: int = 3,
     v_peak: float = 0.8,
-    dt: float = 0.1,
+    dt: float = FR3EnvConfig().dt,
     model: RobotModel | None = None,
     limits: SafetyLimits | None = None,
 ) -> list[Demonstration]:

@@ -38,6 +38,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.exceptions import DatasetFormatError, DatasetMismatchError, DatasetNotFoundError
 from cadp_gym.scene import Scene
 
@@ -243,7 +244,7 @@ def load_demonstrations(
         raise DatasetMismatchError(
             f"{path}: collected on evaluation seeds (split {cadp.get('split')!r}); load it with split='any'"
         )
-    dt = float(cadp.get("dt", 0.1))
+    dt = float(cadp.get("dt", FR3EnvConfig().dt))
     if len(episodes) != cadp.get("kept"):
         raise DatasetFormatError(f"{path}: {len(episodes)} episodes, the metadata says {cadp.get('kept')} were kept")
     demos = []

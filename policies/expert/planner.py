@@ -87,6 +87,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import minimum_filter1d
 
+from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.robot import fr3
 from cadp_gym.robot.ik import solve_ik
 from cadp_gym.robot.kinematics import tcp_position
@@ -215,7 +216,7 @@ class PlannerConfig:
     validity_resolution: float = 0.004
     horizon: int = 50
     max_waypoints: int | None = None
-    dt: float = 0.1
+    dt: float = FR3EnvConfig().dt  # the env's decision period
     simplify: bool = True
     simplify_budget_s: float = 1.0
     clearance: float | None = None
