@@ -69,10 +69,11 @@ class ProjectionSettings:
     osqp_scaling: int = 10  # OSQP's Ruiz equilibration iterations (its default)
     osqp_polishing: bool = True  # OSQP's active-set refinement of the ADMM solution
     hard_first: bool = True  # try the QP without slacks first (see solve_projection)
-    hard_iterations: int = 200  # ADMM iterations for that try (median 75 where it is feasible)
+    hard_iterations: int = 200  # ADMM iterations for that try (a feasible one needs far fewer)
     # The solver of the QP with slacks: "osqp" (ADMM, warm-started; the default) or "piqp" (PIQP's
-    # proximal interior point, to its own 1e-8 tolerance). ADMM needs 1,000-2,000 iterations where
-    # violated rows' multipliers must climb to mu; PIQP takes about 20 (see solve_projection).
+    # proximal interior point, to its own 1e-8 tolerance). ADMM is slow where violated rows'
+    # multipliers must climb to mu, an interior point is not (see solve_projection; the iteration
+    # counts: docs/performance.md, "Tuning notes").
     slack_solver: Literal["osqp", "piqp"] = "osqp"
 
     def __post_init__(self) -> None:
@@ -263,7 +264,7 @@ def _osqp(
     which the settings already hold), and its ``solve`` builds a namespace of every statistic.
     Same problem, same settings, the same iterates (tested against the interface)."""
     if _EXT is None:
-        solver = osqp.OSQP(algebra="builtin")  # named: OSQP probes for its other algebras otherwise (0.1 ms)
+        solver = osqp.OSQP(algebra="builtin")  # named: OSQP probes for its other algebras otherwise
         P, A = (
             sp.csc_matrix((x.data, x.indices, x.indptr), shape=x.shape) if isinstance(x, _CSC) else x for x in (P, A)
         )

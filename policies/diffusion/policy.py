@@ -49,8 +49,8 @@ from policies.diffusion.processing import DiffusionProcessor, condition_vector, 
 __all__ = ["REPLAN_EVERY", "DiffusionAgent", "DiffusionPolicy", "make_schedulers"]
 
 # Decisions between plans (receding horizon) where the benchmarks and the evaluation CLI run a
-# DiffusionAgent. Every 5 (0.5 s of a 5 s plan): on 10 Cluttered episodes the 2026-12-15 vanilla
-# checkpoint collided in 9 re-planning every 5 and in 10 every 25.
+# DiffusionAgent: every 5 (0.5 s of a 5 s plan), which collided less often than re-planning more
+# rarely (docs/performance.md, "Tuning notes").
 REPLAN_EVERY = 5
 
 FloatArray = NDArray[np.float64]
@@ -181,7 +181,7 @@ class DiffusionPolicy:
         normalised clean plans ``(B, T, 7)``."""
         net: ConditionalUnet1D = self.ema.module if use_ema else self.net  # type: ignore[assignment]
         was_training = net.training
-        if was_training:  # (eval() walks every submodule: 3 ms a call on this network)
+        if was_training:  # (eval() walks every submodule: not free on this network)
             net.eval()
         x = noise.to(next(net.parameters()).device)
         b = x.shape[0]
@@ -207,9 +207,9 @@ class DiffusionPolicy:
             self._traced.clear()
             t = self.ddim.timesteps[0].reshape(1).expand(x.shape[0]).to(x.device)
             with warnings.catch_warnings():
-                # torch 2.13 deprecates torch.jit in favour of torch.compile, which here costs 42 s
-                # of compilation and 2.4 ms a call against the trace's 1.6 ms (eager: 3.1 ms);
-                # jit=False is the eager path for when the trace is gone.
+                # torch 2.13 deprecates torch.jit in favour of torch.compile, which here compiles
+                # for long and then runs slower than the trace (docs/performance.md, "Tuning
+                # notes"); jit=False is the eager path for when the trace is gone.
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
                 warnings.simplefilter("ignore", DeprecationWarning)
                 fn = torch.jit.trace(_Denoise(net), (x, t, condition), check_trace=False)

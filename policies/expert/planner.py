@@ -836,7 +836,7 @@ def plan_problem(
     and verified as they move). Never raises for an unsolvable problem: ``success`` is False and
     ``reason`` says why (per strategy tried); malformed inputs raise ``ValueError``/``TypeError``.
     """
-    _ompl(), _toppra()  # imported once per process (about 1 s): not counted as planning time
+    _ompl(), _toppra()  # imported once per process (slow): not counted as planning time
     tic = time.perf_counter()
     cfg = PlannerConfig() if config is None else config
     if not isinstance(cfg, PlannerConfig):

@@ -73,13 +73,11 @@ __all__ = ["AgentConfig", "PathDiffusionAgent", "PlanRecord", "densify_paths"]
 
 FloatArray = NDArray[np.float64]
 # The agent's projections solve the QP with slacks by PIQP: on the narrow passage's dense paths
-# OSQP's ADMM ran into its 10,000 iterations (5-10 s a plan) where PIQP converges in 0.2-1.6 s
-# (seeds 1, 5, 7). A path is projected with a hundred times the second-difference weight: with the
-# plans' weight (1) the held ends let one segment stretch across the obstacle while every point
-# clears it (Cluttered seeds 0 and 2 of the straight line: 0.3-0.4 rad segments, 1-5 cm into an
-# obstacle between the points; 0.07-0.08 rad and clear with 100), and to 1 cm above the collision
-# margin instead of 3 mm: a path that grazes an obstacle has the wrapper correct the arm and the
-# agent re-plan (seeds 0-99 wrapped: Cluttered 91 -> 97 %, narrow passage 77 -> 83 %).
+# OSQP's ADMM runs into its iteration limit where PIQP converges. A path is projected with a
+# hundred times the second-difference weight: with the plans' weight (1) the held ends let one
+# segment stretch across the obstacle while every point clears it; and to 1 cm above the
+# collision margin instead of 3 mm: a path that grazes an obstacle has the wrapper correct the arm
+# and the agent re-plan. (The measurements behind each: docs/performance.md, "Tuning notes".)
 _PROJECTION = ProjectionSettings(slack_solver="piqp")
 _PATH_PROJECTION = ProjectionSettings(slack_solver="piqp", smoothness_weight=100.0, collision_margin=0.01)
 
