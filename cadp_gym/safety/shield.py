@@ -21,7 +21,9 @@ period) passed the verifier with the shield's limits. Each decision:
    rest against the current scene (if an obstacle has moved into it, the shield dodges
    (:mod:`cadp_gym.safety.dodge`), projects its waypoints, or brakes along its current path, each
    verified; if none verifies, it takes the plan whose first predicted contact comes latest:
-   ``Decision.fallback`` says so).
+   ``Decision.fallback`` says so). The projection and these ways out are
+   :mod:`cadp_gym.safety.fallback`'s; the scene cache's comparison and prediction
+   :mod:`cadp_gym.safety.observed`'s; the key configurations :mod:`cadp_gym.safety.key_tracker`'s.
 
 By induction from the rest state at reset, the executed reference is always the head of a
 verified plan that ends at rest. The guarantee is as strong as the verifier's model: the sphere
@@ -36,16 +38,18 @@ import math
 import time
 import warnings
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.safety import segments
 from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers
-from cadp_gym.safety.dodge import dodge
+from cadp_gym.safety.fallback import continue_committed, project_target
 from cadp_gym.safety.field import ObstacleField
-from cadp_gym.safety.keyconfig import encode_scene
+from cadp_gym.safety.key_tracker import KeyTracker, check_keys
 from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.observed import ObservedScene
 from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.verify import BatchVerifier, VerificationReport, Verifier
 from cadp_gym.scene import Scene
@@ -53,9 +57,6 @@ from cadp_gym.scene import Scene
 __all__ = ["PROJECTION", "Decision", "Shield", "ShieldConfig"]
 
 FloatArray = NDArray[np.float64]
-# An unverified evasion only when the brake's predicted contact is this near (s): the predictions
-# are renewed every decision, and an unverified motion taken early can lead into a corner.
-EVADE_WITHIN = 0.5
 # The projection QPs of a shield's verifier (pass them to it): velocity and acceleration rows
 # (dynamics=True) keep the timing that moving obstacles were checked at; a looser OSQP tolerance,
 # a stiffer initial rho and fewer scaling iterations, without polishing, since every projected
@@ -64,7 +65,6 @@ EVADE_WITHIN = 0.5
 PROJECTION = ProjectionSettings(
     dynamics=True, osqp_eps=1e-4, osqp_rho=1.0, osqp_scaling=3, osqp_polishing=False, slack_solver="piqp"
 )
-_SLOWER = (0.5, 0.25)  # the slower candidates: fractions of the shaped step
 
 
 @dataclass(frozen=True)
@@ -122,38 +122,6 @@ class Decision:
         return self.plan[0, 0], self.plan[0, 1]
 
 
-@dataclass(frozen=True)
-class _Observed:
-    """A scene as arrays, for exact comparison: names, types, positions ``(n, 3)``, the rest
-    (quaternion, size, velocity) ``(n, 10)``."""
-
-    names: tuple[str, ...]
-    types: tuple[str, ...]
-    pos: FloatArray
-    rest: FloatArray
-    vel: FloatArray
-
-    @classmethod
-    def of(cls, scene: Scene) -> _Observed:
-        obs = scene.obstacles
-        rest = np.array([[*o.quat, *o.size, *o.velocity] for o in obs], dtype=np.float64).reshape(-1, 10)
-        return cls(
-            tuple(o.name for o in obs),
-            tuple(o.type for o in obs),
-            np.array([o.pos for o in obs], dtype=np.float64).reshape(-1, 3),
-            rest,
-            rest[:, 7:10],
-        )
-
-    def same(self, other: _Observed) -> bool:
-        return (
-            self.names == other.names
-            and self.types == other.types
-            and self.pos.tobytes() == other.pos.tobytes()
-            and self.rest.tobytes() == other.rest.tobytes()
-        )
-
-
 class Shield:
     """The committed-plan shield over a verifier (module docstring).
 
@@ -164,6 +132,8 @@ class Shield:
         config: the decision period and resolution.
         t: the env time at which the verifier's scene was observed.
     """
+
+    SLOWER: ClassVar[tuple[float, ...]] = (0.5, 0.25)  # the slower candidates: fractions of the shaped step
 
     def __init__(self, verifier: Verifier, limits: SafetyLimits, config: ShieldConfig, t: float = 0.0) -> None:
         if not isinstance(verifier, Verifier):
@@ -178,13 +148,10 @@ class Shield:
         self._dt, self._n = float(config.dt), int(config.substeps)
         self._plan = np.zeros((0, 2, 7))  # committed waypoints after the reference state: (q, qd)
         self._field: Barriers | None = None  # the sequential verifier's scene as a sphere-cover field
-        self._observed = _Observed.of(verifier.scene)  # the last observed scene
+        self._observed = ObservedScene.of(verifier.scene)  # the last observed scene
         self._base = self._observed  # the scene the verifier holds, observed at _scene_time
         self._scene_time = float(t)
-        self._keys: FloatArray | None = None
-        self._n_critical = 4
-        self._critical: NDArray[np.intp] | None = None
-        self._critical_sdf = float("nan")
+        self._keys = KeyTracker()
 
     # ------------------------------------------------------------------ the scene
     @property
@@ -231,13 +198,13 @@ class Shield:
             Whether the key-configuration encoding was renewed (hand
             :attr:`critical_key_configurations` on).
         """
-        now = _Observed.of(scene)
+        now = ObservedScene.of(scene)
         if now.same(self._observed):
             return False
-        if self._moved_as_predicted(now, t):
+        if self._base.moved_as_predicted(now, t - self._scene_time):
             self.verifier.t0 = t - self._scene_time
             self._observed = now
-            if self._keys is None:
+            if self._keys.keys is None:
                 return False
             self._encode_keys()
             return True
@@ -246,13 +213,6 @@ class Shield:
         self._scene_time = float(t)
         self._encode_keys()
         return True
-
-    def _moved_as_predicted(self, now: _Observed, t: float) -> bool:
-        base = self._base
-        if now.names != base.names or now.types != base.types or not np.array_equal(now.rest, base.rest):
-            return False
-        predicted = base.pos + base.vel * (t - self._scene_time)
-        return bool(np.all(np.abs(now.pos - predicted) <= 1e-9))
 
     # ------------------------------------------------------------------ key configurations
     def set_key_configurations(self, keys: ArrayLike | None, n_critical: int = 4) -> None:
@@ -264,50 +224,29 @@ class Shield:
         Raises:
             ValueError: keys not finite ``(K, 7)`` with ``K >= 1``, or ``n_critical < 1``.
         """
-        self._keys = self.check_keys(keys, n_critical)
-        self._n_critical = n_critical
+        self._keys.set(keys, n_critical)
         self._encode_keys()
 
-    @staticmethod
-    def check_keys(keys: ArrayLike | None, n_critical: int) -> FloatArray | None:
-        """Validated key configurations: a copy ``(K, 7)``, or None.
-
-        Raises:
-            ValueError: keys not finite ``(K, 7)`` with ``K >= 1``, or ``n_critical`` not an int >= 1.
-        """
-        if isinstance(n_critical, bool) or not isinstance(n_critical, int) or n_critical < 1:
-            raise ValueError(f"n_critical must be an int >= 1, got {n_critical!r}")
-        if keys is None:
-            return None
-        q = np.asarray(keys, dtype=np.float64)
-        if q.ndim != 2 or q.shape[1] != 7 or len(q) == 0 or not np.all(np.isfinite(q)):
-            raise ValueError(f"key configurations must be finite (K, 7) with K >= 1, got shape {q.shape}")
-        return np.array(q, dtype=np.float64)
+    check_keys = staticmethod(check_keys)
 
     @property
     def critical_keys(self) -> NDArray[np.intp] | None:
         """Indices of the critical key configurations, closest first (None without keys)."""
-        return None if self._critical is None else self._critical.copy()
+        return self._keys.critical
 
     @property
     def critical_key_sdf(self) -> float:
         """The smallest signed distance (m) of a key configuration in the scene (NaN without keys)."""
-        return self._critical_sdf
+        return self._keys.critical_sdf
 
     @property
     def critical_key_configurations(self) -> FloatArray | None:
         """The critical key configurations ``(n, 7)``, closest first (None without keys)."""
-        if self._keys is None or self._critical is None:
-            return None
-        return self._keys[self._critical].copy()
+        return self._keys.critical_configurations
 
     def _encode_keys(self) -> None:
-        if self._keys is None:
-            self._critical, self._critical_sdf = None, float("nan")
-            return
-        enc = encode_scene(self._keys, self.barriers, self.verifier.t0, self._n_critical)
-        self._critical = enc.critical
-        self._critical_sdf = float(enc.sdf[enc.critical[0]])
+        keys = self._keys
+        keys.encode(None if keys.keys is None else self.barriers, self.verifier.t0)
 
     # ------------------------------------------------------------------ one decision
     def decide(self, q: FloatArray, qd: FloatArray, target: FloatArray) -> Decision:
@@ -334,7 +273,7 @@ class Shield:
                 warnings.warn(f"Shield: {fallback}", RuntimeWarning, stacklevel=2)
         if chosen is None:
             intervened = True
-            chosen, why, min_b = self._continue_committed(q0, v0)
+            chosen, why, min_b = continue_committed(self, q0, v0, self._plan)
             if why:
                 fallback = f"{fallback}; {why}" if fallback else why
             if fallback and "non-finite" in fallback:
@@ -346,9 +285,9 @@ class Shield:
         """The plans ``(K_i, 2, 7)`` for ``target`` in order of preference: the segment shaped
         towards it (:func:`~cadp_gym.safety.segments.shape`), then the same direction at
         half and a quarter of that step, each followed by its stop."""
-        q1, v1 = self._shape(q, qd, target)
-        asked = self._candidate(q1, v1)
-        return [asked, *(self._candidate(*self._shape(q, qd, q + s * (q1 - q))) for s in _SLOWER)]
+        q1, v1 = self.shape_segment(q, qd, target)
+        asked = self.candidate(q1, v1)
+        return [asked, *(self.candidate(*self.shape_segment(q, qd, q + s * (q1 - q))) for s in self.SLOWER)]
 
     @staticmethod
     def choose(report: VerificationReport) -> int | None:
@@ -383,7 +322,7 @@ class Shield:
                 # barriers are known, and the projection need not verify them again
                 at_waypoints = first.barriers["collision"][0, :: self._n] < 0
                 at_waypoints |= first.barriers["joint"][0, :: self._n] < 0
-                proj, status = self._project(q0, v0, q1, v1, at_waypoints)
+                proj, status = project_target(self, q0, v0, q1, v1, at_waypoints)
             except Exception as e:  # a solver failure must not reach the robot
                 proj, status = None, f"projection error: {type(e).__name__}: {e}"
                 warnings.warn(f"Shield: {status}", RuntimeWarning, stacklevel=3)
@@ -396,11 +335,13 @@ class Shield:
         return chosen, intervened, status, fallback, min_b
 
     # ------------------------------------------------------------------ plans
-    def _shape(self, q0: FloatArray, v0: FloatArray, q1: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def shape_segment(self, q0: FloatArray, v0: FloatArray, q1: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The segment from ``(q0, v0)`` towards ``q1`` (all ``(7,)``) shaped within the limits
+        (:func:`~cadp_gym.safety.segments.shape`): its end ``(q1, v1)``."""
         q, v = segments.shape(q0[None], v0[None], q1[None], self.limits, self._dt)
         return q[0], v[0]
 
-    def _candidate(self, q1: FloatArray, v1: FloatArray) -> FloatArray:
+    def candidate(self, q1: FloatArray, v1: FloatArray) -> FloatArray:
         """Waypoints ``(K, 2, 7)``: the segment end ``(q1, v1)``, then its stop."""
         return np.concatenate([np.stack([q1, v1])[None], self.stop(q1, v1)], axis=0)
 
@@ -433,7 +374,8 @@ class Shield:
         batch = segments.dense_plans(q0, v0, plans, lengths, self._dt, self._n)
         return self.verifier.verify(batch, self._dt / self._n, qd0=np.broadcast_to(v0, (len(plans), 7)))
 
-    def _verify(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[bool, float]:
+    def verify_plan(self, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> tuple[bool, float]:
+        """Whether ``plan`` ``(K, 2, 7)`` verifies from ``(q0, v0)``, and its smallest barrier."""
         rep = self.verify_plans(q0, v0, [plan])
         return bool(rep.safe[0]), float(rep.min_barrier.min())
 
@@ -450,86 +392,3 @@ class Shield:
         span = (sdf.shape[1] - 1) * self._dt / self._n
         first = np.where(hit.any(axis=1), np.argmax(hit, axis=1) * self._dt / self._n, span)
         return np.where(other >= 0, first, -np.inf)
-
-    def _project(
-        self,
-        q0: FloatArray,
-        v0: FloatArray,
-        q1: FloatArray,
-        v1: FloatArray,
-        configuration_unsafe: NDArray[np.bool_] | None = None,
-    ) -> tuple[tuple[FloatArray, float] | None, str]:
-        """Algorithm 1 on the candidate's waypoints; the projected segment end, rebuilt with its
-        own stop and verified densely (with its smallest barrier), or None.
-        ``configuration_unsafe`` ``(T,)``: where the candidate's (held) waypoints, ``q0`` first,
-        are known to break the collision or joint barrier (see ``BatchVerifier.enforce``)."""
-        cand = self.held(self._candidate(q1, v1))
-        coarse = np.concatenate([q0[None], cand[:, 0]], axis=0)
-        known = None
-        if configuration_unsafe is not None and len(configuration_unsafe) == len(coarse):
-            known = np.asarray(configuration_unsafe, dtype=bool)[None]
-        res = self.verifier.enforce(coarse, self._dt, qd0=v0, fallback=False, configuration_unsafe=known)
-        if res.ok[0]:  # the whole projected plan, e.g. a dodge of a moving obstacle
-            alt = segments.plan_from_waypoints(res.q[0], float(res.dt[0]), self._dt)
-            ok, b = self._verify(q0, v0, alt)
-            if ok:
-                return (alt, b), res.solver_status
-        if not res.projected[0]:
-            return None, res.solver_status
-        q1p = res.q[0, 1]
-        # the projected target, then slower versions of it
-        alts = [self._candidate(*self._shape(q0, v0, q0 + scale * (q1p - q0))) for scale in (1.0, *_SLOWER)]
-        rep = self.verify_plans(q0, v0, alts)
-        i = self.choose(rep)
-        return (
-            ((alts[i], float(rep.min_barrier.min(axis=1)[i])), res.solver_status)
-            if i is not None
-            else (
-                None,
-                res.solver_status,
-            )
-        )
-
-    def _continue_committed(self, q0: FloatArray, v0: FloatArray) -> tuple[FloatArray, str | None, float]:
-        """The committed plan's rest (its verified stop), re-verified now; an evasive or a bare
-        stop if the scene has changed under it."""
-        plan = self._plan
-        if len(plan) == 0:
-            plan = np.stack([q0, np.zeros(7)])[None]  # at rest: hold
-        committed = self.verify_plans(q0, v0, [plan])
-        if committed.safe[0]:
-            return plan, None, float(committed.min_barrier.min())
-        brake = self.stop(q0, v0) if np.any(v0) else np.stack([q0, np.zeros(7)])[None]
-        escape = None
-        try:
-            escape = dodge(self, q0, v0, plan, committed.barriers["collision"][0])
-            if escape is not None and escape.contact_time == math.inf:
-                return escape.plan, "the committed stop became unsafe; dodge", escape.min_barrier
-            if self.config.project:
-                coarse = np.concatenate([q0[None], self.held(plan)[:, 0]], axis=0)
-                res = self.verifier.enforce(coarse, self._dt, qd0=v0, fallback=False)
-                if res.ok[0]:
-                    alt = segments.plan_from_waypoints(res.q[0], float(res.dt[0]), self._dt)
-                    ok2, b2 = self._verify(q0, v0, alt)
-                    if ok2:
-                        return alt, "the committed stop became unsafe; evasive stop", b2
-        except Exception as e:  # a solver failure must not reach the robot
-            warnings.warn(f"Shield: evasive planning failed ({e}); braking", RuntimeWarning, stacklevel=3)
-        rep = self.verify_plans(q0, v0, [brake])
-        b3 = float(rep.min_barrier.min())
-        if rep.safe[0]:
-            return brake, "the committed stop became unsafe; braking from here", b3
-        # Nothing verifies: an obstacle is predicted to reach the robot whatever it does within the
-        # horizon. Once the brake's contact is imminent, take the plan that stays clear longest (the
-        # next decision plans again from there); until then hold on.
-        t_brake = float(self.contact_scores(rep)[0])
-        if escape is not None and escape.contact_time > t_brake and t_brake < EVADE_WITHIN:
-            return (
-                escape.plan,
-                (
-                    "the committed stop became unsafe and no stop verified; evading "
-                    f"(first predicted contact in {escape.contact_time:.2f} s, braking: {t_brake:.2f} s)"
-                ),
-                escape.min_barrier,
-            )
-        return brake, "the committed stop became unsafe and no stop verified; braking (unverified)", b3
