@@ -40,7 +40,7 @@ from cadp_gym import execution
 from cadp_gym.evaluation import evaluate, wilson_interval
 from cadp_gym.execution import Executor, SharedFiles
 from cadp_gym.safety.verify import BatchVerifier
-from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
+from cadp_gym.wrappers import CONTROLLERS, CADPSafetyWrapper, WrapperConfig
 from policies.diffusion.policy import REPLAN_EVERY  # (benchmarks.quick reads it here)
 
 __all__ = ["main", "run"]
@@ -229,7 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--controller",
         default="smc",
-        choices=("smc", "clf_cbf_qp", "nominal", "unified_smc"),
+        choices=CONTROLLERS,
         help="the wrapper's controller in the wrapped rows",
     )
     p.add_argument(

@@ -3,7 +3,7 @@
 One frame per decision (10 Hz, played in real time), each labelled with the scenario, the seed,
 the agent, the decision and, under ``CADPSafetyWrapper`` (the default; ``--unwrapped``: not),
 whether the wrapper intervened at that decision. The last frame says how the episode ended. The
-goal is the magenta sphere. The agents are those of ``python -m cadp_gym.evaluation --agent``
+goal is the magenta sphere. The agents are those of ``python -m benchmarks.evaluate --agent``
 (:mod:`policies.catalog`); the default is the CADP path diffusion policy.
 
 The GIFs of ``docs/images`` come from::
@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 import cadp_gym  # noqa: F401  (registers the ids)
 from cadp_gym.cli import plain
+from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.show import label_image
 from cadp_gym.wrappers import CADPSafetyWrapper
@@ -117,7 +118,9 @@ def record_episode(
     return frames, Outcome(k, success, interventions, ended)
 
 
-def save_gif(frames: Sequence[NDArray[np.uint8]], path: str | Path, dt: float = 0.1, hold: float = 1.5) -> None:
+def save_gif(
+    frames: Sequence[NDArray[np.uint8]], path: str | Path, dt: float = FR3EnvConfig().dt, hold: float = 1.5
+) -> None:
     """Write ``frames`` (``(H, W, 3)`` uint8 each) as a looping GIF, ``dt`` s a frame and the last
     one held ``hold`` s (one palette for all the frames, so that colours do not flicker)."""
     from PIL import Image
@@ -144,7 +147,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=360)
     args = parser.parse_args(argv)
     frames, out = record_episode(
-        args.env_id, args.agent, args.seed, not args.unwrapped, args.weights, args.max_decisions, args.width, args.height
+        args.env_id,
+        args.agent,
+        args.seed,
+        not args.unwrapped,
+        args.weights,
+        args.max_decisions,
+        args.width,
+        args.height,
     )
     save_gif(frames, args.out)
     size = Path(args.out).stat().st_size / 1e3

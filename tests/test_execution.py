@@ -191,7 +191,7 @@ def test_the_soak_resumes_after_its_driver_died_on_another_executor(ray_cluster,
 
 
 def test_the_evaluation_cli_runs_on_ray_as_in_one_process(ray_cluster, tmp_path, capsys) -> None:
-    from cadp_gym.evaluation import main
+    from benchmarks.evaluate import main
 
     args = ["--agent", "ppo", "--wrapped", "--episodes", "3", "--max-steps", "2", "--seed", "7"]
     assert main([*args, "--json", str(tmp_path / "one.json")]) == 0
