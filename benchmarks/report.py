@@ -16,7 +16,7 @@ from cadp_gym.provenance import code_version
 
 _STARTED = {"code": code_version(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
-__all__ = ["write_report"]
+__all__ = ["update_section", "write_report"]
 
 
 def write_report(out: Path, results: Any | None, markdown: str, argv: Sequence[str] | None = None) -> None:
@@ -30,3 +30,18 @@ def write_report(out: Path, results: Any | None, markdown: str, argv: Sequence[s
     args = list(sys.argv if argv is None else [sys.argv[0], *argv])
     record = {**_STARTED, "argv": args, "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     (out / "provenance.json").write_text(json.dumps(record, indent=1))
+
+
+def update_section(doc: Path, text: str, name: str) -> None:
+    """Write ``text`` into the Markdown file ``doc`` between the markers
+    ``<!-- NAME:begin -->`` and ``<!-- NAME:end -->``, replacing what was there (the rest of the
+    file untouched); without the markers, the block is appended (a missing file is created)."""
+    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+    body = doc.read_text() if doc.exists() else ""
+    block = f"{begin}\n{text}\n{end}"
+    if begin in body and end in body:
+        head, rest = body.split(begin, 1)
+        body = head + block + rest.split(end, 1)[1]
+    else:
+        body = body.rstrip("\n") + "\n\n" + block + "\n"
+    doc.write_text(body)

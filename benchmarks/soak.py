@@ -46,7 +46,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from benchmarks.methods import SharedWeights, build, share_weights
 from benchmarks.paper.records import RecordStore, read_records, run_built
-from benchmarks.report import write_report
+from benchmarks.report import update_section, write_report
 from benchmarks.wrapper_safety import FAULTS as _WRAPPER_SAFETY_FAULTS
 from cadp_gym import execution
 from cadp_gym.cli import plain
@@ -73,7 +73,6 @@ FAULT_DESIGN = 3.0  # N m: WrapperConfig.disturbance_bound of the fault rows, as
 FAULTS: dict[str, dict[str, float]] = {"none": {}} | {k: v for k, v in _WRAPPER_SAFETY_FAULTS.items() if v}
 PIPELINES: dict[str, str] = {"cadp": "cadp", "greedy": "greedy_wrapped", "ppo": "ppo_wrapped"}  # -> record "method"
 KEY_FIELDS = ("pipeline", "fault", "env", "seed")
-_BEGIN, _END = "<!-- soak:begin -->", "<!-- soak:end -->"
 
 Key = tuple[str, str, str, int]  # pipeline, fault, scenario, seed
 Task = tuple[str, str, str, list[int], int | None, SharedWeights | None]
@@ -232,17 +231,6 @@ def _tasks(missing: list[Key], chunk: int, max_steps: int | None, weights: dict[
     return sorted(tasks, key=lambda t: (t[3][0] % CELL_SEEDS, t[0], t[1], t[2]))
 
 
-def _update_docs(doc: Path, text: str) -> None:
-    body = doc.read_text() if doc.exists() else ""
-    block = f"{_BEGIN}\n{text}\n{_END}"
-    if _BEGIN in body and _END in body:
-        head, rest = body.split(_BEGIN, 1)
-        body = head + block + rest.split(_END, 1)[1]
-    else:
-        body = body.rstrip("\n") + "\n\n" + block + "\n"
-    doc.write_text(body)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry point (``--help``)."""
     p = argparse.ArgumentParser(prog="python -m benchmarks soak", description=plain(__doc__.split("\n\n")[0]))
@@ -302,7 +290,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = head + "\n\n" + markdown(s)
     write_report(args.out, {**s, "wall_s": wall, "ran": len(missing)}, text, argv)
     if args.update_docs is not None:
-        _update_docs(args.update_docs, text)
+        update_section(args.update_docs, text, "soak")
     print(text)
     return 0
 

@@ -156,3 +156,17 @@ def test_the_jobs_of_the_tables_overlap_in_their_seeds() -> None:
     assert need["cadp"]["CADP-NarrowPassage-v0"] == set(range(125))
     quick = plan_jobs(["II", "V"], ["cadp", "clf_cbf_qp"], list(ENV_IDS), None, quick=True)
     assert quick["cadp"] == {e: {0} for e in ENV_IDS}
+
+
+def test_a_generated_section_replaces_only_its_own_block(tmp_path) -> None:
+    from benchmarks.report import update_section
+
+    doc = tmp_path / "results.md"
+    update_section(doc, "first", "soak")  # no file yet: created with the block
+    doc.write_text("# Results\n\n" + doc.read_text().lstrip() + "\nafter\n")
+    update_section(doc, "second", "soak")
+    update_section(doc, "tables", "paper-tables")  # another name: appended, the soak block kept
+    body = doc.read_text()
+    assert body.startswith("# Results\n\n<!-- soak:begin -->\nsecond\n<!-- soak:end -->\n\nafter\n")
+    assert "first" not in body
+    assert body.rstrip().endswith("<!-- paper-tables:begin -->\ntables\n<!-- paper-tables:end -->")

@@ -42,14 +42,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from benchmarks.methods import METHODS, SharedWeights, missing_weights, share_weights
 from benchmarks.paper.records import RecordStore, read_records, run_episodes
 from benchmarks.paper.tables import ALL, TABLES, row_stats, rows_of, table_markdown
-from benchmarks.report import write_report
+from benchmarks.report import update_section, write_report
 from cadp_gym import execution
 from cadp_gym.cli import plain
 from cadp_gym.execution import EpisodeBar, Executor
 
 __all__ = ["main", "plan_jobs"]
-
-_BEGIN, _END = "<!-- paper-tables:begin -->", "<!-- paper-tables:end -->"
 
 
 def _seeds(table: str, episodes: int, scenarios: Sequence[str]) -> dict[str, list[int]]:
@@ -108,17 +106,6 @@ def _table6(out: Path, rerun: bool) -> str:
         path_gradient_norms.main(["--json", str(out / "table6.json"), "--no-progress"])
     path.write_text(buf.getvalue())
     return buf.getvalue()
-
-
-def _update_docs(doc: Path, text: str) -> None:
-    body = doc.read_text() if doc.exists() else ""
-    block = f"{_BEGIN}\n{text}\n{_END}"
-    if _BEGIN in body and _END in body:
-        head, rest = body.split(_BEGIN, 1)
-        body = head + block + rest.split(_END, 1)[1]
-    else:
-        body = body.rstrip("\n") + "\n\n" + block + "\n"
-    doc.write_text(body)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -193,7 +180,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     (args.out / "tables.md").write_text(text)
     write_report(args.out, {"tables": results, "missing": missing}, text, argv)
     if args.update_docs is not None:
-        _update_docs(args.update_docs, text)
+        update_section(args.update_docs, text, "paper-tables")
     print(text)
     print(f"records: {store.path}; tables: {args.out / 'tables.md'}; figure: {args.out / 'fig6.png'} "
           f"({time.perf_counter() - tic:.0f} s)", file=sys.stderr)  # fmt: skip
