@@ -64,7 +64,9 @@ class Rate:
         return {"k": self.k, "n": self.n, "rate": finite_or_none(self.value), "lo": lo, "hi": hi}
 
     def percent(self) -> str:
-        """``"40.0 [16.8-68.7]"``: the rate and its interval in %."""
+        """``"40.0 [16.8-68.7]"``: the rate and its interval in %; ``"-"`` for ``n = 0``."""
+        if not self.n:
+            return "-"
         lo, hi = self.interval
         return f"{100 * self.value:.1f} [{100 * lo:.1f}-{100 * hi:.1f}]"
 

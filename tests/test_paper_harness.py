@@ -66,12 +66,12 @@ def test_the_tables_compute_their_cells_from_fixed_records() -> None:
     assert (q["infeasible"].k, q["infeasible"].n) == (5, 10) and q["infeasible_ticks"] == pytest.approx(0.005)
     half = row_stats([_rec("cadp_no_smc", k, success=k < 4, violation=k < 2) for k in range(10)])
     md = table_markdown("III", {"cadp": s, "cadp_no_smc": half}, ["cadp", "cadp_no_smc"])
-    lo, hi = Rate(8, 10).cell(), Rate(4, 10).cell()
+    lo, hi = Rate(8, 10).percent(), Rate(4, 10).percent()
     assert f"| Full CADP (`cadp`) | {lo} (96.4) |" in md
-    assert f"| w/o Unified SMC (`cadp_no_smc`) | {hi} (68.7) | {Rate(8, 10).cell()} (85.2) | -50.0 (-29) |" in md
+    assert f"| w/o Unified SMC (`cadp_no_smc`) | {hi} (68.7) | {Rate(8, 10).percent()} (85.2) | -50.0 (-29) |" in md
     assert "80.0 [49.0-94.3]" == lo  # Wilson 95 % for 8 of 10
     t2 = table_markdown("V", {"clf_cbf_qp": q}, ["clf_cbf_qp"], missing={"codig": "x"})
-    assert f"| CLF-CBF-QP (`clf_cbf_qp`) | {Rate(5, 10).cell()} (55.0) | {Rate(5, 10).cell()} (45.0) |" in t2
+    assert f"| CLF-CBF-QP (`clf_cbf_qp`) | {Rate(5, 10).percent()} (55.0) | {Rate(5, 10).percent()} (45.0) |" in t2
 
 
 def test_pareto_front_and_efficiency() -> None:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.methods import METHODS
-from cadp_gym.stats import wilson_interval
+from cadp_gym.stats import Rate
 
 __all__ = ["ALL", "PAPER", "TABLES", "Rate", "rate", "row_stats", "rows_of", "table_markdown"]
 
@@ -82,23 +82,6 @@ TABLES: dict[str, dict[str, Any]] = {
     "V": {"title": "Narrow passage", "envs": ("CADP-NarrowPassage-v0",), "episodes": 100},
     "VII": {"title": "Computational cost per decision (ms)", "envs": ALL, "episodes": 500},
 }
-
-
-class Rate:
-    """``k`` of ``n`` with its 95 % Wilson interval."""
-
-    def __init__(self, k: int, n: int) -> None:
-        self.k, self.n = int(k), int(n)
-
-    @property
-    def value(self) -> float:
-        return self.k / self.n if self.n else float("nan")
-
-    def cell(self) -> str:
-        if not self.n:
-            return "-"
-        lo, hi = wilson_interval(self.k, self.n)
-        return f"{100 * self.value:.1f} [{100 * lo:.1f}-{100 * hi:.1f}]"
 
 
 def rate(records: Sequence[Record], flag: Callable[[Record], bool]) -> Rate:
@@ -197,32 +180,32 @@ def table_markdown(
         if table == "II":
             inf = s["infeasible"]
             lines.append(
-                f"| {name} | {s['success'].cell()}{_paper('II', label, 'success')} | "
-                f"{s['safety'].cell()}{_paper('II', label, 'safety')} | "
+                f"| {name} | {s['success'].percent()}{_paper('II', label, 'success')} | "
+                f"{s['safety'].percent()}{_paper('II', label, 'safety')} | "
                 f"{_num(s['ms']['total'])}{_paper('II', label, 'ms', 0)} | "
                 f"{_num(s['tracking_cm'], 2)}{_paper('II', label, 'tracking')} | "
-                f"{'-' if inf is None else inf.cell()}{_paper('II', label, 'infeasible')} | {s['episodes']} |"
+                f"{'-' if inf is None else inf.percent()}{_paper('II', label, 'infeasible')} | {s['episodes']} |"
             )
         elif table == "III":
             deg = None if full is None or not full.value else 100 * (s["success"].value / full.value - 1)
             lines.append(
-                f"| {label} (`{m}`) | {s['success'].cell()}{_paper('III', label, 'success')} | "
-                f"{s['safety'].cell()}{_paper('III', label, 'safety')} | "
+                f"| {label} (`{m}`) | {s['success'].percent()}{_paper('III', label, 'success')} | "
+                f"{s['safety'].percent()}{_paper('III', label, 'safety')} | "
                 f"{'-' if m == 'cadp' else _num(deg)}{_paper('III', label, 'degradation', 0)} | "
                 f"{_num(s['tracking_cm'], 2)}{_paper('III', label, 'tracking')} | {s['episodes']} |"
             )
         elif table == "IV":
             lines.append(
-                f"| {name} | {s['success'].cell()}{_paper('IV', label, 'success')} | "
-                f"{s['collisions'].cell()}{_paper('IV', label, 'collisions', 0)} | "
+                f"| {name} | {s['success'].percent()}{_paper('IV', label, 'success')} | "
+                f"{s['collisions'].percent()}{_paper('IV', label, 'collisions', 0)} | "
                 f"{_num(s['time_s'], 2)}{_paper('IV', label, 'time')} | {s['episodes']} |"
             )
         elif table == "V":
             inf = s["infeasible"]
             lines.append(
-                f"| {name} | {s['success'].cell()}{_paper('V', label, 'success')} | "
-                f"{'0 (no QP)' if inf is None else inf.cell()}{_paper('V', label, 'infeasible')} | "
-                f"{s['collisions'].cell()}{_paper('V', label, 'collisions', 0)} | {s['episodes']} |"
+                f"| {name} | {s['success'].percent()}{_paper('V', label, 'success')} | "
+                f"{'0 (no QP)' if inf is None else inf.percent()}{_paper('V', label, 'infeasible')} | "
+                f"{s['collisions'].percent()}{_paper('V', label, 'collisions', 0)} | {s['episodes']} |"
             )
         else:
             ms = s["ms"]

@@ -71,8 +71,8 @@ class WrapperConfig:
     verifier: VerifierName = "batch"
 
     def __post_init__(self) -> None:
-        if self.verifier not in ("batch", "sequential"):
-            raise ValueError(f"WrapperConfig.verifier must be 'batch' or 'sequential', got {self.verifier!r}")
+        if self.verifier not in get_args(VerifierName):
+            raise ValueError(f"WrapperConfig.verifier must be one of {get_args(VerifierName)}, got {self.verifier!r}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"WrapperConfig.controller must be one of {CONTROLLERS}, got {self.controller!r}")
         if not (0 < self.torque_headroom <= 1 and 0 < self.velocity_headroom <= 1):
