@@ -86,6 +86,7 @@ def measure(
         clean = trainer._paths(trainer.data["x0"], trainer.data, everyone)
         distance = trainer.path_barriers.path_barrier(clean, trainer.data["episode"]).numpy()
     params = [p for p in policy.net.parameters() if p.requires_grad]
+    was = policy.net.training
     policy.net.train()
     rows = []
     g = torch.Generator().manual_seed(seed)
@@ -104,6 +105,7 @@ def measure(
         if std_norms:
             row["ratio"] = float(np.mean(np.asarray(cadp_norms) / np.asarray(std_norms)))
         rows.append(row)
+    policy.net.train(was)
     return rows
 
 
@@ -123,7 +125,8 @@ def table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.path_gradient_norms", description=plain(__doc__))
+    about = plain(__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m benchmarks.path_gradient_norms", description=about)
     p.add_argument("--policy", default="cadp", help="a kept path policy name or a checkpoint directory")
     p.add_argument("--minari", action="append", help=f"dataset id (repeatable; default: {' and '.join(DATASETS)})")
     p.add_argument("--minari-root", default=None, help="datasets root (default: the bundled datasets)")

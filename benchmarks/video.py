@@ -89,32 +89,36 @@ def record_episode(
     policy = make_agent(agent, env, seed=seed, weights=weights)
     head = f"{env_id}  seed {seed}  {agent}{'' if wrapped else ' (unwrapped)'}"
     frames: list[NDArray[np.uint8]] = []
+    last: list[NDArray[np.uint8]] = []  # the last picture without its label
 
     def frame(text: str) -> None:
         image = env.render()
         assert isinstance(image, np.ndarray)
-        frames.append(label_image(image.astype(np.uint8), text))
+        last[:] = [image.astype(np.uint8)]
+        frames.append(label_image(last[0], text))
 
-    obs, info = env.reset(seed=seed)
-    policy.reset(obs, info)
-    frame(f"{head}  t = 0.0 s")
-    dt = float(env.unwrapped.config.dt)  # type: ignore[attr-defined]
-    k = interventions = 0
-    success = terminated = truncated = False
-    while max_decisions is None or k < max_decisions:
-        obs, _reward, terminated, truncated, info = env.step(policy.act(obs))
-        k += 1
-        success = success or bool(info.get("is_success", False))
-        cadp = info.get("cadp")
-        held = isinstance(cadp, dict) and bool(cadp.get("intervened", False))
-        interventions += int(held)
-        frame(f"{head}  t = {k * dt:.1f} s" + ("  wrapper intervened" if held else ""))
-        if terminated or truncated:
-            break
+    try:
+        obs, info = env.reset(seed=seed)
+        policy.reset(obs, info)
+        frame(f"{head}  t = 0.0 s")
+        dt = float(env.unwrapped.config.dt)  # type: ignore[attr-defined]
+        k = interventions = 0
+        success = terminated = truncated = False
+        while max_decisions is None or k < max_decisions:
+            obs, _reward, terminated, truncated, info = env.step(policy.act(obs))
+            k += 1
+            success = success or bool(info.get("is_success", False))
+            cadp = info.get("cadp")
+            held = isinstance(cadp, dict) and bool(cadp.get("intervened", False))
+            interventions += int(held)
+            frame(f"{head}  t = {k * dt:.1f} s" + ("  wrapper intervened" if held else ""))
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
     ended = "terminated" if terminated else "truncated" if truncated else "max_steps"
     end = "goal reached" if success else f"goal not reached ({ended})"
-    frames.append(label_image(frames[-1], f"{head}  {end} after {k * dt:.1f} s"))  # on the last picture
-    env.close()
+    frames.append(label_image(last[0], f"{head}  {end} after {k * dt:.1f} s"))  # on the last picture
     return frames, Outcome(k, success, interventions, ended)
 
 

@@ -254,7 +254,10 @@ class Shield:
         ``target`` (all ``(7,)``); it becomes the committed plan (module docstring).
 
         A non-finite target, or a verification that fails with an exception, continues the
-        committed plan (a ``RuntimeWarning``; the reason in ``Decision.fallback``)."""
+        committed plan, re-verified (a ``RuntimeWarning``; the reason in ``Decision.fallback``);
+        where the re-verification fails with an exception too, the committed plan is executed as
+        it was verified when it was committed (a verified plan ending at rest; an empty one holds
+        the arm)."""
         tic = time.perf_counter()
         q0, v0 = np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64)
         target = np.asarray(target, dtype=np.float64)
@@ -273,7 +276,12 @@ class Shield:
                 warnings.warn(f"Shield: {fallback}", RuntimeWarning, stacklevel=2)
         if chosen is None:
             intervened = True
-            chosen, why, min_b = continue_committed(self, q0, v0, self._plan)
+            try:
+                chosen, why, min_b = continue_committed(self, q0, v0, self._plan)
+            except Exception as e:  # the verifier itself fails: the committed plan, verified when committed
+                chosen = self._plan if len(self._plan) else np.stack([q0, np.zeros(7)])[None]
+                why, min_b = f"re-verification failed ({type(e).__name__}: {e}); the committed plan unverified", math.nan
+                warnings.warn(f"Shield: {why}", RuntimeWarning, stacklevel=2)
             if why:
                 fallback = f"{fallback}; {why}" if fallback else why
             if fallback and "non-finite" in fallback:

@@ -107,6 +107,22 @@ def test_a_failing_verification_is_a_stop_not_a_crash(monkeypatch) -> None:
     assert "verification error" in (d.fallback or "") and d.intervened
 
 
+def test_a_verifier_that_fails_outright_leaves_the_committed_plan(monkeypatch) -> None:
+    shield = _shield(Scene())
+    d = shield.decide(Q, np.zeros(7), Q + 0.1)
+    committed = shield.committed.copy()
+
+    def broken(*args: Any, **kwargs: Any) -> None:
+        raise RuntimeError("verifier exploded")
+
+    monkeypatch.setattr(shield, "verify_plans", broken)  # the candidates' and the re-verification's
+    with pytest.warns(RuntimeWarning, match="verifier exploded"):
+        d2 = shield.decide(*d.segment, Q + 0.2)
+    assert d2.intervened and "the committed plan unverified" in (d2.fallback or "")
+    np.testing.assert_array_equal(d2.plan, committed)  # the stop verified when it was committed
+    np.testing.assert_array_equal(shield.committed, committed[1:])
+
+
 def test_an_obstacle_in_the_committed_stop_is_dodged() -> None:
     shield = _shield(Scene())
     q, v = Q, np.zeros(7)
