@@ -151,14 +151,16 @@ def upper_bound(k: int, n: int, confidence: float = 0.95) -> float:
 
 
 def summary(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
-    """The soak's numbers from its records: per pipeline and fault the episodes, the violations
-    per type (episodes, rate, 95 % upper bound), the mean episodes between failures, success per
-    scenario; and the violating episodes."""
+    """The soak's numbers from its records: per pipeline and fault (and, where a pipeline has
+    several, all its episodes pooled as the fault ``"all"``) the episodes, the violations per type
+    (episodes, rate, 95 % upper bound), the mean episodes between failures, success per scenario;
+    and the violating episodes."""
     recs = list(records)
     out: dict[str, Any] = {"rows": {}, "violating": []}
     for pipeline in dict.fromkeys(r["pipeline"] for r in recs):
-        for fault in [f for f in FAULTS if any(r["pipeline"] == pipeline and r["fault"] == f for r in recs)]:
-            rows = [r for r in recs if r["pipeline"] == pipeline and r["fault"] == fault]
+        faults = [f for f in FAULTS if any(r["pipeline"] == pipeline and r["fault"] == f for r in recs)]
+        for fault in faults + (["all"] if len(faults) > 1 else []):  # "all": the rows pooled
+            rows = [r for r in recs if r["pipeline"] == pipeline and fault in (r["fault"], "all")]
             n = len(rows)
             types = {c: sum(r["violations"][c] > 0 for r in rows) for c in CONSTRAINTS}
             k = sum(bool(r["any_violation"]) for r in rows)

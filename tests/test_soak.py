@@ -61,6 +61,10 @@ def test_the_tables_from_fixed_records() -> None:
     assert noisy["violations"]["torque"]["k"] == 1 and noisy["mtbf_episodes"] == 1.0
     assert s["violating"] == [{"pipeline": "cadp", "fault": "sensor noise 2 mrad", "env": c, "seed": 7,
                                "violations": {"torque": 2}, "steps": 50}]  # fmt: skip
+    pooled = s["rows"]["cadp / all"]  # every episode of the pipeline, faults and none
+    assert pooled["episodes"] == 11 and pooled["any"]["k"] == 1 and pooled["mtbf_episodes"] == 11.0
+    assert pooled["success"] == {c: {"k": 4, "n": 9}, n: {"k": 2, "n": 2}}
+    assert list(s["rows"])[-1] == "cadp / all"
     md = markdown(s)
     assert "| cadp / none | 10 | 0 (25.887) |" in md  # 1 - 0.05^(1/10)
     assert "| cadp / none | 50.0 (4/8) | 100.0 (2/2) |" in md
