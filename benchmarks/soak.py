@@ -127,7 +127,7 @@ def run_task(task: Task) -> list[dict[str, Any]]:
         agent: Any = GreedyAgent()
     else:
         env, agent = build(method, env_id, weights=weights, env_kwargs=env_kwargs, wrapper_kwargs=wrapper_kwargs)
-    records = run_built(method, env_id, env, agent, seeds, max_steps)
+    records = run_built(method, env_id, env, agent, seeds, max_steps, errors=True)  # a crash is a counted failure
     return [{"pipeline": pipeline, "fault": fault, **r} for r in records]
 
 
@@ -172,6 +172,7 @@ def summary(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
                 "violations": {c: {"k": v, "upper": upper_bound(v, n)} for c, v in types.items()},
                 "any": {"k": k, "upper": upper_bound(k, n)},
                 "mtbf_episodes": n / k if k else None,
+                "errors": sum("error" in r for r in rows),  # episodes that raised (not finished)
                 "success": {e: {"k": s, "n": m} for e, (s, m) in success.items()},
                 "steps": sum(int(r["steps"]) for r in rows),
             }  # fmt: skip
@@ -182,6 +183,11 @@ def summary(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
                 "violations": {c: v for c, v in r["violations"].items() if v}, "steps": r["steps"],
             })  # fmt: skip
     out["violating"].sort(key=lambda v: (v["pipeline"], v["fault"], v["env"], v["seed"]))
+    out["errors"] = sorted(
+        ({"pipeline": r["pipeline"], "fault": r["fault"], "env": r["env"], "seed": r["seed"], "error": r["error"]}
+         for r in recs if "error" in r),
+        key=lambda v: (v["pipeline"], v["fault"], v["env"], v["seed"]),
+    )  # fmt: skip
     return out
 
 
@@ -193,13 +199,14 @@ def markdown(s: dict[str, Any]) -> str:
     """The soak's tables (violations, success per scenario, the violating episodes)."""
     types = list(CONSTRAINTS)
     head = " | ".join(f"{c}: k (upper %)" for c in types)
-    lines = [f"| row | episodes | {head} | any violation: k (upper %) | MTBF (episodes) |",
-             "|---|---|" + "---|" * len(types) + "---|---|"]  # fmt: skip
+    lines = [f"| row | episodes | {head} | any violation: k (upper %) | MTBF (episodes) | errors |",
+             "|---|---|" + "---|" * len(types) + "---|---|---|"]  # fmt: skip
     for label, r in s["rows"].items():
         n = r["episodes"]
         cells = [f"{r['violations'][c]['k']} ({_pct(r['violations'][c]['upper'])})" for c in types]
         mtbf = "no failure" if r["mtbf_episodes"] is None else f"{r['mtbf_episodes']:.0f}"
-        lines.append(f"| {label} | {n} | {' | '.join(cells)} | {r['any']['k']} ({_pct(r['any']['upper'])}) | {mtbf} |")
+        any_ = f"{r['any']['k']} ({_pct(r['any']['upper'])})"
+        lines.append(f"| {label} | {n} | {' | '.join(cells)} | {any_} | {mtbf} | {r.get('errors', 0)} |")
     envs = list(dict.fromkeys(e for r in s["rows"].values() for e in r["success"]))
     succ = [f"| row | {' | '.join(e[5:-3] for e in envs)} |", "|---|" + "---|" * len(envs)]
     for label, r in s["rows"].items():
@@ -218,6 +225,9 @@ def markdown(s: dict[str, Any]) -> str:
         "on the rate (%); MTBF: episodes per failing episode.\n\n" + "\n".join(lines)
         + "\n\nSuccess per scenario, % (successes / episodes):\n\n" + "\n".join(succ)
         + f"\n\nViolating episodes ({len(bad)}):\n\n" + (listing or "None.") + "\n"
+        + f"\nEpisodes that raised an error ({len(s.get('errors', []))}; not finished, no success):\n\n"
+        + ("\n".join(f"- {v['pipeline']} / {v['fault']} / {v['env']} seed {v['seed']}: {v['error']}"
+                     for v in s.get("errors", [])) or "None.") + "\n"
     )  # fmt: skip
 
 

@@ -69,3 +69,34 @@ def test_the_tables_from_fixed_records() -> None:
     assert "| cadp / none | 10 | 0 (25.887) |" in md  # 1 - 0.05^(1/10)
     assert "| cadp / none | 50.0 (4/8) | 100.0 (2/2) |" in md
     assert f"- cadp / sensor noise 2 mrad / {c} seed 7: {{'torque': 2}} (50 decisions)" in md
+
+
+def test_an_episode_that_raises_is_a_counted_error_and_the_chunk_goes_on() -> None:
+    import gymnasium as gym
+    import numpy as np
+
+    from benchmarks.paper.records import run_built
+
+    class BreaksOnItsSecondEpisode:
+        episodes = 0
+
+        def reset(self, obs, info=None) -> None:
+            self.episodes += 1
+
+        def act(self, obs):
+            if self.episodes == 2:
+                raise RuntimeError("policy crashed")
+            return np.zeros(7, dtype=np.float32)
+
+    env = gym.make(ENV_IDS[0])
+    recs = run_built("x", ENV_IDS[0], env, BreaksOnItsSecondEpisode(), [1, 2, 3], max_steps=2, errors=True)
+    assert [r["seed"] for r in recs] == [1, 2, 3]
+    assert "error" not in recs[0] and "error" not in recs[2] and recs[0]["steps"] == 2
+    assert recs[1]["error"] == "RuntimeError: policy crashed" and not recs[1]["success"]
+    s = summary([{"pipeline": "cadp", "fault": "none", **r} for r in recs])
+    assert s["rows"]["cadp / none"]["errors"] == 1 and s["rows"]["cadp / none"]["any"]["k"] == 0
+    assert s["errors"] == [{"pipeline": "cadp", "fault": "none", "env": ENV_IDS[0], "seed": 2,
+                            "error": "RuntimeError: policy crashed"}]  # fmt: skip
+    assert "- cadp / none / CADP-Cluttered-v0 seed 2: RuntimeError: policy crashed" in markdown(s)
+    with pytest.raises(RuntimeError, match="policy crashed"):  # without errors=True it propagates
+        run_built("x", ENV_IDS[0], gym.make(ENV_IDS[0]), BreaksOnItsSecondEpisode(), [1, 2], max_steps=2)

@@ -31,6 +31,7 @@ __all__ = [
     "code_commit",
     "outcome",
     "read_records",
+    "error_record",
     "run_built",
     "run_episode",
     "run_episodes",
@@ -177,15 +178,43 @@ def run_episodes(
 
 
 def run_built(
-    method: str, env_id: str, env: gym.Env[Any, Any], agent: Any, seeds: Iterable[int], max_steps: int | None = None
+    method: str,
+    env_id: str,
+    env: gym.Env[Any, Any],
+    agent: Any,
+    seeds: Iterable[int],
+    max_steps: int | None = None,
+    errors: bool = False,
 ) -> list[dict[str, Any]]:
     """The records of the episodes of ``agent`` in ``env`` (already built, e.g. by
-    :func:`benchmarks.methods.build`), one per seed; ``method`` names them. Closes ``env``."""
+    :func:`benchmarks.methods.build`), one per seed; ``method`` names them. Closes ``env``.
+
+    ``errors``: an episode that raises becomes an :func:`error_record` and the next seed runs
+    (the episodes before it are kept); without it the exception propagates."""
     clock = _Clock(env)
+    out: list[dict[str, Any]] = []
     try:
-        return [run_episode(method, env_id, clock, agent, s, max_steps) for s in seeds]
+        for s in seeds:
+            try:
+                out.append(run_episode(method, env_id, clock, agent, s, max_steps))
+            except Exception as e:
+                if not errors:
+                    raise
+                out.append(error_record(method, env_id, s, e))
+        return out
     finally:
         clock.close()
+
+
+def error_record(method: str, env_id: str, seed: int, error: BaseException) -> dict[str, Any]:
+    """The record of an episode that raised ``error``: no success, no violation counted (none was
+    observed), ``error`` its type and message; a failure of the pipeline to finish the episode."""
+    from cadp_gym.evaluation import CONSTRAINTS
+
+    return {
+        "method": method, "env": env_id, "seed": int(seed), "success": False, "any_violation": False,
+        "violations": dict.fromkeys(CONSTRAINTS, 0), "steps": 0, "error": f"{type(error).__name__}: {error}",
+    }  # fmt: skip
 
 
 def run_episode(
