@@ -11,33 +11,14 @@ import pytest
 
 from cadp_gym.safety._jit import position_estimate
 from cadp_gym.safety.limits import SafetyLimits
-from cadp_gym.safety.segments import shape_segments, stop_segments
+from cadp_gym.safety.segments import (
+    shape_segments,
+    shape_segments_reference,
+    stop_segments,
+    stop_segments_reference,
+)
 
 LIM = SafetyLimits()
-
-
-def _shape_numpy(q0: np.ndarray, v0: np.ndarray, q1: np.ndarray, v_lim: np.ndarray, dt: float) -> tuple:
-    v_des = (q1 - q0) / dt
-    v_lim = v_lim * (1.0 - 1e-6)
-    k_joint = np.max(np.abs(v_des) / (LIM.qd_max * (1.0 - 1e-6)), axis=1)
-    k = np.maximum(np.maximum(np.linalg.norm(v_des, axis=1) / v_lim, k_joint), 1.0)
-    dv = v_des / k[:, None] - v0
-    k_a = np.maximum(np.max(np.abs(dv), axis=1) / (LIM.a_max * (1.0 - 1e-6) * dt), 1.0)
-    v1 = v0 + dv / k_a[:, None]
-    return q0 + 0.5 * (v0 + v1) * dt, v1
-
-
-def _stop_numpy(q: np.ndarray, v: np.ndarray, dt: float) -> tuple:
-    t_stop = np.max(np.abs(v), axis=1) / LIM.a_max
-    n = np.maximum(1, np.ceil(t_stop / dt).astype(np.intp)) + 1
-    t = dt * np.arange(1, int(n.max()) + 1)
-    moving = t_stop > 0
-    ts = np.where(moving, t_stop, 1.0)[:, None, None]
-    tc = np.minimum(t[None, :, None], np.where(moving, t_stop, 0.0)[:, None, None])
-    qs = np.clip(q[:, None] + v[:, None] * (tc - tc**2 / (2 * ts)), LIM.q_min, LIM.q_max)
-    vs = v[:, None] * np.clip(1.0 - t[None, :, None] / ts, 0.0, 1.0)
-    vs[~moving] = 0.0
-    return np.stack([qs, vs], axis=2), n
 
 
 @pytest.mark.parametrize("dt", [0.04, 0.1])
@@ -52,12 +33,12 @@ def test_segment_shaping_and_stops_equal_the_numpy_formulas(dt: float) -> None:
         v_lim = rng.uniform(0.05, 2.0, B)
         for got, want in zip(
             shape_segments(q0, v0, q1, v_lim, LIM.qd_max, LIM.a_max, dt),
-            _shape_numpy(q0, v0, q1, v_lim, dt),
+            shape_segments_reference(q0, v0, q1, v_lim, LIM.qd_max, LIM.a_max, dt),
             strict=True,
         ):
             np.testing.assert_array_equal(got, want)
         stops, n = stop_segments(q0, v0, LIM.a_max, dt, LIM.q_min, LIM.q_max)
-        ref_stops, ref_n = _stop_numpy(q0, v0, dt)
+        ref_stops, ref_n = stop_segments_reference(q0, v0, LIM.a_max, dt, LIM.q_min, LIM.q_max)
         np.testing.assert_array_equal(n, ref_n)
         np.testing.assert_array_equal(stops, ref_stops)
         assert np.all(stops[:, :, 0] >= LIM.q_min) and np.all(stops[:, :, 0] <= LIM.q_max)
