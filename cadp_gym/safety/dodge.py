@@ -61,7 +61,7 @@ def dodge_directions(q0: FloatArray, gradient: FloatArray | None) -> FloatArray:
     (if given and not zero), then each of the joint and tool directions, each followed by its
     blend with the gradient."""
     norm = float(np.linalg.norm(gradient)) if gradient is not None else 0.0
-    dirs = [gradient / norm] if norm > 1e-9 else []
+    dirs = [gradient / norm] if gradient is not None and norm > 1e-9 else []
     J = tcp_jacobian(q0)  # (3, 7)
     tool = (J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(3), TOOL_DIRECTIONS.T)).T  # (14, 7)
     tool /= np.maximum(np.linalg.norm(tool, axis=1, keepdims=True), 1e-12)

@@ -83,4 +83,4 @@ def check_port(env: Any, who: str) -> SafetyPort:
             f"{who} needs a cadp_gym FR3 env (the SafetyPort of cadp_gym.wrappers.port); "
             f"{type(env).__name__} lacks {', '.join(repr(m) for m in missing)}"
         )
-    return env  # type: ignore[no-any-return]
+    return env
