@@ -100,3 +100,15 @@ def test_an_episode_that_raises_is_a_counted_error_and_the_chunk_goes_on() -> No
     assert "- cadp / none / CADP-Cluttered-v0 seed 2: RuntimeError: policy crashed" in markdown(s)
     with pytest.raises(RuntimeError, match="policy crashed"):  # without errors=True it propagates
         run_built("x", ENV_IDS[0], gym.make(ENV_IDS[0]), BreaksOnItsSecondEpisode(), [1, 2], max_steps=2)
+
+
+def test_a_record_of_another_store_is_refused_with_its_missing_keys(tmp_path) -> None:
+    from benchmarks.paper.records import RecordStore
+    from benchmarks.soak import KEY_FIELDS
+
+    store = RecordStore(tmp_path / "records.jsonl", key_fields=KEY_FIELDS)
+    with pytest.raises(ValueError, match="without pipeline, fault"):
+        store.add([{"method": "cadp", "env": ENV_IDS[0], "seed": 0}])  # a paper-harness record
+    with pytest.raises(TypeError, match="keyed by method, env and seed"):
+        store.select(["cadp"], [ENV_IDS[0]], [0])
+    assert len(store) == 0 and not (tmp_path / "records.jsonl").exists()

@@ -276,7 +276,12 @@ class RecordStore:
                 self._records.setdefault(self.key(r), r)
 
     def key(self, record: dict[str, Any]) -> Key:
-        """The record's key: its values of ``key_fields``."""
+        """The record's key: its values of ``key_fields`` (a ``ValueError`` naming what is missing
+        for a record of another store, e.g. a paper-harness record given to the soak)."""
+        missing = [k for k in self.key_fields if k not in record]
+        if missing:
+            raise ValueError(f"a record without {', '.join(missing)} does not belong in {self.path} "
+                             f"(its keys: {', '.join(self.key_fields)})")  # fmt: skip
         return tuple(record[k] for k in self.key_fields)
 
     def __len__(self) -> int:
@@ -311,7 +316,10 @@ class RecordStore:
         return len(new)
 
     def select(self, methods: Iterable[str], envs: Iterable[str], seeds: Iterable[int]) -> list[dict[str, Any]]:
-        """The stored records of those methods, scenarios and seeds (missing ones skipped)."""
+        """The stored records of those methods, scenarios and seeds (missing ones skipped); for a
+        store keyed by ``("method", "env", "seed")``, the paper harness's."""
+        if self.key_fields != ("method", "env", "seed"):
+            raise TypeError(f"select needs a store keyed by method, env and seed, not {self.key_fields}")
         envs, seeds = list(envs), list(seeds)
         return [self._records[k] for m in methods for e in envs for s in seeds if (k := (m, e, s)) in self._records]
 
