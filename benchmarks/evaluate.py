@@ -161,6 +161,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--episodes must be >= 1")
     if args.max_steps is not None and args.max_steps < 1:
         parser.error("--max-steps must be >= 1")
+    if args.chunk < 1 or args.workers < 1:
+        parser.error("--chunk and --workers must be >= 1")
+    if args.address is not None and args.executor != "ray":
+        parser.error("--address needs --executor ray")
     entry = AGENTS[args.agent]
     if args.weights is not None and entry.weights is None:
         parser.error(f"--weights: the {args.agent} agent has none")
