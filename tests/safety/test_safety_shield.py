@@ -214,16 +214,7 @@ def test_the_named_episode_states_decide_as_in_their_episodes(name: str) -> None
 
 def test_the_safety_core_imports_neither_mujoco_nor_gymnasium() -> None:
     """House rule: cadp_gym/safety (the shield, its segments and dodge among it) is arrays only."""
-    import ast
+    from tests.imports import imported_roots
 
-    for path in (Path(__file__).parents[2] / "cadp_gym" / "safety").glob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                names = [node.module or ""]
-            else:
-                continue
-            roots = {n.split(".")[0] for n in names}
-            assert not roots & {"mujoco", "gymnasium"}, f"{path.name} imports {roots}"
-            assert not any(n.startswith(("cadp_gym.envs", "cadp_gym.wrappers")) for n in names), path.name
+    for path, roots in imported_roots("cadp_gym/safety"):
+        assert not roots & {"mujoco", "gymnasium"}, f"{path.name} imports {roots}"

@@ -3,7 +3,6 @@ motion and appearance in time, rotation conventions, bounding radii."""
 
 from __future__ import annotations
 
-import ast
 from pathlib import Path
 
 import mujoco
@@ -181,13 +180,7 @@ def test_packed_scene_copies_its_inputs_and_leaves_points_alone() -> None:
 
 def test_scene_package_is_pure_numpy() -> None:
     """House rule: cadp_gym/scene never imports mujoco or gymnasium (nor fcl)."""
-    for path in (ROOT / "cadp_gym" / "scene").glob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                names = [node.module or ""]
-            else:
-                continue
-            roots = {n.split(".")[0] for n in names}
-            assert not roots & {"mujoco", "gymnasium", "fcl"}, f"{path.name} imports {roots}"
+    from tests.imports import imported_roots
+
+    for path, roots in imported_roots("cadp_gym/scene"):
+        assert not roots & {"mujoco", "gymnasium", "fcl"}, f"{path.name} imports {roots}"
