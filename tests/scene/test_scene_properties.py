@@ -3,8 +3,6 @@ motion and appearance in time, rotation conventions, bounding radii."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import mujoco
 import numpy as np
 import pytest
@@ -15,7 +13,6 @@ from scene_testlib import contains, obstacles, points_near, random_obstacle, sce
 from cadp_gym.scene import OBSTACLE_TYPES, Obstacle, ObstacleType, PackedScene, Scene
 
 SETTINGS = settings(max_examples=60)
-ROOT = Path(__file__).resolve().parents[2]
 seeds = st.integers(0, 2**32 - 1)
 
 
