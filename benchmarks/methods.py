@@ -207,13 +207,13 @@ def build(
     if isinstance(weights, SharedWeights):
         weights = weights.path()
     chunk = m.agent in ("path", "baseline", "expert")
+    if wrapper_kwargs and m.executor != "wrapped":  # before any env is made
+        raise ValueError(f"{m.name}: wrapper_kwargs for a method without the wrapper")
     env_kw = dict(env_kwargs or {})
     env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk", **env_kw) if chunk else gym.make(env_id, **env_kw)
     inner = env
     if m.executor == "wrapped":
         env = CADPSafetyWrapper(env, WrapperConfig(**{**dict(m.wrapper), **dict(wrapper_kwargs or {})}))
-    elif wrapper_kwargs:
-        raise ValueError(f"{m.name}: wrapper_kwargs for a method without the wrapper")
     elif m.executor == "qp":
         env = CLFCBFQPFilter(env)
     agent: Any
