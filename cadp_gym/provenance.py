@@ -6,7 +6,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
-__all__ = ["code_version"]
+__all__ = ["code_version", "short_commit"]
 
 
 def code_version() -> dict[str, Any]:
@@ -25,3 +25,10 @@ def code_version() -> dict[str, Any]:
     except (OSError, subprocess.SubprocessError):
         pass
     return out
+
+
+def short_commit(dirty: str = "+dirty") -> str:
+    """:func:`code_version`'s commit as a short hash, followed by ``dirty`` when the tree has
+    uncommitted changes (``"unknown"`` outside a git checkout)."""
+    v = code_version()
+    return f"{str(v.get('git') or 'unknown')[:7]}{dirty if v.get('dirty') else ''}"

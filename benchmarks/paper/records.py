@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import sys
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -54,10 +55,9 @@ def code_commit() -> str:
     changes), stored in every record."""
     global _COMMIT
     if _COMMIT is None:
-        from cadp_gym.provenance import code_version
+        from cadp_gym.provenance import short_commit
 
-        v = code_version()
-        _COMMIT = f"{str(v.get('git') or 'unknown')[:7]}{'+dirty' if v.get('dirty') else ''}"
+        _COMMIT = short_commit()
     return _COMMIT
 
 
@@ -296,6 +296,12 @@ class RecordStore:
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         return iter(self._records.values())
+
+    def add_files(self, paths: Iterable[str | Path]) -> None:
+        """:meth:`add` the records of each file (JSON lines, ``.gz`` too; :func:`read_records`),
+        saying on stderr how many of each were new."""
+        for path in paths:
+            print(f"{self.add(read_records(path))} records added from {path}", file=sys.stderr)
 
     def add(self, records: Iterable[dict[str, Any]]) -> int:
         """Append the records not stored yet; returns how many were new."""
