@@ -78,7 +78,7 @@ def measure(
     samples = build_samples(episodes, policy.config.support_points, policy.keys, "table6", progress=progress)
     trainer = Trainer(
         policy, samples, steps=1, scenes=[e.scene for e in episodes], stage2_from=0, cbf=cbf,
-        limits=demonstration_limits(episodes),  # type: ignore[arg-type]
+        limits=demonstration_limits(episodes),
     )  # fmt: skip
     assert trainer.path_barriers is not None
     with torch.no_grad():
@@ -92,7 +92,8 @@ def measure(
     g = torch.Generator().manual_seed(seed)
     for (name, _lo, _hi), members in zip(BINS, bin_windows(distance), strict=True):
         row: dict[str, Any] = {"bin": name, "samples": len(members)}
-        std_norms, cadp_norms = [], []
+        std_norms: list[float] = []
+        cadp_norms: list[float] = []
         for _ in tqdm(range(batches if len(members) else 0), desc=name, disable=not progress):
             pick = torch.as_tensor(members)[torch.randint(0, len(members), (batch_size,), generator=g)]
             t = torch.randint(0, t_max, (batch_size,), generator=g)
