@@ -8,6 +8,7 @@ import contextlib
 import json
 import os
 import signal
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,14 @@ def bump(item: dict[str, Any]) -> dict[str, Any]:
 
 def fail(x: int) -> int:
     raise KeyError(f"bad item {x}")
+
+
+def sleep_long(item: tuple[str, int]) -> int:
+    """Writes its pid to a file, then sleeps far longer than a test runs."""
+    folder, i = item
+    Path(folder, f"{i}.pid").write_text(str(os.getpid()))
+    time.sleep(0.05 if i == 0 else 600)
+    return i
 
 
 def read_shared(handle: Any) -> tuple[str, str]:
@@ -114,6 +123,22 @@ def test_a_killed_workers_task_is_retried_and_recorded_once(kind: str, request, 
     lines = (tmp_path / "records.jsonl").read_text().splitlines()
     assert sorted(json.loads(x)["seed"] for x in lines) == [0, 1, 2, 3, 4]  # every record, each once
     assert int(Path(marker).read_text()) != store.get(("m", "e", 2))["pid"]  # retried in another process
+
+
+def test_closing_a_pool_left_early_stops_its_running_tasks(tmp_path) -> None:
+    ex = LocalExecutor(workers=2)
+    with ex:
+        for i, _ in ex.map(sleep_long, [(str(tmp_path), i) for i in range(4)]):
+            assert i == 0
+            break  # the caller stops reading; the task still sleeping must not outlive the executor
+        deadline = time.monotonic() + 60
+        while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    pids = [int(p.read_text()) for p in tmp_path.glob("*.pid")]
+    assert len(pids) >= 2
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):  # terminated and reaped, not left sleeping
+            os.kill(pid, 0)
 
 
 def test_a_function_of_a_python_m_main_goes_by_reference(monkeypatch) -> None:

@@ -142,10 +142,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             pending += [(m, e, todo[k : k + args.chunk]) for k in range(0, len(todo), args.chunk)]
     for why in missing.values():
         print(f"skipped: {why}", file=sys.stderr)
-    todo = 0 if args.no_run else sum(len(j[2]) for j in pending)
-    print(f"{len(store)} records kept in {store.path}; {todo} episodes to run", file=sys.stderr)
+    n_todo = 0 if args.no_run else sum(len(j[2]) for j in pending)
+    print(f"{len(store)} records kept in {store.path}; {n_todo} episodes to run", file=sys.stderr)
     tic = time.perf_counter()
-    if todo:
+    if n_todo:
         with execution.from_args(args) as executor:
             weights = {m: share_weights(m, executor) for m in {j[0] for j in pending}}
             _run(store, [(m, e, seeds, args.max_steps, weights[m]) for m, e, seeds in pending], executor)

@@ -79,10 +79,28 @@ class LocalExecutor(Executor):
             self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
         return self._pool
 
-    def _drop_pool(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
+    def _drop_pool(self, terminate: bool = False) -> None:
+        """Shut the pool down, its queued tasks cancelled; with ``terminate`` its running tasks too.
+
+        ``ProcessPoolExecutor`` has no public way to stop a running task before Python 3.14
+        (``terminate_workers``), so the workers are terminated through the pool's process table."""
+        if self._pool is None:
+            return
+        pool, self._pool = self._pool, None
+        if terminate:
+            stop = getattr(pool, "terminate_workers", None)
+            if stop is not None:
+                stop()
+                return
+            processes = list((getattr(pool, "_processes", None) or {}).values())
+            pool.shutdown(wait=False, cancel_futures=True)
+            for proc in processes:
+                if proc.is_alive():
+                    proc.terminate()
+            for proc in processes:
+                proc.join(timeout=5)
+            return
+        pool.shutdown(wait=False, cancel_futures=True)
 
     def _pooled(self, fn: Callable[[T], R], items: Sequence[T]) -> Generator[tuple[int, R], None, None]:
         fn = by_reference(fn)
@@ -128,5 +146,6 @@ class LocalExecutor(Executor):
                 )
 
     def close(self) -> None:
-        """Stop the worker processes (a batch in flight is cancelled)."""
-        self._drop_pool()
+        """Stop the worker processes: the tasks of a batch left early are cancelled, those running
+        terminated (their results would be lost anyway)."""
+        self._drop_pool(terminate=True)

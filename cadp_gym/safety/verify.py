@@ -366,7 +366,7 @@ class Verifier(abc.ABC):
             out[idx] = new
             projected[idx] = True
         vals = self._evaluate(out, period, t, None, 0).values
-        ok = ~((vals["collision"] < 0) | (vals["joint"] < 0)).any(axis=1)
+        ok = np.asarray(~((vals["collision"] < 0) | (vals["joint"] < 0)).any(axis=1), dtype=bool)
         return PathProjection(
             q=out, ok=ok, projected=projected, margin=vals["collision"].min(axis=1), iterations=used,
             solver_status=status, elapsed_ms=(time.perf_counter() - tic) * 1e3,

@@ -284,6 +284,7 @@ class BaselinePathAgent(PathDiffusionAgent):
         dt = float(self._u.config.dt)
         if (q := self._start_plan(obs, reason)) is None:
             return
+        assert self._goal_q is not None  # _start_plan holds the arm where there is none
         tm: dict[str, float] = {}
         barriers = Barriers(self.model, ObstacleField(self._scene), lim)
         key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, barriers, 0.0).sdf
