@@ -25,6 +25,7 @@ method                    weights      mechanism in the agent                 ex
                                                                               torque in place of SMC
 ``cadp_no_batch``         cadp         as ``cadp``                            the wrapper with the
                                                                               ``SequentialVerifier``
+``vanilla_optimised``     vanilla      as ``presto``                          computed torque
 ``vanilla_wrapped``       vanilla      as ``cadp``                            as ``cadp``
 ``expert`` / ``_wrapped`` (OMPL)       RRT-Connect + TOPP-RA                  nominal / the wrapper
 ``ppo`` / ``_wrapped``    ppo          the SB3 policy                         nominal / the wrapper
@@ -106,8 +107,8 @@ METHODS: dict[str, Method] = {
                paper={"II": "PRESTO [5]", "IV": "PRESTO"},
                note="its own weights (stage 2 with PRESTO's loss on the steps with abar >= 1/2: collision hinge, "
                     "smoothness, TCP distance to the demonstration); one sample, optimised post hoc "
-                    "(PrestoOptimiser), retimed, executed nominally; the backbone's key-configuration SDFs stand "
-                    "for PRESTO's key-configuration collision label; epsilon-, not v-prediction"),
+                    "(PrestoOptimiser), retimed, executed nominally; the backbone's obstacle encoder stands for "
+                    "PRESTO's key-configuration collision label; epsilon-, not v-prediction"),
         Method("clf_cbf_qp", "CLF-CBF-QP", "baseline", "vanilla", executor="qp",
                paper={"II": "CLF-CBF-QP [7]", "IV": "CLF-CBF-QP", "V": "CLF-CBF-QP"},
                note="the vanilla plans tracked by the CLF-CBF-QP as the controller, unverified"),
@@ -122,6 +123,9 @@ METHODS: dict[str, Method] = {
         Method("cadp_no_batch", "w/o Batch Opt.", "path", "cadp", executor="wrapped",
                wrapper={"verifier": "sequential"}, paper={"III": "w/o Batch Opt."},
                note="the wrapper verifies and projects with the SequentialVerifier"),
+        Method("vanilla_optimised", "Vanilla weights, PRESTO's optimiser", "baseline", "vanilla", _OPTIMISED,
+               note="beyond the paper: PRESTO's post-hoc optimisation on the vanilla weights, so that PRESTO's "
+                    "row splits into what its stage 2 adds and what its optimiser adds"),
         Method("vanilla_wrapped", "Vanilla weights, CADP pipeline", "path", "vanilla", executor="wrapped",
                note="beyond the paper: the vanilla weights through the CADP agent and wrapper"),
         Method("expert", "OMPL expert", "expert", note="beyond the paper: RRT-Connect + TOPP-RA, nominal"),
