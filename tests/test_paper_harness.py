@@ -9,7 +9,7 @@ import pytest
 from benchmarks.methods import METHODS, missing_weights
 from benchmarks.paper import main, plan_jobs
 from benchmarks.paper.figures import efficiency, pareto_front
-from benchmarks.paper.records import RecordStore, run_episodes
+from benchmarks.paper.records import RecordStore, rerun_label, run_episodes
 from benchmarks.paper.tables import Rate, row_stats, table_markdown
 from cadp_gym.evaluation import CONSTRAINTS
 from cadp_gym.registration import ENV_IDS
@@ -91,6 +91,36 @@ def test_the_store_resumes_after_a_torn_line_and_keeps_each_record_once(tmp_path
     assert again.add([b, c]) == 1
     assert [r["seed"] for r in RecordStore(path)] == [0, 1, 2]
     assert len(path.read_text().splitlines()) == 4  # two records, the torn line, the third record
+
+
+def test_a_rerun_record_supersedes_the_old_one_in_any_merge_order(tmp_path) -> None:
+    old, other = _rec("cadp", 0, False, True), _rec("cadp", 1, True, False)
+    new = {**_rec("cadp", 0, True, False), "rerun": "2026-12-17"}
+    store = RecordStore(tmp_path / "a.jsonl")
+    assert store.add([old, other]) == 2 and store.add([new]) == 1 and store.add([old]) == 0
+    assert store.get(("cadp", "CADP-Cluttered-v0", 0))["success"] is True
+    assert len((tmp_path / "a.jsonl").read_text().splitlines()) == 3  # the superseded line kept
+    assert RecordStore(tmp_path / "a.jsonl").get(("cadp", "CADP-Cluttered-v0", 0))["rerun"] == "2026-12-17"
+    merged = RecordStore(tmp_path / "b.jsonl")  # the labelled record first, the old one after it
+    assert merged.add([new]) == 1 and merged.add([old, other]) == 1
+    assert [r["success"] for r in merged] == [True, True]
+
+
+def test_rerun_runs_recorded_episodes_again_once(tmp_path) -> None:
+    args = ["--tables", "II", "--methods", "ppo", "--episodes", "4", "--max-steps", "2", "--figures",
+            "--out", str(tmp_path)]  # fmt: skip
+    main(args)
+    path = tmp_path / "records.jsonl"
+    assert len(path.read_text().splitlines()) == 4
+    main([*args, "--rerun", "r1"])
+    assert len(path.read_text().splitlines()) == 8
+    main([*args, "--rerun", "r1"])  # resumed: nothing left to run again
+    main(args)  # and a plain run keeps the labelled records
+    lines = path.read_text().splitlines()
+    assert len(lines) == 8 and all(json.loads(x).get("rerun") == "r1" for x in lines[4:])
+    assert sorted(rerun_label(r) for r in RecordStore(path)) == ["r1"] * 4
+    with pytest.raises(SystemExit):
+        main([*args, "--rerun", " "])
 
 
 def test_records_come_in_from_a_compressed_file_and_are_not_run_again(tmp_path) -> None:

@@ -18,6 +18,8 @@ tasks with the weights in Ray's object store); the records do not depend on whic
 (:mod:`benchmarks.paper.tables`) and Fig. 6 (:mod:`benchmarks.paper.figures`) are computed from the
 records alone and written to ``OUT/tables.md``, ``OUT/results.json``, ``OUT/fig6.png`` and
 ``.svg``; ``--update-docs docs/results.md`` writes the tables into that file's paper section.
+``--rerun LABEL`` runs the requested rows again where they are recorded (e.g. their timings in one
+run, after a code change), the new records labelled so and superseding the old ones.
 Table VI (gradient norms of the two losses by distance to the constraint) is
 :mod:`benchmarks.path_gradient_norms`' table on the kept ``cadp`` weights and the bundled
 demonstrations, run once and kept in ``OUT/table6.md`` and ``OUT/table6.json``
@@ -40,7 +42,7 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from benchmarks.methods import METHODS, SharedWeights, missing_weights, share_weights
-from benchmarks.paper.records import RecordStore, run_episodes
+from benchmarks.paper.records import RecordStore, rerun_label, run_episodes
 from benchmarks.paper.tables import ALL, TABLES, row_stats, rows_of, table_markdown
 from benchmarks.report import update_section, write_report
 from cadp_gym import execution
@@ -87,12 +89,22 @@ def _job(job: Job) -> list[dict[str, Any]]:
     return run_episodes(method, env_id, seeds, max_steps, weights=weights)
 
 
-def _run(store: RecordStore, jobs: list[Job], executor: Executor) -> None:
-    """The jobs on ``executor``, each chunk's records appended to ``store`` as it finishes."""
+def _run(store: RecordStore, jobs: list[Job], executor: Executor, rerun: str | None = None) -> None:
+    """The jobs on ``executor``, each chunk's records appended to ``store`` as it finishes (with
+    ``rerun``: labelled so, superseding the stored records of their episodes)."""
     with EpisodeBar(sum(len(j[2]) for j in jobs)) as bar:
         for _, recs in executor.map(_job, jobs):
+            if rerun is not None:
+                recs = [{**r, "rerun": rerun} for r in recs]
             store.add(recs)
             bar.add(recs, note=f"{recs[0]['method']} {recs[0]['env'][5:-3]}")
+
+
+def _recorded(store: RecordStore, key: tuple[str, str, int], rerun: str | None) -> bool:
+    """Whether the episode ``key`` needs no run: recorded (with ``rerun``: labelled at least so)."""
+    if key not in store:
+        return False
+    return rerun is None or rerun_label(store.get(key)) >= rerun
 
 
 def _table6(out: Path, rerun: bool) -> str:
@@ -125,11 +137,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--from-records", type=Path, action="append", default=[],
                    help="records (JSON lines, .gz too) to add before running, e.g. the committed ones")  # fmt: skip
     p.add_argument("--no-run", action="store_true", help="no episodes: the tables from the records there are")
+    p.add_argument("--rerun", metavar="LABEL",
+                   help="run the requested rows' episodes again, also those recorded, unless recorded with this "
+                        "label (or a later one, in sort order; e.g. a date): the new records, labelled, supersede "
+                        "the old; run again, the same command resumes")  # fmt: skip
     p.add_argument("--rerun-table6", action="store_true", help="measure Table VI again")
     p.add_argument("--update-docs", type=Path, help="write the tables into this Markdown file's paper section")
     args = p.parse_args(argv)
     if args.episodes is not None and args.episodes < 1:
         p.error("--episodes must be >= 1")
+    if args.rerun is not None and not args.rerun.strip():
+        p.error("--rerun needs a non-empty label")
     missing = {m: why for m in args.methods if (why := missing_weights(METHODS[m])) is not None}
     runnable = [m for m in args.methods if m not in missing]
     store = RecordStore(args.out / "records.jsonl")
@@ -138,7 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     pending: list[tuple[str, str, list[int]]] = []
     for m, by_env in need.items():
         for e, wanted in by_env.items():
-            todo = sorted(s for s in wanted if (m, e, s) not in store)
+            todo = sorted(s for s in wanted if not _recorded(store, (m, e, s), args.rerun))
             pending += [(m, e, todo[k : k + args.chunk]) for k in range(0, len(todo), args.chunk)]
     for why in missing.values():
         print(f"skipped: {why}", file=sys.stderr)
@@ -148,7 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if n_todo:
         with execution.from_args(args) as executor:
             weights = {m: share_weights(m, executor) for m in {j[0] for j in pending}}
-            _run(store, [(m, e, seeds, args.max_steps, weights[m]) for m, e, seeds in pending], executor)
+            _run(store, [(m, e, seeds, args.max_steps, weights[m]) for m, e, seeds in pending], executor, args.rerun)
     sections, results = [], {}
     for t in [t for t in args.tables if t != "VI"]:
         seeds = _seeds(t, episodes_of(t, args.episodes, args.quick), args.scenarios)

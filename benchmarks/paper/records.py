@@ -33,6 +33,8 @@ __all__ = [
     "outcome",
     "read_records",
     "error_record",
+    "rerun_label",
+    "supersedes",
     "run_built",
     "run_episode",
     "run_episodes",
@@ -253,12 +255,25 @@ def run_episode(
     }
 
 
+def rerun_label(record: dict[str, Any]) -> str:
+    """The ``rerun`` label of a record (``""`` for one of a first run)."""
+    return str(record.get("rerun") or "")
+
+
+def supersedes(new: dict[str, Any], old: dict[str, Any]) -> bool:
+    """Whether ``new`` replaces ``old`` (the same key): a greater ``rerun`` label."""
+    return rerun_label(new) > rerun_label(old)
+
+
 class RecordStore:
     """The records of one run: a JSON-lines file, appended one record a line as episodes finish.
 
     A record's key is its values of ``key_fields`` (the paper's: method, scenario, seed). A line
-    cut short by a killed process is ignored (and rewritten by the resumed run); a key met twice
-    keeps its first record."""
+    cut short by a killed process is ignored (and rewritten by the resumed run). A key met twice
+    keeps its first record, unless the later one carries a greater ``rerun`` label (a string; none
+    counts as ``""``): a re-run of an episode (the harness's ``--rerun LABEL``) then supersedes it,
+    in the file's order and in whichever order stores are merged. The superseded line stays in
+    the file, as the run's history."""
 
     def __init__(self, path: str | Path, key_fields: tuple[str, ...] = ("method", "env", "seed")) -> None:
         self.path = Path(path)
@@ -273,7 +288,9 @@ class RecordStore:
                     r = json.loads(line)
                 except json.JSONDecodeError:
                     continue
-                self._records.setdefault(self.key(r), r)
+                k = self.key(r)
+                if k not in self._records or supersedes(r, self._records[k]):
+                    self._records[k] = r
 
     def key(self, record: dict[str, Any]) -> Key:
         """The record's key: its values of ``key_fields`` (a ``ValueError`` naming what is missing
@@ -304,11 +321,14 @@ class RecordStore:
             print(f"{self.add(read_records(path))} records added from {path}", file=sys.stderr)
 
     def add(self, records: Iterable[dict[str, Any]]) -> int:
-        """Append the records not stored yet; returns how many were new."""
+        """Append the records not stored yet, and those that supersede a stored one (a greater
+        ``rerun`` label); returns how many were appended."""
         new: dict[Key, dict[str, Any]] = {}
         for r in records:
-            if (k := self.key(r)) not in self._records:
-                new.setdefault(k, r)
+            k = self.key(r)
+            kept = new.get(k, self._records.get(k))
+            if kept is None or supersedes(r, kept):
+                new[k] = r
         if not new:
             return 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
