@@ -1,0 +1,105 @@
+r"""What one plan of the CADP path agent costs, stage by stage, against the paper's 48 ms.
+
+``python -m benchmarks.plan_cost`` resets a kept path diffusion policy's agent
+(:class:`~policies.path_diffusion.PathDiffusionAgent`, its default config) on ``--seeds`` fresh
+layouts of each scenario and times the plan each reset makes: the agent's own stages (sampling
+``N`` paths with the DDIM steps, screening them along the densified paths, the path projection
+where none passes, retiming and verifying), the whole ``reset`` (with the goal IK), and the
+process CPU time of the reset. On one torch thread the CPU time is what the plan costs a core
+whatever else the machine runs; the wall time is that only on an otherwise idle core. Prints a
+Markdown table of the medians and the 90th percentiles; ``--json`` writes the per-plan rows too.
+
+A re-plan costs the same stages without the goal IK (:attr:`PlanRecord.timings_ms`): the
+``stages`` column is the paper's "sampling + verification + selection" (its 48 ms total,
+Table VII), the ``reset`` column adds the goal configuration's IK.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from cadp_gym.cli import plain
+
+__all__ = ["main", "measure"]
+
+SEEDS_FROM = 1000  # layouts no other benchmark's table uses first
+
+
+def measure(policy: str, env_id: str, seeds: Sequence[int], progress: bool = False) -> list[dict[str, Any]]:
+    """One row per seed: the reset plan's stage times (ms), ``stages`` (their sum), ``reset`` (the
+    wall time of ``agent.reset``), ``cpu`` (its process CPU time), and the candidates sampled and
+    valid."""
+    import gymnasium as gym
+    import torch
+
+    import cadp_gym  # noqa: F401  (registers the envs)
+    from policies.path_diffusion.agent import AgentConfig, PathDiffusionAgent
+    from policies.path_diffusion.pretrained import load_policy
+
+    torch.set_num_threads(1)
+    env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
+    agent = PathDiffusionAgent(load_policy(policy), env.unwrapped, AgentConfig())
+    rows = []
+    for s in tqdm(seeds, desc=env_id[5:-3], disable=not progress, leave=False):
+        obs, info = env.reset(seed=int(s))
+        wall, cpu = time.perf_counter(), time.process_time()
+        agent.reset(obs, info)
+        wall, cpu = 1e3 * (time.perf_counter() - wall), 1e3 * (time.process_time() - cpu)
+        r = agent.records[-1]
+        stages = dict(r.timings_ms)
+        rows.append({"seed": int(s), **stages, "stages": float(sum(stages.values())), "reset": wall, "cpu": cpu,
+                     "sampled": r.sampled, "valid": r.valid})  # fmt: skip
+    env.close()
+    return rows
+
+
+def _cell(rows: list[dict[str, Any]], key: str) -> str:
+    v = np.array([r.get(key, 0.0) for r in rows], dtype=float)
+    return f"{np.median(v):.0f} / {np.percentile(v, 90):.0f}"
+
+
+def table(results: dict[str, list[dict[str, Any]]]) -> str:
+    """The Markdown table of :func:`measure`'s rows per scenario: median / 90th percentile (ms)."""
+    cols = ["sample", "screen", "project_paths", "retime_verify", "project", "stages", "reset", "cpu"]
+    head = "| scenario | plans | " + " | ".join(cols) + " | valid of sampled |"
+    lines = [head, "|" + "---|" * (len(cols) + 3)]
+    for env_id, rows in results.items():
+        valid = f"{sum(r['valid'] for r in rows)} / {sum(r['sampled'] for r in rows)}"
+        cells = " | ".join(_cell(rows, c) for c in cols)
+        lines.append(f"| {env_id[5:-3]} | {len(rows)} | {cells} | {valid} |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line entry point (``--help``)."""
+    from cadp_gym.registration import ENV_IDS
+
+    p = argparse.ArgumentParser(prog="python -m benchmarks.plan_cost", description=plain(__doc__.split("\n\n")[0]))
+    p.add_argument("--policy", default="cadp", help="a kept path diffusion policy or a checkpoint directory")
+    p.add_argument("--scenarios", nargs="+", default=list(ENV_IDS), choices=list(ENV_IDS))
+    p.add_argument("--seeds", type=int, default=20, help="layouts a scenario (seeds from 1000)")
+    p.add_argument("--json", type=Path, help="write the rows and the table here")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.seeds < 1:
+        p.error("--seeds must be >= 1")
+    seeds = range(SEEDS_FROM, SEEDS_FROM + args.seeds)
+    results = {e: measure(args.policy, e, seeds, progress=not args.no_progress) for e in args.scenarios}
+    text = table(results)
+    print(f"Plan cost of `{args.policy}` (ms, median / 90th percentile; one torch thread)\n\n{text}")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"policy": args.policy, "rows": results, "table": text}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
