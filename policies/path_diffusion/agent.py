@@ -108,6 +108,9 @@ class AgentConfig:
         tracking_tolerance: rad between the observed configuration and the plan's reference
             that triggers a re-plan.
         replan_every: decisions between re-plans (``None``: only on the triggers).
+        hold_retry: decisions a hold (no candidate could be timed, or none had a goal
+            configuration) is kept before the agent plans again with fresh noise (``None``: for
+            the rest of the episode).
         smoothing: sine modes kept of each sampled path's residual
             (:func:`~policies.path_diffusion.representation.smooth_paths`; ``None``: as sampled).
         seed: seeds the noise generator and the goal IK at every reset.
@@ -126,6 +129,7 @@ class AgentConfig:
     project: bool = True
     tracking_tolerance: float = 0.15
     replan_every: int | None = None
+    hold_retry: int | None = 5
     smoothing: int | None = 10
     seed: int = 0
     blind: bool = False
@@ -152,8 +156,10 @@ class AgentConfig:
                 raise ValueError(f"AgentConfig.{name} must be None or a finite number >= 0, got {v!r}")
         if self.retime_tries < 1:
             raise ValueError(f"AgentConfig.retime_tries must be >= 1, got {self.retime_tries}")
-        if self.replan_every is not None and self.replan_every < 1:
-            raise ValueError(f"AgentConfig.replan_every must be None or >= 1, got {self.replan_every}")
+        for name in ("replan_every", "hold_retry"):
+            v = getattr(self, name)
+            if v is not None and (not is_int(v) or v < 1):
+                raise ValueError(f"AgentConfig.{name} must be None or an int >= 1, got {v!r}")
 
 
 @dataclass
@@ -173,6 +179,7 @@ class PlanRecord:
     path_projected: int = 0  # candidates that passed the screening after the path projection
     chosen_path_projected: bool = False  # the chosen candidate is one of them
     sampled: int = 0  # candidates sampled (n_samples per batch)
+    env_margin: bool = False  # planned under the env's joint margin: the start lay inside the agent's
 
 
 def densify_paths(paths: FloatArray, step: float, max_factor: int = 16) -> FloatArray:
@@ -257,7 +264,7 @@ class PathDiffusionAgent:
         """Steps 1-2: the sampled paths ``(n, M, 7)``, their screening margins ``(n,)`` (m) and
         whether each stays inside the joint limits ``(n,)``; ``n_samples`` per batch, another batch
         while none is valid, up to ``batches``. Adds the times to ``tm`` (ms)."""
-        cfg, lim = self.config, self.limits
+        cfg, lim = self.config, barriers.limits
         assert self._scene is not None and self._goal_q is not None
         shown = Barriers(self.model, ObstacleField(Scene([], self._scene.table_height)), lim) if cfg.blind else barriers
         key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, shown, 0.0).sdf
@@ -292,8 +299,8 @@ class PathDiffusionAgent:
     def _screen(self, paths: FloatArray, barriers: Barriers) -> tuple[FloatArray, NDArray[np.bool_]]:
         r"""Step 2 on paths ``(n, M, 7)``: densified to ``densify`` rad, their margins ``(n,)``
         :math:`\min_s \mathrm{SDF} - c` (m; the start is where the arm is: not a choice) and
-        whether each stays inside the joint limits ``(n,)``."""
-        cfg, lim = self.config, self.limits
+        whether each stays inside the joint limits of ``barriers.limits`` ``(n,)``."""
+        cfg, lim = self.config, barriers.limits  # the plan's limits (:meth:`_plan_limits`)
         clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
         dense = densify_paths(paths, cfg.densify)
         sdf = barriers.sdf(dense.reshape(-1, 7), 0.0)[0].reshape(dense.shape[:2])
@@ -347,12 +354,24 @@ class PathDiffusionAgent:
             return None
         return q
 
+    def _plan_limits(self, q: FloatArray) -> SafetyLimits:
+        """The limits a plan from ``q`` ``(7,)`` is made under: :attr:`limits`, or the env's own
+        where ``q`` already lies inside the agent's wider joint margin (a tracking error or the
+        wrapper put it there): no path from there keeps that margin, so every candidate would fail
+        the screening and the arm would be held where it is."""
+        lim = self.limits
+        if np.all((q >= lim.q_min + lim.joint_margin) & (q <= lim.q_max - lim.joint_margin)):
+            return lim
+        env_limits: SafetyLimits = self._u.safety_limits
+        return env_limits
+
     def _make_plan(self, obs: Observation, reason: str) -> None:
-        cfg, lim = self.config, self.limits
+        cfg = self.config
         assert self._scene is not None
         dt = float(self._u.config.dt)
         if (q := self._start_plan(obs, reason)) is None:
             return
+        lim = self._plan_limits(q)
         tm: dict[str, float] = {"sample": 0.0, "screen": 0.0}
         barriers = Barriers(self.model, ObstacleField(self._scene), lim)
         sampled, margin, inside = self._candidates(obs, q, barriers, tm)
@@ -404,7 +423,8 @@ class PathDiffusionAgent:
         self._plan = plan
         self.records.append(
             PlanRecord(self._decision, reason, screened, int(chosen), verified, projected, executed,
-                       float(margin[chosen]), len(plan), tm, int(moved.sum()), bool(moved[chosen]), n)
+                       float(margin[chosen]), len(plan), tm, int(moved.sum()), bool(moved[chosen]), n,
+                       lim.joint_margin < self.limits.joint_margin)
         )  # fmt: skip
 
     def _goal_blocked(self, barriers: Barriers) -> bool:
@@ -437,6 +457,9 @@ class PathDiffusionAgent:
             if len(rest) > 1:
                 if not bool(v.verify(rest, float(self._u.config.dt)).safe[0]):
                     return "scene"
+        held = bool(self.records) and self.records[-1].executed == "hold"
+        if held and cfg.hold_retry is not None and self._since >= cfg.hold_retry:
+            return "retry"
         if cfg.replan_every is not None and self._since >= cfg.replan_every:
             return "cadence"
         return None

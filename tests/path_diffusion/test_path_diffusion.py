@@ -394,6 +394,48 @@ def test_the_joint_margin_keeps_the_goal_configuration_and_the_plans_off_the_lim
     env.close()
 
 
+def test_a_start_inside_the_agents_joint_margin_plans_under_the_envs() -> None:
+    """A tracking error (or the wrapper) can leave the arm inside the agent's 0.03 rad margin but
+    outside the env's: the re-plan then keeps the env's margin, instead of finding every candidate
+    outside the limits and holding the arm for the rest of the episode."""
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=0)
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1, joint_margin=0.03))
+    agent.reset(obs, info)
+    assert not agent.records[0].env_margin
+    lim, env_lim = agent.limits, env.unwrapped.safety_limits
+    q = np.array(obs["qpos"], dtype=np.float64)
+    q[3] = lim.q_max[3] - 0.025  # 2.5 cm off joint 4's limit: inside the agent's margin, outside the env's
+    assert lim.q_max[3] - env_lim.joint_margin > q[3] > lim.q_max[3] - lim.joint_margin  # the premise
+    agent._make_plan({**obs, "qpos": q.astype(np.float32)}, "tracking")
+    rec = agent.records[-1]
+    assert rec.env_margin and rec.executed != "hold"
+    np.testing.assert_allclose(agent.plan(obs)[-1], agent.goal_configuration, atol=1e-9)
+    env.close()
+
+
+def test_a_hold_is_retried_with_fresh_noise(monkeypatch) -> None:
+    import policies.path_diffusion.agent as agent_module
+
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=0)
+    for retry, plans in ((3, 2), (None, 1)):
+        agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1, hold_retry=retry))
+        with monkeypatch.context() as m:
+            m.setattr(agent_module, "retime_path", lambda *a, **k: (None, float("nan")))  # no timing found
+            agent.reset(obs, info)
+        assert agent.records[-1].executed == "hold"
+        for _ in range(5):
+            agent.act(obs)
+        assert len(agent.records) == plans
+        if retry is not None:
+            assert agent.records[1].reason == "retry" and agent.records[1].decision == retry
+            assert agent.records[1].executed != "hold"
+    with pytest.raises(ValueError, match="hold_retry"):
+        AgentConfig(hold_retry=0)
+    env.close()
+
+
 def test_an_obstacle_on_the_goal_configuration_makes_the_agent_solve_the_goal_again() -> None:
     """An obstacle that appears on the kept goal configuration's elbow (the dynamic scenario's
     appearing obstacles can): the re-plan solves the goal IK again, clear of it, same goal."""
