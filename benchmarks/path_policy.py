@@ -16,12 +16,18 @@ screening, whether the executed plan verified or was projected, and the time of 
 table gives their shares and medians. Writes ``results.json`` and ``results.md``. Chunks of
 ``--chunk`` episodes are the tasks of the executor (``--workers N`` local processes, or
 ``--executor ray``, the weights through Ray's object store: :mod:`cadp_gym.execution`).
+
+Each finished chunk's episode records are appended to ``OUT/episodes.jsonl``, keyed by policy,
+scenario, execution, seed and the agent's settings: the same command run again after an
+interruption runs only the chunks not recorded, and the table counts each episode once.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import sys
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -35,6 +41,7 @@ import gymnasium as gym
 import numpy as np
 
 import cadp_gym  # noqa: F401
+from benchmarks.paper.records import RecordStore
 from benchmarks.report import write_report
 from cadp_gym import execution
 from cadp_gym.evaluation import evaluate, wilson_interval
@@ -144,7 +151,7 @@ def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -
         "inference_ms_mean": float(np.mean([e["inference_ms_mean"] for e in eps])),
         "plan_ms_per_decision": sum(total) / max(1, sum(e["steps"] for e in eps)),
         "time_to_goal_median_s": med([e["time_to_goal_s"] for e in eps if e.get("time_to_goal_s") is not None]),
-        "failed_seeds": [e["seed"] for e in eps if not e["success"]][:50],
+        "failed_seeds": [e["seed"] for e in eps if not e["success"]],
         "violating_seeds": [e["seed"] for e in eps if e["any_violation"]],
     }
 
@@ -223,27 +230,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         "joint_margin": args.joint_margin if args.joint_margin and args.joint_margin > 0 else None,
         "retime_tries": args.retime_tries,
     }  # fmt: skip
-    done: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
-    # every worker runs one torch thread (cadp_gym.execution.single_thread): the timings compare across --workers
-    with execution.from_args(args) as executor:
-        weights = {s: _share(s, executor) for s in args.policies}
-        jobs = [
-            (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), cfg, weights[s])
-            for s in args.policies
-            for e in args.env
-            for m in args.modes
-            for k in range(0, args.episodes, args.chunk)
-        ]
-        with EpisodeBar(sum(j[4] for j in jobs)) as bar:
-            for _, (key, eps) in executor.map(_job, jobs):
-                done.setdefault(key, []).extend(eps)
-                bar.add(eps, note=f"{Path(key[0]).name} {key[1][5:-3]} {key[2]}")
-    rows = [
-        _row((s, e, m), sorted(done[(s, e, m)], key=lambda x: x["seed"]), args.n_samples) | {"blind": args.blind}
+    settings = json.dumps(cfg, sort_keys=True)  # a record counts only for the settings it ran with
+    store = RecordStore(args.out / "episodes.jsonl", key_fields=("policy", "env", "mode", "seed", "settings"))
+    chunks = [
+        (s, e, m, args.seed + k, min(args.chunk, args.episodes - k))
         for s in args.policies
         for e in args.env
         for m in args.modes
+        for k in range(0, args.episodes, args.chunk)
     ]
+    todo = [c for c in chunks if any((c[0], c[1], c[2], c[3] + i, settings) not in store for i in range(c[4]))]
+    if len(todo) < len(chunks):
+        print(f"{len(chunks) - len(todo)} of {len(chunks)} chunks recorded in {store.path}", file=sys.stderr)
+    # every worker runs one torch thread (cadp_gym.execution.single_thread): the timings compare across --workers
+    if todo:
+        with execution.from_args(args) as executor:
+            weights = {s: _share(s, executor) for s in args.policies}
+            with EpisodeBar(sum(c[4] for c in todo)) as bar:
+                for _, (key, eps) in executor.map(_job, [(*c, cfg, weights[c[0]]) for c in todo]):
+                    keyed = {"policy": key[0], "env": key[1], "mode": key[2], "settings": settings}
+                    store.add([{**ep, **keyed} for ep in eps])
+                    bar.add(eps, note=f"{Path(key[0]).name} {key[1][5:-3]} {key[2]}")
+    rows = []
+    for s in args.policies:
+        for e in args.env:
+            for m in args.modes:
+                seeds = range(args.seed, args.seed + args.episodes)
+                eps = [store.get((s, e, m, k, settings)) for k in seeds]
+                rows.append(_row((s, e, m), eps, args.n_samples) | {"blind": args.blind})
     md = _markdown(rows)
     write_report(args.out, {"rows": rows, "agent": cfg}, md, argv)
     print(md)

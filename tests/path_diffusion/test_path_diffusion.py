@@ -525,3 +525,15 @@ def test_benchmark_runs_the_floor(tmp_path: Path) -> None:
     assert rows[1]["safety"] == 1.0  # wrapped: no violation
     assert all(0 <= r["success"] <= 1 and r["plans_per_episode"] >= 1 for r in rows)
     assert "| straight | CADP-Cluttered-v0 | wrapped | 2 |" in (tmp_path / "results.md").read_text()
+    # resumed: a chunk recorded is not run again (its records kept), one missing is
+    log = tmp_path / "episodes.jsonl"
+    lines = log.read_text().splitlines()
+    assert len(lines) == 4
+    log.write_text("\n".join(lines[:3]) + "\n")
+    args = ["straight", "--env", "CADP-Cluttered-v0", "--episodes", "2", "--chunk", "1", "--out", str(tmp_path)]
+    assert bench(args) == 0
+    again = log.read_text().splitlines()
+    assert again[:3] == lines[:3] and len(again) == 4
+    assert json.loads((tmp_path / "results.json").read_text())["rows"][0]["episodes"] == 2
+    assert bench([*args, "--n-samples", "3"]) == 0  # other settings: their own episodes
+    assert len(log.read_text().splitlines()) == 8
