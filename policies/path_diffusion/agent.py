@@ -39,7 +39,10 @@ again. A plan is made in four steps:
 Re-planning (from the current configuration, to the same :math:`q_g`): when the tracked
 configuration is more than ``tracking_tolerance`` rad from the plan's reference (the wrapper held
 or braked the arm), when the observed obstacles change and the rest of the plan no longer
-verifies against them, and every ``replan_every`` decisions if set.
+verifies against them, ``hold_retry`` decisions after a plan that holds the arm (no candidate
+could be timed), and every ``replan_every`` decisions if set. A plan from a configuration that
+already lies inside the agent's joint margin (the wrapper or a tracking error put it there) is
+made under the env's own margin: from there no path keeps the wider one.
 """
 
 from __future__ import annotations
