@@ -19,7 +19,9 @@ table gives their shares and medians. Writes ``results.json`` and ``results.md``
 
 Each finished chunk's episode records are appended to ``OUT/episodes.jsonl``, keyed by policy,
 scenario, execution, seed and the agent's settings: the same command run again after an
-interruption runs only the chunks not recorded, and the table counts each episode once.
+interruption runs only the chunks not recorded, and the table counts each episode once. The key
+names a policy as given (a kept name or a directory), not its weights: after retraining a
+checkpoint in place, use a fresh ``--out``.
 """
 
 from __future__ import annotations
