@@ -185,6 +185,11 @@ class PlanRecord:
     env_margin: bool = False  # planned under the env's joint margin: the start lay inside the agent's
 
 
+def _in_joint_box(q: FloatArray, lim: SafetyLimits) -> NDArray[np.bool_]:
+    """Per coordinate of ``q`` ``(..., 7)``: inside ``lim``'s joint limits less its joint margin."""
+    return (q >= lim.q_min + lim.joint_margin) & (q <= lim.q_max - lim.joint_margin)
+
+
 def densify_paths(paths: FloatArray, step: float, max_factor: int = 16) -> FloatArray:
     """``(N, M, 7)`` -> ``(N, (M - 1) f + 1, 7)``: each segment cut into ``f`` equal pieces, ``f``
     the smallest integer that makes every piece at most ``step`` rad long (over all paths), at
@@ -307,7 +312,7 @@ class PathDiffusionAgent:
         clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
         dense = densify_paths(paths, cfg.densify)
         sdf = barriers.sdf(dense.reshape(-1, 7), 0.0)[0].reshape(dense.shape[:2])
-        inside = np.all((dense >= lim.q_min + lim.joint_margin) & (dense <= lim.q_max - lim.joint_margin), axis=(1, 2))
+        inside = np.all(_in_joint_box(dense, lim), axis=(1, 2))
         return sdf[:, 1:].min(axis=1) - clearance, inside
 
     def _path_time(self, path: FloatArray, lim: SafetyLimits | None) -> float:
@@ -363,7 +368,7 @@ class PathDiffusionAgent:
         wrapper put it there): no path from there keeps that margin, so every candidate would fail
         the screening and the arm would be held where it is."""
         lim = self.limits
-        if np.all((q >= lim.q_min + lim.joint_margin) & (q <= lim.q_max - lim.joint_margin)):
+        if np.all(_in_joint_box(q, lim)):  # the screening's own test, so that a start it passes passes here
             return lim
         env_limits: SafetyLimits = self._u.safety_limits
         return env_limits
