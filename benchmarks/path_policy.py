@@ -221,6 +221,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--path-projection", type=int, default=4,
         help="best candidates projected as paths when none passes the screening (0: off, the raw floor for G0)",
     )  # fmt: skip
+    p.add_argument(
+        "--warm-steps", type=int, default=_DEFAULTS.warm_steps or 0,
+        help="DDIM steps of a re-plan warm-started from the remaining plan (0: every batch from noise)",
+    )  # fmt: skip
     p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
     execution.add_arguments(p)
     p.add_argument("--out", type=Path, default=Path("out/path_policy"))
@@ -232,6 +236,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "joint_margin": args.joint_margin if args.joint_margin and args.joint_margin > 0 else None,
         "retime_tries": args.retime_tries,
     }  # fmt: skip
+    if args.warm_steps:  # absent when off, so that the records made before the option still match
+        cfg["warm_steps"] = args.warm_steps
     settings = json.dumps(cfg, sort_keys=True)  # a record counts only for the settings it ran with
     store = RecordStore(args.out / "episodes.jsonl", key_fields=("policy", "env", "mode", "seed", "settings"))
     chunks = [

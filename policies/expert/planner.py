@@ -613,16 +613,22 @@ def _retime(
         zone_v = cfg.velocity_scale * minimum_filter1d(v_fine, size=2 * half + 1, mode="nearest")
         zone_s = fine
 
+    # The per-joint velocity bound at each grid point, all at once: TOPP-RA asks for it point by
+    # point (a Python call each), and one spline evaluation over the grid is ~20x cheaper.
+    d = np.asarray(spline(grid, 1), dtype=np.float64).reshape(len(grid), 7)
+    v = np.full(len(grid), v_norm)
+    if zone_v is not None:
+        j = np.clip(np.searchsorted(zone_s, grid), 0, len(zone_s) - 1)
+        lo, hi = np.maximum(0, j - 1), np.minimum(len(zone_s) - 1, j + 1)
+        v = np.minimum(np.minimum(zone_v[lo], zone_v[j]), zone_v[hi])
+    n = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+    lim_grid = np.maximum(np.minimum(qd_max, v[:, None] * np.abs(d) / n[:, None]), 1e-9)  # (n_grid + 1, 7)
+
     def vlim(si: float) -> FloatArray:
-        d = spline(si, 1)
-        n = float(np.linalg.norm(d))
-        v = v_norm
-        if zone_v is not None:
-            j = int(np.clip(np.searchsorted(zone_s, si), 0, len(zone_s) - 1))
-            v = float(zone_v[max(0, j - 1) : j + 2].min())
-        lim = np.minimum(qd_max, v * np.abs(d) / max(n, 1e-12))
-        lim = np.maximum(lim, 1e-9)
-        return np.stack([-lim, lim], axis=1)
+        i = int(np.clip(np.searchsorted(grid, si), 0, len(grid) - 1))
+        if i > 0 and abs(grid[i - 1] - si) < abs(grid[i] - si):
+            i -= 1
+        return np.stack([-lim_grid[i], lim_grid[i]], axis=1)
 
     cons = [
         constraint.JointVelocityConstraintVarying(vlim),

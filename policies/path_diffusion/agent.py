@@ -116,6 +116,11 @@ class AgentConfig:
             the rest of the episode).
         smoothing: sine modes kept of each sampled path's residual
             (:func:`~policies.path_diffusion.representation.smooth_paths`; ``None``: as sampled).
+        warm_steps: warm-start a re-plan's first batch from the remaining plan: its shape
+            noised to the last ``warm_steps`` DDIM steps and denoised by them alone
+            (:meth:`~policies.path_diffusion.policy.PathDiffusionPolicy.warm_start`), so a
+            re-plan costs ``warm_steps`` network calls, not all of them, and keeps the plan's
+            mode; the later batches, if any, start from noise (``None``: every batch from noise).
         seed: seeds the noise generator and the goal IK at every reset.
         blind: show the network an empty scene (no obstacle rows; the key SDFs of the table
             alone), while screening and verification still see the observed one: a check of
@@ -134,6 +139,7 @@ class AgentConfig:
     replan_every: int | None = None
     hold_retry: int | None = 5
     smoothing: int | None = 10
+    warm_steps: int | None = None
     seed: int = 0
     blind: bool = False
     long_path: float | None = 4.0
@@ -159,7 +165,7 @@ class AgentConfig:
                 raise ValueError(f"AgentConfig.{name} must be None or a finite number >= 0, got {v!r}")
         if self.retime_tries < 1:
             raise ValueError(f"AgentConfig.retime_tries must be >= 1, got {self.retime_tries}")
-        for name in ("replan_every", "hold_retry"):
+        for name in ("replan_every", "hold_retry", "warm_steps"):
             v = getattr(self, name)
             if v is not None and (not is_int(v) or v < 1):
                 raise ValueError(f"AgentConfig.{name} must be None or an int >= 1, got {v!r}")
@@ -183,6 +189,8 @@ class PlanRecord:
     chosen_path_projected: bool = False  # the chosen candidate is one of them
     sampled: int = 0  # candidates sampled (n_samples per batch)
     env_margin: bool = False  # planned under the env's joint margin: the start lay inside the agent's
+    warm: bool = False  # the first batch was warm-started from the remaining plan (``warm_steps``)
+    cpu_ms: float = math.nan  # the process CPU time of the whole plan (ms; on one torch thread, its cost to a core)
 
 
 def _in_joint_box(q: FloatArray, lim: SafetyLimits) -> NDArray[np.bool_]:
@@ -267,22 +275,30 @@ class PathDiffusionAgent:
         return np.repeat(q[None], 2, axis=0)
 
     def _candidates(
-        self, obs: Observation, q: FloatArray, barriers: Barriers, tm: dict[str, float]
+        self,
+        obs: Observation,
+        q: FloatArray,
+        barriers: Barriers,
+        tm: dict[str, float],
+        init: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
         """Steps 1-2: the sampled paths ``(n, M, 7)``, their screening margins ``(n,)`` (m) and
         whether each stays inside the joint limits ``(n,)``; ``n_samples`` per batch, another batch
-        while none is valid, up to ``batches``. Adds the times to ``tm`` (ms)."""
+        while none is valid, up to ``batches``; the first one warm-started from ``init``
+        ``(K, 7)`` if given (``warm_steps``). Adds the times to ``tm`` (ms)."""
         cfg, lim = self.config, barriers.limits
         assert self._scene is not None and self._goal_q is not None
         shown = Barriers(self.model, ObstacleField(Scene([], self._scene.table_height)), lim) if cfg.blind else barriers
         key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, shown, 0.0).sdf
         mask = np.zeros_like(obs["obstacle_mask"]) if cfg.blind else obs["obstacle_mask"]
         out: list[tuple[FloatArray, FloatArray, NDArray[np.bool_]]] = []
-        for _ in range(cfg.batches):
+        for b in range(cfg.batches):
             tic = time.perf_counter()
+            warm = init is not None and b == 0 and cfg.warm_steps is not None
             paths = self.policy.sample_paths(
-                q, self._goal_q, obs["goal"], cfg.n_samples, key_sdf, obs["obstacles"], mask, generator=self.generator
-            )
+                q, self._goal_q, obs["goal"], cfg.n_samples, key_sdf, obs["obstacles"], mask,
+                generator=self.generator, init=init if warm else None, init_steps=cfg.warm_steps or 3,
+            )  # fmt: skip
             if cfg.smoothing is not None:
                 paths = smooth_paths(paths, cfg.smoothing)
             tm["sample"] += 1e3 * (time.perf_counter() - tic)
@@ -373,16 +389,28 @@ class PathDiffusionAgent:
         env_limits: SafetyLimits = self._u.safety_limits
         return env_limits
 
+    def _warm_path(self, obs: Observation, reason: str) -> FloatArray | None:
+        """A re-plan's warm start (``warm_steps``): the current configuration followed by the rest
+        of the current plan ``(K, 7)``; ``None`` at a reset, after a hold, or when it is off."""
+        if self.config.warm_steps is None or reason == "reset" or self._plan is None:
+            return None
+        if not self.records or self.records[-1].executed == "hold":
+            return None
+        q = np.asarray(obs["qpos"], dtype=np.float64).reshape(1, 7)
+        return np.concatenate([q, self._plan[min(self._k, len(self._plan) - 1) :]])
+
     def _make_plan(self, obs: Observation, reason: str) -> None:
         cfg = self.config
         assert self._scene is not None
         dt = float(self._u.config.dt)
+        cpu = time.process_time()
+        init = self._warm_path(obs, reason)  # before _start_plan resets the plan's counters
         if (q := self._start_plan(obs, reason)) is None:
             return
         lim = self._plan_limits(q)
         tm: dict[str, float] = {"sample": 0.0, "screen": 0.0}
         barriers = Barriers(self.model, ObstacleField(self._scene), lim)
-        sampled, margin, inside = self._candidates(obs, q, barriers, tm)
+        sampled, margin, inside = self._candidates(obs, q, barriers, tm, init)
         paths: list[FloatArray] = list(sampled)  # (M, 7) each; a projected one is denser
         n = len(paths)
         valid = (margin >= 0) & inside
@@ -432,7 +460,8 @@ class PathDiffusionAgent:
         self.records.append(
             PlanRecord(self._decision, reason, screened, int(chosen), verified, projected, executed,
                        float(margin[chosen]), len(plan), tm, int(moved.sum()), bool(moved[chosen]), n,
-                       lim.joint_margin < self.limits.joint_margin)
+                       lim.joint_margin < self.limits.joint_margin, init is not None,
+                       1e3 * (time.process_time() - cpu))
         )  # fmt: skip
 
     def _goal_blocked(self, barriers: Barriers) -> bool:

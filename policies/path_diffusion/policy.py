@@ -37,9 +37,16 @@ from torch.optim.swa_utils import AveragedModel
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.safety.keyconfig import KeyConfigurations
 from policies.diffusion.policy import make_ema
+from policies.path_diffusion.checks import is_int
 from policies.path_diffusion.config import PathDiffusionConfig
 from policies.path_diffusion.network import PathDenoiser, SceneInputs
-from policies.path_diffusion.representation import condition_features, from_residual, straight_line
+from policies.path_diffusion.representation import (
+    condition_features,
+    from_residual,
+    resample_path,
+    straight_line,
+    to_residual,
+)
 
 __all__ = [
     "Normalizer",
@@ -209,15 +216,17 @@ class PathDiffusionPolicy:
 
     # ------------------------------------------------------------------ sampling
     @torch.inference_mode()
-    def sample_residuals(self, inputs: SceneInputs, noise: Tensor, use_ema: bool = True) -> Tensor:
-        """DDIM from ``noise`` ``(B, (M-2)*7)`` -> the normalised clean residuals ``(B, (M-2)*7)``."""
+    def sample_residuals(self, inputs: SceneInputs, noise: Tensor, use_ema: bool = True, start: int = 0) -> Tensor:
+        """DDIM from ``noise`` ``(B, (M-2)*7)`` -> the normalised clean residuals ``(B, (M-2)*7)``;
+        ``start``: the index of the first DDIM step run (``noise`` is then :math:`x_t` at that
+        step's timestep, :meth:`warm_start`)."""
         net = self.sampler if use_ema else self.net
         was = net.training
         net.eval()
         scene = net.scene_embedding(inputs)
         x = noise
         b = x.shape[0]
-        for t in self.ddim.timesteps:
+        for t in self.ddim.timesteps[start:]:
             eps = net(x, t.reshape(1).expand(b), scene)
             x = self.ddim.step(eps, t, x).prev_sample
         net.train(was)
@@ -266,11 +275,13 @@ class PathDiffusionPolicy:
         q_goal: Tensor,
         guidance: SamplingGuidance,
         use_ema: bool = True,
+        start: int = 0,
     ) -> Tensor:
         r""":meth:`sample_residuals` with the last ``guidance.last_steps`` DDIM steps guided
         (:meth:`guidance_term` added to :math:`\epsilon_\theta`; module docstring): ``noise``
         ``(B, (M-2)*7)`` and the ends ``q_start``, ``q_goal`` ``(B, 7)`` -> the normalised clean
-        residuals ``(B, (M-2)*7)``. The network runs without gradients, the cost with them."""
+        residuals ``(B, (M-2)*7)``. The network runs without gradients, the cost with them;
+        ``start`` as in :meth:`sample_residuals`."""
         net = self.sampler if use_ema else self.net
         was = net.training
         net.eval()
@@ -281,6 +292,8 @@ class PathDiffusionPolicy:
         x = noise
         b = x.shape[0]
         for i, t in enumerate(steps):
+            if i < start:
+                continue
             with torch.no_grad():
                 eps = net(x, t.reshape(1).expand(b), scene)
             if i >= first:
@@ -289,6 +302,31 @@ class PathDiffusionPolicy:
                 x = self.ddim.step(eps, t, x).prev_sample
         net.train(was)
         return x
+
+    def warm_start(self, init: ArrayLike, noise: Tensor, steps: int) -> tuple[int, Tensor]:
+        r"""SDEdit-style start of DDIM's last ``steps`` steps from a known path ``init``
+        ``(K, 7)``: resampled to ``M`` support points in arc length, its shape taken as the residual
+        from its *own* straight line (so that it carries over to new ends, e.g. a goal
+        configuration solved again) and normalised, :math:`x_0`; then, at the first of those
+        steps' timestep :math:`t`,
+
+        .. math:: x_t = \sqrt{\bar\alpha_t}\, x_0 + \sqrt{1 - \bar\alpha_t}\, z,
+
+        ``noise`` :math:`z` ``(B, (M-2)*7)``. Returns the index of that step and :math:`x_t`
+        ``(B, (M-2)*7)`` (the dtype of ``noise``)."""
+        n_steps = len(self.ddim.timesteps)
+        if not is_int(steps) or not 1 <= steps <= n_steps:
+            raise ValueError(f"init_steps must be an int in [1, {n_steps}], got {steps!r}")
+        p = np.asarray(init, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 7 or len(p) < 2 or not np.isfinite(p).all():
+            raise ValueError(f"init must be a finite (K >= 2, 7) path, got shape {p.shape}")
+        m = self.config.support_points
+        path = resample_path(p, m)
+        x0 = self.normalizers["residual"].normalize(to_residual(path, path[0], path[-1])).reshape(1, -1)
+        start = n_steps - int(steps)
+        abar = float(self.ddim.alphas_cumprod[int(self.ddim.timesteps[start])])
+        x0t = torch.as_tensor(x0, dtype=noise.dtype)
+        return start, math.sqrt(abar) * x0t + math.sqrt(1.0 - abar) * noise
 
     def sample_paths(
         self,
@@ -302,13 +340,18 @@ class PathDiffusionPolicy:
         generator: torch.Generator | None = None,
         noise: ArrayLike | None = None,
         guidance: SamplingGuidance | None = None,
+        init: ArrayLike | None = None,
+        init_steps: int = 3,
     ) -> FloatArray:
         """``n`` candidate paths ``(n, M, 7)`` for one problem (``q_start``, ``q_goal`` ``(7,)``,
         ``goal`` ``(3,)``, ``key_sdf`` ``(K,)``, ``obstacles`` ``(n_obs, 17)``, ``mask``
         ``(n_obs,)``), sampled in one batch; ``path[:, 0] = q_start``, ``path[:, -1] = q_goal``.
         ``noise`` ``(n, (M-2)*7)`` replaces the generator's draw (reproducible outputs).
         ``guidance``: guide the last DDIM steps (:meth:`sample_residuals_guided`); ``None`` (the
-        default) samples exactly as without the argument."""
+        default) samples exactly as without the argument.
+        ``init`` ``(K, 7)``: warm-start from this path (a re-plan's remaining plan) instead of pure
+        noise: only the last ``init_steps`` DDIM steps run, from ``init``'s shape noised to their
+        first timestep (:meth:`warm_start`); ``noise`` is then that step's noise."""
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
         qs = np.asarray(q_start, dtype=np.float64).reshape(7)
@@ -329,11 +372,14 @@ class PathDiffusionPolicy:
             z = torch.as_tensor(np.asarray(noise, dtype=np.float32))
             if tuple(z.shape) != shape or not bool(torch.isfinite(z).all()):
                 raise ValueError(f"noise must be finite {shape}, got {tuple(z.shape)}")
+        start = 0
+        if init is not None:
+            start, z = self.warm_start(init, z, init_steps)
         if guidance is None:
-            x = self.sample_residuals(inputs, z).double().cpu().numpy()
+            x = self.sample_residuals(inputs, z, start=start).double().cpu().numpy()
         else:
             ends = (torch.as_tensor(np.repeat(qs[None], n, 0)), torch.as_tensor(np.repeat(qg[None], n, 0)))
-            x = self.sample_residuals_guided(inputs, z, *ends, guidance).double().cpu().numpy()
+            x = self.sample_residuals_guided(inputs, z, *ends, guidance, start=start).double().cpu().numpy()
         r = self.normalizers["residual"].unnormalize(x.reshape(n, self.config.support_points - 2, 7))
         out: FloatArray = from_residual(r, qs, qg)
         return out
@@ -357,6 +403,8 @@ class PathSampler(Protocol):
         generator: torch.Generator | None = None,
         noise: ArrayLike | None = None,
         guidance: SamplingGuidance | None = None,
+        init: ArrayLike | None = None,
+        init_steps: int = 3,
     ) -> FloatArray: ...
 
 
@@ -382,8 +430,11 @@ class StraightLinePaths:
         generator: torch.Generator | None = None,
         noise: ArrayLike | None = None,
         guidance: SamplingGuidance | None = None,
+        init: ArrayLike | None = None,
+        init_steps: int = 3,
     ) -> FloatArray:
-        """``n`` copies of the straight line ``(n, M, 7)``; the scene, noise and ``guidance`` are ignored."""
+        """``n`` copies of the straight line ``(n, M, 7)``; the scene, noise, ``guidance`` and
+        ``init`` are ignored."""
         line = straight_line(np.asarray(q_start, np.float64).reshape(7), np.asarray(q_goal, np.float64).reshape(7),
                              self.support_points)  # fmt: skip
         return np.repeat(line[None], n, axis=0)

@@ -148,6 +148,56 @@ def test_sampled_paths_start_and_end_at_the_given_configurations(demos) -> None:
         pol.sample_paths(d.plan[0], d.goal_q, d.goal, 2, noise=np.zeros((3, 4)), **kwargs)
 
 
+def test_a_warm_start_runs_only_the_last_steps_from_the_given_path(demos) -> None:  # type: ignore[no-untyped-def]
+    pol = _policy(demos)
+    d = demos[1]
+    obs = d.observations
+    kwargs = {"key_sdf": np.zeros(8), "obstacles": obs["obstacles"][0], "mask": obs["obstacle_mask"][0]}
+    init = d.plan[: motion_end(d.plan, d.goal_q) + 1]
+    calls: list[int] = []
+    net = pol.sampler
+    forward = net.forward
+    net.forward = lambda *a, **k: calls.append(1) or forward(*a, **k)  # type: ignore[method-assign]
+    paths = pol.sample_paths(d.plan[0], d.goal_q, d.goal, 4, init=init, init_steps=3, **kwargs)
+    assert len(calls) == 3  # the last three DDIM steps, not all ten
+    np.testing.assert_array_equal(paths[:, 0], np.broadcast_to(d.plan[0], (4, 7)))
+    np.testing.assert_allclose(paths[:, -1], np.broadcast_to(d.goal_q, (4, 7)), atol=1e-12)
+    # x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) z, x0 the init's own-line residual, normalised
+    z = torch.zeros(1, 48 * 7)
+    start, xt = pol.warm_start(init, z, 3)
+    assert start == 7
+    abar = float(pol.ddim.alphas_cumprod[int(pol.ddim.timesteps[7])])
+    ref = resample_path(init, 50)
+    x0 = pol.normalizers["residual"].normalize(to_residual(ref, ref[0], ref[-1])).reshape(1, -1)
+    np.testing.assert_allclose(xt.numpy(), np.sqrt(abar) * x0, rtol=1e-5, atol=1e-6)
+    for bad, match in (({"init_steps": 0}, "init_steps"), ({"init_steps": 11}, "init_steps"),
+                       ({"init": init[:, :3]}, "init"), ({"init": np.full((5, 7), np.nan)}, "init")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            pol.sample_paths(d.plan[0], d.goal_q, d.goal, 2, **{"init": init, **bad}, **kwargs)
+
+
+def test_a_warm_start_keeps_the_kept_policys_samples_near_the_given_path() -> None:
+    """On the kept ``cadp`` weights, Cluttered seed 0: three warm-started steps from one of its own
+    samples stay near it (the mode a re-plan keeps); ten steps from fresh noise spread wider."""
+    from cadp_gym.safety.keyconfig import encode_scene
+    from policies.path_diffusion.pretrained import load_policy
+
+    from .conftest import cluttered_goal_problems
+
+    pol = load_policy("cadp")
+    (p,) = cluttered_goal_problems([0])
+    assert pol.keys is not None
+    kw = {"key_sdf": encode_scene(pol.keys, p.barriers, 0.0).sdf, "obstacles": p.obs["obstacles"],
+          "mask": p.obs["obstacle_mask"]}  # fmt: skip
+    g = torch.Generator().manual_seed(0)
+    init = pol.sample_paths(p.q, p.qg, p.obs["goal"], 1, generator=g, **kw)[0]
+    warm = pol.sample_paths(p.q, p.qg, p.obs["goal"], 16, init=init, init_steps=3, generator=g, **kw)
+    cold = pol.sample_paths(p.q, p.qg, p.obs["goal"], 16, generator=g, **kw)
+    dev_warm = np.median(np.abs(warm - init).max(axis=(1, 2)))
+    dev_cold = np.median(np.abs(cold - init).max(axis=(1, 2)))
+    assert dev_warm < 0.5 * dev_cold, (dev_warm, dev_cold)
+
+
 def test_retimed_plans_respect_the_limits_and_end_at_rest(demos) -> None:  # type: ignore[no-untyped-def]
     lim = SafetyLimits()
     d = demos[2]
@@ -433,6 +483,44 @@ def test_a_hold_is_retried_with_fresh_noise(monkeypatch) -> None:
             assert agent.records[1].executed != "hold"
     with pytest.raises(ValueError, match="hold_retry"):
         AgentConfig(hold_retry=0)
+    env.close()
+
+
+def test_a_replan_is_warm_started_from_the_rest_of_the_plan() -> None:
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=0)
+
+    class Recording(StraightLinePaths):
+        def __init__(self) -> None:
+            super().__init__()
+            self.calls: list[dict] = []  # type: ignore[type-arg]
+
+        def sample_paths(self, *a, **k):  # type: ignore[no-untyped-def]
+            self.calls.append(k)
+            return super().sample_paths(*a, **k)
+
+    for warm in (3, None):
+        sampler = Recording()
+        agent = PathDiffusionAgent(sampler, env, AgentConfig(n_samples=2, warm_steps=warm))
+        agent.reset(obs, info)
+        for _ in range(4):
+            agent.act(obs)
+        rest = agent.plan(obs)
+        n_reset = len(sampler.calls)
+        agent._make_plan(obs, "tracking")
+        reset_call, replan_call = sampler.calls[0], sampler.calls[n_reset]  # the re-plan's first batch
+        assert all(k["init"] is None for k in sampler.calls[n_reset + 1 :])  # its later batches: from noise
+        assert reset_call["init"] is None and not agent.records[0].warm
+        assert agent.records[-1].warm == (warm is not None) and agent.records[-1].cpu_ms > 0
+        if warm is None:
+            assert replan_call["init"] is None
+            continue
+        assert replan_call["init_steps"] == 3
+        init = replan_call["init"]
+        np.testing.assert_allclose(init[0], obs["qpos"], atol=1e-6)  # from where the arm is
+        np.testing.assert_array_equal(init[1:], rest)  # along the rest of the plan
+    with pytest.raises(ValueError, match="warm_steps"):
+        AgentConfig(warm_steps=0)
     env.close()
 
 

@@ -21,3 +21,12 @@ def test_a_plan_is_timed_stage_by_stage_and_tabled(tmp_path, capsys) -> None:
                  "--no-progress"]) == 0  # fmt: skip
     saved = json.loads((tmp_path / "c.json").read_text())
     assert list(saved["rows"]) == ["CADP-NovelObstacle-v0"] and "| NovelObstacle | 1 |" in capsys.readouterr().out
+
+
+def test_replans_are_timed_from_a_wrapped_episode(capsys) -> None:
+    rows = measure("cadp", "CADP-DynamicObstacle-v0", [1000], replans=True, warm_steps=3)
+    assert rows, "the dynamic scenario's moving obstacles make the agent re-plan"
+    assert all(r["reason"] != "reset" and r["warm"] for r in rows)  # after a candidate plan, warm-started
+    assert all(r["cpu"] > 0 and r["sample"] > 0 for r in rows)
+    text = table({"CADP-DynamicObstacle-v0": rows}, replans=True)
+    assert "reset" not in text.splitlines()[0] and "| cpu |" in text.splitlines()[0]
