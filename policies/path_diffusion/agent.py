@@ -42,7 +42,11 @@ or braked the arm), when the observed obstacles change and the rest of the plan 
 verifies against them, ``hold_retry`` decisions after a plan that holds the arm (no candidate
 could be timed), and every ``replan_every`` decisions if set. A plan from a configuration that
 already lies inside the agent's joint margin (the wrapper or a tracking error put it there) is
-made under the env's own margin: from there no path keeps the wider one.
+made under the env's own margin: from there no path keeps the wider one. With ``warm_steps`` a
+re-plan's first batch starts from the remaining plan (the arm's configuration, then the rest of
+the plan) noised to DDIM's last ``warm_steps`` steps, SDEdit-style, instead of from pure noise:
+it costs that many network calls and stays near the plan's mode; a later batch, if the first
+finds no valid path, starts from noise.
 """
 
 from __future__ import annotations
