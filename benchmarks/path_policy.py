@@ -236,9 +236,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "joint_margin": args.joint_margin if args.joint_margin and args.joint_margin > 0 else None,
         "retime_tries": args.retime_tries,
     }  # fmt: skip
-    if args.warm_steps:  # absent when off, so that the records made before the option still match
-        cfg["warm_steps"] = args.warm_steps
-    settings = json.dumps(cfg, sort_keys=True)  # a record counts only for the settings it ran with
+    # a record counts only for the settings it ran with; warm_steps is in them only when on, so
+    # that the records made before the option (every batch from noise) match --warm-steps 0
+    settings = json.dumps(cfg | ({"warm_steps": args.warm_steps} if args.warm_steps else {}), sort_keys=True)
+    cfg["warm_steps"] = args.warm_steps or None
     store = RecordStore(args.out / "episodes.jsonl", key_fields=("policy", "env", "mode", "seed", "settings"))
     chunks = [
         (s, e, m, args.seed + k, min(args.chunk, args.episodes - k))

@@ -125,6 +125,8 @@ class AgentConfig:
             (:meth:`~policies.path_diffusion.policy.PathDiffusionPolicy.warm_start`), so a
             re-plan costs ``warm_steps`` network calls, not all of them, and keeps the plan's
             mode; the later batches, if any, start from noise (``None``: every batch from noise).
+            3 of the 10 steps halve a re-plan's CPU time and raise the wrapped success at N = 500
+            (``docs/performance.md``).
         seed: seeds the noise generator and the goal IK at every reset.
         blind: show the network an empty scene (no obstacle rows; the key SDFs of the table
             alone), while screening and verification still see the observed one: a check of
@@ -143,7 +145,7 @@ class AgentConfig:
     replan_every: int | None = None
     hold_retry: int | None = 5
     smoothing: int | None = 10
-    warm_steps: int | None = None
+    warm_steps: int | None = 3
     seed: int = 0
     blind: bool = False
     long_path: float | None = 4.0
