@@ -74,6 +74,7 @@ point clearance is below ``opening_clearance``, i.e. it lies in an opening, then
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import logging
 import math
@@ -401,6 +402,14 @@ def _toppra() -> tuple[Any, Any, Any]:
     return ta, algo, constraint
 
 
+@functools.lru_cache(maxsize=8)
+def _acceleration_constraint(a_max: float) -> Any:
+    """TOPP-RA's joint acceleration constraint ``|qdd_j| <= a_max``, built once per bound: it holds
+    no state of a path, and building it formats its bounds into a description (about 0.5 ms)."""
+    _, _, constraint = _toppra()
+    return constraint.JointAccelerationConstraint(np.full(7, a_max))
+
+
 def _ompl() -> tuple[Any, Any, Any]:
     try:
         from ompl import base as ob
@@ -623,16 +632,20 @@ def _retime(
         v = np.minimum(np.minimum(zone_v[lo], zone_v[j]), zone_v[hi])
     n = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
     lim_grid = np.maximum(np.minimum(qd_max, v[:, None] * np.abs(d) / n[:, None]), 1e-9)  # (n_grid + 1, 7)
+    bounds = np.stack([-lim_grid, lim_grid], axis=2)  # (n_grid + 1, 7, 2)
+    at = {float(g): i for i, g in enumerate(grid)}  # TOPP-RA asks at exactly the grid points
 
     def vlim(si: float) -> FloatArray:
-        i = int(np.clip(np.searchsorted(grid, si), 0, len(grid) - 1))
-        if i > 0 and abs(grid[i - 1] - si) < abs(grid[i] - si):
-            i -= 1
-        return np.stack([-lim_grid[i], lim_grid[i]], axis=1)
+        i = at.get(float(si))
+        if i is None:  # elsewhere (it does not): the nearest grid point's
+            i = min(int(np.searchsorted(grid, si)), len(grid) - 1)
+            i -= int(i > 0 and abs(grid[i - 1] - si) < abs(grid[i] - si))
+        out: FloatArray = bounds[i]
+        return out
 
     cons = [
         constraint.JointVelocityConstraintVarying(vlim),
-        constraint.JointAccelerationConstraint(np.full(7, cfg.acceleration_scale * limits.a_max)),
+        _acceleration_constraint(float(cfg.acceleration_scale * limits.a_max)),
     ]
     inst = algo.TOPPRA(cons, spline, gridpoints=grid, parametrizer="ParametrizeConstAccel")
     sd_start = 0.0

@@ -168,6 +168,7 @@ class PathDiffusionPolicy:
         self.dataset_id = dataset_id
         self.net = PathDenoiser(config) if net is None else net
         self.ema = make_ema(self.net, ema_decay) if ema is None else ema
+        self.ema.eval()  # the EMA copy only samples (its weights follow the network's by update_parameters)
         self.ddpm: Any
         self.ddim: Any
         self.ddpm, self.ddim = make_schedulers(config)
@@ -222,14 +223,16 @@ class PathDiffusionPolicy:
         step's timestep, :meth:`warm_start`)."""
         net = self.sampler if use_ema else self.net
         was = net.training
-        net.eval()
+        if was:  # toggling walks every submodule (about 0.4 ms): the sampler is normally in eval mode
+            net.eval()
         scene = net.scene_embedding(inputs)
         x = noise
         b = x.shape[0]
         for t in self.ddim.timesteps[start:]:
             eps = net(x, t.reshape(1).expand(b), scene)
             x = self.ddim.step(eps, t, x).prev_sample
-        net.train(was)
+        if was:
+            net.train()
         return x
 
     def residual_paths(self, x: Tensor, q_start: Tensor, q_goal: Tensor) -> Tensor:
@@ -284,7 +287,8 @@ class PathDiffusionPolicy:
         ``start`` as in :meth:`sample_residuals`."""
         net = self.sampler if use_ema else self.net
         was = net.training
-        net.eval()
+        if was:  # toggling walks every submodule (about 0.4 ms): the sampler is normally in eval mode
+            net.eval()
         steps = self.ddim.timesteps
         first = len(steps) - min(int(guidance.last_steps), len(steps))
         with torch.no_grad():
@@ -300,7 +304,8 @@ class PathDiffusionPolicy:
                 eps = eps + self.guidance_term(x, eps, t, q_start, q_goal, guidance)
             with torch.no_grad():
                 x = self.ddim.step(eps, t, x).prev_sample
-        net.train(was)
+        if was:
+            net.train()
         return x
 
     def warm_start(self, init: ArrayLike, noise: Tensor, steps: int) -> tuple[int, Tensor]:
