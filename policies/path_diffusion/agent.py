@@ -300,7 +300,7 @@ class PathDiffusionAgent:
         out: list[tuple[FloatArray, FloatArray, NDArray[np.bool_]]] = []
         for b in range(cfg.batches):
             tic = time.perf_counter()
-            warm = init is not None and b == 0 and cfg.warm_steps is not None
+            warm = init is not None and b == 0  # init is None unless warm_steps is set (_warm_path)
             paths = self.policy.sample_paths(
                 q, self._goal_q, obs["goal"], cfg.n_samples, key_sdf, obs["obstacles"], mask,
                 generator=self.generator, init=init if warm else None, init_steps=cfg.warm_steps or 3,
