@@ -7,7 +7,7 @@ import json
 import pytest
 
 from benchmarks.methods import METHODS, missing_weights
-from benchmarks.paper import main, plan_jobs
+from benchmarks.paper import interleave, main, plan_jobs
 from benchmarks.paper.figures import efficiency, pareto_front
 from benchmarks.paper.records import RecordStore, rerun_label, run_episodes
 from benchmarks.paper.tables import Rate, row_stats, table_markdown
@@ -186,6 +186,14 @@ def test_the_jobs_of_the_tables_overlap_in_their_seeds() -> None:
     assert need["cadp"]["CADP-NarrowPassage-v0"] == set(range(125))
     quick = plan_jobs(["II", "V"], ["cadp", "clf_cbf_qp"], list(ENV_IDS), None, quick=True)
     assert quick["cadp"] == {e: {0} for e in ENV_IDS}
+
+
+def test_the_rows_chunks_are_taken_in_turn_each_once() -> None:
+    groups = [[("a", k) for k in range(3)], [("b", 0)], [], [("c", k) for k in range(2)]]
+    order = interleave(groups)
+    assert order == [("a", 0), ("b", 0), ("c", 0), ("a", 1), ("c", 1), ("a", 2)]
+    assert sorted(order) == sorted(x for g in groups for x in g)
+    assert interleave([]) == []
 
 
 def test_a_generated_section_replaces_only_its_own_block(tmp_path) -> None:

@@ -13,11 +13,12 @@ paper's N = 500 a row by default; Tables IV and V: N = 100 seeds of Cluttered an
 passage; seeds from 0, so a table's episodes are those of the others where they overlap), one
 record per episode appended to ``OUT/records.jsonl`` as it finishes
 (:mod:`benchmarks.paper.records`): run again, the same command resumes. Chunks of ``--chunk``
-episodes are the tasks of the executor (:mod:`cadp_gym.execution`: local processes, or Ray
-tasks with the weights in Ray's object store); the records do not depend on which. The tables
-(:mod:`benchmarks.paper.tables`) and Fig. 6 (:mod:`benchmarks.paper.figures`) are computed from the
-records alone and written to ``OUT/tables.md``, ``OUT/results.json``, ``OUT/fig6.png`` and
-``.svg``; ``--update-docs docs/results.md`` writes the tables into that file's paper section.
+episodes, the rows' chunks taken in turn, are the tasks of the executor
+(:mod:`cadp_gym.execution`: local processes, or Ray tasks with the weights in Ray's object store);
+the records do not depend on which. The tables (:mod:`benchmarks.paper.tables`) and Fig. 6
+(:mod:`benchmarks.paper.figures`) are computed from the records alone and written to
+``OUT/tables.md``, ``OUT/results.json``, ``OUT/fig6.png`` and ``.svg``; ``--update-docs
+docs/results.md`` writes the tables into that file's paper section.
 ``--rerun LABEL`` runs the requested rows again where they are recorded (e.g. their timings in one
 run, after a code change), the new records labelled so and superseding the old ones.
 Table VI (gradient norms of the two losses by distance to the constraint) is
@@ -49,7 +50,7 @@ from cadp_gym import execution
 from cadp_gym.cli import plain
 from cadp_gym.execution import EpisodeBar, Executor
 
-__all__ = ["main", "plan_jobs"]
+__all__ = ["interleave", "main", "plan_jobs"]
 
 
 def _seeds(table: str, episodes: int, scenarios: Sequence[str]) -> dict[str, list[int]]:
@@ -78,6 +79,19 @@ def plan_jobs(
             for e, seeds in _seeds(t, episodes_of(t, episodes, quick), scenarios).items():
                 need.setdefault(m, {}).setdefault(e, set()).update(seeds)
     return need
+
+
+def interleave(groups: Sequence[Sequence[Any]]) -> list[Any]:
+    """The chunks of every (method, scenario) in turn, one of each group a round: the rows of one run
+    then share the machine's load over the run alike, so that their per-decision times compare
+    (Table VII), where running them one after the other would give each the load of its own minutes.
+
+    ``[[a1, a2, a3], [b1], [c1, c2]] -> [a1, b1, c1, a2, c2, a3]``
+    """
+    out: list[Any] = []
+    for k in range(max((len(g) for g in groups), default=0)):
+        out += [g[k] for g in groups if k < len(g)]
+    return out
 
 
 Job = tuple[str, str, list[int], int | None, SharedWeights | None]  # method, scenario, seeds, max steps, weights
@@ -153,11 +167,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     store = RecordStore(args.out / "records.jsonl")
     store.add_files(args.from_records)
     need = plan_jobs(args.tables, runnable, args.scenarios, args.episodes, args.quick)
-    pending: list[tuple[str, str, list[int]]] = []
+    groups: list[list[tuple[str, str, list[int]]]] = []
     for m, by_env in need.items():
         for e, wanted in by_env.items():
             todo = sorted(s for s in wanted if not _recorded(store, (m, e, s), args.rerun))
-            pending += [(m, e, todo[k : k + args.chunk]) for k in range(0, len(todo), args.chunk)]
+            groups.append([(m, e, todo[k : k + args.chunk]) for k in range(0, len(todo), args.chunk)])
+    pending = interleave(groups)
     for why in missing.values():
         print(f"skipped: {why}", file=sys.stderr)
     n_todo = 0 if args.no_run else sum(len(j[2]) for j in pending)
