@@ -887,11 +887,17 @@ def report_reductions(
     finite: NDArray[np.bool_],  # (B, T)
     qdd: FloatArray,  # (B, T, 7)
     start: int,
+    floor_collision: float = 0.0,
+    floor_joint: float = 0.0,
 ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_], NDArray[np.int64], FloatArray]:
     """What :meth:`cadp_gym.safety.verify.Verifier.verify` reports from the barriers: the composite
     ``min_i B_i`` ``(B, T)`` (NaN if any is NaN, ``-inf`` where not finite), the unsafe waypoints
     from ``start`` on (NaN counts as unsafe), safe ``(B,)``, the first unsafe waypoint or -1, and
-    the largest ``|qdd|`` from ``start`` on (NaN if any is NaN; 0 if none)."""
+    the largest ``|qdd|`` from ``start`` on (NaN if any is NaN; 0 if none).
+
+    A waypoint is unsafe where a barrier is below its floor: ``floor_collision`` and
+    ``floor_joint`` (<= 0) for the collision and joint barriers, 0 for the others (see
+    :attr:`cadp_gym.safety.verify.Verifier.floors`)."""
     B, T = collision.shape
     mb = np.empty((B, T))
     unsafe = np.zeros((B, T), dtype=np.bool_)
@@ -909,7 +915,15 @@ def report_reductions(
             if not finite[b, t]:
                 x = -np.inf
             mb[b, t] = x
-            if t >= start and not x >= 0:
+            ok = x >= 0
+            if not ok and x == x and finite[b, t]:  # below 0 somewhere: each barrier against its floor
+                ok = (
+                    collision[b, t] >= floor_collision
+                    and joint[b, t] >= floor_joint
+                    and velocity[b, t] >= 0
+                    and torque[b, t] >= 0
+                )
+            if t >= start and not ok:
                 unsafe[b, t] = True
                 if safe[b]:
                     safe[b] = False

@@ -268,7 +268,7 @@ class SequentialVerifier(Verifier):
         qd0: FloatArray | None,
         path: ProjectionSettings | None = None,
     ) -> tuple[FloatArray, str]:
-        st, lim = (self.projection if path is None else path), self.limits
+        st, lim = (self.projection if path is None else path), self.floored_limits()
         m = st.pairs_per_waypoint
         if self._qp is None:
             self._qp = self._waypoint_qp(m)

@@ -37,14 +37,15 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
-from typing import ClassVar
+from dataclasses import dataclass, field
+from typing import ClassVar, Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.safety import segments
-from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers
+from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers, joint_barrier
+from cadp_gym.safety.detour import DetourConfig, DetourPlanner
 from cadp_gym.safety.fallback import continue_committed, project_target
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.key_tracker import KeyTracker, check_keys
@@ -54,9 +55,10 @@ from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.verify import BatchVerifier, VerificationReport, Verifier
 from cadp_gym.scene import Scene
 
-__all__ = ["PROJECTION", "Decision", "Shield", "ShieldConfig"]
+__all__ = ["PROJECTION", "DeadlockMode", "Decision", "Shield", "ShieldConfig"]
 
 FloatArray = NDArray[np.float64]
+DeadlockMode = Literal["hold", "detour"]
 # The projection QPs of a shield's verifier (pass them to it): velocity and acceleration rows
 # (dynamics=True) keep the timing that moving obstacles were checked at; a looser OSQP tolerance,
 # a stiffer initial rho and fewer scaling iterations, without polishing, since every projected
@@ -78,14 +80,24 @@ class ShieldConfig:
             this long (obstacles coming at the stopped robot are seen early enough to dodge).
         project: whether unsafe targets are projected (Algorithm 1's stages 3-4) before the
             committed plan is kept instead.
+        deadlock: what the shield does when an agent keeps pushing and the arm makes no progress:
+            ``"hold"`` keeps it where the barriers stop it, ``"detour"`` takes a verified detour
+            around what blocks it (:mod:`cadp_gym.safety.detour`).
+        detour: the detour's stall test and search.
     """
 
     dt: float
     substeps: int = 5
     horizon: float = 1.5
     project: bool = True
+    deadlock: DeadlockMode = "hold"
+    detour: DetourConfig = field(default_factory=DetourConfig)
 
     def __post_init__(self) -> None:
+        if self.deadlock not in get_args(DeadlockMode):
+            raise ValueError(f"ShieldConfig.deadlock must be one of {get_args(DeadlockMode)}, got {self.deadlock!r}")
+        if not isinstance(self.detour, DetourConfig):
+            raise TypeError(f"ShieldConfig.detour must be a DetourConfig, got {type(self.detour).__name__}")
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"ShieldConfig.dt must be a finite period > 0 (s), got {self.dt!r}")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
@@ -107,6 +119,9 @@ class Decision:
         solver_status: ``"not needed"``, ``"slowed"`` or the projection solver's status.
         min_barrier: the smallest barrier value of the plan (as verified).
         elapsed_ms: wall time of the decision.
+        detour: None, or what the deadlock resolution did this decision: ``"taken: ..."`` (a
+            detour began), ``"continuing: ..."``, ``"ended: ..."`` (the scene changed under it)
+            or ``"refused: ..."`` (a stall, and no detour verified or opened the way).
     """
 
     plan: FloatArray
@@ -115,6 +130,7 @@ class Decision:
     solver_status: str
     min_barrier: float
     elapsed_ms: float
+    detour: str | None = None
 
     @property
     def segment(self) -> tuple[FloatArray, FloatArray]:
@@ -152,6 +168,7 @@ class Shield:
         self._base = self._observed  # the scene the verifier holds, observed at _scene_time
         self._scene_time = float(t)
         self._keys = KeyTracker()
+        self._detour = DetourPlanner(config.detour) if config.deadlock == "detour" else None
 
     # ------------------------------------------------------------------ the scene
     @property
@@ -261,6 +278,9 @@ class Shield:
         tic = time.perf_counter()
         q0, v0 = np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64)
         target = np.asarray(target, dtype=np.float64)
+        self._set_floors(q0)
+        if self._detour is not None and self._detour.remaining > 0:
+            return self._continue_detour(q0, v0, tic)
         fallback: str | None = None
         status = "not needed"
         min_b = float("nan")
@@ -286,8 +306,87 @@ class Shield:
                 fallback = f"{fallback}; {why}" if fallback else why
             if fallback and "non-finite" in fallback:
                 warnings.warn(f"Shield: {fallback}; continuing the verified plan", RuntimeWarning, stacklevel=2)
+        note = None
+        if self._detour is not None and np.all(np.isfinite(target)):
+            chosen, note, min_b, status = self._resolve_deadlock(q0, v0, target, intervened, chosen, min_b, status)
+            intervened = intervened or note is not None and note.startswith("taken")
         self._plan = chosen[1:]
-        return Decision(chosen, bool(intervened), fallback, status, float(min_b), 1e3 * (time.perf_counter() - tic))
+        return Decision(
+            chosen, bool(intervened), fallback, status, float(min_b), 1e3 * (time.perf_counter() - tic), note
+        )
+
+    # ------------------------------------------------------------------ deadlocks
+    @property
+    def detours(self) -> DetourPlanner | None:
+        """The deadlock resolution of this shield (None with ``deadlock="hold"``)."""
+        return self._detour
+
+    def _resolve_deadlock(
+        self,
+        q0: FloatArray,
+        v0: FloatArray,
+        target: FloatArray,
+        intervened: bool,
+        chosen: FloatArray,
+        min_b: float,
+        status: str,
+    ) -> tuple[FloatArray, str | None, float, str]:
+        """After a decision: the stall test, and where it stalls the detour in place of ``chosen``."""
+        det = self._detour
+        assert det is not None
+        det.record(q0, target, intervened)
+        if not det.stalled(q0):
+            return chosen, None, min_b, status
+        try:
+            found, why = det.plan(self, q0, v0)
+        except Exception as e:  # the search must not reach the robot: keep the decision as it was
+            warnings.warn(f"Shield: detour search failed ({type(e).__name__}: {e})", RuntimeWarning, stacklevel=3)
+            found, why = None, f"refused: the search failed ({type(e).__name__})"
+        det.forget()
+        if found is None:
+            return chosen, why, min_b, status
+        det.remaining = max(det.remaining - 1, 0)  # this decision executes its first segment
+        return found.plan, why, found.min_barrier, "detour"
+
+    def _continue_detour(self, q0: FloatArray, v0: FloatArray, tic: float) -> Decision:
+        """A decision inside a detour: its committed plan, re-verified (the agent's target waits)."""
+        det = self._detour
+        assert det is not None
+        chosen, why, min_b = continue_committed(self, q0, v0, self._plan)
+        if why:
+            det.remaining, note = 0, f"ended: {why}"
+        else:
+            det.remaining -= 1
+            note = f"continuing: {det.remaining} decision(s) left"
+        self._plan = chosen[1:]
+        return Decision(chosen, True, why, "detour", float(min_b), 1e3 * (time.perf_counter() - tic), note)
+
+    def configuration_barriers(self, q: FloatArray, dt: float = 0.0) -> tuple[FloatArray, FloatArray]:
+        """The collision and joint barriers ``(N,)`` each of configurations ``(N, 7)``, the ``k``-th
+        at ``dt * (k + 1)`` s after the verifier's scene time ``t0`` (a plan's waypoints; ``dt = 0``:
+        all at ``t0``)."""
+        v = self.verifier
+        q = np.asarray(q, dtype=np.float64).reshape(-1, 7)
+        sdf = self.barriers.sdf(q, v.t0 + dt * np.arange(1, len(q) + 1))[0]
+        return sdf - v.limits.delta_safe, joint_barrier(q, v.limits)
+
+    def _set_floors(self, q0: FloatArray) -> None:
+        """The verifier's :attr:`~cadp_gym.safety.verify.Verifier.floors` for a decision from
+        ``q0``: a barrier that is negative at ``q0`` but not past its hard constraint (no contact of
+        the sphere cover, inside the joint limits) is kept no lower than it is now, and no lower
+        than the committed plan's waypoints go (so that the committed plan still verifies); every
+        other barrier at 0. Outside the margins (the usual case) both are 0 and nothing changes."""
+        v = self.verifier
+        lim = v.limits
+        hc, hj = (float(x[0]) for x in self.configuration_barriers(q0))
+        floors = [hc if -lim.delta_safe < hc < 0 else 0.0, hj if -lim.joint_margin < hj < 0 else 0.0]
+        if any(f < 0 for f in (*floors, *v.floors)) and len(self._plan):  # recovering: keep the committed plan's
+            pc, pj = self.configuration_barriers(self._plan[:, 0], self._dt)
+            floors = [
+                min(floors[0], float(pc.min())) if pc.min() > -lim.delta_safe else floors[0],
+                min(floors[1], float(pj.min())) if pj.min() > -lim.joint_margin else floors[1],
+            ]
+        v.floors = (min(floors[0], 0.0), min(floors[1], 0.0))
 
     def candidates(self, q: FloatArray, qd: FloatArray, target: FloatArray) -> list[FloatArray]:
         """The plans ``(K_i, 2, 7)`` for ``target`` in order of preference: the segment shaped
@@ -328,8 +427,9 @@ class Shield:
             try:
                 # the candidate's waypoints are every n-th of its dense samples: their configuration
                 # barriers are known, and the projection need not verify them again
-                at_waypoints = first.barriers["collision"][0, :: self._n] < 0
-                at_waypoints |= first.barriers["joint"][0, :: self._n] < 0
+                fc, fj = self.verifier.floors
+                at_waypoints = first.barriers["collision"][0, :: self._n] < fc
+                at_waypoints |= first.barriers["joint"][0, :: self._n] < fj
                 proj, status = project_target(self, q0, v0, q1, v1, at_waypoints)
             except Exception as e:  # a solver failure must not reach the robot
                 proj, status = None, f"projection error: {type(e).__name__}: {e}"

@@ -166,7 +166,30 @@ class Verifier(abc.ABC):
         self.model = RobotModel.fr3() if model is None else model
         self.t0 = float(t0)
         self.projection = ProjectionSettings() if projection is None else projection
+        self._floors = (0.0, 0.0)
         self.update_scene(scene)
+
+    @property
+    def floors(self) -> tuple[float, float]:
+        r"""The values ``(f_col, f_joint)`` (<= 0) that the collision and the joint barrier must
+        keep above for a waypoint to be safe; ``(0, 0)`` by default (every barrier >= 0).
+
+        A state inside a margin but outside the hard constraint (a start within ``joint_margin``
+        of a limit, an obstacle within ``delta_safe``) has a negative barrier :math:`h_0` already,
+        and no plan from it is safe under the plain test, not even one that moves away. With
+        :math:`f = h_0` a plan is safe if it never goes deeper than where it starts, which admits
+        every motion that increases :math:`h` (the set :math:`\{h \ge h_0\}` is kept forward
+        invariant, as :math:`\dot h \ge -\alpha(h)` does for :math:`h \ge 0`); the hard
+        constraint (:math:`h > -m`) is never broken. :class:`~cadp_gym.safety.shield.Shield`
+        sets them at every decision; the velocity and torque barriers always keep 0."""
+        return self._floors
+
+    @floors.setter
+    def floors(self, value: tuple[float, float]) -> None:
+        f = tuple(float(x) for x in value)
+        if len(f) != 2 or not all(x <= 0.0 for x in f):  # NaN fails too
+            raise ValueError(f"Verifier.floors must be two values <= 0 (collision, joint), got {value!r}")
+        self._floors = (f[0], f[1])
 
     def update_scene(self, scene: Scene, t0: float | None = None) -> None:
         """Use ``scene`` from now on (a moved, new or removed obstacle); ``t0`` updates the time of
@@ -177,6 +200,16 @@ class Verifier(abc.ABC):
         if t0 is not None:
             self.t0 = float(t0)
         self._set_scene(scene)
+
+    def floored_limits(self) -> SafetyLimits:
+        """The limits with the margins the :attr:`floors` leave: a floor is a smaller margin,
+        :math:`h \\ge f \\iff \\mathrm{sdf} \\ge \\delta_{safe} + f` (the joint margin likewise); the
+        projection's constraints use them."""
+        if self._floors == (0.0, 0.0):
+            return self.limits
+        fc, fj = self._floors
+        lim = self.limits
+        return lim.replace(delta_safe=lim.delta_safe + fc, joint_margin=lim.joint_margin + fj)
 
     @abc.abstractmethod
     def _set_scene(self, scene: Scene) -> None: ...
@@ -277,6 +310,7 @@ class Verifier(abc.ABC):
             c(vals.finite, bool),
             c(vals.qdd, np.float64),
             k,
+            *self._floors,
         )
         return VerificationReport(
             safe=safe,
@@ -418,11 +452,12 @@ class Verifier(abc.ABC):
                 rep = self.verify(out, d, 0, t, v0) if B else None
                 if rep is None:
                     break
-                geo = (rep.barriers["collision"] < 0) | (rep.barriers["joint"] < 0)
+                geo = (rep.barriers["collision"] < self._floors[0]) | (rep.barriers["joint"] < self._floors[1])
             need = todo & geo[:, 1:].any(axis=1) & ~geo[:, 0]
             for b in np.flatnonzero(todo & geo[:, 0]):
                 reasons[b].append("the start waypoint violates a configuration barrier; it cannot be moved")
                 todo[b] = False
+                status = "start unsafe"
             if not need.any() or it == settings.max_iterations:
                 break
             idx = np.flatnonzero(need)
@@ -550,12 +585,13 @@ class BatchVerifier(Verifier):
         st = self.projection if path is None else replace(path, dynamics=False)
         T = q_lin.shape[1]
         times = (t0 + dt[:, None] * np.arange(T)[None, :]).reshape(-1)
+        limits = self.floored_limits()
         pairs = self.barriers.collision_pairs(
-            q_lin.reshape(-1, 7), times, self.limits.delta_safe + st.activation, st.pairs_per_waypoint
+            q_lin.reshape(-1, 7), times, limits.delta_safe + st.activation, st.pairs_per_waypoint
         )
         v_lim = None
         if self.limits.speed_zones:
             v_lim = self.limits.speed_limit(self.model.tcp(self.model.frames(q_lin)))
         held = path is not None
-        qp = build_projection_qp(q_ref, q_lin, pairs, self.limits, st, dt=dt, qd0=qd0, v_lim=v_lim, pin_end=held)
+        qp = build_projection_qp(q_ref, q_lin, pairs, limits, st, dt=dt, qd0=qd0, v_lim=v_lim, pin_end=held)
         return solve_projection(qp, q_lin, st)

@@ -13,7 +13,9 @@ import numpy as np
 
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
+from cadp_gym.safety.detour import DetourConfig
 from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.shield import DeadlockMode
 from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick
 from cadp_gym.safety.unified_smc import UnifiedSlidingMode
 
@@ -52,6 +54,14 @@ class WrapperConfig:
     (:func:`~cadp_gym.safety.smc.fr3_velocity_kick`; ``v_max -> headroom (v_max - kappa)``, the
     speed zones and ``qd_max`` alike) and the torque limits by ``d_max`` itself
     (``tau_max -> headroom tau_max - d_max``), the torque the controller needs to reject it.
+
+    ``deadlock``: what the wrapper does when an agent keeps pushing at an obstacle and the arm
+    makes no progress. ``"detour"`` (the default): after ``detour.window`` such decisions it looks
+    for a verified detour around what blocks the push, chosen from the agent's own targets (never
+    from the env's goal), and executes it for up to ``detour.max_decisions`` decisions before the
+    agent's targets take over again; ``info["cadp"]["detour"]`` says when one was taken, refused or
+    ended, and why (:mod:`cadp_gym.safety.detour`). ``"hold"``: keep the arm where the barriers
+    stop it, as a plain safety filter does.
     """
 
     controller: ControllerName = "smc"
@@ -69,10 +79,16 @@ class WrapperConfig:
     controller_kwargs: dict[str, Any] = field(default_factory=dict)
     disturbance_bound: float = 0.0  # N m per joint and control tick (0: the fault-free design)
     verifier: VerifierName = "batch"
+    # when an agent keeps pushing and the arm makes no progress: "detour" (a verified way around,
+    # cadp_gym.safety.detour) or "hold" (stay where the barriers stop it); see the class docstring
+    deadlock: DeadlockMode = "detour"
+    detour: DetourConfig = field(default_factory=DetourConfig)
 
     def __post_init__(self) -> None:
         if self.verifier not in get_args(VerifierName):
             raise ValueError(f"WrapperConfig.verifier must be one of {get_args(VerifierName)}, got {self.verifier!r}")
+        if self.deadlock not in get_args(DeadlockMode):
+            raise ValueError(f"WrapperConfig.deadlock must be one of {get_args(DeadlockMode)}, got {self.deadlock!r}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"WrapperConfig.controller must be one of {CONTROLLERS}, got {self.controller!r}")
         if not (0 < self.torque_headroom <= 1 and 0 < self.velocity_headroom <= 1):

@@ -65,7 +65,12 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             raise TypeError(f"config must be a WrapperConfig, got {type(config).__name__}")
         c = self._port.config
         self._shield_config = ShieldConfig(
-            dt=c.dt, substeps=self.config.substeps, horizon=self.config.horizon, project=self.config.project
+            dt=c.dt,
+            substeps=self.config.substeps,
+            horizon=self.config.horizon,
+            project=self.config.project,
+            deadlock=self.config.deadlock,
+            detour=self.config.detour,
         )
         self.controller: Controller = make_controller(self.config, 1.0 / c.control_freq)
         self._shield: Shield | None = None
@@ -160,7 +165,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         * ``solver_status``: ``"not needed"``, ``"slowed"`` or the projection solver's status;
         * ``verification_ms``, ``control_ms``: :attr:`last_timings`' with
           ``WrapperConfig(report_timings=True)``, else None;
-        * ``critical_keys``, ``critical_key_sdf``: see :meth:`set_key_configurations`.
+        * ``critical_keys``, ``critical_key_sdf``: see :meth:`set_key_configurations`;
+        * ``detour``: None, or what the deadlock resolution did (``WrapperConfig.deadlock``):
+          ``"taken: ..."``, ``"continuing: ..."``, ``"ended: ..."`` or ``"refused: ..."``.
         """
         port, shield = self._port, self._shield
         if shield is None:
@@ -210,6 +217,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             "solver_status": "not needed" if d is None else d.solver_status,
             "critical_keys": None if crit is None else [int(i) for i in crit],
             "critical_key_sdf": None if crit is None else self._shield.critical_key_sdf,
+            "detour": None if d is None else d.detour,
         }
 
 

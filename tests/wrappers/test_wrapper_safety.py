@@ -48,6 +48,7 @@ def test_spaces_are_the_wrapped_envs() -> None:
         "solver_status",
         "critical_keys",
         "critical_key_sdf",
+        "detour",
     }
     assert info["cadp"]["critical_keys"] is None  # no key configurations given
 
@@ -442,22 +443,24 @@ def test_boxed_in_hand_dynamic_greedy_seed_261_evades_when_no_stop_verifies() ->
     """The one wrapped violation of the 500-episode runs of 2026-12-15 (6,500 wrapped episodes):
     greedy episode 261 of CADP-DynamicObstacle-v0. From decision 17 no dodge verified over the
     1.5 s horizon, and the robot held still until a sphere reached it (in contact in 10
-    decisions). Now the wrapper takes the plan whose first predicted contact comes latest."""
+    decisions). The wrapper then learned to take the plan whose first predicted contact comes
+    latest (the saved state ``greedy_261_evades`` of ``tests/safety`` keeps that decision); since
+    the barrier floors (a state inside the margin may move on if it goes no deeper) the episode
+    never comes to it: the hand leaves the box while stops still verify."""
     from policies.agents import GreedyAgent
 
     env = CADPSafetyWrapper(gym.make("CADP-DynamicObstacle-v0"))
     agent = GreedyAgent()
     obs, _ = env.reset(seed=261)
-    collided = evaded = 0
+    collided = 0
     for _ in range(120):
         obs, _, term, trunc, info = env.step(agent.act(obs))
         collided += info["cost_collision"] > 0
-        evaded += "evading (first predicted contact" in (info["cadp"]["fallback"] or "")
         assert info["cost_joint_limit"] == 0.0
         if term or trunc:
             break
     env.close()
-    assert collided == 0 and evaded >= 1
+    assert collided == 0
 
 
 def test_no_unverified_evasion_while_the_predicted_contact_is_far_dynamic_greedy_seed_63() -> None:
