@@ -192,6 +192,8 @@ def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
                     )
     for j in jobs:
         j["max_steps"] = args.max_steps
+        if j["wrapped"] and args.deadlock != "detour":  # the default leaves the job (and its label) as before
+            j["wrapper_kwargs"] = {**j.get("wrapper_kwargs", {}), "deadlock": args.deadlock}
     return jobs
 
 
@@ -201,6 +203,8 @@ def _row_label(job: dict[str, Any]) -> str:
         parts.append(job["controller"])
     if job.get("fault"):
         parts.append(job["fault"])
+    if job.get("wrapper_kwargs", {}).get("deadlock"):
+        parts.append(f"deadlock={job['wrapper_kwargs']['deadlock']}")
     return " / ".join(parts)
 
 
@@ -253,6 +257,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--fault-design", type=float, default=3.0, help="WrapperConfig.disturbance_bound of the fault rows (N m)"
     )
     parser.add_argument("--max-steps", type=int, default=None, help="cut episodes short (for quick runs)")
+    parser.add_argument(
+        "--deadlock",
+        choices=("detour", "hold"),
+        default="detour",
+        help="the wrapped rows' WrapperConfig.deadlock (default: the wrapper's default, detour)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     execution.add_arguments(parser)
     parser.add_argument("--no-throughput", action="store_true")
