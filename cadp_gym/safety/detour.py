@@ -14,11 +14,16 @@ around, without knowing the agent's goal (a user's agent may aim anywhere):
 * **Stall.** The shield intervened in each of the last ``window`` decisions, the agent asked for at
   least ``min_asked`` m of TCP motion in all, and the TCP moved less than ``stall_fraction`` of it
   and less than ``stall_distance``.
+* **Sidesteps** (before any stall). Where the asked step does not verify, the shield tries,
+  before the slower steps, the asked target plus the collision gradient's part in the null space
+  of the TCP Jacobian (:meth:`DetourPlanner.sidesteps`): the tool keeps its pace while the elbow
+  or forearm moves off the obstacle it slides along.
 * **Candidates.** ``M`` joint-space points :math:`q_d = q_0 + L u`: ``u`` the tool directions
   across the intent (a circle of them, with and without a forward part) mapped to the joints by
-  damped least squares, and seeded random joint directions, at the lengths ``lengths`` (rad).
-  Each becomes a plan: shaped steps towards :math:`q_d` for at most ``max_decisions``
-  decisions, then its stop at rest.
+  damped least squares, the collision gradient in the null space (alone and added to each tool
+  direction), and seeded random joint directions, at the lengths ``lengths`` (rad). Each gives
+  two plans: shaped steps towards :math:`q_d` for at most ``max_decisions`` decisions, and the
+  same followed by the free stretch of its continuation (below), each then stopped at rest.
 * **Score.** From :math:`q_d`, the straight continuation towards :math:`p_I` (the damped least
   squares step, ``continuation`` rad at most) is sampled at 8 points; :math:`f` is the share of it
   before the first sample inside the collision margin. The cost is the distance to the intent
@@ -79,6 +84,8 @@ class DetourConfig:
         min_gain: m; a detour must lower the cost by at least this.
         approach: the weight of the distance to the intent itself in the cost (at an equally
             open way, the nearer end).
+        sidestep: rad; the null-space step added to an asked target that does not verify
+            (:meth:`DetourPlanner.sidesteps`; 0: none).
         seed: the random directions' seed (fixed: the same state gets the same detour).
     """
 
@@ -95,6 +102,7 @@ class DetourConfig:
     tabu: float = 0.03
     min_gain: float = 0.01
     approach: float = 1.0
+    sidestep: float = 0.3
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -106,7 +114,17 @@ class DetourConfig:
             raise ValueError(f"DetourConfig.lengths must be lengths > 0 (rad), got {self.lengths!r}")
         if self.max_decisions < 1 or self.random_directions < 0:
             raise ValueError("DetourConfig: max_decisions >= 1 and random_directions >= 0")
-        for name in ("min_asked", "stall_distance", "reach", "horizon", "continuation", "tabu", "min_gain", "approach"):
+        for name in (
+            "min_asked",
+            "stall_distance",
+            "sidestep",
+            "reach",
+            "horizon",
+            "continuation",
+            "tabu",
+            "min_gain",
+            "approach",
+        ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"DetourConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -176,11 +194,31 @@ class DetourPlanner:
             return p0
         return p0 + min(c.reach, c.horizon * n / dt) * mean / n
 
+    # ------------------------------------------------------------------ the sidestep
+    def sidesteps(self, shield: Shield, q0: FloatArray, target: FloatArray) -> list[FloatArray]:
+        r"""Targets ``(7,)`` that keep the asked tool motion and move the arm away from the
+        nearest obstacle: ``target`` plus the collision gradient's part in the null space of the
+        TCP Jacobian at ``q0``, :math:`\nu = (I - J^+ J)\,\nabla h`, scaled to ``sidestep`` rad
+        (and half of it). Tried before the slower steps when the asked one does not verify: an arm
+        whose elbow slides along an obstacle keeps its tool's pace."""
+        if self.config.sidestep <= 0 or not np.all(np.isfinite(target)):
+            return []
+        g = shield.barriers.collision_gradient(q0[None], shield.verifier.t0)[1][0]
+        J = tcp_jacobian(q0)
+        null = g - J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(3), J @ g)
+        n = float(np.linalg.norm(null))
+        if n < 1e-9:
+            return []
+        nu = null / n * self.config.sidestep
+        return [target + nu, target + 0.5 * nu]
+
     # ------------------------------------------------------------------ the detour
-    def directions(self, q0: FloatArray, toward: FloatArray) -> FloatArray:
+    def directions(self, q0: FloatArray, toward: FloatArray, gradient: FloatArray | None = None) -> FloatArray:
         """Unit joint directions ``(N, 7)`` of the candidates at ``q0``: the tool moved across
         ``toward`` ``(3,)`` (8 directions on the circle, alone and with a forward part, and straight
-        up and back), mapped by damped least squares, then the seeded random ones."""
+        back), mapped by damped least squares; the collision barrier's ``gradient`` ``(7,)`` (away
+        from the nearest obstacle) in the Jacobian's null space (the arm moves, the tool stays) and
+        added to each tool direction; then the seeded random ones."""
         n = float(np.linalg.norm(toward))
         f = toward / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
         a = np.cross(f, [0.0, 0.0, 1.0])
@@ -193,7 +231,14 @@ class DetourPlanner:
         tool = np.concatenate([side, side + f, side - 0.5 * f, -f[None]], axis=0)
         J = tcp_jacobian(q0)
         dq = (J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(3), tool.T)).T
-        dirs = np.concatenate([dq, self._random], axis=0)
+        dq /= np.maximum(np.linalg.norm(dq, axis=1, keepdims=True), 1e-12)
+        parts = [dq]
+        if gradient is not None and np.linalg.norm(gradient) > 1e-9:
+            null = gradient - J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(3), J @ gradient)
+            if np.linalg.norm(null) > 1e-9:
+                null /= np.linalg.norm(null)
+                parts += [null[None], dq + null[None]]
+        dirs = np.concatenate([*parts, self._random], axis=0)
         norm = np.linalg.norm(dirs, axis=1, keepdims=True)
         return dirs[norm[:, 0] > 1e-9] / norm[norm[:, 0] > 1e-9]
 
@@ -230,7 +275,7 @@ class DetourPlanner:
         p0 = _tcp(q0[None])[0]
         p_i = self.intent(q0, shield.config.dt)
         stay = float(self.cost(shield, q0[None], p_i)[0][0])
-        dirs = self.directions(q0, p_i - p0)
+        dirs = self.directions(q0, p_i - p0, shield.barriers.collision_gradient(q0[None], shield.verifier.t0)[1][0])
         lim = shield.limits
         # shortest first: at equal cost the stable sort keeps the shorter detour
         ends = (q0[None, None] + np.asarray(c.lengths)[:, None, None] * dirs[None]).reshape(-1, 7)

@@ -25,6 +25,14 @@ period) passed the verifier with the shield's limits. Each decision:
    :mod:`cadp_gym.safety.fallback`'s; the scene cache's comparison and prediction
    :mod:`cadp_gym.safety.observed`'s; the key configurations :mod:`cadp_gym.safety.key_tracker`'s.
 
+A state inside a margin but not past the hard constraint (a start within ``joint_margin`` of a
+limit, an obstacle nearer than ``delta_safe`` but not touching the sphere cover) sets the
+verifier's floors (:attr:`~cadp_gym.safety.verify.Verifier.floors`) to its barrier values, so
+that every plan that goes no deeper verifies and the arm can leave the margin; outside the
+margins the floors are 0. With ``deadlock="detour"`` the shield also watches for an agent that
+keeps pushing without progress and, where one verifies, takes a detour around what blocks it
+(:mod:`cadp_gym.safety.detour`; ``Decision.detour`` says what it did).
+
 By induction from the rest state at reset, the executed reference is always the head of a
 verified plan that ends at rest. The guarantee is as strong as the verifier's model: the sphere
 cover (sound while clear), the dense sampling of the segments (``substeps``), and obstacles that
@@ -116,7 +124,8 @@ class Decision:
         intervened: the target was not executed as asked (slowed, projected, or replaced by the
             committed plan).
         fallback: None, or why the committed plan (or a stop) runs instead of the target.
-        solver_status: ``"not needed"``, ``"slowed"`` or the projection solver's status.
+        solver_status: ``"not needed"``, ``"slowed"``, ``"sidestep"`` (:mod:`cadp_gym.safety.detour`),
+            ``"detour"`` or the projection solver's status.
         min_barrier: the smallest barrier value of the plan (as verified).
         elapsed_ms: wall time of the decision.
         detour: None, or what the deadlock resolution did this decision: ``"taken: ..."`` (a
@@ -300,7 +309,10 @@ class Shield:
                 chosen, why, min_b = continue_committed(self, q0, v0, self._plan)
             except Exception as e:  # the verifier itself fails: the committed plan, verified when committed
                 chosen = self._plan if len(self._plan) else np.stack([q0, np.zeros(7)])[None]
-                why, min_b = f"re-verification failed ({type(e).__name__}: {e}); the committed plan unverified", math.nan
+                why, min_b = (
+                    f"re-verification failed ({type(e).__name__}: {e}); the committed plan unverified",
+                    math.nan,
+                )
                 warnings.warn(f"Shield: {why}", RuntimeWarning, stacklevel=2)
             if why:
                 fallback = f"{fallback}; {why}" if fallback else why
@@ -309,7 +321,7 @@ class Shield:
         note = None
         if self._detour is not None and np.all(np.isfinite(target)):
             chosen, note, min_b, status = self._resolve_deadlock(q0, v0, target, intervened, chosen, min_b, status)
-            intervened = intervened or note is not None and note.startswith("taken")
+            intervened = intervened or (note is not None and note.startswith("taken"))
         self._plan = chosen[1:]
         return Decision(
             chosen, bool(intervened), fallback, status, float(min_b), 1e3 * (time.perf_counter() - tic), note
@@ -417,11 +429,13 @@ class Shield:
             chosen = cands[0]
         else:  # the same direction, slower: cheap, and often enough next to an obstacle
             intervened = True
-            slow = self.verify_plans(q0, v0, cands[1:])
+            side = self._detour.sidesteps(self, q0, target) if self._detour is not None else []
+            alts = [self.candidate(*self.shape_segment(q0, v0, t)) for t in side] + cands[1:]
+            slow = self.verify_plans(q0, v0, alts)
             i = self.choose(slow)
             min_b = float(slow.min_barrier.min(axis=1)[-1 if i is None else i])
             if i is not None:
-                chosen, status = cands[1 + i], "slowed"
+                chosen, status = alts[i], "sidestep" if i < len(side) else "slowed"
         if chosen is None and self.config.project:
             intervened = True
             try:

@@ -162,7 +162,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
           verified action's segment is shaped into the velocity and acceleration limits;
         * ``min_barrier``: the smallest barrier value of the executed plan (NaN after reset);
         * ``fallback``: None, or why the committed plan (or a stop) ran instead of the action;
-        * ``solver_status``: ``"not needed"``, ``"slowed"`` or the projection solver's status;
+        * ``solver_status``: ``"not needed"``, ``"slowed"``, ``"sidestep"``, ``"detour"`` or the
+          projection solver's status;
         * ``verification_ms``, ``control_ms``: :attr:`last_timings`' with
           ``WrapperConfig(report_timings=True)``, else None;
         * ``critical_keys``, ``critical_key_sdf``: see :meth:`set_key_configurations`;
