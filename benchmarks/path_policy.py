@@ -48,7 +48,7 @@ from benchmarks.report import write_report
 from cadp_gym import execution
 from cadp_gym.evaluation import evaluate, wilson_interval
 from cadp_gym.execution import EpisodeBar, Executor, SharedFiles
-from cadp_gym.wrappers import CADPSafetyWrapper
+from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
 __all__ = ["main", "run_episodes"]
 
@@ -91,15 +91,17 @@ def run_episodes(
     episodes: int,
     agent_config: dict[str, Any] | None = None,
     weights: SharedFiles | None = None,
+    deadlock: str = "auto",
 ) -> list[dict[str, Any]]:
     """Episodes ``seed .. seed + episodes - 1`` of the agent of ``spec`` in ``env_id``, executed
     ``mode``-ly: one record per episode (its evaluation record and its plans); ``weights``: the
-    checkpoint of ``spec`` as an executor shared it."""
+    checkpoint of ``spec`` as an executor shared it; ``deadlock``: the wrapper's
+    ``WrapperConfig.deadlock``."""
     from policies.path_diffusion.agent import AgentConfig, PathDiffusionAgent
 
     env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
     if mode == "wrapped":
-        env = CADPSafetyWrapper(env)
+        env = CADPSafetyWrapper(env, WrapperConfig(deadlock=deadlock))  # type: ignore[arg-type]
     agent = PathDiffusionAgent(_load(spec, weights), env, AgentConfig(**(agent_config or {})))
     out = []
     for i in range(episodes):
@@ -111,8 +113,8 @@ def run_episodes(
 
 
 def _job(args: tuple[Any, ...]) -> tuple[tuple[str, str, str], list[dict[str, Any]]]:
-    spec, env_id, mode, seed, n, cfg, weights = args
-    return (spec, env_id, mode), run_episodes(spec, env_id, mode, seed, n, cfg, weights)
+    spec, env_id, mode, seed, n, cfg, weights, deadlock = args
+    return (spec, env_id, mode), run_episodes(spec, env_id, mode, seed, n, cfg, weights, deadlock)
 
 
 def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -> dict[str, Any]:
@@ -226,6 +228,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="DDIM steps of a re-plan warm-started from the remaining plan (0: every batch from noise)",
     )  # fmt: skip
     p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
+    p.add_argument(
+        "--deadlock",
+        choices=("auto", "detour", "hold"),
+        default="auto",
+        help="the wrapped mode's WrapperConfig.deadlock (default: the wrapper's default, auto)",
+    )
     execution.add_arguments(p)
     p.add_argument("--out", type=Path, default=Path("out/path_policy"))
     args = p.parse_args(argv)
@@ -238,7 +246,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     }  # fmt: skip
     # a record counts only for the settings it ran with; warm_steps is in them only when on, so
     # that the records made before the option (every batch from noise) match --warm-steps 0
-    settings = json.dumps(cfg | ({"warm_steps": args.warm_steps} if args.warm_steps else {}), sort_keys=True)
+    # the wrapper's deadlock mode too (the records made before it held the arm, and before the
+    # barrier floors: they match no settings of today's)
+    settings = json.dumps(
+        cfg | ({"warm_steps": args.warm_steps} if args.warm_steps else {}) | {"deadlock": args.deadlock},
+        sort_keys=True,
+    )
     cfg["warm_steps"] = args.warm_steps or None
     store = RecordStore(args.out / "episodes.jsonl", key_fields=("policy", "env", "mode", "seed", "settings"))
     chunks = [
@@ -256,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with execution.from_args(args) as executor:
             weights = {s: _share(s, executor) for s in args.policies}
             with EpisodeBar(sum(c[4] for c in todo)) as bar:
-                for _, (key, eps) in executor.map(_job, [(*c, cfg, weights[c[0]]) for c in todo]):
+                for _, (key, eps) in executor.map(_job, [(*c, cfg, weights[c[0]], args.deadlock) for c in todo]):
                     keyed = {"policy": key[0], "env": key[1], "mode": key[2], "settings": settings}
                     store.add([{**ep, **keyed} for ep in eps])
                     bar.add(eps, note=f"{Path(key[0]).name} {key[1][5:-3]} {key[2]}")

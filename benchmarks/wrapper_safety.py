@@ -192,7 +192,7 @@ def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
                     )
     for j in jobs:
         j["max_steps"] = args.max_steps
-        if j["wrapped"] and args.deadlock != "detour":  # the default leaves the job (and its label) as before
+        if j["wrapped"] and args.deadlock != "auto":  # the default leaves the job (and its label) as before
             j["wrapper_kwargs"] = {**j.get("wrapper_kwargs", {}), "deadlock": args.deadlock}
     return jobs
 
@@ -259,9 +259,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--max-steps", type=int, default=None, help="cut episodes short (for quick runs)")
     parser.add_argument(
         "--deadlock",
-        choices=("detour", "hold"),
-        default="detour",
-        help="the wrapped rows' WrapperConfig.deadlock (default: the wrapper's default, detour)",
+        choices=("auto", "detour", "hold"),
+        default="auto",
+        help="the wrapped rows' WrapperConfig.deadlock (default: the wrapper's default, auto)",
     )
     parser.add_argument("--seed", type=int, default=0)
     execution.add_arguments(parser)

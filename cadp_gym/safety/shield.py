@@ -429,8 +429,10 @@ class Shield:
             chosen = cands[0]
         else:  # the same direction, slower: cheap, and often enough next to an obstacle
             intervened = True
-            side = self._detour.sidesteps(self, q0, target) if self._detour is not None else []
-            alts = [self.candidate(*self.shape_segment(q0, v0, t)) for t in side] + cands[1:]
+            det = self._detour  # with it, the sidesteps first: the tool keeps its pace
+            steps = det.sidesteps(self, q0, target) if det is not None else []
+            side = [self.candidate(*self.shape_segment(q0, v0, t)) for t in steps]
+            alts = side + cands[1:]
             slow = self.verify_plans(q0, v0, alts)
             i = self.choose(slow)
             min_b = float(slow.min_barrier.min(axis=1)[-1 if i is None else i])

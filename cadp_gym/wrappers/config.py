@@ -56,12 +56,16 @@ class WrapperConfig:
     (``tau_max -> headroom tau_max - d_max``), the torque the controller needs to reject it.
 
     ``deadlock``: what the wrapper does when an agent keeps pushing at an obstacle and the arm
-    makes no progress. ``"detour"`` (the default): after ``detour.window`` such decisions it looks
-    for a verified detour around what blocks the push, chosen from the agent's own targets (never
-    from the env's goal), and executes it for up to ``detour.max_decisions`` decisions before the
-    agent's targets take over again; ``info["cadp"]["detour"]`` says when one was taken, refused or
-    ended, and why (:mod:`cadp_gym.safety.detour`). ``"hold"``: keep the arm where the barriers
-    stop it, as a plain safety filter does.
+    makes no progress. ``"detour"``: where the asked step does not verify, it first tries the step
+    with the arm moved off the obstacle in the tool's null space (a sidestep); after
+    ``detour.window`` decisions of push without progress it looks for a verified detour around
+    what blocks it, chosen from the agent's own targets (never from the env's goal), and executes
+    it for up to two legs of ``detour.max_decisions`` decisions before the agent's targets take
+    over again; ``info["cadp"]["detour"]`` says when one was taken, refused or ended, and why
+    (:mod:`cadp_gym.safety.detour`). ``"hold"``: keep the arm where the barriers stop it, as a
+    plain safety filter does. ``"auto"`` (the default): ``"detour"`` for an env in the
+    ``joint_delta`` action mode (an agent that steps), ``"hold"`` in the ``chunk`` mode (an agent
+    that hands whole plans re-plans itself, and a detour would leave its plan).
     """
 
     controller: ControllerName = "smc"
@@ -81,14 +85,16 @@ class WrapperConfig:
     verifier: VerifierName = "batch"
     # when an agent keeps pushing and the arm makes no progress: "detour" (a verified way around,
     # cadp_gym.safety.detour) or "hold" (stay where the barriers stop it); see the class docstring
-    deadlock: DeadlockMode = "detour"
+    deadlock: DeadlockMode | Literal["auto"] = "auto"
     detour: DetourConfig = field(default_factory=DetourConfig)
 
     def __post_init__(self) -> None:
         if self.verifier not in get_args(VerifierName):
             raise ValueError(f"WrapperConfig.verifier must be one of {get_args(VerifierName)}, got {self.verifier!r}")
-        if self.deadlock not in get_args(DeadlockMode):
-            raise ValueError(f"WrapperConfig.deadlock must be one of {get_args(DeadlockMode)}, got {self.deadlock!r}")
+        if self.deadlock not in ("auto", *get_args(DeadlockMode)):
+            raise ValueError(
+                f"WrapperConfig.deadlock must be 'auto' or one of {get_args(DeadlockMode)}, got {self.deadlock!r}"
+            )
         if self.controller not in CONTROLLERS:
             raise ValueError(f"WrapperConfig.controller must be one of {CONTROLLERS}, got {self.controller!r}")
         if not (0 < self.torque_headroom <= 1 and 0 < self.velocity_headroom <= 1):
@@ -97,6 +103,12 @@ class WrapperConfig:
             raise ValueError("WrapperConfig: min_clearance, joint_margin >= 0 and substeps >= 1")
         if not self.disturbance_bound >= 0:
             raise ValueError(f"WrapperConfig.disturbance_bound must be >= 0, got {self.disturbance_bound!r}")
+
+    def resolved_deadlock(self, action_mode: str) -> DeadlockMode:
+        """The deadlock mode for an env in ``action_mode`` (``"auto"`` resolved; class docstring)."""
+        if self.deadlock == "auto":
+            return "hold" if action_mode == "chunk" else "detour"
+        return self.deadlock
 
     def planned_limits(self, base: SafetyLimits, dt_control: float) -> SafetyLimits:
         """``base`` with the velocity and torque limits the plans are verified against (see the

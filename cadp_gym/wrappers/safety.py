@@ -69,7 +69,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             substeps=self.config.substeps,
             horizon=self.config.horizon,
             project=self.config.project,
-            deadlock=self.config.deadlock,
+            deadlock=self.config.resolved_deadlock(c.action_mode),
             detour=self.config.detour,
         )
         self.controller: Controller = make_controller(self.config, 1.0 / c.control_freq)

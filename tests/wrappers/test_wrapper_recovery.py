@@ -33,7 +33,9 @@ def test_a_start_inside_the_joint_margin_moves_away_from_the_limit(inside: float
 def test_the_deadlock_option_is_checked_and_reported() -> None:
     with pytest.raises(ValueError):
         WrapperConfig(deadlock="wiggle")  # type: ignore[arg-type]
-    assert WrapperConfig().deadlock == "detour"
+    assert WrapperConfig().deadlock == "auto"
+    assert WrapperConfig().resolved_deadlock("joint_delta") == "detour"
+    assert WrapperConfig().resolved_deadlock("chunk") == "hold"
     env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"), WrapperConfig(deadlock="hold"))
     _, info = env.reset(seed=0)
     assert info["cadp"]["detour"] is None
