@@ -32,7 +32,7 @@ from cadp_gym.cli import plain
 from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.show import label_image
-from cadp_gym.wrappers import CADPSafetyWrapper
+from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 from policies.catalog import AGENTS, WEIGHTS_HELP, make_agent
 
 __all__ = ["Outcome", "main", "record_episode", "save_gif"]
@@ -59,6 +59,7 @@ def record_episode(
     max_decisions: int | None = None,
     width: int = 480,
     height: int = 360,
+    deadlock: str = "auto",
 ) -> tuple[list[NDArray[np.uint8]], Outcome]:
     """Roll out one episode and render it.
 
@@ -70,6 +71,8 @@ def record_episode(
         weights: a learned agent's kept policy name or checkpoint (default: the agent's).
         max_decisions: stop after this many decisions (default: the episode's own end).
         width, height: the frame size (pixels).
+        deadlock: the wrapper's ``WrapperConfig.deadlock``; a frame says when it side-stepped or
+            was on a detour.
 
     Returns:
         The labelled frames, ``(height, width, 3)`` uint8 each (the reset state first, then one
@@ -85,7 +88,7 @@ def record_episode(
         render_height=height,
     )
     if wrapped:
-        env = CADPSafetyWrapper(env)
+        env = CADPSafetyWrapper(env, WrapperConfig(deadlock=deadlock))  # type: ignore[arg-type]
     policy = make_agent(agent, env, seed=seed, weights=weights)
     head = f"{env_id}  seed {seed}  {agent}{'' if wrapped else ' (unwrapped)'}"
     frames: list[NDArray[np.uint8]] = []
@@ -111,7 +114,12 @@ def record_episode(
             cadp = info.get("cadp")
             held = isinstance(cadp, dict) and bool(cadp.get("intervened", False))
             interventions += int(held)
-            frame(f"{head}  t = {k * dt:.1f} s" + ("  wrapper intervened" if held else ""))
+            how = ""
+            if held and cadp.get("detour") and not str(cadp["detour"]).startswith("refused"):
+                how = " (detour)"
+            elif held and cadp.get("solver_status") == "sidestep":
+                how = " (sidestep)"
+            frame(f"{head}  t = {k * dt:.1f} s" + (f"  wrapper intervened{how}" if held else ""))
             if terminated or truncated:
                 break
     finally:
@@ -146,6 +154,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--weights", default=None, help="; ".join(f"{k}: {v}" for k, v in WEIGHTS_HELP.items()))
     parser.add_argument("--seed", type=int, default=0, help="reset seed (the layout) and the agent's seed")
     parser.add_argument("--unwrapped", action="store_true", help="without CADPSafetyWrapper")
+    parser.add_argument(
+        "--deadlock", choices=("auto", "detour", "hold"), default="auto", help="the wrapper's WrapperConfig.deadlock"
+    )
     parser.add_argument("--max-decisions", type=int, default=None, help="stop after this many decisions")
     parser.add_argument("--width", type=int, default=480)
     parser.add_argument("--height", type=int, default=360)
@@ -159,6 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.max_decisions,
         args.width,
         args.height,
+        args.deadlock,
     )
     save_gif(frames, args.out)
     size = Path(args.out).stat().st_size / 1e3
