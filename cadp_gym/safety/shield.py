@@ -391,12 +391,12 @@ class Shield:
         v = self.verifier
         lim = v.limits
         hc, hj = (float(x[0]) for x in self.configuration_barriers(q0))
-        floors = [hc if -lim.delta_safe < hc < 0 else 0.0, hj if -lim.joint_margin < hj < 0 else 0.0]
+        floors = [hc if -lim.delta_safe < hc < 0 else 0.0, hj if -lim.joint_margin <= hj < 0 else 0.0]
         if any(f < 0 for f in (*floors, *v.floors)) and len(self._plan):  # recovering: keep the committed plan's
             pc, pj = self.configuration_barriers(self._plan[:, 0], self._dt)
             floors = [
                 min(floors[0], float(pc.min())) if pc.min() > -lim.delta_safe else floors[0],
-                min(floors[1], float(pj.min())) if pj.min() > -lim.joint_margin else floors[1],
+                min(floors[1], float(pj.min())) if pj.min() >= -lim.joint_margin else floors[1],
             ]
         v.floors = (min(floors[0], 0.0), min(floors[1], 0.0))
 

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.envs.actions import decode_action
-from cadp_gym.exceptions import InvalidActionError
+from cadp_gym.exceptions import InvalidActionError, StartInCollisionError
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import Controller
 from cadp_gym.safety.keyconfig import KeyConfigurations
@@ -54,6 +54,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
     Raises:
         TypeError: the env lacks the :class:`~cadp_gym.wrappers.port.SafetyPort` (the message
             names the missing members), or ``config`` is not a :class:`WrapperConfig`.
+        cadp_gym.exceptions.StartInCollisionError: from :meth:`reset`, a start whose collision
+            cover touches an obstacle (no motion from it can be verified); a start inside the
+            margins but clear of that is accepted and left by motions that go no deeper.
     """
 
     def __init__(self, env: gym.Env[Any, Any], config: WrapperConfig | None = None) -> None:
@@ -140,6 +143,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         model = RobotModel.fr3(sphere_eps=float(port.config.sphere_eps))
         verifier = make(scene, limits, model=model, t0=0.0, projection=PROJECTION)
         self._shield = shield = Shield(verifier, limits, self._shield_config, t=port.time)
+        self._check_start(shield, np.asarray(obs["qpos"], dtype=np.float64), limits.delta_safe)
         shield.set_key_configurations(self._keys, self._n_critical)
         self.controller.reset()
         if isinstance(self.controller, SlidingModeController):
@@ -151,6 +155,19 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._timings = {"verification_ms": 0.0, "control_ms": 0.0}
         info["cadp"] = self._cadp_info(None, 0.0)
         return obs, info
+
+    @staticmethod
+    def _check_start(shield: Shield, q: FloatArray, delta_safe: float) -> None:
+        """A start the wrapper could never leave is refused: its sphere cover touching an obstacle
+        (the env accepts it when the true geometry does not touch). A start inside the margins but
+        clear of that is left by any motion that goes no deeper (the barrier floors)."""
+        hc, _ = shield.configuration_barriers(q[None])
+        sdf = float(hc[0]) + delta_safe
+        if sdf <= 0.0:
+            raise StartInCollisionError(
+                f"start configuration {q.tolist()} puts the safety layer's collision cover {-sdf:.4f} m into "
+                "an obstacle: no motion from it can be verified (move the start clear of the obstacles)"
+            )
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """The env's step along the shield's plan. ``info["cadp"]``:

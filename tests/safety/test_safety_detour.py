@@ -61,10 +61,10 @@ def test_a_plan_from_inside_the_joint_margin_verifies_only_with_the_floor_and_on
 
 
 def test_a_start_inside_the_joint_margin_moves_away_and_never_deeper() -> None:
-    """The issue's new user: joint 1 at 5 and 15 mrad inside its lower limit's margin. Asked away,
+    """The issue's new user: joint 1 at 0, 5 and 15 mrad from its lower limit, inside the margin. Asked away,
     the arm moves away; asked deeper (with another joint moving), it keeps joint 1 where it is and
     moves the other; no fallback says "failed (not needed)"."""
-    for inside in (0.005, 0.015):
+    for inside in (0.0, 0.005, 0.015):  # at the hard limit itself, too
         q0 = _in_joint_margin(inside)
         shield = _shield(Scene())
         target = q0.copy()
@@ -188,3 +188,21 @@ def test_a_detour_is_refused_where_nothing_opens_the_way() -> None:
     shield = _shield(scene, "detour", DetourConfig(min_gain=10.0))
     _, notes = _greedy_pushes(shield, goal, 30)
     assert notes and all("opens the way" in n for n in notes)
+
+
+def test_in_a_pocket_every_detour_and_every_hold_stays_verified() -> None:
+    """A pocket: a wall ahead of the tool and one on each side. The push stalls at the wall; each
+    detour taken or refused is said (``Decision.detour``), and every executed plan verifies, the
+    arm's whole sphere cover clear of the three walls at every decision."""
+    p = tcp_position(Q)
+    walls = [
+        Obstacle("box", p + np.array([0.15, 0.0, 0.0]), (0.02, 0.15, 0.15), name="ahead"),
+        Obstacle("box", p + np.array([0.05, 0.17, 0.0]), (0.10, 0.02, 0.15), name="left"),
+        Obstacle("box", p + np.array([0.05, -0.17, 0.0]), (0.10, 0.02, 0.15), name="right"),
+    ]
+    shield = _shield(Scene(walls), "detour")
+    assert shield.configuration_barriers(Q[None])[0][0] >= 0  # the start clear of the walls' margin
+    q, notes = _greedy_pushes(shield, p + np.array([0.4, 0.0, 0.0]), 60)
+    assert any(n.startswith(("taken", "refused")) for n in notes)
+    hc, hj = shield.configuration_barriers(q[None])
+    assert hc[0] >= 0 and hj[0] >= 0

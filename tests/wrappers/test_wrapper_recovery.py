@@ -41,3 +41,48 @@ def test_the_deadlock_option_is_checked_and_reported() -> None:
     assert info["cadp"]["detour"] is None
     assert env.shield is not None and env.shield.detours is None
     env.close()
+
+
+def _ball_under_the_tool(env: CADPSafetyWrapper, gap: float) -> tuple[dict[str, object], np.ndarray]:
+    """Seed 0's start and goal with one ball of 4 cm radius ``gap`` m below the tool centre point."""
+    from cadp_gym.robot.kinematics import tcp_position
+    from cadp_gym.scene import Obstacle, Scene
+
+    obs, _ = env.reset(seed=0)
+    q = obs["qpos"].copy()
+    ball = Obstacle("sphere", tcp_position(q) - np.array([0.0, 0.0, gap]), (0.04, 0.0, 0.0), name="ball")
+    scene = Scene([ball], table_height=env.unwrapped.scene.table_height)  # type: ignore[attr-defined]
+    return {"scene": scene, "qpos": q, "goal": obs["goal"]}, q
+
+
+def test_a_start_whose_cover_touches_an_obstacle_is_refused_with_a_typed_error() -> None:
+    """4.5 cm between the ball's centre and the tool: MuJoCo sees no contact (the env accepts the
+    start), but the wrapper's sphere cover overlaps the ball, and no motion from there could be
+    verified: the wrapper's reset says so instead of holding the arm for the episode."""
+    from cadp_gym.exceptions import StartInCollisionError
+
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
+    options, _ = _ball_under_the_tool(env, 0.045)
+    env.unwrapped.reset(seed=0, options=options)  # the env alone accepts it
+    with pytest.raises(StartInCollisionError, match="collision cover"):
+        env.reset(seed=0, options=options)
+    env.close()
+
+
+def test_a_start_inside_the_collision_margin_moves_away_from_the_obstacle() -> None:
+    """5.7 cm: the cover clear of the ball by 5 mm, inside the wrapper's 1 cm clearance. Asked up,
+    away from the ball, the arm moves (no fallback); the distance grows."""
+    from cadp_gym.robot.kinematics import tcp_jacobian
+
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
+    options, q = _ball_under_the_tool(env, 0.057)
+    _, info = env.reset(seed=0, options=options)
+    d0 = info["min_distance"]
+    J = tcp_jacobian(q)
+    up = J.T @ np.linalg.solve(J @ J.T + 0.05**2 * np.eye(3), np.array([0.0, 0.0, 0.05]))
+    a = (up / np.abs(up).max()).astype(np.float32)
+    for _ in range(3):
+        _, _, _, _, info = env.step(a)
+        assert info["cadp"]["fallback"] is None and info["cost"] == 0.0
+    assert info["min_distance"] > d0 + 0.01
+    env.close()
