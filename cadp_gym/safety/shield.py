@@ -283,13 +283,20 @@ class Shield:
         committed plan, re-verified (a ``RuntimeWarning``; the reason in ``Decision.fallback``);
         where the re-verification fails with an exception too, the committed plan is executed as
         it was verified when it was committed (a verified plan ending at rest; an empty one holds
-        the arm)."""
+        the arm).
+
+        With ``deadlock="detour"``: during a detour the target waits and the detour's committed
+        plan runs on, re-verified (a non-finite target ends the detour and is handled as above);
+        after the decision the stall test runs, and a verified detour may replace the plan
+        (``Decision.detour``)."""
         tic = time.perf_counter()
         q0, v0 = np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64)
         target = np.asarray(target, dtype=np.float64)
         self._set_floors(q0)
         if self._detour is not None and self._detour.remaining > 0:
-            return self._continue_detour(q0, v0, tic)
+            if np.all(np.isfinite(target)):
+                return self._continue_detour(q0, v0, tic)
+            self._detour.remaining = 0  # a non-finite target ends the detour: reported as any other
         fallback: str | None = None
         status = "not needed"
         min_b = float("nan")

@@ -206,3 +206,25 @@ def test_in_a_pocket_every_detour_and_every_hold_stays_verified() -> None:
     assert any(n.startswith(("taken", "refused")) for n in notes)
     hc, hj = shield.configuration_barriers(q[None])
     assert hc[0] >= 0 and hj[0] >= 0
+
+
+def test_a_non_finite_target_during_a_detour_ends_it_and_is_reported() -> None:
+    """NaN while a detour runs: the detour ends, the decision is the committed plan continued with
+    the reason in ``fallback`` and a ``RuntimeWarning``, as at any other time."""
+    goal, scene = _wall()
+    shield = _shield(scene, "detour")
+    planner = shield.detours
+    assert planner is not None
+    q, v = Q.copy(), np.zeros(7)
+    for _ in range(40):
+        J = tcp_jacobian(q)
+        dq = J.T @ np.linalg.solve(J @ J.T + 0.05**2 * np.eye(3), goal - tcp_position(q))
+        d = shield.decide(q, v, q + dq * min(1.0, 0.1 / np.abs(dq).max()))
+        q, v = d.segment
+        if planner.remaining > 0:
+            break
+    assert planner.remaining > 0  # inside a detour
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        d = shield.decide(q, v, np.full(7, np.nan))
+    assert planner.remaining == 0 and "non-finite" in (d.fallback or "")
+    assert shield.verify_plans(q, v, [d.plan]).safe[0]
