@@ -1,7 +1,8 @@
-"""benchmarks.stall_causes (the causes of an unsuccessful wrapped episode) and benchmarks.wrapper_cost."""
+"""benchmarks.stall_causes (why a wrapped episode fails), benchmarks.wrapper_cost, benchmarks.wrapper_losses."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from benchmarks.stall_causes import CAUSES, classify, main
@@ -34,6 +35,35 @@ def test_the_wrapper_cost_is_measured_for_both_modes(tmp_path: Path) -> None:
     from benchmarks.wrapper_cost import main as cost_main
 
     assert cost_main(["--env", "CADP-Cluttered-v0", "--episodes", "1", "--no-progress", "--out", str(tmp_path)]) == 0
-    res = __import__("json").loads((tmp_path / "results.json").read_text())["CADP-Cluttered-v0"]
+    res = json.loads((tmp_path / "results.json").read_text())["CADP-Cluttered-v0"]
     assert res["hold"]["decisions"] > 0 and res["detour"]["decisions"] > 0
     assert res["hold"]["median_ms"] <= res["hold"]["p99_ms"] <= res["hold"]["max_ms"]
+
+
+def test_the_wrapper_losses_pair_the_seeds_and_sort_the_losses(tmp_path: Path) -> None:
+    from benchmarks.wrapper_losses import KINDS, compare, kind_of_loss, main
+
+    def rec(mode: str, seed: int, success: bool, **kw: object) -> dict[str, object]:
+        base = {"env": "E", "mode": mode, "seed": seed, "success": success, "any_violation": False,
+                "stopped_short": False, "ended": "truncated", "truncation_reason": None,
+                "interventions": 0}  # fmt: skip
+        return {**base, **kw}
+
+    records = [
+        rec("nominal", 0, True), rec("wrapped", 0, False),  # timed out, never intervened
+        rec("nominal", 1, True), rec("wrapped", 1, False, interventions=3),
+        rec("nominal", 2, True), rec("wrapped", 2, False, stopped_short=True, interventions=10),
+        rec("nominal", 3, False, any_violation=True), rec("wrapped", 3, True),
+        rec("nominal", 4, True), rec("wrapped", 4, True),
+        rec("nominal", 5, True),  # no wrapped partner: not paired
+    ]  # fmt: skip
+    assert kind_of_loss(records[1]) == KINDS[0] and kind_of_loss(records[3]) == KINDS[1]
+    assert kind_of_loss(records[5]) == KINDS[2]
+    (row,) = compare(records)
+    assert row["paired"] == 5 and row["nominal"] == 4 and row["wrapped"] == 2
+    assert row["lost_wrapped_only"] == 3 and row["lost_seeds"] == [0, 1, 2]
+    assert row["kinds"] == {KINDS[0]: 1, KINDS[1]: 1, KINDS[2]: 1, KINDS[3]: 0}
+    assert row["won_wrapped_only"] == 1 and row["nominal_losses_violating"] == 1
+    (tmp_path / "episodes.jsonl").write_text("\n".join(json.dumps(r) for r in records))
+    assert main([str(tmp_path)]) == 0
+    assert "| E | 5 | 4 | 2 | 3 |" in (tmp_path / "wrapper_losses.md").read_text()
