@@ -8,7 +8,7 @@ around, without knowing the agent's goal (a user's agent may aim anywhere):
 
 * **Intent.** What the agent keeps asking for: the tool-centre-point (TCP) displacement its joint
   targets head to, :math:`\Delta p_k = \mathrm{tcp}(q^{target}_k) - \mathrm{tcp}(q_k)`, averaged
-  over the last ``window`` decisions and extrapolated ``reach`` metres:
+  over the last ``window`` decisions and extrapolated ``horizon`` seconds, ``reach`` metres at most:
   :math:`p_I = p + \min(\text{reach}, \text{horizon} \cdot \lVert\bar{\Delta p}\rVert / dt)\,
   \bar{\Delta p} / \lVert\bar{\Delta p}\rVert`.
 * **Stall.** The shield intervened in each of the last ``window`` decisions, the agent asked for at
@@ -29,15 +29,17 @@ around, without knowing the agent's goal (a user's agent may aim anywhere):
   before the first sample inside the collision margin. The cost is the distance to the intent
   left after that free stretch, plus a part of the distance itself,
   :math:`c = (1 - f + w)\,\lVert p_I - \mathrm{tcp}(q_d)\rVert` (``approach`` :math:`w`): a
-  detour is worth taking where it opens the way, and of two that open it the nearer one. Points within
-  ``tabu`` m (TCP) of an earlier stall of the episode are dropped.
-* **Refusal.** All candidates are verified in one batch by the shield (dense samples, moving
-  obstacles at their predicted positions, the stop held for the horizon). The cheapest verified
-  one is taken if it costs at least ``min_gain`` m less than staying; otherwise the detour is
-  refused, the shield holds as it did, and the stall is looked at again after another window.
+  detour is worth taking where it opens the way, and of two that open it the nearer one. Points
+  within ``tabu`` m (TCP) of an earlier stall of the episode are dropped.
+* **Refusal.** The candidates that cost at least ``min_gain`` m less than staying are verified
+  in one batch by the shield (dense samples, moving obstacles at their predicted positions, the
+  stop held for the horizon), and the cheapest verified one is taken. If none beats staying, or
+  none of those verifies, the detour is refused, the shield holds as it did, and the stall is
+  looked at again after another window.
 
 A detour taken is the committed plan (verified, ending at rest); the shield continues it for
-its length, re-verified at every decision against the current scene as any committed plan is
+the length of its motion (the agent's targets take over during its stop), re-verified at every
+decision against the current scene as any committed plan is
 (:func:`cadp_gym.safety.fallback.continue_committed`), and ends it early where the scene changed
 under it. The guarantees are the shield's: nothing here executes a segment that is not the head of
 a verified plan ending at rest.
