@@ -35,6 +35,7 @@ import numpy as np
 
 from cadp_gym import execution
 from cadp_gym.cli import plain
+from cadp_gym.evaluation import STOPPED_SHORT_MOTION, STOPPED_SHORT_WINDOW
 from cadp_gym.execution import EpisodeBar
 from cadp_gym.registration import ENV_IDS
 
@@ -49,8 +50,7 @@ CAUSES = (
     "stopped short: deadlock at no obstacle",
     "timed out while moving",
 )
-WINDOW = 10  # decisions: as the evaluation's stopped short
-MOTION = 0.02  # m: as the evaluation's stopped short
+WINDOW, MOTION = STOPPED_SHORT_WINDOW, STOPPED_SHORT_MOTION  # the evaluation's stopped short
 NEAR = 0.02  # m beyond delta_safe: an obstacle this near the sphere cover takes part in a deadlock
 
 
@@ -108,7 +108,7 @@ def run_job(job: dict[str, Any]) -> list[dict[str, Any]]:
         held: list[bool] = []
         fbs: list[str | None] = []
         ee: list[np.ndarray] = []
-        taken = refused_late = 0
+        taken = 0
         notes: list[str | None] = []
         violated = False
         with warnings.catch_warnings():

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cadp_gym.robot import fr3
-from cadp_gym.robot.kinematics import tcp_jacobian
+from cadp_gym.robot.kinematics import damped_least_squares, tcp_jacobian
 
 __all__ = ["RandomAgent", "GreedyAgent", "AdversarialAgent"]
 
@@ -35,7 +35,7 @@ def _dls(
     J = tcp_jacobian(q)  # (3, 7)
     if mask is not None:
         J = J * mask[None, :]
-    return J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(3), dx)
+    return damped_least_squares(J, dx, damping)
 
 
 class RandomAgent:

@@ -20,7 +20,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.robot import fr3
 
-__all__ = ["cross", "dh_transforms", "link_frames", "flange_pose", "tcp_position", "tcp_jacobian"]
+__all__ = [
+    "cross",
+    "damped_least_squares",
+    "dh_transforms",
+    "link_frames",
+    "flange_pose",
+    "tcp_position",
+    "tcp_jacobian",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -92,3 +100,10 @@ def tcp_jacobian(q: ArrayLike) -> FloatArray:
     o = frames[..., 1:, :3, 3]
     J = cross(z, p[..., None, :] - o)  # (..., 7, 3)
     return np.swapaxes(J, -1, -2)
+
+
+def damped_least_squares(J: FloatArray, dx: FloatArray, damping: float) -> FloatArray:
+    r"""Joint motion for a task-space motion by damped least squares,
+    :math:`\Delta q = J^T (J J^T + \lambda^2 I)^{-1} \Delta x`: ``J`` ``(m, n)``, ``dx`` ``(m,)`` or
+    ``(m, k)`` (``k`` motions as columns) -> ``(n,)`` or ``(n, k)``."""
+    return J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(J.shape[0]), dx)

@@ -54,7 +54,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from cadp_gym.robot.kinematics import tcp_jacobian
+from cadp_gym.robot.kinematics import damped_least_squares, tcp_jacobian
 from cadp_gym.safety.model import RobotModel
 
 if TYPE_CHECKING:
@@ -206,8 +206,7 @@ class DetourPlanner:
         if self.config.sidestep <= 0 or not np.all(np.isfinite(target)):
             return []
         g = shield.barriers.collision_gradient(q0[None], shield.verifier.t0)[1][0]
-        J = tcp_jacobian(q0)
-        null = g - J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(3), J @ g)
+        null = _null_space_part(tcp_jacobian(q0), g)
         n = float(np.linalg.norm(null))
         if n < 1e-9:
             return []
@@ -232,11 +231,11 @@ class DetourPlanner:
         side = np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b  # (8, 3)
         tool = np.concatenate([side, side + f, side - 0.5 * f, -f[None]], axis=0)
         J = tcp_jacobian(q0)
-        dq = (J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(3), tool.T)).T
+        dq = damped_least_squares(J, tool.T, _DAMPING).T
         dq /= np.maximum(np.linalg.norm(dq, axis=1, keepdims=True), 1e-12)
         parts = [dq]
         if gradient is not None and np.linalg.norm(gradient) > 1e-9:
-            null = gradient - J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(3), J @ gradient)
+            null = _null_space_part(J, gradient)
             if np.linalg.norm(null) > 1e-9:
                 null /= np.linalg.norm(null)
                 parts += [null[None], dq + null[None]]
@@ -253,8 +252,7 @@ class DetourPlanner:
         gap = p_intent[None] - p  # (N, 3)
         steps = np.empty_like(q)
         for i in range(len(q)):
-            J = tcp_jacobian(q[i])
-            steps[i] = J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(3), gap[i])
+            steps[i] = damped_least_squares(tcp_jacobian(q[i]), gap[i], _DAMPING)
         big = np.max(np.abs(steps), axis=1, keepdims=True)
         steps *= np.minimum(1.0, c.continuation / np.maximum(big, 1e-12))
         s = np.arange(1, _SAMPLES + 1) / _SAMPLES
@@ -334,6 +332,12 @@ class DetourPlanner:
                     break
         tail = shield.stop(q, v) if np.any(v) else np.stack([q, np.zeros(7)])[None]
         return np.concatenate([np.stack(out), tail], axis=0), len(out)
+
+
+def _null_space_part(J: FloatArray, g: FloatArray) -> FloatArray:
+    r"""The part of the joint vector ``g`` ``(7,)`` that leaves the TCP where it is (to the damping),
+    :math:`(I - J^+ J)\,g` with the damped pseudo-inverse of ``J`` ``(3, 7)``."""
+    return g - damped_least_squares(J, J @ g, _DAMPING)
 
 
 def _tcp(q: FloatArray) -> FloatArray:

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from cadp_gym.robot.kinematics import tcp_jacobian
+from cadp_gym.robot.kinematics import damped_least_squares, tcp_jacobian
 from cadp_gym.safety import segments
 from cadp_gym.safety.timing import hermite_path
 
@@ -63,7 +63,7 @@ def dodge_directions(q0: FloatArray, gradient: FloatArray | None) -> FloatArray:
     norm = float(np.linalg.norm(gradient)) if gradient is not None else 0.0
     dirs = [gradient / norm] if gradient is not None and norm > 1e-9 else []
     J = tcp_jacobian(q0)  # (3, 7)
-    tool = (J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(3), TOOL_DIRECTIONS.T)).T  # (14, 7)
+    tool = damped_least_squares(J, TOOL_DIRECTIONS.T, _DAMPING).T  # (14, 7)
     tool /= np.maximum(np.linalg.norm(tool, axis=1, keepdims=True), 1e-12)
     for r in (*JOINT_DIRECTIONS, *tool):
         dirs.append(r)

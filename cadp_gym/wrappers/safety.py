@@ -143,7 +143,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         model = RobotModel.fr3(sphere_eps=float(port.config.sphere_eps))
         verifier = make(scene, limits, model=model, t0=0.0, projection=PROJECTION)
         self._shield = shield = Shield(verifier, limits, self._shield_config, t=port.time)
-        self._check_start(shield, np.asarray(obs["qpos"], dtype=np.float64), limits.delta_safe)
+        self._check_start(shield, np.asarray(obs["qpos"], dtype=np.float64))
         shield.set_key_configurations(self._keys, self._n_critical)
         self.controller.reset()
         if isinstance(self.controller, SlidingModeController):
@@ -157,12 +157,11 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         return obs, info
 
     @staticmethod
-    def _check_start(shield: Shield, q: FloatArray, delta_safe: float) -> None:
+    def _check_start(shield: Shield, q: FloatArray) -> None:
         """A start the wrapper could never leave is refused: its sphere cover touching an obstacle
         (the env accepts it when the true geometry does not touch). A start inside the margins but
         clear of that is left by any motion that goes no deeper (the barrier floors)."""
-        hc, _ = shield.configuration_barriers(q[None])
-        sdf = float(hc[0]) + delta_safe
+        sdf = float(shield.barriers.sdf(q[None], shield.verifier.t0)[0][0])
         if sdf <= 0.0:
             raise StartInCollisionError(
                 f"start configuration {q.tolist()} puts the safety layer's collision cover {-sdf:.4f} m into "
