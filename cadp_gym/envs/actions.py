@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from cadp_gym.robot import fr3
 
-__all__ = ["JointTarget", "decode_action", "encode_chunk", "encode_joint_delta"]
+__all__ = ["JointTarget", "chunk_waypoints", "decode_action", "encode_chunk", "encode_joint_delta"]
 
 FloatArray = NDArray[np.float64]
 
@@ -51,9 +51,17 @@ def decode_action(action: FloatArray, q0: FloatArray, config: Any) -> JointTarge
     if config.action_mode == "joint_delta":
         q1 = q0 + action * (config.max_joint_speed * dt)
         return JointTarget(q1, (q1 - q0) / dt)
-    wp = fr3.Q_MIN + (action + 1.0) * 0.5 * (fr3.Q_MAX - fr3.Q_MIN)  # (H, 7)
+    wp = chunk_waypoints(action)  # (H, 7)
     v1 = (wp[1] - q0) / (2 * dt) if len(wp) > 1 else np.zeros(7)
     return JointTarget(wp[0], v1)
+
+
+def chunk_waypoints(action: FloatArray) -> FloatArray:
+    """The joint waypoints ``(H, 7)`` of a ``"chunk"`` action ``(H, 7)`` (already within
+    ``[-1, 1]``), :math:`q = q_{min} + (a + 1)(q_{max} - q_{min}) / 2`, one decision period apart
+    after the reference state: the plan the agent hands over, of which the env executes the first
+    segment (:func:`decode_action`)."""
+    return fr3.Q_MIN + (np.asarray(action) + 1.0) * 0.5 * (fr3.Q_MAX - fr3.Q_MIN)
 
 
 def encode_chunk(q: FloatArray) -> NDArray[np.float32]:

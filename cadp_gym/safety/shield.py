@@ -159,6 +159,7 @@ class Shield:
     """
 
     SLOWER: ClassVar[tuple[float, ...]] = (0.5, 0.25)  # the slower candidates: fractions of the shaped step
+    FOLLOW: ClassVar[tuple[int, ...]] = (10, 3)  # an agent's plan followed for this many waypoints, then stopped
 
     def __init__(self, verifier: Verifier, limits: SafetyLimits, config: ShieldConfig, t: float = 0.0) -> None:
         if not isinstance(verifier, Verifier):
@@ -275,9 +276,11 @@ class Shield:
         keys.encode(None if keys.keys is None else self.barriers, self.verifier.t0)
 
     # ------------------------------------------------------------------ one decision
-    def decide(self, q: FloatArray, qd: FloatArray, target: FloatArray) -> Decision:
+    def decide(self, q: FloatArray, qd: FloatArray, target: FloatArray, ahead: ArrayLike | None = None) -> Decision:
         """The plan to execute from the reference state ``(q, qd)`` towards the joint target
-        ``target`` (all ``(7,)``); it becomes the committed plan (module docstring).
+        ``target`` (all ``(7,)``); it becomes the committed plan (module docstring). An agent that
+        hands a whole plan (the ``chunk`` action mode) passes the waypoints after ``target`` as
+        ``ahead`` ``(H - 1, 7)``: its own plan is then the first candidate (:meth:`agent_plan`).
 
         A non-finite target, or a verification that fails with an exception, continues the
         committed plan, re-verified (a ``RuntimeWarning``; the reason in ``Decision.fallback``);
@@ -306,7 +309,7 @@ class Shield:
             fallback = "non-finite target"
         else:
             try:
-                chosen, intervened, status, fallback, min_b = self._plan_for(q0, v0, target)
+                chosen, intervened, status, fallback, min_b = self._plan_for(q0, v0, target, ahead)
             except Exception as e:  # a verification or solver failure must not reach the robot
                 chosen, intervened, fallback = None, True, f"verification error: {type(e).__name__}: {e}"
                 warnings.warn(f"Shield: {fallback}", RuntimeWarning, stacklevel=2)
@@ -407,13 +410,62 @@ class Shield:
             ]
         v.floors = (min(floors[0], 0.0), min(floors[1], 0.0))
 
-    def candidates(self, q: FloatArray, qd: FloatArray, target: FloatArray) -> list[FloatArray]:
-        """The plans ``(K_i, 2, 7)`` for ``target`` in order of preference: the segment shaped
-        towards it (:func:`~cadp_gym.safety.segments.shape`), then the same direction at
-        half and a quarter of that step, each followed by its stop."""
+    def candidates(
+        self, q: FloatArray, qd: FloatArray, target: FloatArray, ahead: ArrayLike | None = None
+    ) -> list[FloatArray]:
+        """The plans ``(K_i, 2, 7)`` for ``target`` in order of preference: with ``ahead``, the
+        agent's own plan (:meth:`agent_plan`); the segment shaped towards ``target``
+        (:func:`~cadp_gym.safety.segments.shape`), then the same direction at half and a quarter
+        of that step, each followed by its stop."""
         q1, v1 = self.shape_segment(q, qd, target)
         asked = self.candidate(q1, v1)
-        return [asked, *(self.candidate(*self.shape_segment(q, qd, q + s * (q1 - q))) for s in self.SLOWER)]
+        own = [] if ahead is None else self.agent_plans(q, target, ahead)
+        return [*own, asked, *(self.candidate(*self.shape_segment(q, qd, q + s * (q1 - q))) for s in self.SLOWER)]
+
+    def agent_plans(self, q: FloatArray, target: FloatArray, ahead: ArrayLike) -> list[FloatArray]:
+        """The candidates from an agent's own plan, in order of preference: the whole plan, then
+        its first :attr:`FOLLOW` waypoints each followed by a stop along the plan's tangent there
+        (the arm stays on the agent's path while a later part of it does not verify)."""
+        whole = self.agent_plan(q, target, ahead)
+        moving = int(np.sum(np.any(whole[:, 1] != 0.0, axis=1)))
+        return [whole, *(self.agent_plan(q, target, ahead, keep=m) for m in self.FOLLOW if m < moving)]
+
+    def agent_plan(self, q: FloatArray, target: FloatArray, ahead: ArrayLike, keep: int | None = None) -> FloatArray:
+        r"""An agent's own plan as waypoints ``(K, 2, 7)`` from the reference position ``q``:
+        ``target`` then the ``ahead`` waypoints ``(H - 1, 7)``, a period apart, with the velocities
+        the env gives a chunk, central differences :math:`\dot q_k = (q_{k+1} - q_{k-1}) / 2 dt`
+        (:math:`q_{-1} = q`); the plan ends at rest where its last two waypoints coincide (a plan
+        padded with its goal) and is otherwise stopped at ``a_max`` from the backward difference
+        there. Trailing repeats of the rest waypoint are dropped (:meth:`held` holds the rest).
+        ``keep``: only the first ``keep`` waypoints (the plan's velocities there), then the stop.
+
+        Verified as any candidate, it lets a planner's curved path be executed as planned: the
+        shaped step's stop brakes along the segment's tangent, which near an obstacle the path
+        bends around is often unsafe where the plan itself is not.
+
+        Raises:
+            ValueError: ``ahead`` not finite ``(H - 1, 7)``.
+        """
+        a = np.asarray(ahead, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != 7 or not np.all(np.isfinite(a)):
+            raise ValueError(f"ahead must be finite waypoints (H - 1, 7), got shape {a.shape}")
+        wp = np.concatenate([np.asarray(target, dtype=np.float64)[None], a])  # (H, 7)
+        still = np.max(np.abs(np.diff(wp, axis=0)), axis=1) < 1e-9 if len(wp) > 1 else np.zeros(0, bool)
+        n = len(wp)
+        while n > 1 and still[n - 2]:
+            n -= 1  # wp[n - 1] equals wp[n - 2]: the repeats after the first one go
+        at_rest = n < len(wp)
+        wp = wp[: n + 1] if at_rest else wp  # the first repeat stays: the velocity there is 0
+        prev = np.concatenate([np.asarray(q, dtype=np.float64)[None], wp[:-1]])
+        v = np.empty_like(wp)
+        v[:-1] = (wp[1:] - prev[:-1]) / (2 * self._dt)
+        v[-1] = 0.0 if at_rest else (wp[-1] - wp[-2] if len(wp) > 1 else wp[-1] - q) / self._dt
+        plan = np.stack([wp, v], axis=1)
+        if keep is not None and 1 <= keep < len(plan):
+            plan, at_rest = plan[:keep], not np.any(plan[keep - 1, 1])
+        if at_rest:
+            return plan
+        return np.concatenate([plan, self.stop(plan[-1, 0], plan[-1, 1])], axis=0)
 
     @staticmethod
     def choose(report: VerificationReport) -> int | None:
@@ -422,24 +474,28 @@ class Shield:
         return int(safe[0]) if safe.size else None
 
     def _plan_for(
-        self, q0: FloatArray, v0: FloatArray, target: FloatArray
+        self, q0: FloatArray, v0: FloatArray, target: FloatArray, ahead: ArrayLike | None = None
     ) -> tuple[FloatArray | None, bool, str, str | None, float]:
-        """The plan for ``target``: verified as asked, slower, or projected; or None with the
-        reason. Returns ``(plan, intervened, solver status, fallback reason, min barrier)``."""
+        """The plan for ``target`` (and the agent's own plan, with ``ahead``): verified as asked,
+        slower, or projected; or None with the reason. Returns ``(plan, intervened, solver
+        status, fallback reason, min barrier)``."""
         intervened, status, fallback = False, "not needed", None
         chosen: FloatArray | None = None
-        cands = self.candidates(q0, v0, target)
-        q1, v1 = cands[0][0]
-        first = self.verify_plans(q0, v0, cands[:1])
-        min_b = float(first.min_barrier[0].min())
-        if self.choose(first) is not None:
-            chosen = cands[0]
+        cands = self.candidates(q0, v0, target, ahead)
+        k = len(cands) - 1 - len(self.SLOWER)  # the shaped step's index; before it the agent's own plans
+        q1, v1 = cands[k][0]
+        first = self.verify_plans(q0, v0, cands[: k + 1])
+        min_b = float(first.min_barrier[k].min())
+        i0 = self.choose(first)
+        if i0 is not None:
+            chosen = cands[i0]
+            min_b = float(first.min_barrier[i0].min())
         else:  # the same direction, slower: cheap, and often enough next to an obstacle
             intervened = True
             det = self._detour  # with it, the sidesteps first: the tool keeps its pace
             steps = det.sidesteps(self, q0, target) if det is not None else []
             side = [self.candidate(*self.shape_segment(q0, v0, t)) for t in steps]
-            alts = side + cands[1:]
+            alts = side + cands[k + 1 :]
             slow = self.verify_plans(q0, v0, alts)
             i = self.choose(slow)
             min_b = float(slow.min_barrier.min(axis=1)[-1 if i is None else i])
@@ -451,8 +507,10 @@ class Shield:
                 # the candidate's waypoints are every n-th of its dense samples: their configuration
                 # barriers are known, and the projection need not verify them again
                 fc, fj = self.verifier.floors
-                at_waypoints = first.barriers["collision"][0, :: self._n] < fc
-                at_waypoints |= first.barriers["joint"][0, :: self._n] < fj
+                hc, hj = first.barriers["collision"][k], first.barriers["joint"][k]
+                m = 1 + self.held_length(len(cands[k]))  # q0 and its held waypoints (a longer own
+                at_waypoints = hc[:: self._n][:m] < fc  # plan in the batch pads the report's rows)
+                at_waypoints |= hj[:: self._n][:m] < fj
                 proj, status = project_target(self, q0, v0, q1, v1, at_waypoints)
             except Exception as e:  # a solver failure must not reach the robot
                 proj, status = None, f"projection error: {type(e).__name__}: {e}"

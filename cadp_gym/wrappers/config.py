@@ -86,6 +86,10 @@ class WrapperConfig:
     # when an agent keeps pushing and the arm makes no progress: "detour" (a verified way around,
     # cadp_gym.safety.detour) or "hold" (stay where the barriers stop it); see the class docstring
     deadlock: DeadlockMode | Literal["auto"] = "auto"
+    # an agent that hands whole plans (the "chunk" action mode): its own plan, ending at rest, is
+    # verified before the shaped step and executed as planned where it is safe (False: the first
+    # waypoint only, shaped and stopped along its tangent)
+    agent_plans: bool = True
     detour: DetourConfig = field(default_factory=DetourConfig)
 
     def __post_init__(self) -> None:

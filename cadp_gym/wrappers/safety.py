@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cadp_gym.envs.actions import decode_action
+from cadp_gym.envs.actions import chunk_waypoints, decode_action
 from cadp_gym.exceptions import InvalidActionError, StartInCollisionError
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import Controller
@@ -198,7 +198,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         q0, v0 = port.reference_state
         finite = bool(np.all(np.isfinite(a)))
         target = decode_action(np.clip(a, -1.0, 1.0), q0, port.config).q if finite else np.full(7, np.nan)
-        decision = shield.decide(q0, v0, target)
+        ahead = None  # a chunk's waypoints after the target: the agent's own plan is a candidate
+        if finite and a.ndim == 2 and len(a) > 1 and self.config.agent_plans:
+            ahead = chunk_waypoints(np.clip(a[1:], -1.0, 1.0))
+        decision = shield.decide(q0, v0, target, ahead)
         if isinstance(self.controller, CLFCBFQP):
             self.controller.set_scene(shield.barriers, shield.scene_time)
         elif isinstance(self.controller, UnifiedSlidingMode):

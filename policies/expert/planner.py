@@ -92,7 +92,7 @@ from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.robot import fr3
 from cadp_gym.robot.ik import solve_ik
 from cadp_gym.robot.kinematics import tcp_position
-from cadp_gym.safety.barriers import Barriers
+from cadp_gym.safety.barriers import Barriers, finite_differences
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
@@ -114,6 +114,7 @@ __all__ = [
     "failure_kind",
     "goal_configuration",
     "plan_problem",
+    "executed_speed_ratio",
     "retime_path",
 ]
 
@@ -591,20 +592,30 @@ def _densify(path: FloatArray, step: float) -> FloatArray:
     return np.concatenate(out)
 
 
+def _arc(path: FloatArray, step: float) -> tuple[FloatArray, FloatArray]:
+    """The densified path TOPP-RA times, ``(M, 7)`` without repeated points, and its arc length
+    (rad) at each point ``(M,)``."""
+    pts = _densify(path, step)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    pts = pts[np.concatenate([[True], seg > 1e-9])]
+    return pts, np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+
+
 def _retime(
-    path: FloatArray, limits: SafetyLimits, cfg: PlannerConfig, qd0: FloatArray | None = None
+    path: FloatArray,
+    limits: SafetyLimits,
+    cfg: PlannerConfig,
+    qd0: FloatArray | None = None,
+    slow: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[Any, float, str]:
     """TOPP-RA, rest to rest: a trajectory ``traj(t, order)`` and its duration, or ``None``.
     ``qd0`` (rad/s): start with the path speed of its component along the path's initial tangent
-    (rest if that is not reachable), to the goal at rest."""
+    (rest if that is not reachable), to the goal at rest. ``slow``: arc lengths ``(P,)`` and
+    factors ``(P,)`` in ``(0, 1]`` that scale the velocity bounds there (interpolated)."""
     ta, algo, constraint = _toppra()
-    pts = _densify(path, cfg.path_step)
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    pts = pts[keep]
+    pts, s = _arc(path, cfg.path_step)
     if len(pts) < 2:
         return None, 0.0, "degenerate path"
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
     spline = ta.SplineInterpolator(s, pts)
     n_grid = int(np.clip(math.ceil(s[-1] / 0.01), 100, 2000))
     grid = np.linspace(0.0, s[-1], n_grid + 1)
@@ -630,8 +641,12 @@ def _retime(
         j = np.clip(np.searchsorted(zone_s, grid), 0, len(zone_s) - 1)
         lo, hi = np.maximum(0, j - 1), np.minimum(len(zone_s) - 1, j + 1)
         v = np.minimum(np.minimum(zone_v[lo], zone_v[j]), zone_v[hi])
+    qd_grid = np.broadcast_to(qd_max, (len(grid), 7))
+    if slow is not None:
+        f = np.interp(grid, slow[0], slow[1])
+        v, qd_grid = v * f, qd_grid * f[:, None]
     n = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
-    lim_grid = np.maximum(np.minimum(qd_max, v[:, None] * np.abs(d) / n[:, None]), 1e-9)  # (n_grid + 1, 7)
+    lim_grid = np.maximum(np.minimum(qd_grid, v[:, None] * np.abs(d) / n[:, None]), 1e-9)  # (n_grid + 1, 7)
     bounds = np.stack([-lim_grid, lim_grid], axis=2)  # (n_grid + 1, 7, 2)
     at = {float(g): i for i, g in enumerate(grid)}  # TOPP-RA asks at exactly the grid points
 
@@ -686,13 +701,17 @@ class _Timed:
 
 
 def _time_segments(
-    paths: list[FloatArray], limits: SafetyLimits, cfg: PlannerConfig, qd0: FloatArray | None = None
+    paths: list[FloatArray],
+    limits: SafetyLimits,
+    cfg: PlannerConfig,
+    qd0: FloatArray | None = None,
+    slow: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[_Timed | None, str]:
     """Retime every path rest to rest (TOPP-RA, then the dense norm check and uniform slow-down);
-    the first one from ``qd0`` if given (see :func:`_retime`)."""
+    the first one from ``qd0`` and with ``slow`` if given (see :func:`_retime`)."""
     segments = []
     for i, path in enumerate(paths):
-        traj, duration, why = _retime(path, limits, cfg, qd0 if i == 0 else None)
+        traj, duration, why = _retime(path, limits, cfg, qd0 if i == 0 else None, slow if i == 0 else None)
         if traj is None:
             return None, why
         # The norm bound holds at TOPP-RA's grid points; check it densely and slow down if needed.
@@ -1048,7 +1067,14 @@ def retime_path(
     ``D`` (s); ``(None, nan)`` where TOPP-RA finds no parameterisation. ``n`` is not capped.
     ``qd0`` ``(7,)``: the current joint velocity; the timing then starts at the path speed of its
     component along the path's initial tangent (a re-plan of a moving arm), at rest where that
-    is not reachable within the limits."""
+    is not reachable within the limits.
+
+    The waypoints are checked as the env executes them (cubic segments through central-difference
+    velocities, :func:`executed_speed_ratio`), which overshoot the timed speed by up to ~8 % where
+    the trajectory accelerates or turns (most inside a speed zone); where they do, the velocity
+    bounds are lowered around those samples by the excess and the path is timed once more, and a
+    remaining excess is removed by a uniform slow-down (:math:`t \mapsto t / k`). A plan timed
+    at the wrapper's limits then passes its dense check."""
     cfg = PlannerConfig() if config is None else config
     p = np.asarray(path, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 7 or len(p) < 1 or not np.all(np.isfinite(p)):
@@ -1056,13 +1082,87 @@ def retime_path(
     if len(p) == 1 or float(np.abs(p - p[0]).max()) < 1e-9:
         return p[:1].copy(), 0.0
     v0 = None if qd0 is None else np.asarray(qd0, dtype=np.float64).reshape(7)
-    timed, _ = _time_segments([p], limits, cfg, v0)
-    if timed is None:
-        return None, math.nan
-    n_wp = math.ceil(timed.duration / cfg.dt - 1e-9) + 1
-    plan = timed(np.arange(n_wp) * cfg.dt)
-    plan[0], plan[-1] = p[0], p[-1]
-    return plan, timed.duration
+    pts, arc = _arc(p, cfg.path_step)
+    factors = np.ones(len(arc))  # the velocity bounds' local scale along the path (see below)
+    for rnd in range(_SLOW_ROUNDS):
+        timed, _ = _time_segments([p], limits, cfg, v0, slow=(arc, factors) if rnd else None)
+        if timed is None:
+            return None, math.nan
+        plan = _sample(timed, p, cfg.dt)
+        dense, ratio, speed = _executed_speeds(plan, limits, cfg, v0)
+        if ratio.max() <= 1.0:
+            return plan, timed.duration
+        if rnd == _SLOW_ROUNDS - 1:
+            break
+        # slow the path down where the executed reference is too fast, 1.5 periods around each
+        # such sample (the neighbouring waypoints' velocities shape its cubic)
+        over = np.flatnonzero(ratio > 1.0)
+        near = np.argmin(((dense[over, None, :] - pts[None, :, :]) ** 2).sum(axis=-1), axis=1)
+        for i, j in zip(over, near, strict=True):
+            w = 1.5 * cfg.dt * max(float(speed[i]), 1e-3)
+            sel = np.abs(arc - arc[j]) <= w
+            factors[sel] = np.minimum(factors[sel], factors[sel] / (ratio[i] * (1.0 + _SLOW_MARGIN)))
+    # still over after the local rounds: the last timing slowed down uniformly (resampled only)
+    assert timed is not None
+    k = 1.0
+    for _ in range(3):
+        k *= float(ratio.max()) * (1.0 + 1e-3)
+        plan = _sample(timed, p, cfg.dt, k)
+        ratio = _executed_speeds(plan, limits, cfg, v0)[1]
+        if ratio.max() <= 1.0:
+            break
+    return plan, k * timed.duration
+
+
+_SLOW_ROUNDS = 2  # TOPP-RA's timing, then one with the bounds lowered where the executed reference broke them
+_SLOW_MARGIN = 5e-3  # each lowering takes this much more than the excess it removes (fewer rounds)
+
+
+def _sample(timed: _Timed, path: FloatArray, dt: float, k: float = 1.0) -> FloatArray:
+    """Waypoints ``(n, 7)`` of ``timed`` slowed by ``k`` every ``dt``, from ``path[0]`` to ``path[-1]``."""
+    n_wp = math.ceil(k * timed.duration / dt - 1e-9) + 1
+    plan = timed(np.minimum(np.arange(n_wp) * dt / k, timed.duration))
+    plan[0], plan[-1] = path[0], path[-1]
+    return plan
+
+
+def executed_speed_ratio(
+    plan: FloatArray, limits: SafetyLimits, config: PlannerConfig, qd0: FloatArray | None = None, substeps: int = 5
+) -> float:
+    r"""How far the reference an FR3 env executes through the waypoints ``plan`` ``(n, 7)``
+    (``config.dt`` apart, from velocity ``qd0`` (rest if None) to rest) exceeds the speeds the
+    plan was timed for: the largest of :math:`\lVert \dot q \rVert / (\alpha_v v_{max}(tcp))` and
+    :math:`|\dot q_j| / (\alpha_v \dot q^{max}_j)` over ``substeps`` samples a period (the
+    verifier's finite differences), :math:`\alpha_v` = ``velocity_scale``.
+
+    The env's cubic segments through central-difference velocities overshoot the timed
+    trajectory's speed by a few per cent where it accelerates: a plan timed at the wrapper's
+    limits then fails the wrapper's dense check. A ratio above 1 is the slow-down that removes it
+    (to first order)."""
+    q = np.asarray(plan, dtype=np.float64)
+    if len(q) < 2:
+        return 0.0
+    return float(_executed_speeds(q, limits, config, qd0, substeps)[1].max())
+
+
+def _executed_speeds(
+    q: FloatArray, limits: SafetyLimits, config: PlannerConfig, qd0: FloatArray | None = None, substeps: int = 5
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The dense executed reference ``(N, 7)`` of :func:`executed_speed_ratio`, its ratio at each
+    sample ``(N,)`` and its speed there (norm, rad/s) ``(N,)``."""
+    dt = config.dt
+    v = np.zeros_like(q)
+    v[1:-1] = (q[2:] - q[:-2]) / (2 * dt)
+    if qd0 is not None:
+        v[0] = qd0
+    dense = hermite_path(q, v, dt, substeps)
+    qd, _ = finite_differences(dense[None], dt / substeps, None if qd0 is None else np.asarray(qd0)[None])
+    qd = qd[0]
+    v_lim = limits.speed_limit(tcp_position(dense)) if limits.speed_zones else limits.v_max
+    a = config.velocity_scale
+    speed = np.linalg.norm(qd, axis=1)
+    joint = np.max(np.abs(qd) / (a * limits.qd_max), axis=1)
+    return dense, np.maximum(speed / (a * np.asarray(v_lim)), joint), speed
 
 
 class ExpertPlanner:

@@ -224,6 +224,30 @@ def test_retimed_plans_respect_the_limits_and_end_at_rest(demos) -> None:  # typ
         retime_path(np.full((3, 7), np.nan), lim)
 
 
+@pytest.mark.parametrize("zone", [False, True])
+def test_retimed_plans_are_within_their_speeds_as_the_env_executes_them(demos, zone: bool) -> None:  # type: ignore[no-untyped-def]
+    """TOPP-RA's trajectory sampled every period breaks its own speed bound by a few per cent in
+    the env's cubic segments (central-difference velocities); the retimed plan does not, and
+    costs little time for it (with a slow zone around the middle of the path as well)."""
+    from cadp_gym.robot.kinematics import tcp_position
+    from cadp_gym.safety.limits import SpeedLimitZone
+    from policies.expert import planner
+
+    d = demos[2]
+    path = resample_path(np.concatenate([d.plan, d.goal_q[None]]), 50)
+    zones = (SpeedLimitZone(tuple(tcp_position(path[25])), (0.08, 0.08, 0.08), 0.3),) if zone else ()
+    lim, cfg = SafetyLimits(speed_zones=zones), PlannerConfig()
+    raw, _ = planner._time_segments([path], lim, cfg)
+    assert raw is not None
+    before = planner.executed_speed_ratio(planner._sample(raw, path, cfg.dt), lim, cfg)
+    plan, duration = retime_path(path, lim, cfg)
+    assert plan is not None
+    assert before > 1.0  # what the check is for
+    assert planner.executed_speed_ratio(plan, lim, cfg) <= 1.0
+    assert len(plan) <= 1.05 * (raw.duration / cfg.dt + 1) + 1 and duration <= 1.05 * raw.duration
+    np.testing.assert_array_equal(plan[-1], d.goal_q)
+
+
 def test_densify_bounds_the_step() -> None:
     p = np.stack([straight_line(np.zeros(7), np.full(7, 0.3), 5)] * 2)
     dense = densify_paths(p, 0.05)

@@ -86,3 +86,30 @@ def test_a_start_inside_the_collision_margin_moves_away_from_the_obstacle() -> N
         assert info["cadp"]["fallback"] is None and info["cost"] == 0.0
     assert info["min_distance"] > d0 + 0.01
     env.close()
+
+
+@pytest.mark.parametrize("agent_plans", [True, False])
+def test_a_chunk_agents_plan_is_executed_as_planned_where_it_verifies(agent_plans: bool) -> None:
+    """A planner's chunk (a short joint-space move, padded with its end) through the wrapper: with
+    ``agent_plans`` the segment is the plan's own (its first waypoint, the env's central-difference
+    velocity), else the shaped step towards that waypoint (reached from rest at ``a_max``)."""
+    from cadp_gym.envs.actions import chunk_waypoints, encode_chunk
+
+    env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0", action_mode="chunk"), WrapperConfig(agent_plans=agent_plans))
+    obs, _ = env.reset(seed=0)
+    q0 = obs["qpos"].astype(np.float64)
+    H = env.action_space.shape[0]
+    s = np.minimum(np.arange(1, H + 1) / 10, 1.0)
+    wp = q0 + ((1 - np.cos(np.pi * s)) / 2)[:, None] * np.array([0.1, 0, 0, 0, 0, 0, 0])  # 10 moving, then rest
+    action = encode_chunk(wp)
+    asked = chunk_waypoints(action.astype(np.float64))
+    _, _, _, _, info = env.step(action)
+    q1, v1 = env.unwrapped.reference_state  # type: ignore[attr-defined]
+    assert not info["cadp"]["intervened"] and info["cost"] == 0.0
+    if agent_plans:
+        np.testing.assert_allclose(q1, asked[0], atol=1e-12)
+        np.testing.assert_allclose(v1, (asked[1] - q0) / (2 * 0.1), atol=1e-9)
+        assert len(env.shield.committed) == 10  # type: ignore[union-attr]  # the plan's rest, to its end
+    else:
+        assert not np.allclose(v1, (asked[1] - q0) / (2 * 0.1), atol=1e-6)
+    env.close()
