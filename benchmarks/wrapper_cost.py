@@ -1,12 +1,14 @@
-"""The wrapper's cost per decision with each deadlock mode, measured in one run.
+"""The wrapper's cost per decision with each of two settings, measured in one run.
 
 ``python -m benchmarks.wrapper_cost --episodes 20`` runs the greedy agent through
 ``CADPSafetyWrapper`` in the four scenarios, each seed once with ``deadlock="hold"`` and once with
-``"detour"`` in turn (so that both modes share the machine's load alike), and reports the
+``"detour"`` in turn (so that both settings share the machine's load alike), and reports the
 verification time per decision (``CADPSafetyWrapper.last_timings["verification_ms"]``: from the
 action's arrival to the plan handed to the env, the detour search included) as median, 99th
-percentile and maximum, per scenario and mode, and the ratio of the medians. Wall-clock time on a
-shared machine: compare the two modes of one run only.
+percentile and maximum, per scenario and setting, and the ratio of the medians. ``--agent cadp``
+runs the kept CADP path policy (``chunk`` mode) instead, with ``WrapperConfig.agent_plans`` off
+(``first waypoint``) and on (``agent plans``: its whole plan verified first). Wall-clock time on
+a shared machine: compare the two settings of one run only.
 """
 
 from __future__ import annotations
@@ -32,26 +34,47 @@ from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
 __all__ = ["measure", "main"]
 
-MODES = ("hold", "detour")
+# per agent: its two settings (the baseline first) and the wrapper's configuration for each
+SETTINGS: dict[str, dict[str, WrapperConfig]] = {
+    "greedy": {"hold": WrapperConfig(deadlock="hold"), "detour": WrapperConfig(deadlock="detour")},
+    "cadp": {"first waypoint": WrapperConfig(agent_plans=False), "agent plans": WrapperConfig(agent_plans=True)},
+}
+MODES = tuple(SETTINGS["greedy"])  # the greedy agent's, the default
 
 
-def measure(env_ids: Sequence[str], seeds: Sequence[int], progress: bool = True) -> dict[str, dict[str, Any]]:
-    """Per scenario and mode: the decisions' verification times (ms), summarised."""
-    from policies.agents import GreedyAgent
+def _make_agent(name: str, env: gym.Env[Any, Any]) -> Any:
+    if name == "greedy":
+        from policies.agents import GreedyAgent
 
+        return GreedyAgent()
+    from policies.path_diffusion.agent import PathDiffusionAgent
+    from policies.path_diffusion.pretrained import load_policy
+
+    return PathDiffusionAgent(load_policy("cadp"), env)
+
+
+def measure(
+    env_ids: Sequence[str], seeds: Sequence[int], progress: bool = True, agent: str = "greedy"
+) -> dict[str, dict[str, Any]]:
+    """Per scenario and setting of ``agent`` (:data:`SETTINGS`): the decisions' verification
+    times (ms), summarised."""
+    modes = SETTINGS[agent]
+    kw = {"action_mode": "chunk"} if agent == "cadp" else {}
     out: dict[str, dict[str, Any]] = {}
-    bar = tqdm(total=len(env_ids) * len(seeds) * len(MODES), desc="wrapper cost", unit="ep", disable=not progress)
+    bar = tqdm(total=len(env_ids) * len(seeds) * len(modes), desc="wrapper cost", unit="ep", disable=not progress)
     for env_id in env_ids:
-        envs = {m: CADPSafetyWrapper(gym.make(env_id), WrapperConfig(deadlock=m)) for m in MODES}  # type: ignore[arg-type]
-        times: dict[str, list[float]] = {m: [] for m in MODES}
+        envs = {m: CADPSafetyWrapper(gym.make(env_id, **kw), c) for m, c in modes.items()}
+        agents = {m: _make_agent(agent, e) for m, e in envs.items()}
+        times: dict[str, list[float]] = {m: [] for m in modes}
         for seed in seeds:
-            for m in MODES:
-                env, agent = envs[m], GreedyAgent()
-                obs, _ = env.reset(seed=seed)
+            for m in modes:
+                env, agent_m = envs[m], agents[m]
+                obs, info = env.reset(seed=seed)
+                agent_m.reset(obs, info)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", RuntimeWarning)
                     while True:
-                        obs, _, term, trunc, _ = env.step(agent.act(obs))
+                        obs, _, term, trunc, _ = env.step(agent_m.act(obs))
                         times[m].append(env.last_timings["verification_ms"])
                         if term or trunc:
                             break
@@ -65,21 +88,22 @@ def measure(env_ids: Sequence[str], seeds: Sequence[int], progress: bool = True)
             }
             for m, t in times.items()
         }
-        out[env_id]["median_ratio"] = out[env_id]["detour"]["median_ms"] / out[env_id]["hold"]["median_ms"]
+        base, new = modes
+        out[env_id]["median_ratio"] = out[env_id][new]["median_ms"] / out[env_id][base]["median_ms"]
         for env in envs.values():
             env.close()
     bar.close()
     return out
 
 
-def render(res: dict[str, dict[str, Any]]) -> str:
+def render(res: dict[str, dict[str, Any]], agent: str = "greedy") -> str:
+    a, b = SETTINGS[agent]
     lines = [
-        "| env | hold: median / p99 / max ms | detour: median / p99 / max ms | decisions (hold, detour) "
-        "| median ratio |",
+        f"| env | {a}: median / p99 / max ms | {b}: median / p99 / max ms | decisions ({a}, {b}) | median ratio |",
         "|---|---|---|---|---|",
     ]
     for env_id, r in res.items():
-        h, d = r["hold"], r["detour"]
+        h, d = r[a], r[b]
         lines.append(
             f"| {env_id} | {h['median_ms']:.2f} / {h['p99_ms']:.1f} / {h['max_ms']:.1f} | "
             f"{d['median_ms']:.2f} / {d['p99_ms']:.1f} / {d['max_ms']:.1f} | {h['decisions']}, {d['decisions']} | "
@@ -97,11 +121,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--env", nargs="*", default=list(ENV_IDS), choices=ENV_IDS)
     parser.add_argument("--episodes", type=int, default=20, help="seeds per scenario (each run in both modes)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--agent", choices=tuple(SETTINGS), default="greedy", help="whose decisions, which settings")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--out", type=Path, help="directory for results.json and results.md")
     args = parser.parse_args(argv)
-    res = measure(args.env, range(args.seed, args.seed + args.episodes), progress=not args.no_progress)
-    md = render(res)
+    res = measure(args.env, range(args.seed, args.seed + args.episodes), not args.no_progress, args.agent)
+    md = render(res, args.agent)
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "results.json").write_text(json.dumps(res, indent=1))

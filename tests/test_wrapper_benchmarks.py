@@ -38,6 +38,11 @@ def test_the_wrapper_cost_is_measured_for_both_modes(tmp_path: Path) -> None:
     res = json.loads((tmp_path / "results.json").read_text())["CADP-Cluttered-v0"]
     assert res["hold"]["decisions"] > 0 and res["detour"]["decisions"] > 0
     assert res["hold"]["median_ms"] <= res["hold"]["p99_ms"] <= res["hold"]["max_ms"]
+    args = ["--env", "CADP-Cluttered-v0", "--episodes", "1", "--agent", "cadp", "--no-progress", "--out", str(tmp_path)]
+    assert cost_main(args) == 0
+    res = json.loads((tmp_path / "results.json").read_text())["CADP-Cluttered-v0"]
+    assert res["first waypoint"]["decisions"] > 0 and res["agent plans"]["decisions"] > 0
+    assert "agent plans: median" in (tmp_path / "results.md").read_text()
 
 
 def test_the_wrapper_losses_pair_the_seeds_and_sort_the_losses(tmp_path: Path) -> None:

@@ -11,7 +11,9 @@ period) passed the verifier with the shield's limits. Each decision:
 
 1. the target becomes *candidates* (:meth:`Shield.candidates`): one shaped segment towards it,
    followed by a stop at ``a_max`` (:mod:`cadp_gym.safety.segments`), and the same direction
-   at half and a quarter of the step;
+   at half and a quarter of the step; an agent that hands a whole plan (``ahead``) has its own
+   plan tried before them, whole and then cut short and stopped (:meth:`Shield.agent_plans`),
+   so that a verified plan runs as it was planned;
 2. the first candidate is verified (Algorithm 1, stages 1-2) against the observed obstacles,
    moving ones at their predicted positions, then the slower ones; :meth:`Shield.choose` picks
    the first safe one. If none is, the first one's target is projected (stages 3-4) and the

@@ -66,6 +66,11 @@ class WrapperConfig:
     plain safety filter does. ``"auto"`` (the default): ``"detour"`` for an env in the
     ``joint_delta`` action mode (an agent that steps), ``"hold"`` in the ``chunk`` mode (an agent
     that hands whole plans re-plans itself, and a detour would leave its plan).
+
+    ``agent_plans``: in the ``chunk`` mode the agent's whole chunk (its plan) is verified before
+    the shaped step towards its first waypoint, and runs as planned where it verifies (then its
+    first 10 and 3 waypoints, each followed by a stop); ``False`` uses the first waypoint only,
+    as a stepping agent's target.
     """
 
     controller: ControllerName = "smc"

@@ -1090,32 +1090,49 @@ def retime_path(
             return None, math.nan
         plan = _sample(timed, p, cfg.dt)
         dense, ratio, speed = _executed_speeds(plan, limits, cfg, v0)
-        if ratio.max() <= 1.0:
+        if ratio[1:].max() <= 1.0:
             return plan, timed.duration
         if rnd == _SLOW_ROUNDS - 1:
             break
         # slow the path down where the executed reference is too fast, 1.5 periods around each
         # such sample (the neighbouring waypoints' velocities shape its cubic)
         over = np.flatnonzero(ratio > 1.0)
-        near = np.argmin(((dense[over, None, :] - pts[None, :, :]) ** 2).sum(axis=-1), axis=1)
+        over = over[over > 0]  # the first sample moves at qd0, the arm's own velocity: no timing changes it
+        near = (
+            np.concatenate(  # the path point nearest each such sample, in blocks (bounded memory)
+                [
+                    np.argmin(((dense[b, None, :] - pts[None]) ** 2).sum(axis=-1), axis=1)
+                    for b in np.array_split(over, -(-len(over) // 256))
+                ]
+            )
+            if len(over)
+            else over
+        )
         for i, j in zip(over, near, strict=True):
             w = 1.5 * cfg.dt * max(float(speed[i]), 1e-3)
             sel = np.abs(arc - arc[j]) <= w
-            factors[sel] = np.minimum(factors[sel], factors[sel] / (ratio[i] * (1.0 + _SLOW_MARGIN)))
+            factors[sel] = np.maximum(
+                np.minimum(factors[sel], factors[sel] / (ratio[i] * (1.0 + _SLOW_MARGIN))), _SLOW_FLOOR
+            )
     # still over after the local rounds: the last timing slowed down uniformly (resampled only)
     assert timed is not None
-    k = 1.0
+    k, best = 1.0, (plan, timed.duration)
     for _ in range(3):
-        k *= float(ratio.max()) * (1.0 + 1e-3)
+        k *= float(ratio[1:].max()) * (1.0 + 1e-3)
+        if k > _SLOW_UNIFORM:  # more than a few per cent: the timing is not what is wrong
+            break
         plan = _sample(timed, p, cfg.dt, k)
         ratio = _executed_speeds(plan, limits, cfg, v0)[1]
-        if ratio.max() <= 1.0:
+        best = (plan, k * timed.duration)
+        if ratio[1:].max() <= 1.0:
             break
-    return plan, k * timed.duration
+    return best
 
 
 _SLOW_ROUNDS = 2  # TOPP-RA's timing, then one with the bounds lowered where the executed reference broke them
 _SLOW_MARGIN = 5e-3  # each lowering takes this much more than the excess it removes (fewer rounds)
+_SLOW_FLOOR = 0.75  # the bounds are never lowered below this share (the overshoot is at most ~8 %)
+_SLOW_UNIFORM = 1.1  # nor the timing slowed uniformly by more: beyond, the plan is left as timed
 
 
 def _sample(timed: _Timed, path: FloatArray, dt: float, k: float = 1.0) -> FloatArray:

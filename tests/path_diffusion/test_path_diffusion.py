@@ -246,6 +246,12 @@ def test_retimed_plans_are_within_their_speeds_as_the_env_executes_them(demos, z
     assert planner.executed_speed_ratio(plan, lim, cfg) <= 1.0
     assert len(plan) <= 1.05 * (raw.duration / cfg.dt + 1) + 1 and duration <= 1.05 * raw.duration
     np.testing.assert_array_equal(plan[-1], d.goal_q)
+    # an arm moving far faster than the bound (a collision's kick, measured): no timing makes the
+    # first sample slower, and the plan is not slowed for it (it once was, without end)
+    kick = 14.0 * (path[1] - path[0]) / np.linalg.norm(path[1] - path[0])
+    fast, _ = retime_path(path, lim, cfg, qd0=kick)
+    plain, _ = retime_path(path, lim, cfg, qd0=0.5 * kick / 14.0)
+    assert fast is not None and plain is not None and len(fast) <= 1.15 * len(plain) + 2
 
 
 def test_densify_bounds_the_step() -> None:
