@@ -1150,7 +1150,8 @@ def executed_speed_ratio(
     (``config.dt`` apart, from velocity ``qd0`` (rest if None) to rest) exceeds the speeds the
     plan was timed for: the largest of :math:`\lVert \dot q \rVert / (\alpha_v v_{max}(tcp))` and
     :math:`|\dot q_j| / (\alpha_v \dot q^{max}_j)` over ``substeps`` samples a period (the
-    verifier's finite differences), :math:`\alpha_v` = ``velocity_scale``.
+    verifier's finite differences), :math:`\alpha_v` = ``velocity_scale``, after the first sample
+    (whose velocity is ``qd0``, the arm's own, which no timing changes).
 
     The env's cubic segments through central-difference velocities overshoot the timed
     trajectory's speed by a few per cent where it accelerates: a plan timed at the wrapper's
@@ -1159,7 +1160,7 @@ def executed_speed_ratio(
     q = np.asarray(plan, dtype=np.float64)
     if len(q) < 2:
         return 0.0
-    return float(_executed_speeds(q, limits, config, qd0, substeps)[1].max())
+    return float(_executed_speeds(q, limits, config, qd0, substeps)[1][1:].max())
 
 
 def _executed_speeds(
