@@ -1,6 +1,18 @@
-"""Fixtures shared across the test packages."""
+"""Fixtures shared across the test packages.
+
+Headless rendering: ``MUJOCO_GL`` (and PyOpenGL's platform) default to EGL here, before any test
+module imports MuJoCo, as ``.ci/run`` and the benchmark modules set them. Otherwise a benchmark
+module imported while the tests are collected sets it half-way, after MuJoCo picked its GL
+backend, and the first rendering test crashes the interpreter.
+"""
 
 from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 from pathlib import Path
 
