@@ -22,7 +22,6 @@ detours taken. Writes ``results.json`` and ``results.md``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from collections import Counter
 from collections.abc import Sequence
@@ -33,6 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from benchmarks.report import write_report
 from cadp_gym import execution
 from cadp_gym.cli import plain
 from cadp_gym.evaluation import STOPPED_SHORT_MOTION, STOPPED_SHORT_WINDOW
@@ -202,10 +202,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for _, recs in ex.map(run_job, jobs):
             records.extend(recs)
             bar.add(recs, note=f"{recs[0]['env']} {recs[0]['agent']} {recs[0]['deadlock']}" if recs else None)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(records, indent=1))
     md = table(records)
-    (args.out / "results.md").write_text(md + "\n")
+    write_report(args.out, records, md + "\n", argv)
     print(md)
     return 0
 

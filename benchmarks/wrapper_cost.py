@@ -14,7 +14,6 @@ a shared machine: compare the two settings of one run only.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import warnings
 from collections.abc import Sequence
@@ -28,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 import cadp_gym  # noqa: F401
+from benchmarks.report import write_report
 from cadp_gym.cli import plain
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
@@ -39,7 +39,6 @@ SETTINGS: dict[str, dict[str, WrapperConfig]] = {
     "greedy": {"hold": WrapperConfig(deadlock="hold"), "detour": WrapperConfig(deadlock="detour")},
     "cadp": {"first waypoint": WrapperConfig(agent_plans=False), "agent plans": WrapperConfig(agent_plans=True)},
 }
-MODES = tuple(SETTINGS["greedy"])  # the greedy agent's, the default
 
 
 def _make_agent(name: str, env: gym.Env[Any, Any]) -> Any:
@@ -59,7 +58,7 @@ def measure(
     """Per scenario and setting of ``agent`` (:data:`SETTINGS`): the decisions' verification
     times (ms), summarised."""
     modes = SETTINGS[agent]
-    kw = {"action_mode": "chunk"} if agent == "cadp" else {}
+    kw: dict[str, Any] = {"action_mode": "chunk"} if agent == "cadp" else {}
     out: dict[str, dict[str, Any]] = {}
     bar = tqdm(total=len(env_ids) * len(seeds) * len(modes), desc="wrapper cost", unit="ep", disable=not progress)
     for env_id in env_ids:
@@ -128,9 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     res = measure(args.env, range(args.seed, args.seed + args.episodes), not args.no_progress, args.agent)
     md = render(res, args.agent)
     if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "results.json").write_text(json.dumps(res, indent=1))
-        (args.out / "results.md").write_text(md + "\n")
+        write_report(args.out, res, md + "\n", argv)
     print(md)
     return 0
 

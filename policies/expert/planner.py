@@ -1098,16 +1098,7 @@ def retime_path(
         # such sample (the neighbouring waypoints' velocities shape its cubic)
         over = np.flatnonzero(ratio > 1.0)
         over = over[over > 0]  # the first sample moves at qd0, the arm's own velocity: no timing changes it
-        near = (
-            np.concatenate(  # the path point nearest each such sample, in blocks (bounded memory)
-                [
-                    np.argmin(((dense[b, None, :] - pts[None]) ** 2).sum(axis=-1), axis=1)
-                    for b in np.array_split(over, -(-len(over) // 256))
-                ]
-            )
-            if len(over)
-            else over
-        )
+        near = np.argmin(((dense[over, None, :] - pts[None, :, :]) ** 2).sum(axis=-1), axis=1)  # nearest path points
         for i, j in zip(over, near, strict=True):
             w = 1.5 * cfg.dt * max(float(speed[i]), 1e-3)
             sel = np.abs(arc - arc[j]) <= w
