@@ -1,14 +1,16 @@
-"""The wrapper's cost per decision with each of two settings, measured in one run.
+"""The wrapper's cost per decision with each of its settings, measured in one run.
 
 ``python -m benchmarks.wrapper_cost --episodes 20`` runs the greedy agent through
-``CADPSafetyWrapper`` in the four scenarios, each seed once with ``deadlock="hold"`` and once with
-``"detour"`` in turn (so that both settings share the machine's load alike), and reports the
-verification time per decision (``CADPSafetyWrapper.last_timings["verification_ms"]``: from the
-action's arrival to the plan handed to the env, the detour search included) as median, 99th
-percentile and maximum, per scenario and setting, and the ratio of the medians. ``--agent cadp``
-runs the kept CADP path policy (``chunk`` mode) instead, with ``WrapperConfig.agent_plans`` off
-(``first waypoint``) and on (``agent plans``: its whole plan verified first). Wall-clock time on
-a shared machine: compare the two settings of one run only.
+``CADPSafetyWrapper`` in the four scenarios, each seed once with ``deadlock="hold"``, once with
+the local detours only (``DetourConfig(search=None)``) and once with the default detour (the
+local ones, then the planned one of :mod:`cadp_gym.safety.detour_search`) in turn (so that the
+settings share the machine's load alike), and reports the verification time per decision
+(``CADPSafetyWrapper.last_timings["verification_ms"]``: from the action's arrival to the plan
+handed to the env, the detour search included) as median, 99th percentile and maximum, per
+scenario and setting, and the ratio of each setting's median to the first one's. ``--agent
+cadp`` runs the kept CADP path policy (``chunk`` mode) instead, with
+``WrapperConfig.agent_plans`` off (``first waypoint``) and on (``agent plans``: its whole plan
+verified first). Wall-clock time on a shared machine: compare the settings of one run only.
 """
 
 from __future__ import annotations
@@ -30,13 +32,18 @@ import cadp_gym  # noqa: F401
 from benchmarks.report import write_report
 from cadp_gym.cli import plain
 from cadp_gym.registration import ENV_IDS
+from cadp_gym.safety.detour import DetourConfig
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
 __all__ = ["measure", "main"]
 
-# per agent: its two settings (the baseline first) and the wrapper's configuration for each
+# per agent: its settings (the baseline first) and the wrapper's configuration for each
 SETTINGS: dict[str, dict[str, WrapperConfig]] = {
-    "greedy": {"hold": WrapperConfig(deadlock="hold"), "detour": WrapperConfig(deadlock="detour")},
+    "greedy": {
+        "hold": WrapperConfig(deadlock="hold"),
+        "local detours": WrapperConfig(deadlock="detour", detour=DetourConfig(search=None)),
+        "detour": WrapperConfig(deadlock="detour"),
+    },
     "cadp": {"first waypoint": WrapperConfig(agent_plans=False), "agent plans": WrapperConfig(agent_plans=True)},
 }
 
@@ -87,8 +94,8 @@ def measure(
             }
             for m, t in times.items()
         }
-        base, new = modes
-        out[env_id]["median_ratio"] = out[env_id][new]["median_ms"] / out[env_id][base]["median_ms"]
+        base, *others = modes
+        out[env_id]["median_ratio"] = {m: out[env_id][m]["median_ms"] / out[env_id][base]["median_ms"] for m in others}
         for env in envs.values():
             env.close()
     bar.close()
@@ -96,18 +103,20 @@ def measure(
 
 
 def render(res: dict[str, dict[str, Any]], agent: str = "greedy") -> str:
-    a, b = SETTINGS[agent]
+    """The table: per scenario, each setting's median / p99 / max ms and decisions, and the ratio
+    of each later setting's median to the first's."""
+    names = list(SETTINGS[agent])
+    head = " | ".join(f"{m}: median / p99 / max ms" for m in names)
+    ratios = " | ".join(f"median ratio, {m}" for m in names[1:])
     lines = [
-        f"| env | {a}: median / p99 / max ms | {b}: median / p99 / max ms | decisions ({a}, {b}) | median ratio |",
-        "|---|---|---|---|---|",
+        f"| env | {head} | decisions ({', '.join(names)}) | {ratios} |",
+        "|---|" + "---|" * (2 * len(names)),
     ]
     for env_id, r in res.items():
-        h, d = r[a], r[b]
-        lines.append(
-            f"| {env_id} | {h['median_ms']:.2f} / {h['p99_ms']:.1f} / {h['max_ms']:.1f} | "
-            f"{d['median_ms']:.2f} / {d['p99_ms']:.1f} / {d['max_ms']:.1f} | {h['decisions']}, {d['decisions']} | "
-            f"{r['median_ratio']:.2f} |"
-        )
+        cells = " | ".join(f"{r[m]['median_ms']:.2f} / {r[m]['p99_ms']:.1f} / {r[m]['max_ms']:.1f}" for m in names)
+        counts = ", ".join(str(r[m]["decisions"]) for m in names)
+        ratio = " | ".join(f"{r['median_ratio'][m]:.2f}" for m in names[1:])
+        lines.append(f"| {env_id} | {cells} | {counts} | {ratio} |")
     return "\n".join(lines)
 
 
@@ -118,7 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--env", nargs="*", default=list(ENV_IDS), choices=ENV_IDS)
-    parser.add_argument("--episodes", type=int, default=20, help="seeds per scenario (each run in both modes)")
+    parser.add_argument("--episodes", type=int, default=20, help="seeds per scenario (each run with every setting)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--agent", choices=tuple(SETTINGS), default="greedy", help="whose decisions, which settings")
     parser.add_argument("--no-progress", action="store_true")

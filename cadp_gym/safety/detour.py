@@ -33,8 +33,13 @@ around, without knowing the agent's goal (a user's agent may aim anywhere):
   within ``tabu`` m (TCP) of an earlier stall of the episode are dropped.
 * **Refusal.** The candidates that cost at least ``min_gain`` m less than staying are verified
   in one batch by the shield (dense samples, moving obstacles at their predicted positions, the
-  stop held for the horizon), and the cheapest verified one is taken. If none beats staying, or
-  none of those verifies, the detour is refused, the shield holds as it did, and the stall is
+  stop held for the horizon), and the cheapest verified one is taken.
+* **The planned detour** (first, by default: ``search_first``). A joint-space path to the intent
+  is planned (:mod:`cadp_gym.safety.detour_search`, ``search``), timed, and verified twice in one
+  batch: up to the first waypoint from which the continuation to the intent is free (the way is
+  open; then a stop), and the whole path (``search_decisions`` at most, then a stop). The first
+  that verifies is taken; where none does, or no path is found, the local candidates above are
+  tried. If nothing is taken, the detour is refused, the shield holds as it did, and the stall is
   looked at again after another window.
 
 A detour taken is the committed plan (verified, ending at rest); the shield continues it for
@@ -55,6 +60,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cadp_gym.robot.kinematics import damped_least_squares, tcp_jacobian
+from cadp_gym.safety.detour_search import SearchConfig, search_available, search_detour, time_polyline
 from cadp_gym.safety.model import RobotModel
 
 if TYPE_CHECKING:
@@ -89,6 +95,12 @@ class DetourConfig:
         sidestep: rad; the null-space step added to an asked target that does not verify
             (:meth:`DetourPlanner.sidesteps`; 0: none).
         seed: the random directions' seed (fixed: the same state gets the same detour).
+        search: the planned detour (:mod:`cadp_gym.safety.detour_search`); None: the local
+            detours only.
+        search_first: plan the way first and try the local candidates where no planned detour
+            is taken (the default: it kept more successes of the greedy and PPO agents, seeds
+            0-99, than the other order); False: the planned one only where no local one is taken.
+        search_decisions: decisions of motion a planned detour may take before its stop.
     """
 
     window: int = 5
@@ -106,6 +118,9 @@ class DetourConfig:
     approach: float = 1.0
     sidestep: float = 0.3
     seed: int = 0
+    search: SearchConfig | None = field(default_factory=SearchConfig)
+    search_first: bool = True
+    search_decisions: int = 60
 
     def __post_init__(self) -> None:
         if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 2:
@@ -114,8 +129,10 @@ class DetourConfig:
             raise ValueError(f"DetourConfig.stall_fraction must lie in (0, 1), got {self.stall_fraction!r}")
         if not self.lengths or not all(x > 0 for x in self.lengths):
             raise ValueError(f"DetourConfig.lengths must be lengths > 0 (rad), got {self.lengths!r}")
-        if self.max_decisions < 1 or self.random_directions < 0:
-            raise ValueError("DetourConfig: max_decisions >= 1 and random_directions >= 0")
+        if self.max_decisions < 1 or self.random_directions < 0 or self.search_decisions < 1:
+            raise ValueError("DetourConfig: max_decisions >= 1, search_decisions >= 1 and random_directions >= 0")
+        if self.search is not None and not isinstance(self.search, SearchConfig):
+            raise TypeError(f"DetourConfig.search must be a SearchConfig or None, got {type(self.search).__name__}")
         for name in (
             "min_asked",
             "stall_distance",
@@ -265,15 +282,36 @@ class DetourPlanner:
         return (1.0 - n_free / _SAMPLES) * dist + c.approach * dist, reach
 
     def plan(self, shield: Shield, q0: FloatArray, v0: FloatArray) -> tuple[DetourPlan | None, str]:
-        """The best verified detour from the reference state ``(q0, v0)`` ``(7,)`` each, or None,
-        with a sentence on what was found. Counts and remembers the stall either way.
+        """The detour from the reference state ``(q0, v0)`` ``(7,)`` each, or None, with a
+        sentence on what was found: the planned one (:meth:`searched`), and where none is taken
+        the best verified local one (:meth:`local`); without ``search_first`` in the other order.
+        Counts and remembers the stall either way."""
+        c = self.config
+        p_i = self.intent(q0, shield.config.dt)
+        tries = [self.local, self.searched]
+        if c.search_first:
+            tries.reverse()
+        self._stalls.append(_tcp(q0[None])[0])  # local candidates ending here are dropped too
+        whys = []
+        for attempt in tries:
+            found, why = attempt(shield, q0, v0, p_i)
+            if found is not None:
+                self.taken += 1
+                return found, why
+            if why:
+                whys.append(why)
+        self.refused += 1
+        return None, "refused: " + "; ".join(whys)
+
+    def local(self, shield: Shield, q0: FloatArray, v0: FloatArray, p_i: FloatArray) -> tuple[DetourPlan | None, str]:
+        """The cheapest verified local detour towards the intent ``p_i`` ``(3,)`` (module
+        docstring), or None and why.
 
         Each candidate end :math:`q_d` gives two plans: to :math:`q_d`, and on from there along
         the free stretch of its continuation (past what blocked the push, when it verifies),
         each costed where it ends."""
         c = self.config
         p0 = _tcp(q0[None])[0]
-        p_i = self.intent(q0, shield.config.dt)
         stay = float(self.cost(shield, q0[None], p_i)[0][0])
         dirs = self.directions(q0, p_i - p0, shield.barriers.collision_gradient(q0[None], shield.verifier.t0)[1][0])
         lim = shield.limits
@@ -284,11 +322,9 @@ class DetourPlanner:
         tcp_end = _tcp(ends)
         for s in self._stalls:
             keep &= np.linalg.norm(tcp_end - s[None], axis=1) > c.tabu
-        self._stalls.append(p0)
         ends = ends[keep]
         if not len(ends):
-            self.refused += 1
-            return None, "refused: every candidate ends at an earlier stall"
+            return None, "every local candidate ends at an earlier stall"
         cost1, reach = self.cost(shield, ends, p_i)
         on = np.flatnonzero(np.max(np.abs(reach - ends), axis=1) > 1e-3)
         cost2 = self.cost(shield, reach[on], p_i)[0]
@@ -297,17 +333,14 @@ class DetourPlanner:
         order = np.argsort(costs, kind="stable")
         better = order[costs[order] <= stay - c.min_gain]
         if not better.size:
-            self.refused += 1
-            return None, f"refused: no candidate opens the way ({len(legs)} looked at, staying costs {stay:.3f} m)"
-        built = [self._towards(shield, q0, v0, legs[i]) for i in better]
+            return None, f"no local candidate opens the way ({len(legs)} looked at, staying costs {stay:.3f} m)"
+        built = [self._towards(shield, q0, v0, legs[i], c.max_decisions) for i in better]
         plans = [p for p, _ in built]
         rep = shield.verify_plans(q0, v0, plans)
         safe = np.flatnonzero(rep.safe)
         if not safe.size:
-            self.refused += 1
-            return None, f"refused: none of the {len(plans)} candidates that open the way verified"
+            return None, f"none of the {len(plans)} local candidates that open the way verified"
         i = int(safe[0])  # the cheapest verified one (sorted by cost)
-        self.taken += 1
         self.remaining = built[i][1]  # the motion; the agent's targets take over during the stop
         why = (
             f"taken: stalled {c.window} decisions; {built[i][1]} decisions in {len(legs[better[i]])} leg(s) to a "
@@ -316,16 +349,81 @@ class DetourPlanner:
         )
         return DetourPlan(plans[i], float(rep.min_barrier.min(axis=1)[i]), why), why
 
+    def searched(
+        self, shield: Shield, q0: FloatArray, v0: FloatArray, p_i: FloatArray
+    ) -> tuple[DetourPlan | None, str]:
+        """The planned detour towards the intent ``p_i`` ``(3,)``
+        (:func:`~cadp_gym.safety.detour_search.search_detour`) as shaped steps along its path,
+        ``search_decisions`` at most, then the stop, if the shield verifies it; or None and why
+        ("" where the search is off)."""
+        c = self.config
+        if c.search is None:
+            return None, ""
+        if not search_available():
+            return None, "no planned detour (OMPL does not import: pip install cadp_gym[expert])"
+        path, found = search_detour(shield, q0, p_i, c.search)
+        if path is None:
+            return None, f"no planned detour: {found}"
+        plans, moving = self._planned_plans(shield, q0, p_i, path)
+        rep = shield.verify_plans(q0, v0, plans)
+        safe = np.flatnonzero(rep.safe)
+        if not safe.size:
+            return None, f"the planned detour ({found}) did not verify"
+        i = int(safe[0])  # the way opened first, else the whole path
+        self.remaining = moving[i]
+        cut = "until the way opens" if i == 0 and len(plans) > 1 else "the whole way"
+        why = f"taken: stalled {c.window} decisions; planned, {moving[i]} decisions ({cut}) along {found}"
+        return DetourPlan(plans[i], float(rep.min_barrier.min(axis=1)[i]), why), why
+
+    def _planned_plans(
+        self, shield: Shield, q0: FloatArray, p_i: FloatArray, path: FloatArray
+    ) -> tuple[list[FloatArray], list[int]]:
+        """The plans ``(K, 2, 7)`` of a searched ``path`` ``(P, 7)`` and their decisions of motion:
+        the path timed (:func:`~cadp_gym.safety.detour_search.time_polyline`, ``search_decisions``
+        at most, then a stop), preceded by its head up to the first waypoint from which the way
+        to the intent is open (the continuation's free share 1, at a cost ``min_gain`` below
+        staying), then a stop: the agent, pushing again from there, no longer meets what stalled
+        it."""
+        c = self.config
+        timed = time_polyline(path, shield.limits, shield.config.dt)
+        if len(timed) > c.search_decisions:  # too long: its head, then a stop
+            head = timed[: c.search_decisions]
+            timed = np.concatenate([head, shield.stop(head[-1, 0], head[-1, 1])], axis=0)
+            n_whole = c.search_decisions
+        else:
+            n_whole = len(timed) - 1
+        plans, moving = [timed], [n_whole]
+        if n_whole > 1:
+            stay = float(self.cost(shield, q0[None], p_i)[0][0])
+            q = timed[:n_whole, 0]
+            dist = np.linalg.norm(p_i[None] - _tcp(q), axis=1)
+            cost = self.cost(shield, q, p_i)[0]
+            open_ = (cost <= c.approach * dist + 1e-9) & (cost <= stay - c.min_gain)
+            k = int(np.argmax(open_)) if open_.any() else -1
+            if 0 <= k < n_whole - 1:
+                head = timed[: k + 1]
+                plans.insert(0, np.concatenate([head, shield.stop(head[-1, 0], head[-1, 1])], axis=0))
+                moving.insert(0, k + 1)
+        return plans, moving
+
+    @staticmethod
     def _towards(
-        self, shield: Shield, q0: FloatArray, v0: FloatArray, legs: list[FloatArray]
+        shield: Shield,
+        q0: FloatArray,
+        v0: FloatArray,
+        legs: list[FloatArray],
+        each: int,
+        total: int | None = None,
     ) -> tuple[FloatArray, int]:
         """Waypoints ``(K, 2, 7)``: shaped steps from ``(q0, v0)`` towards each configuration of
-        ``legs`` in turn, at most ``max_decisions`` decisions each (fewer once there), then the
-        stop; and the number of steps."""
+        ``legs`` in turn, at most ``each`` decisions each (fewer once there) and ``total`` in all,
+        then the stop; and the number of steps."""
         q, v = q0, v0
-        out = []
+        out: list[FloatArray] = []
         for end in legs:
-            for _ in range(self.config.max_decisions):
+            for _ in range(each):
+                if total is not None and len(out) >= total:
+                    break
                 q, v = shield.shape_segment(q, v, end)
                 out.append(np.stack([q, v]))
                 if np.max(np.abs(q - end)) < 1e-3:

@@ -32,7 +32,8 @@ class WrapperConfig:
     """Margins, resolution and controller of :class:`CADPSafetyWrapper`.
 
     ``min_clearance`` (m) is the collision margin where the env's ``delta_safe`` is smaller (the
-    narrow passage uses 0); ``joint_margin`` (rad) keeps the plan off the joint limits;
+    narrow passage uses 0, and its goals' configurations clear the slot by 2-8 mm of the sphere
+    cover, itself up to 1 cm inside the true geometry); ``joint_margin`` (rad) keeps the plan off the joint limits;
     ``torque_headroom`` and ``velocity_headroom`` scale the limits the plan is verified against,
     leaving the rest to the controller's feedback and to the tracking error.
 
@@ -59,13 +60,16 @@ class WrapperConfig:
     makes no progress. ``"detour"``: where the asked step does not verify, it first tries the step
     with the arm moved off the obstacle in the tool's null space (a sidestep); after
     ``detour.window`` decisions of push without progress it looks for a verified detour around
-    what blocks it, chosen from the agent's own targets (never from the env's goal), and executes
-    it for up to two legs of ``detour.max_decisions`` decisions before the agent's targets take
-    over again; ``info["cadp"]["detour"]`` says when one was taken, refused or ended, and why
-    (:mod:`cadp_gym.safety.detour`). ``"hold"``: keep the arm where the barriers stop it, as a
-    plain safety filter does. ``"auto"`` (the default): ``"detour"`` for an env in the
-    ``joint_delta`` action mode (an agent that steps), ``"hold"`` in the ``chunk`` mode (an agent
-    that hands whole plans re-plans itself, and a detour would leave its plan).
+    what blocks it, towards where the agent's own targets head (never the env's goal): a path
+    planned by OMPL to that point (``detour.search``, :mod:`cadp_gym.safety.detour_search`), run
+    until the way there is open (``detour.search_decisions`` decisions at most), and where none
+    verifies a local move round the obstacle for up to two legs of ``detour.max_decisions``
+    decisions; the agent's targets then take over again; ``info["cadp"]["detour"]`` says
+    when one was taken, refused or ended, and why (:mod:`cadp_gym.safety.detour`). ``"hold"``:
+    keep the arm where the barriers stop it, as a plain safety filter does. ``"auto"`` (the
+    default): ``"detour"`` for an env in the ``joint_delta`` action mode (an agent that steps),
+    ``"hold"`` in the ``chunk`` mode (an agent that hands whole plans re-plans itself, and a
+    detour would leave its plan).
 
     ``agent_plans``: in the ``chunk`` mode the agent's whole chunk (its plan) is verified before
     the shaped step towards its first waypoint, and runs as planned where it verifies (then its
@@ -74,7 +78,7 @@ class WrapperConfig:
     """
 
     controller: ControllerName = "smc"
-    min_clearance: float = 0.01
+    min_clearance: float = 0.005
     joint_margin: float = 0.02
     torque_headroom: float = 0.8
     velocity_headroom: float = 0.9

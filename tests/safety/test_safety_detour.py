@@ -165,7 +165,8 @@ def test_a_detour_that_does_not_verify_is_refused_and_the_shield_holds() -> None
     """Every candidate made unsafe (the verifier answers "unsafe" to every detour plan): the stall
     is refused, counted, and the decision is the hold the shield had made."""
     goal, scene = _wall()
-    shield = _shield(scene, "detour")
+    # the local detours (the planned one: test_safety_detour_search)
+    shield = _shield(scene, "detour", DetourConfig(search=None))
     planner = shield.detours
     assert planner is not None
     real = shield.verify_plans
@@ -185,7 +186,7 @@ def test_a_detour_that_does_not_verify_is_refused_and_the_shield_holds() -> None
 def test_a_detour_is_refused_where_nothing_opens_the_way() -> None:
     """No candidate lowers the cost: a planner told it gains nothing unless it gains 10 m."""
     goal, scene = _wall()
-    shield = _shield(scene, "detour", DetourConfig(min_gain=10.0))
+    shield = _shield(scene, "detour", DetourConfig(min_gain=10.0, search=None))
     _, notes = _greedy_pushes(shield, goal, 30)
     assert notes and all("opens the way" in n for n in notes)
 
