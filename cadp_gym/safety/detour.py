@@ -39,8 +39,10 @@ around, without knowing the agent's goal (a user's agent may aim anywhere):
   batch: up to the first waypoint from which the continuation to the intent is free (the way is
   open; then a stop), and the whole path (``search_decisions`` at most, then a stop). The first
   that verifies is taken; where none does, or no path is found, the local candidates above are
-  tried. If nothing is taken, the detour is refused, the shield holds as it did, and the stall is
-  looked at again after another window.
+  tried, and a later stall within ``tabu`` of this one, pushing the same way, is not searched
+  again (an agent that keeps pushing into an obstacle costs one search, not one a window). If
+  nothing is taken, the detour is refused, the shield holds as it did, and the stall is looked
+  at again after another window.
 
 A detour taken is the committed plan (verified, ending at rest); the shield continues it for
 the length of its motion (the agent's targets take over during its stop), re-verified at every
@@ -175,6 +177,8 @@ class DetourPlanner:
     refused: int = 0  # stalls where no detour verified or gained
     _steps: deque[_Step] = field(default_factory=deque, repr=False)
     _stalls: list[FloatArray] = field(default_factory=list, repr=False)
+    # (TCP, intent point) of the stalls whose planned search found nothing (not searched again)
+    _dead_ends: list[tuple[FloatArray, FloatArray]] = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
         self._steps = deque(maxlen=self.config.window)
@@ -361,13 +365,19 @@ class DetourPlanner:
             return None, ""
         if not search_available():
             return None, "no planned detour (OMPL does not import: pip install cadp_gym[expert])"
+        p0 = _tcp(q0[None])[0]
+        for s0, si in self._dead_ends:  # a search from here, for the same intent, found nothing
+            if np.linalg.norm(p0 - s0) <= c.tabu and np.linalg.norm(p_i - si) <= 2 * c.tabu:
+                return None, "no planned detour: a search from here for the same intent found none before"
         path, found = search_detour(shield, q0, p_i, c.search)
         if path is None:
+            self._dead_ends.append((p0, p_i))
             return None, f"no planned detour: {found}"
         plans, moving = self._planned_plans(shield, q0, p_i, path)
         rep = shield.verify_plans(q0, v0, plans)
         safe = np.flatnonzero(rep.safe)
         if not safe.size:
+            self._dead_ends.append((p0, p_i))
             return None, f"the planned detour ({found}) did not verify"
         i = int(safe[0])  # the way opened first, else the whole path
         self.remaining = moving[i]

@@ -19,8 +19,9 @@ read it):
 * **The path.** OMPL's RRT-Connect (Kuffner and LaValle, 2000) in the joint box inside the
   shield's joint margin, from :math:`q_0` to that goal, every state on it (checked at OMPL's
   ``resolution``) clearing ``clearance``, or, where the arm or the goal sits closer (a stall
-  inside a slot), no less than the closer of the two; then OMPL's shortcutting (``simplify_s``); the shortest
-  path of ``attempts`` searches.
+  inside a slot), no less than the closer of the two; then OMPL's shortcutting
+  (``simplify_s``); the shortest path of ``attempts`` searches (stopping at the first that finds
+  none within ``time_budget_s``).
 * **Its timing.** :func:`time_polyline` gives the path the fastest speed profile inside the
   plan's limits (the norm and per-joint speeds, the speed zones it passes, ``a_max``), slowed at
   each corner to what half a period's acceleration turns, and samples it every decision period; the
@@ -72,7 +73,8 @@ class SearchConfig:
         max_distance: rad; the goal configuration at most this far (2-norm) from the arm's (a
             farther IK branch is another posture, not a detour).
         resolution: OMPL's state validity checking resolution (a share of the joint box's extent).
-        attempts: RRT-Connect searches (each shortcut); the shortest path is kept.
+        attempts: RRT-Connect searches (each shortcut); the shortest path is kept, and the
+            searching stops at the first that runs out of time.
         time_budget_s: s; each search's budget.
         simplify_s: s; the shortcutting's budget.
         seed: OMPL's random seed (fixed: the same state gets the same path).
@@ -219,7 +221,7 @@ def search_detour(
         ss.setPlanner(og.RRTConnect(si))
         ss.solve(c.time_budget_s)
         if not ss.haveExactSolutionPath():
-            continue
+            break  # one search out of time: the others would be too (the budget stays bounded)
         if c.simplify_s > 0:
             ss.simplifySolution(c.simplify_s)
         p = ss.getSolutionPath()

@@ -174,3 +174,33 @@ def test_without_ompl_the_planned_detour_is_refused_with_the_reason(monkeypatch:
     _, notes = _push(shield, goal, 30)
     assert notes and all("OMPL does not import" in n for n in notes if n.startswith("refused"))
     assert detour_search.search_available() in (True, False)
+
+
+@needs_ompl
+def test_a_search_that_found_nothing_is_not_repeated_from_the_same_place() -> None:
+    """A push into a block whose inside no configuration reaches: the first stall searches and
+    finds nothing; the stalls after it, from the same place and pushing the same way, are refused
+    without searching again (an agent that keeps pushing costs one search)."""
+    p = tcp_position(Q)
+    block = Obstacle("box", p + np.array([0.25, 0.0, 0.0]), (0.1, 0.1, 0.1), name="block")
+    shield = _shield(Scene([block]), DetourConfig(search_first=True, min_gain=10.0))
+    calls = []
+    real = detour_search.search_detour
+
+    def counted(*args: object, **kw: object) -> object:
+        calls.append(1)
+        return real(*args, **kw)  # type: ignore[arg-type]
+
+    import cadp_gym.safety.detour as detour_module
+
+    original = detour_module.search_detour
+    detour_module.search_detour = counted  # type: ignore[assignment]
+    try:
+        _, notes = _push(shield, p + np.array([0.25, 0.0, 0.0]), 60)
+    finally:
+        detour_module.search_detour = original  # type: ignore[assignment]
+    refused = [n for n in notes if n.startswith("refused")]
+    assert len(refused) >= 2, notes
+    assert "no clear configuration" in refused[0]
+    assert all("found none before" in n for n in refused[1:])
+    assert len(calls) == 1
