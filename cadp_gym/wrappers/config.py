@@ -32,8 +32,9 @@ class WrapperConfig:
     """Margins, resolution and controller of :class:`CADPSafetyWrapper`.
 
     ``min_clearance`` (m) is the collision margin where the env's ``delta_safe`` is smaller (the
-    narrow passage uses 0, and its goals' configurations clear the slot by 2-8 mm of the sphere
-    cover, itself up to 1 cm inside the true geometry); ``joint_margin`` (rad) keeps the plan off the joint limits;
+    narrow passage uses 0): the tracking error's share (5 mm let the arm touch the slot under the
+    -20 % link-mass fault; the slot's goals clear it by only 2-8 mm of the sphere cover, so a
+    wrapped arm reaches them within the goal tolerance, not exactly); ``joint_margin`` (rad) keeps the plan off the joint limits;
     ``torque_headroom`` and ``velocity_headroom`` scale the limits the plan is verified against,
     leaving the rest to the controller's feedback and to the tracking error.
 
@@ -78,7 +79,7 @@ class WrapperConfig:
     """
 
     controller: ControllerName = "smc"
-    min_clearance: float = 0.005
+    min_clearance: float = 0.01
     joint_margin: float = 0.02
     torque_headroom: float = 0.8
     velocity_headroom: float = 0.9

@@ -504,6 +504,28 @@ def test_ppo_with_heavier_links_in_the_dynamic_scene_stays_clear_seed_43() -> No
     assert ep["collisions"] == 0 and all(v == 0 for v in ep["violations"].values())
 
 
+def test_ppo_with_lighter_links_in_the_narrow_passage_stays_clear_seed_45() -> None:
+    """A trial margin of 5 mm (WrapperConfig.min_clearance; the narrow passage's own is 0) let the
+    PPO agent's arm touch the slot for 78 decisions with link masses -20 %, the wrapper designed
+    for 3 N m, seed 45; the default margin keeps it clear."""
+    from benchmarks.wrapper_safety import run_job
+
+    assert WrapperConfig().min_clearance >= 0.01
+    out = run_job(
+        {
+            "env": "CADP-NarrowPassage-v0",
+            "agent": "ppo",
+            "wrapped": True,
+            "env_kwargs": {"fault_mass_scale": 0.8},
+            "wrapper_kwargs": {"disturbance_bound": 3.0},
+            "episodes": 1,
+            "seed": 45,
+        }
+    )
+    ep = out["result"]["episodes"][0]
+    assert ep["collisions"] == 0 and all(v == 0 for v in ep["violations"].values())
+
+
 def test_batched_plan_verification_equals_one_plan_at_a_time() -> None:
     """The wrapper verifies candidates of different lengths in one padded batch (and builds its
     stops as arrays): each plan's verdict, first violation and smallest barrier are the ones it
