@@ -423,17 +423,14 @@ class DetourPlanner:
         v0: FloatArray,
         legs: list[FloatArray],
         each: int,
-        total: int | None = None,
     ) -> tuple[FloatArray, int]:
         """Waypoints ``(K, 2, 7)``: shaped steps from ``(q0, v0)`` towards each configuration of
-        ``legs`` in turn, at most ``each`` decisions each (fewer once there) and ``total`` in all,
-        then the stop; and the number of steps."""
+        ``legs`` in turn, at most ``each`` decisions each (fewer once there), then the stop; and the
+        number of steps."""
         q, v = q0, v0
         out: list[FloatArray] = []
         for end in legs:
             for _ in range(each):
-                if total is not None and len(out) >= total:
-                    break
                 q, v = shield.shape_segment(q, v, end)
                 out.append(np.stack([q, v]))
                 if np.max(np.abs(q - end)) < 1e-3:

@@ -8,14 +8,14 @@ intent point :math:`p_I` the agent's targets head to (never the env's goal: the 
 read it):
 
 * **Where to.** Points :math:`p_s = p + s\,(p_I - p)` along the intent, in the order of
-  ``fractions`` (the intent point, nearer ones, then past it: behind what blocks the push); for
-  each, damped least squares IK (:func:`cadp_gym.robot.ik.solve_ik`) from ``ik_seeds`` seeds
-  around the arm's configuration :math:`q_0`, with a free tool orientation and then with the tool
-  along the intent and horizontally away from the base (a slot faces the robot), gives the
-  configurations that reach it within ``ik_tolerance``; the nearest
-  to :math:`q_0`, within ``max_distance``, whose collision barrier is at least
-  ``goal_clearance`` (m, beyond the shield's margin) and whose joint barrier is positive is the
-  goal (a goal near an obstacle is where an agent most often stalls).
+  ``fractions`` (the intent point, then nearer and farther ones in turn, up to twice as far:
+  behind what blocks the push); for each, damped least squares IK
+  (:func:`cadp_gym.robot.ik.solve_ik`) from ``ik_seeds`` seeds around the arm's configuration
+  :math:`q_0`, with a free tool orientation and then with the tool along the intent and
+  horizontally away from the base (a slot faces the robot), gives the configurations that reach
+  it within ``ik_tolerance``; the nearest to :math:`q_0`, within ``max_distance``, whose collision
+  barrier is at least ``goal_clearance`` (m, beyond the shield's margin) and whose joint barrier
+  is positive is the goal (a goal near an obstacle is where an agent most often stalls).
 * **The path.** OMPL's RRT-Connect (Kuffner and LaValle, 2000) in the joint box inside the
   shield's joint margin, from :math:`q_0` to that goal, every state on it (checked at OMPL's
   ``resolution``) clearing ``clearance``, or, where the arm or the goal sits closer (a stall
@@ -24,12 +24,12 @@ read it):
   none within ``time_budget_s``).
 * **Its timing.** :func:`time_polyline` gives the path the fastest speed profile inside the
   plan's limits (the norm and per-joint speeds, the speed zones it passes, ``a_max``), slowed at
-  each corner to what half a period's acceleration turns, and samples it every decision period; the
-  executed cubics round the corners by millimetres, which the verification checks.
-* **What it is not.** A path, not a verified plan: the caller (:meth:`DetourPlanner.plan
-  <cadp_gym.safety.detour.DetourPlanner.plan>`) turns it into shaped steps ending at rest and has
-  the shield verify them, dense in time, against the moving obstacles' predictions; what does not
-  verify is not taken. The search looks at the scene as observed now, so in a moving scene a path
+  each corner to what half a period's acceleration turns, and samples it every decision period;
+  the executed cubics round the corners by millimetres, which the verification checks.
+* **What it is not.** A path, not a verified plan: the caller (:meth:`DetourPlanner.searched
+  <cadp_gym.safety.detour.DetourPlanner.searched>`) times it, ends it at rest and has the shield
+  verify it, dense in time, against the moving obstacles' predictions; what does not verify is
+  not taken. The search looks at the scene as observed now, so in a moving scene a path
   that was free may be refused by the verification.
 
 OMPL is the ``expert`` extra's dependency (``pip install cadp_gym[expert]``);
@@ -132,10 +132,10 @@ def goal_configuration(
     rng: np.random.Generator,
     axes: tuple[FloatArray | None, ...] = (None,),
 ) -> FloatArray | None:
-    """The configuration ``(7,)`` nearest ``q0`` (``max_distance`` at most) that puts the TCP within
-    ``ik_tolerance`` of ``point`` ``(3,)`` and clears ``goal_clearance`` and the joint margin, or None:
-    IK with a free tool orientation, then with the tool's axis along each of ``axes`` in turn (a point inside an
-    opening is reached only with the tool along it)."""
+    """The configuration ``(7,)`` nearest ``q0`` (``max_distance`` at most) that puts the TCP
+    within ``ik_tolerance`` of ``point`` ``(3,)`` and clears ``goal_clearance`` and the joint
+    margin, or None: IK with the tool's axis along each of ``axes`` in turn (None: a free tool
+    orientation; a point inside an opening is reached only with the tool along it)."""
     lim = shield.limits
     lo, hi = lim.q_min + lim.joint_margin, lim.q_max - lim.joint_margin
     seeds = q0[None] + rng.normal(0.0, config.ik_spread, (config.ik_seeds, 7))

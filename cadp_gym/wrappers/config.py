@@ -34,9 +34,10 @@ class WrapperConfig:
     ``min_clearance`` (m) is the collision margin where the env's ``delta_safe`` is smaller (the
     narrow passage uses 0): the tracking error's share (5 mm let the arm touch the slot under the
     -20 % link-mass fault; the slot's goals clear it by only 2-8 mm of the sphere cover, so a
-    wrapped arm reaches them within the goal tolerance, not exactly); ``joint_margin`` (rad) keeps the plan off the joint limits;
-    ``torque_headroom`` and ``velocity_headroom`` scale the limits the plan is verified against,
-    leaving the rest to the controller's feedback and to the tracking error.
+    wrapped arm reaches them within the goal tolerance, not exactly); ``joint_margin`` (rad) keeps
+    the plan off the joint limits; ``torque_headroom`` and ``velocity_headroom`` scale the limits
+    the plan is verified against, leaving the rest to the controller's feedback and to the
+    tracking error.
 
     ``controller``: ``"smc"`` (the default vector sliding-mode tracker,
     :class:`~cadp_gym.safety.smc.SlidingModeController`), ``"clf_cbf_qp"`` (the baseline QP),
