@@ -48,6 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cadp_gym.robot.ik import solve_ik
+from cadp_gym.robot.ompl_space import joint_space_setup, solution_path
 from cadp_gym.safety.model import RobotModel
 
 if TYPE_CHECKING:
@@ -163,7 +164,6 @@ def search_detour(
     Raises:
         ImportError: OMPL does not import (see :func:`search_available`).
     """
-    from ompl import base as ob
     from ompl import geometric as og
     from ompl import util as ou
 
@@ -192,29 +192,13 @@ def search_detour(
 
     ou.setLogLevel(ou.LOG_NONE)
     ou.RNG.setSeed(int(c.seed) + 1)
-    space = ob.RealVectorStateSpace(7)
-    bounds = ob.RealVectorBounds(7)
-    for i in range(7):
-        bounds.setLow(i, float(lo[i]))
-        bounds.setHigh(i, float(hi[i]))
-    space.setBounds(bounds)
-    ss = og.SimpleSetup(space)
 
-    def valid(state: Any) -> bool:
-        try:
-            q = np.array([state[i] for i in range(7)])
-            hc, hj = shield.configuration_barriers(q[None])
-            return bool(hc[0] >= need_c and hj[0] >= need_j)
-        except Exception:  # an exception must not cross into C++: the state is invalid
-            return False
+    def valid(q: FloatArray) -> bool:
+        hc, hj = shield.configuration_barriers(q[None])
+        return bool(hc[0] >= need_c and hj[0] >= need_j)
 
-    ss.setStateValidityChecker(valid)
+    ss = joint_space_setup(lo, hi, valid, c.resolution, q0, goal)
     si = ss.getSpaceInformation()
-    si.setStateValidityCheckingResolution(c.resolution)
-    start, end = space.allocState(), space.allocState()
-    for i in range(7):
-        start[i], end[i] = float(q0[i]), float(goal[i])
-    ss.setStartAndGoalStates(start, end)
     best: FloatArray | None = None
     for _ in range(c.attempts):
         ss.clear()
@@ -224,10 +208,9 @@ def search_detour(
             break  # one search out of time: the others would be too (the budget stays bounded)
         if c.simplify_s > 0:
             ss.simplifySolution(c.simplify_s)
-        p = ss.getSolutionPath()
-        path = np.array([[p.getState(k)[i] for i in range(7)] for k in range(p.getStateCount())])
-        if len(path) < 2 or not np.allclose(path[0], q0, atol=1e-6) or not np.allclose(path[-1], goal, atol=1e-6):
-            continue  # never trust a path that does not join the two
+        path = solution_path(ss, q0, goal)
+        if path is None:
+            continue
         if best is None or _length(path) < _length(best):
             best = path
     if best is None:

@@ -92,6 +92,7 @@ from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.robot import fr3
 from cadp_gym.robot.ik import solve_ik
 from cadp_gym.robot.kinematics import tcp_position
+from cadp_gym.robot.ompl_space import joint_space_setup, solution_path
 from cadp_gym.safety.barriers import Barriers, finite_differences
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
@@ -511,7 +512,7 @@ def _search_once(
 ) -> tuple[FloatArray | None, str, float, float]:
     """One OMPL search (and simplification): ``(K, 7)`` path or ``None``, a reason, the search and
     simplification times."""
-    ob, og, ou = _ompl()
+    _, og, ou = _ompl()
     if cfg.quiet:
         ou.setLogLevel(ou.LOG_NONE)
     # A fresh seed for OMPL's generator of seeds: every RNG that OMPL creates after this (the
@@ -519,28 +520,8 @@ def _search_once(
     ou.RNG.setSeed(int(ompl_seed))
     lo = np.minimum(prob.lo, q_start)
     hi = np.maximum(prob.hi, q_start)
-    space = ob.RealVectorStateSpace(7)
-    bounds = ob.RealVectorBounds(7)
-    for i in range(7):
-        bounds.setLow(i, float(lo[i]))
-        bounds.setHigh(i, float(hi[i]))
-    space.setBounds(bounds)
-    ss = og.SimpleSetup(space)
-
-    def is_valid(state: Any) -> bool:
-        try:
-            return bool(prob.valid(np.array([state[i] for i in range(7)]), prob.padding)[0])
-        except Exception:  # an exception must not cross into C++: treat the state as invalid
-            return False
-
-    ss.setStateValidityChecker(is_valid)
+    ss = joint_space_setup(lo, hi, lambda q: prob.valid(q, prob.padding)[0], cfg.validity_resolution, q_start, q_goal)
     si = ss.getSpaceInformation()
-    si.setStateValidityCheckingResolution(cfg.validity_resolution)
-    start, goal = space.allocState(), space.allocState()
-    for i in range(7):
-        start[i] = float(q_start[i])
-        goal[i] = float(q_goal[i])
-    ss.setStartAndGoalStates(start, goal)
     ss.setPlanner(getattr(og, PLANNERS[cfg.planner])(si))
     tic = time.perf_counter()
     status = ss.solve(cfg.time_budget_s)
@@ -551,10 +532,8 @@ def _search_once(
     if cfg.simplify:
         ss.simplifySolution(cfg.simplify_budget_s)
     t_simp = time.perf_counter() - tic
-    p = ss.getSolutionPath()
-    path = np.array([[p.getState(k)[i] for i in range(7)] for k in range(p.getStateCount())])
-    if len(path) < 2 or not (np.allclose(path[0], q_start, atol=1e-6) and np.allclose(path[-1], q_goal, atol=1e-6)):
-        # Seen with OMPL 2.0.1's AORRTC ([goal, goal]); never trust a path that does not join the two.
+    path = solution_path(ss, q_start, q_goal)
+    if path is None:
         return None, f"{cfg.planner} returned a path that does not join start and goal", t_search, t_simp
     return path, "ok", t_search, t_simp
 
