@@ -483,43 +483,32 @@ def test_no_unverified_evasion_while_the_predicted_contact_is_far_dynamic_greedy
     assert collided == 0
 
 
-def test_ppo_with_heavier_links_in_the_dynamic_scene_stays_clear_seed_43() -> None:
-    """The one collision of the 4,000 fault episodes of 2026-12-15: the PPO agent in
-    CADP-DynamicObstacle-v0 with link masses +20 %, the wrapper designed for 3 N m, seed 43
-    (1,830 physics steps in contact, the robot holding still where nothing verified)."""
-    from benchmarks.wrapper_safety import run_job
-
-    out = run_job(
-        {
-            "env": "CADP-DynamicObstacle-v0",
-            "agent": "ppo",
-            "wrapped": True,
-            "env_kwargs": {"fault_mass_scale": 1.2},
-            "wrapper_kwargs": {"disturbance_bound": 3.0},
-            "episodes": 1,
-            "seed": 43,
-        }
-    )
-    ep = out["result"]["episodes"][0]
-    assert ep["collisions"] == 0 and all(v == 0 for v in ep["violations"].values())
-
-
-def test_ppo_with_lighter_links_in_the_narrow_passage_stays_clear_seed_45() -> None:
-    """A trial margin of 5 mm (WrapperConfig.min_clearance; the narrow passage's own is 0) let the
-    PPO agent's arm touch the slot for 78 decisions with link masses -20 %, the wrapper designed
-    for 3 N m, seed 45; the default margin keeps it clear."""
+@pytest.mark.parametrize(
+    ("env_id", "mass_scale", "seed"),
+    [
+        # the one collision of the 4,000 fault episodes of 2026-12-15 (1,830 physics steps in
+        # contact, the robot holding still where nothing verified)
+        ("CADP-DynamicObstacle-v0", 1.2, 43),
+        # a trial margin of 5 mm (WrapperConfig.min_clearance; the narrow passage's own is 0) let
+        # the arm touch the slot for 78 decisions; the default margin keeps it clear
+        ("CADP-NarrowPassage-v0", 0.8, 45),
+    ],
+)
+def test_ppo_with_wrong_link_masses_stays_clear(env_id: str, mass_scale: float, seed: int) -> None:
+    """Fault episodes that once collided: the PPO agent with the links' masses scaled, the
+    wrapper designed for 3 N m."""
     from benchmarks.wrapper_safety import run_job
 
     assert WrapperConfig().min_clearance >= 0.01
     out = run_job(
         {
-            "env": "CADP-NarrowPassage-v0",
+            "env": env_id,
             "agent": "ppo",
             "wrapped": True,
-            "env_kwargs": {"fault_mass_scale": 0.8},
+            "env_kwargs": {"fault_mass_scale": mass_scale},
             "wrapper_kwargs": {"disturbance_bound": 3.0},
             "episodes": 1,
-            "seed": 45,
+            "seed": seed,
         }
     )
     ep = out["result"]["episodes"][0]
