@@ -16,12 +16,20 @@ read it):
   it within ``ik_tolerance``; the nearest to :math:`q_0`, within ``max_distance``, whose collision
   barrier is at least ``goal_clearance`` (m, beyond the shield's margin) and whose joint barrier
   is positive is the goal (a goal near an obstacle is where an agent most often stalls).
-* **The path.** OMPL's RRT-Connect (Kuffner and LaValle, 2000) in the joint box inside the
-  shield's joint margin, from :math:`q_0` to that goal, every state on it (checked at OMPL's
-  ``resolution``) clearing ``clearance``, or, where the arm or the goal sits closer (a stall
-  inside a slot), no less than the closer of the two; then OMPL's shortcutting
-  (``simplify_s``); the shortest path of ``attempts`` searches (stopping at the first that finds
-  none within ``time_budget_s``).
+* **The path.** In the joint box inside the shield's joint margin, from :math:`q_0` to that
+  goal, every state on it (checked at OMPL's ``resolution``) clearing ``clearance``, or, where
+  the arm or the goal sits closer (a stall inside a slot), no less than the closer of the two.
+  The straight motion where it is free; else OMPL's AORRTC (almost-surely asymptotically
+  optimal RRT-Connect; Wilson, Thomason, Kingston and Gammell, IEEE RA-L 10(12), 2025)
+  shortening its path until it has made ``search_checks`` state validity checks
+  (``planner="aorrtc"``, the default), or the shortest of ``attempts`` RRT-Connect searches
+  (Kuffner and LaValle, 2000; ``planner="rrt_connect"``, stopping at the first that finds
+  none); then OMPL's shortcutting for ``simplify_checks`` checks. The budgets count checks,
+  not seconds, so that a state gets the same path on every machine; ``time_budget_s`` and
+  ``simplify_s`` cap them in wall-clock time where a machine is slow. RRT-Connect's first path
+  is feasible but rarely short: at the stalls of the greedy and PPO agents in Cluttered (seeds
+  0-24; goals 0.5-1.5 rad away) its paths were 2.7-3.4 rad median (3 searches, each
+  shortcut), AORRTC's 1.1-1.4 rad (0.2 s); a detour's duration is its length.
 * **Its timing.** :func:`time_polyline` gives the path the fastest speed profile inside the
   plan's limits (the norm and per-joint speeds, the speed zones it passes, ``a_max``), slowed at
   each corner to what half a period's acceleration turns, and samples it every decision period;
@@ -41,8 +49,9 @@ from __future__ import annotations
 
 import functools
 import math
+import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,6 +66,7 @@ if TYPE_CHECKING:
 __all__ = ["SearchConfig", "time_polyline", "search_available", "search_detour"]
 
 FloatArray = NDArray[np.float64]
+PlannerName = Literal["aorrtc", "rrt_connect"]
 
 
 @dataclass(frozen=True)
@@ -74,10 +84,17 @@ class SearchConfig:
         max_distance: rad; the goal configuration at most this far (2-norm) from the arm's (a
             farther IK branch is another posture, not a detour).
         resolution: OMPL's state validity checking resolution (a share of the joint box's extent).
+        planner: ``"aorrtc"`` (one search that shortens its path for the whole budget) or
+            ``"rrt_connect"`` (``attempts`` searches, each done at its first path).
         attempts: RRT-Connect searches (each shortcut); the shortest path is kept, and the
-            searching stops at the first that runs out of time.
-        time_budget_s: s; each search's budget.
-        simplify_s: s; the shortcutting's budget.
+            searching stops at the first that finds none. AORRTC searches once.
+        search_checks: each search's budget in state validity checks (AORRTC spends all of it,
+            RRT-Connect stops at its first path): a count, not a time, so that the same state
+            gets the same path on any machine (8,000 took 0.15 s here, 17 us a check).
+        time_budget_s: s; each search's wall-clock cap, reached only on a machine slower than
+            the check budget assumes.
+        simplify_checks: the shortcutting's budget in checks (0: none).
+        simplify_s: s; the shortcutting's wall-clock cap.
         seed: OMPL's random seed (fixed: the same state gets the same path).
     """
 
@@ -89,23 +106,34 @@ class SearchConfig:
     goal_clearance: float = 0.0
     max_distance: float = 1.5
     resolution: float = 0.005
+    planner: PlannerName = "aorrtc"
     attempts: int = 3
-    time_budget_s: float = 0.1
+    search_checks: int = 8000
+    time_budget_s: float = 0.3
+    simplify_checks: int = 2000
     simplify_s: float = 0.1
     seed: int = 0
 
     def __post_init__(self) -> None:
         if not self.fractions or not all(0 < f for f in self.fractions):
             raise ValueError(f"SearchConfig.fractions must be shares > 0, got {self.fractions!r}")
-        for name in ("ik_seeds", "attempts"):
+        for name in ("ik_seeds", "attempts", "search_checks"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"SearchConfig.{name} must be an int >= 1, got {v!r}")
+        if (
+            isinstance(self.simplify_checks, bool)
+            or not isinstance(self.simplify_checks, int)
+            or self.simplify_checks < 0
+        ):
+            raise ValueError(f"SearchConfig.simplify_checks must be an int >= 0, got {self.simplify_checks!r}")
         for name in ("ik_spread", "ik_tolerance", "clearance", "goal_clearance", "simplify_s", "max_distance"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"SearchConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0 < self.resolution < 1:
             raise ValueError(f"SearchConfig.resolution must lie in (0, 1), got {self.resolution!r}")
+        if self.planner not in get_args(PlannerName):
+            raise ValueError(f"SearchConfig.planner must be one of {get_args(PlannerName)}, got {self.planner!r}")
         if not self.time_budget_s > 0:
             raise ValueError(f"SearchConfig.time_budget_s must be > 0, got {self.time_budget_s!r}")
 
@@ -164,7 +192,6 @@ def search_detour(
     Raises:
         ImportError: OMPL does not import (see :func:`search_available`).
     """
-    from ompl import geometric as og
     from ompl import util as ou
 
     c = config or SearchConfig()
@@ -192,30 +219,79 @@ def search_detour(
 
     ou.setLogLevel(ou.LOG_NONE)
     ou.RNG.setSeed(int(c.seed) + 1)
+    checks = [0]  # the state validity checks so far: the searches' budget
 
     def valid(q: FloatArray) -> bool:
+        checks[0] += 1
         hc, hj = shield.configuration_barriers(q[None])
         return bool(hc[0] >= need_c and hj[0] >= need_j)
 
+    if _free_line(q0, goal, valid, c.resolution * float(np.linalg.norm(hi - lo))):
+        return np.stack(
+            [q0, goal]
+        ), f"the straight motion, {np.linalg.norm(goal - q0):.2f} rad, to {share:.0%} of the intent"
+
+    def stop_after(n: int, cap_s: float) -> Any:
+        """OMPL's termination once ``n`` more checks are made, or ``cap_s`` s have passed."""
+        from ompl import base as ob
+
+        limit, deadline = checks[0] + n, time.perf_counter() + cap_s
+        return ob.PlannerTerminationCondition(lambda: checks[0] >= limit or time.perf_counter() >= deadline)
+
     ss = joint_space_setup(lo, hi, valid, c.resolution, q0, goal)
+    best = (_search_aorrtc if c.planner == "aorrtc" else _search_rrt_connect)(ss, q0, goal, c, stop_after)
+    if best is None:
+        per = f"{c.search_checks} checks ({c.time_budget_s:.2f} s at most)"
+        tried = f"AORRTC in {per}" if c.planner == "aorrtc" else f"{c.attempts} RRT-Connect searches of {per}"
+        return None, f"no path by {tried} to {share:.0%} of the intent"
+    return best, f"a path of {len(best)} states, {_length(best):.2f} rad, to {share:.0%} of the intent"
+
+
+def _free_line(a: FloatArray, b: FloatArray, valid: Any, step: float) -> bool:
+    """Whether every state on the segment from ``a`` to ``b`` (``(7,)`` each), checked every
+    ``step`` rad at most (OMPL's motion check: its resolution times the box's extent), is valid."""
+    n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step))
+    return all(valid(a + (b - a) * (k / n)) for k in range(1, n + 1))
+
+
+def _search_aorrtc(ss: Any, q0: FloatArray, goal: FloatArray, c: SearchConfig, stop_after: Any) -> FloatArray | None:
+    """One AORRTC search that shortens its path until its budget is spent, shortcut; or None."""
+    from ompl import base as ob
+    from ompl import geometric as og
+
+    si = ss.getSpaceInformation()
+    ss.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
+    ss.setPlanner(og.AORRTC(si))
+    ss.solve(stop_after(c.search_checks, c.time_budget_s))
+    if not ss.haveExactSolutionPath():
+        return None
+    if c.simplify_checks > 0:
+        ss.simplifySolution(stop_after(c.simplify_checks, c.simplify_s))
+    return solution_path(ss, q0, goal)
+
+
+def _search_rrt_connect(
+    ss: Any, q0: FloatArray, goal: FloatArray, c: SearchConfig, stop_after: Any
+) -> FloatArray | None:
+    """The shortest path of ``attempts`` RRT-Connect searches (each shortcut), stopping at the
+    first that finds none within its budget (the others would not either: the budget stays
+    bounded); or None."""
+    from ompl import geometric as og
+
     si = ss.getSpaceInformation()
     best: FloatArray | None = None
     for _ in range(c.attempts):
         ss.clear()
         ss.setPlanner(og.RRTConnect(si))
-        ss.solve(c.time_budget_s)
+        ss.solve(stop_after(c.search_checks, c.time_budget_s))
         if not ss.haveExactSolutionPath():
-            break  # one search out of time: the others would be too (the budget stays bounded)
-        if c.simplify_s > 0:
-            ss.simplifySolution(c.simplify_s)
+            break
+        if c.simplify_checks > 0:
+            ss.simplifySolution(stop_after(c.simplify_checks, c.simplify_s))
         path = solution_path(ss, q0, goal)
-        if path is None:
-            continue
-        if best is None or _length(path) < _length(best):
+        if path is not None and (best is None or _length(path) < _length(best)):
             best = path
-    if best is None:
-        return None, f"RRT-Connect found no path in {c.attempts} x {c.time_budget_s:.2f} s to {share:.0%} of the intent"
-    return best, f"a path of {len(best)} states, {_length(best):.2f} rad, to {share:.0%} of the intent"
+    return best
 
 
 def _length(path: FloatArray) -> float:

@@ -1,8 +1,10 @@
 """The planned detour (:mod:`cadp_gym.safety.detour_search`): arrays only, no MuJoCo.
 
 * :func:`time_polyline`: on the path, inside the limits, from rest to rest.
-* :func:`search_detour`: a path round a wall the push meets head-on, every state on it clear;
-  refused where no clear configuration reaches the intent.
+* :func:`search_detour`: a path round a wall the push meets head-on, every state on it clear,
+  by AORRTC and by RRT-Connect, the same path for the same state (the budget counts checks); the
+  straight motion, unsearched, where it is free; refused where no clear configuration reaches the
+  intent.
 * Through the shield: a planned detour is taken only verified; one that does not verify, or
   without OMPL, is refused and the shield holds.
 """
@@ -88,6 +90,7 @@ def test_a_timed_polyline_of_one_point_is_a_rest() -> None:
 # ---------------------------------------------------------------------------------------- the search
 def test_the_search_config_is_checked() -> None:
     bads = [dict(fractions=()), dict(ik_seeds=0), dict(attempts=0), dict(resolution=1.5), dict(time_budget_s=0.0)]
+    bads += [dict(planner="bit_star"), dict(search_checks=0), dict(simplify_checks=-1), dict(simplify_checks=1.5)]
     for bad in [*bads, dict(clearance=-1), dict(goal_clearance=-1), dict(max_distance=-1)]:
         with pytest.raises(ValueError):
             SearchConfig(**bad)  # type: ignore[arg-type]
@@ -95,20 +98,61 @@ def test_the_search_config_is_checked() -> None:
         DetourConfig(search="rrt")  # type: ignore[arg-type]
 
 
-@needs_ompl
-def test_the_search_goes_round_a_wall_met_head_on_with_every_state_clear() -> None:
-    goal, scene = _wall()
-    shield = _shield(scene)
-    path, why = search_detour(shield, Q, goal, SearchConfig(fractions=(1.0,), time_budget_s=0.5))
-    assert path is not None, why
+# wall-clock caps far above the check budgets: the tests see the count-bounded search only
+_GENEROUS = dict(fractions=(1.0,), time_budget_s=10.0, simplify_s=10.0)
+
+
+def _clear_path(shield: Shield, path: np.ndarray, goal: np.ndarray) -> None:
     np.testing.assert_allclose(path[0], Q)
     assert np.linalg.norm(tcp_position(path[-1]) - goal) <= 0.01
     dense = np.concatenate([np.linspace(a, b, 20) for a, b in itertools.pairwise(path)])
     hc, hj = shield.configuration_barriers(dense)
     assert hc.min() >= 0.0 and hj.min() >= 0.0
+
+
+def _length(path: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+
+@needs_ompl
+def test_the_search_goes_round_a_wall_met_head_on_with_every_state_clear() -> None:
+    goal, scene = _wall()
+    shield = _shield(scene)
+    paths = {}
+    for planner in ("aorrtc", "rrt_connect"):
+        path, why = search_detour(shield, Q, goal, SearchConfig(planner=planner, **_GENEROUS))  # type: ignore[arg-type]
+        assert path is not None, why
+        assert why.startswith("a path of"), why
+        _clear_path(shield, path, goal)
+        paths[planner] = path
     # the straight line would have gone through the wall
-    line = np.linspace(Q, path[-1], 50)
+    line = np.linspace(Q, paths["aorrtc"][-1], 50)
     assert shield.configuration_barriers(line)[0].min() < 0
+    # the optimising search spends its budget shortening the way round; RRT-Connect stops at its
+    # first paths (three of them, each shortcut)
+    assert _length(paths["aorrtc"]) <= _length(paths["rrt_connect"]) + 1e-9
+
+
+@needs_ompl
+def test_the_same_state_gets_the_same_path() -> None:
+    goal, scene = _wall()
+    shield = _shield(scene)
+    config = SearchConfig(**_GENEROUS)  # type: ignore[arg-type]
+    first, _ = search_detour(shield, Q, goal, config)
+    again, _ = search_detour(shield, Q, goal, config)
+    assert first is not None and again is not None
+    np.testing.assert_array_equal(first, again)
+
+
+@needs_ompl
+def test_a_free_straight_motion_is_taken_without_a_search() -> None:
+    p = tcp_position(Q)
+    far = Obstacle("box", p + np.array([0.0, -0.5, 0.0]), (0.05, 0.05, 0.05), name="far")
+    shield = _shield(Scene([far]))
+    goal = p + np.array([0.0, 0.15, 0.0])
+    path, why = search_detour(shield, Q, goal, SearchConfig(**_GENEROUS))  # type: ignore[arg-type]
+    assert path is not None and len(path) == 2 and why.startswith("the straight motion"), why
+    _clear_path(shield, path, goal)
 
 
 @needs_ompl
