@@ -73,6 +73,7 @@ nominal (gravity) torque's; off by default, since a larger ``K`` only widens the
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
@@ -88,13 +89,28 @@ from cadp_gym.safety.control import RobotTerms
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import _CA, _SA
 
-__all__ = ["SMCConfig", "SlidingModeController", "disturbance_acceleration", "fr3_velocity_kick"]
+__all__ = [
+    "SMCConfig",
+    "SlidingModeController",
+    "disturbance_acceleration",
+    "fr3_velocity_kick",
+    "zone_growth_bound",
+]
 
 FloatArray = NDArray[np.float64]
 _TCP_REACH = fr3.FLANGE_D + fr3.TCP_OFFSET  # m, the tool centre point along frame 7's z
 # m: bounds each column norm of the tool centre point's Jacobian (0.94 m, the largest over 2000
 # random configurations), so the point moves at most _LEVER ||qdot||_1 m/s
 _LEVER = 1.0
+
+
+def zone_growth_bound(v_max: float, dt: float) -> float:
+    r"""m: the most :meth:`SlidingModeController.speed_limit` grows a speed zone at a speed within
+    ``v_max`` (rad/s, the 2-norm) and the control period ``dt`` (s): :math:`2\,dt\,L\,\lVert
+    \dot q\rVert_1 \le 2\,dt\,L\sqrt 7\,v_{max}` (:math:`L` the lever bound, 1 m). A plan that
+    keeps a zone's speed this far outside the zone (and the tracking tube farther) is never
+    slowed by the velocity barrier while the plan runs outside it; 21 mm at 1 rad/s and 250 Hz."""
+    return 2.0 * float(dt) * _LEVER * math.sqrt(7.0) * float(v_max)
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from cadp_gym.safety.control import ComputedTorque, Controller
 from cadp_gym.safety.detour import DetourConfig
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.shield import DeadlockMode
-from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick
+from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick, zone_growth_bound
 from cadp_gym.safety.unified_smc import UnifiedSlidingMode
 
 __all__ = ["CONTROLLERS", "ControllerName", "VerifierName", "WrapperConfig", "make_controller"]
@@ -57,6 +57,9 @@ class WrapperConfig:
     (:func:`~cadp_gym.safety.smc.fr3_velocity_kick`; ``v_max -> headroom (v_max - kappa)``, the
     speed zones and ``qd_max`` alike) and the torque limits by ``d_max`` itself
     (``tau_max -> headroom tau_max - d_max``), the torque the controller needs to reject it.
+    The plans keep each speed zone's limit :meth:`zone_margin` beyond the zone (the tracking tube
+    plus how far the controller looks ahead of the measured arm), so that the controller never
+    holds an arm to a zone's speed that its verified reference does not keep.
 
     ``deadlock``: what the wrapper does when an agent keeps pushing at an obstacle and the arm
     makes no progress. ``"detour"``: where the asked step does not verify, it first tries the step
@@ -126,18 +129,33 @@ class WrapperConfig:
         return self.deadlock
 
     def planned_limits(self, base: SafetyLimits, dt_control: float) -> SafetyLimits:
-        """``base`` with the velocity and torque limits the plans are verified against (see the
-        class docstring); the margins and zones as ``base``'s otherwise."""
+        """``base`` with the velocity and torque limits the plans are verified against, and its
+        speed zones grown by :meth:`zone_margin` (see the class docstring); the margins as
+        ``base``'s otherwise."""
         kick = fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
         h = self.velocity_headroom
+        grow = self.zone_margin(base, dt_control)
         return base.replace(
             v_max=max(h * (base.v_max - kick), _V_FLOOR),
             qd_max=np.maximum(h * (base.qd_max - kick), _V_FLOOR),
             tau_max=np.maximum(self.torque_headroom * base.tau_max - self.disturbance_bound, 1e-3),
             speed_zones=tuple(
-                z.__class__(z.center, z.half_extents, max(h * (z.v_max - kick), _V_FLOOR)) for z in base.speed_zones
+                z.__class__(z.center, tuple(x + grow for x in z.half_extents), max(h * (z.v_max - kick), _V_FLOOR))
+                for z in base.speed_zones
             ),
         )
+
+    def zone_margin(self, base: SafetyLimits, dt_control: float) -> float:
+        """m: how much farther than the env's speed zones the plans keep the zones' speed:
+        the tracking tube (the collision margin, ``max(delta_safe, min_clearance)``) plus the
+        most the ``"smc"`` controller's velocity barrier grows a zone round the measured tool
+        centre point (:func:`~cadp_gym.safety.smc.zone_growth_bound`; 21 mm at 1 rad/s and
+        250 Hz). Without it a plan running at full speed just outside a zone met a controller
+        that, for the arm a few millimetres behind it and inside the grown zone, held the speed
+        to the zone's: the arm fell up to 0.12 rad behind its verified reference (the narrow
+        passage, PPO, seed 3)."""
+        tube = max(float(base.delta_safe), float(self.min_clearance))
+        return tube + zone_growth_bound(float(base.v_max), float(dt_control))
 
 
 def make_controller(config: WrapperConfig, dt: float) -> Controller:

@@ -175,6 +175,39 @@ def test_wrapper_plans_within_limits_less_the_kick() -> None:
         WrapperConfig(disturbance_bound=-1.0)
 
 
+def test_plans_keep_a_zones_speed_beyond_where_the_controller_applies_it() -> None:
+    """The planned zones are the env's grown by the tracking tube plus the most the velocity
+    barrier grows a zone round the measured point: an arm within the tube of a plan outside the
+    planned zone is never held to the zone's speed."""
+    from cadp_gym.robot import fr3
+    from cadp_gym.robot.kinematics import tcp_position
+    from cadp_gym.safety import SafetyLimits, SpeedLimitZone
+    from cadp_gym.safety.smc import zone_growth_bound
+    from cadp_gym.wrappers import WrapperConfig
+
+    zone = SpeedLimitZone(tuple(float(x) for x in tcp_position(fr3.Q_HOME)), (0.05, 0.05, 0.05), 0.3)
+    base = SafetyLimits(speed_zones=(zone,))
+    cfg = WrapperConfig()
+    grow = cfg.zone_margin(base, DT)
+    assert zone_growth_bound(1.0, 0.004) == pytest.approx(2 * 0.004 * np.sqrt(7))
+    assert grow == pytest.approx(max(base.delta_safe, cfg.min_clearance) + zone_growth_bound(base.v_max, DT))
+    planned = cfg.planned_limits(base, DT).speed_zones[0]
+    np.testing.assert_allclose(planned.half_extents, np.array(zone.half_extents) + grow)
+    # the controller's own growth at any speed within v_max stays inside the planned zone
+    smc = SlidingModeController(SMCConfig(dt=DT), limits=base)
+    rng = np.random.default_rng(0)
+    held = 0
+    for _ in range(400):
+        q = fr3.Q_HOME + rng.normal(0.0, 0.1, 7)
+        qd = rng.normal(size=7)
+        qd *= base.v_max / np.linalg.norm(qd)
+        if smc.speed_limit(q, qd) < base.v_max:  # held to the zone's speed: inside the planned zone
+            held += 1
+            gap = np.abs(tcp_position(q) - np.array(zone.center)) - np.array(planned.half_extents)
+            assert np.all(gap <= -cfg.min_clearance + 1e-12)
+    assert 0 < held < 400
+
+
 def _faulty_rollout(env_kwargs: dict, config, steps: int = 40, seeds: tuple[int, ...] = (0, 1)) -> dict[str, float]:
     """Costs summed over seeded wrapped greedy episodes of the narrow passage (its 0.3 rad/s zone
     is where the faults broke the velocity limit)."""

@@ -515,6 +515,35 @@ def test_ppo_with_wrong_link_masses_stays_clear(env_id: str, mass_scale: float, 
     assert ep["collisions"] == 0 and all(v == 0 for v in ep["violations"].values())
 
 
+def test_the_arm_stays_in_its_tube_beside_a_speed_zone(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The PPO agent in the narrow passage (seed 3) runs its plans just outside the slot's
+    0.3 rad/s zone: the sliding-mode controller keeps the measured arm within millimetres of its
+    verified reference. Before the plans kept the zone's speed beyond where the controller applies
+    it (``WrapperConfig.zone_margin``), the controller held the arm to the zone's speed while its
+    reference ran on at up to 0.8 rad/s, and the arm fell 0.12 rad behind it."""
+    from cadp_gym.safety.smc import SlidingModeController
+    from policies.rl import load_pretrained
+
+    lag: list[float] = []
+    inner = SlidingModeController.__call__
+
+    def recording(self: Any, t: float, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, *rest: Any) -> Any:
+        lag.append(float(np.max(np.abs(q - q_ref))))
+        return inner(self, t, q, qd, q_ref, *rest)
+
+    monkeypatch.setattr(SlidingModeController, "__call__", recording)
+    env = CADPSafetyWrapper(gym.make("CADP-NarrowPassage-v0"))
+    agent = load_pretrained("ppo_cluttered")
+    obs, info = env.reset(seed=3)
+    agent.reset(obs, info)
+    for _ in range(30):
+        obs, _, term, trunc, info = env.step(agent.act(obs))
+        if term or trunc:
+            break
+    env.close()
+    assert len(lag) >= 25 * 20 and max(lag) < 0.005
+
+
 def test_batched_plan_verification_equals_one_plan_at_a_time() -> None:
     """The wrapper verifies candidates of different lengths in one padded batch (and builds its
     stops as arrays): each plan's verdict, first violation and smallest barrier are the ones it
