@@ -32,9 +32,12 @@ class WrapperConfig:
     """Margins, resolution and controller of :class:`CADPSafetyWrapper`.
 
     ``min_clearance`` (m) is the collision margin where the env's ``delta_safe`` is smaller (the
-    narrow passage uses 0): the tracking error's share (5 mm let the arm touch the slot under the
-    -20 % link-mass fault; the slot's goals clear it by only 2-8 mm of the sphere cover, so a
-    wrapped arm reaches them within the goal tolerance, not exactly); ``joint_margin`` (rad) keeps
+    narrow passage uses 0): the tracking error's share. The measured arm stays within 0.2 mm of
+    its reference without faults, 1.8 mm with the link masses 20 % off, 0.5 mm under a 3 N m
+    torque disturbance (the narrow passage, PPO, 20 episodes each); 5 mm once let the arm touch the
+    slot (link masses -20 %), from the controller's speed-zone lag that :meth:`zone_margin` now
+    removes, not from the margin. The slot's goals clear its walls by only 2-8 mm of the sphere
+    cover, so the margin decides how close a wrapped arm gets to them; ``joint_margin`` (rad) keeps
     the plan off the joint limits; ``torque_headroom`` and ``velocity_headroom`` scale the limits
     the plan is verified against, leaving the rest to the controller's feedback and to the
     tracking error.
@@ -83,7 +86,7 @@ class WrapperConfig:
     """
 
     controller: ControllerName = "smc"
-    min_clearance: float = 0.01
+    min_clearance: float = 0.005
     joint_margin: float = 0.02
     torque_headroom: float = 0.8
     velocity_headroom: float = 0.9

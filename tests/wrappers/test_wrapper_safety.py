@@ -489,8 +489,9 @@ def test_no_unverified_evasion_while_the_predicted_contact_is_far_dynamic_greedy
         # the one collision of the 4,000 fault episodes of 2026-12-15 (1,830 physics steps in
         # contact, the robot holding still where nothing verified)
         ("CADP-DynamicObstacle-v0", 1.2, 43),
-        # a trial margin of 5 mm (WrapperConfig.min_clearance; the narrow passage's own is 0) let
-        # the arm touch the slot for 78 decisions; the default margin keeps it clear
+        # with a margin of 5 mm (WrapperConfig.min_clearance; the narrow passage's own is 0) the arm
+        # touched the slot for 78 decisions, lagging its reference in the speed zone's grown edge
+        # (before WrapperConfig.zone_margin); now 5 mm is the default and keeps it clear
         ("CADP-NarrowPassage-v0", 0.8, 45),
     ],
 )
@@ -499,7 +500,6 @@ def test_ppo_with_wrong_link_masses_stays_clear(env_id: str, mass_scale: float, 
     wrapper designed for 3 N m."""
     from benchmarks.wrapper_safety import run_job
 
-    assert WrapperConfig().min_clearance >= 0.01
     out = run_job(
         {
             "env": env_id,
