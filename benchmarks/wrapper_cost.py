@@ -2,8 +2,10 @@
 
 ``python -m benchmarks.wrapper_cost --episodes 20`` runs the greedy agent through
 ``CADPSafetyWrapper`` in the four scenarios, each seed once with ``deadlock="hold"``, once with
-the local detours only (``DetourConfig(search=None)``) and once with the default detour (the
-local ones, then the planned one of :mod:`cadp_gym.safety.detour_search`) in turn (so that the
+the local detours only (``DetourConfig(search=None)``), once with the planned detour searched by
+RRT-Connect (its setting before AORRTC: 3 searches, each stopping at its first path and
+shortcut, at most 0.1 s each) and once with the default detour (the planned one of
+:mod:`cadp_gym.safety.detour_search`, by AORRTC, then the local ones) in turn (so that the
 settings share the machine's load alike), and reports the verification time per decision
 (``CADPSafetyWrapper.last_timings["verification_ms"]``: from the action's arrival to the plan
 handed to the env, the detour search included) as median, 99th percentile and maximum, per
@@ -33,6 +35,7 @@ from benchmarks.report import write_report
 from cadp_gym.cli import plain
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.safety.detour import DetourConfig
+from cadp_gym.safety.detour_search import SearchConfig
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
 __all__ = ["measure", "main"]
@@ -42,6 +45,10 @@ SETTINGS: dict[str, dict[str, WrapperConfig]] = {
     "greedy": {
         "hold": WrapperConfig(deadlock="hold"),
         "local detours": WrapperConfig(deadlock="detour", detour=DetourConfig(search=None)),
+        "detour, RRT-Connect": WrapperConfig(
+            deadlock="detour",
+            detour=DetourConfig(search=SearchConfig(planner="rrt_connect", time_budget_s=0.1, simplify_s=0.1)),
+        ),
         "detour": WrapperConfig(deadlock="detour"),
     },
     "cadp": {"first waypoint": WrapperConfig(agent_plans=False), "agent plans": WrapperConfig(agent_plans=True)},

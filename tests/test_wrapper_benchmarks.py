@@ -36,9 +36,9 @@ def test_the_wrapper_cost_is_measured_for_every_setting(tmp_path: Path) -> None:
 
     assert cost_main(["--env", "CADP-Cluttered-v0", "--episodes", "1", "--no-progress", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "results.json").read_text())["CADP-Cluttered-v0"]
-    assert all(res[m]["decisions"] > 0 for m in ("hold", "local detours", "detour"))
+    assert all(res[m]["decisions"] > 0 for m in ("hold", "local detours", "detour, RRT-Connect", "detour"))
     assert res["hold"]["median_ms"] <= res["hold"]["p99_ms"] <= res["hold"]["max_ms"]
-    assert set(res["median_ratio"]) == {"local detours", "detour"}
+    assert set(res["median_ratio"]) == {"local detours", "detour, RRT-Connect", "detour"}
     assert "local detours: median" in (tmp_path / "results.md").read_text()
     args = ["--env", "CADP-Cluttered-v0", "--episodes", "1", "--agent", "cadp", "--no-progress", "--out", str(tmp_path)]
     assert cost_main(args) == 0
