@@ -10,6 +10,7 @@ from __future__ import annotations
 __all__ = [
     "CADPError",
     "InvalidActionError",
+    "WrapperOrderError",
     "InvalidObstacleError",
     "InvalidResetOptionsError",
     "InvalidSceneError",
@@ -40,6 +41,11 @@ class InvalidSceneError(CADPError, ValueError):
 
 class InvalidActionError(CADPError, ValueError):
     """An action has the wrong shape or contains NaN/inf."""
+
+
+class WrapperOrderError(CADPError, TypeError):
+    """A safety wrapper sits outside a wrapper that changes the env's observations (it reads the
+    obstacles from them): wrap the cadp_gym env first, the observation wrappers around it."""
 
 
 class InvalidResetOptionsError(CADPError, ValueError):

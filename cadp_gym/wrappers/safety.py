@@ -8,8 +8,12 @@ the scene the observation shows (:mod:`cadp_gym.scene.observation`), drive the e
 build ``info["cadp"]``.
 
 A NaN/inf action never reaches the robot: the step continues the committed plan, with a
-``RuntimeWarning`` and the reason in ``info["cadp"]["fallback"]``; a wrong shape raises
-``ValueError``.
+``RuntimeWarning`` and the reason in ``info["cadp"]["fallback"]``; a wrong shape or a
+non-numeric action raises :class:`~cadp_gym.exceptions.InvalidActionError` (a ``ValueError``),
+as the env does. The wrapper reads the obstacles from the observations it sees, so it must wrap
+the env (or wrappers that leave the observations as they are, such as ``gym.make``'s own): over an
+observation wrapper (``FlattenObservation``, ``TimeAwareObservation``) it raises
+:class:`~cadp_gym.exceptions.WrapperOrderError` at construction; put those outside it.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.envs.actions import chunk_waypoints, decode_action
-from cadp_gym.exceptions import InvalidActionError, StartInCollisionError
+from cadp_gym.exceptions import InvalidActionError, StartInCollisionError, WrapperOrderError
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import Controller
 from cadp_gym.safety.keyconfig import KeyConfigurations
@@ -63,6 +67,12 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         gym.utils.RecordConstructorArgs.__init__(self, config=config)
         gym.Wrapper.__init__(self, env)
         self._port: SafetyPort = check_port(env.unwrapped, "CADPSafetyWrapper")
+        if env.observation_space != env.unwrapped.observation_space:
+            raise WrapperOrderError(
+                "CADPSafetyWrapper reads the obstacles from the env's own observations, but "
+                f"{env} changes them; wrap the cadp_gym env first and put observation wrappers "
+                "around CADPSafetyWrapper"
+            )
         self.config = WrapperConfig() if config is None else config
         if not isinstance(self.config, WrapperConfig):
             raise TypeError(f"config must be a WrapperConfig, got {type(config).__name__}")
@@ -189,7 +199,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         port, shield = self._port, self._shield
         if shield is None:
             raise RuntimeError("call reset() before step()")
-        a = np.asarray(action, dtype=np.float64)
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise InvalidActionError(f"action must be numeric with shape {self.env.action_space.shape}: {e}") from e
         if a.shape != self.env.action_space.shape:
             raise InvalidActionError(f"action must have shape {self.env.action_space.shape}, got {a.shape}")
         tic = time.perf_counter()

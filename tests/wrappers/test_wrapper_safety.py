@@ -134,11 +134,35 @@ def test_non_finite_action_is_a_verified_stop_with_a_warning() -> None:
     assert np.linalg.norm(env.unwrapped.data.qvel[:7]) < 0.05
 
 
-def test_wrong_shape_raises_value_error() -> None:
+def test_a_malformed_action_raises_the_envs_typed_error_and_changes_nothing() -> None:
+    from cadp_gym.exceptions import InvalidActionError
+
     env = CADPSafetyWrapper(gym.make("CADP-Cluttered-v0"))
     env.reset(seed=0)
-    with pytest.raises(ValueError):
-        env.step(np.zeros(6, np.float32))
+    q = env.unwrapped.data.qpos[:7].copy()
+    t = env.unwrapped.data.time
+    for bad in (np.zeros(6, np.float32), "forward", [["a"] * 7], None):
+        with pytest.raises(InvalidActionError):
+            env.step(bad)
+    assert env.unwrapped.data.time == t and np.array_equal(env.unwrapped.data.qpos[:7], q)
+    env.step(np.zeros(7, np.float32))  # the episode goes on
+    raw = gym.make("CADP-Cluttered-v0").unwrapped
+    raw.reset(seed=0)
+    with pytest.raises(InvalidActionError):  # as the raw env says it
+        raw.step("forward")
+
+
+@pytest.mark.parametrize("inner", ["FlattenObservation", "TimeAwareObservation"])
+def test_over_an_observation_wrapper_the_wrapper_refuses_at_construction(inner: str) -> None:
+    from cadp_gym.exceptions import WrapperOrderError
+
+    with pytest.raises(WrapperOrderError, match="wrap the cadp_gym env first"):
+        CADPSafetyWrapper(getattr(gym.wrappers, inner)(gym.make("CADP-Cluttered-v0")))
+    # the other way round works: the observation wrapper outside the safety layer
+    env = getattr(gym.wrappers, inner)(CADPSafetyWrapper(gym.make("CADP-Cluttered-v0")))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(7, np.float32))
+    assert "cadp" in info
 
 
 def test_bad_config_and_env() -> None:
