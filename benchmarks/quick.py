@@ -63,7 +63,15 @@ def rollout_summary(env_id: str, episodes: int, steps: int, seed: int) -> dict[s
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m benchmarks", description=plain(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m benchmarks",
+        description=plain(__doc__),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=(
+            "other jobs:\n"
+            "  python -m benchmarks paper ...  the paper's Tables II-VII and Fig. 6 (--help)\n"
+            "  python -m benchmarks soak ...   the 10,000-trial soak of the CADP pipeline (--help)\n"
+            "  python -m benchmarks.<module>   each benchmark of the folder (each has --help)"
+        ),
     )
     parser.add_argument("--out", default="out", help="folder for the pictures and results.json")
     parser.add_argument("--episodes", type=int, default=3, help="random roll-outs per scenario")

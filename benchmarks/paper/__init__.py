@@ -143,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     p.add_argument("--scenarios", nargs="+", default=list(ALL), choices=list(ALL))
     p.add_argument("--episodes", type=int, help="episodes a row (default: the paper's N of each table)")
-    p.add_argument("--quick", action="store_true", help="one episode a row and scenario (the README's main job)")
+    p.add_argument("--quick", action="store_true", help="one episode a row and scenario (a smoke test of the harness)")
     p.add_argument("--max-steps", type=int, help="decisions an episode at most (default: the env's time limit)")
     p.add_argument("--chunk", type=int, default=5, help="episodes per worker task")
     execution.add_arguments(p)
