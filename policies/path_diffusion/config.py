@@ -39,6 +39,12 @@ class PathDiffusionConfig:
         num_inference_steps: DDIM steps at sampling.
         beta_schedule: diffusers' beta schedule name.
         dropout: dropout inside the residual blocks.
+        distilled_steps: ``0``: the network predicts the noise and DDIM samples over its
+            ``num_inference_steps`` timesteps (a diffusion policy). ``k >= 1``: a distilled
+            student (:mod:`policies.path_diffusion.distill`): the network predicts the clean path
+            through the velocity parameterisation and sampling takes ``k`` network calls at
+            points of the same timestep grid (:meth:`PathDiffusionPolicy.distilled_indices
+            <policies.path_diffusion.policy.PathDiffusionPolicy.distilled_indices>`).
     """
 
     support_points: int = 50
@@ -53,6 +59,7 @@ class PathDiffusionConfig:
     num_inference_steps: int = 10
     beta_schedule: Literal["squaredcos_cap_v2", "linear", "scaled_linear"] = "squaredcos_cap_v2"
     dropout: float = 0.0
+    distilled_steps: int = 0
 
     def __post_init__(self) -> None:
         for name in ("support_points", "width", "depth", "embed_dim", "n_key_configurations"):
@@ -72,6 +79,11 @@ class PathDiffusionConfig:
                 f"PathDiffusionConfig.key_sdf_clip must be finite (lo, hi) with lo < hi, got {self.key_sdf_clip}"
             )
         object.__setattr__(self, "key_sdf_clip", (lo, hi))
+        d = self.distilled_steps
+        if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= self.num_inference_steps:
+            raise ValueError(
+                f"PathDiffusionConfig.distilled_steps must be an int in [0, num_inference_steps], got {d!r}"
+            )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"PathDiffusionConfig.dropout must be in [0, 1), got {self.dropout}")
 

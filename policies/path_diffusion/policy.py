@@ -228,12 +228,56 @@ class PathDiffusionPolicy:
         scene = net.scene_embedding(inputs)
         x = noise
         b = x.shape[0]
-        for t in self.ddim.timesteps[start:]:
-            eps = net(x, t.reshape(1).expand(b), scene)
-            x = self.ddim.step(eps, t, x).prev_sample
+        if self.config.distilled_steps:
+            x = self._sample_distilled(net, x, scene, start)
+        else:
+            for t in self.ddim.timesteps[start:]:
+                eps = net(x, t.reshape(1).expand(b), scene)
+                x = self.ddim.step(eps, t, x).prev_sample
         if was:
             net.train()
         return x
+
+    # ------------------------------------------------------------------ a distilled student
+    def distilled_indices(self, start: int = 0) -> list[int]:
+        r"""The indices into the timestep grid (``ddim.timesteps``, :math:`n` of them) at which a
+                distilled student (``config.distilled_steps`` :math:`= k`) calls its network, from grid
+                index ``start`` (0: from noise; a warm start's later index): :math:`s + \lfloor (n - s)\,j / k
+
+        floor`, :math:`j = 0 \dots k - 1`, without repeats (from noise with :math:`n = 10`:
+                ``[0]``, ``[0, 5]``, ``[0, 3, 6]``, i.e. :math:`t` = 99; 99, 49; 99, 69, 39)."""
+        n, k = len(self.ddim.timesteps), max(1, self.config.distilled_steps)
+        return sorted({start + ((n - start) * j) // k for j in range(k)})
+
+    def predict_clean(self, net: PathDenoiser, x: Tensor, t: Tensor, scene: Tensor) -> Tensor:
+        r"""A distilled student's clean estimate at timestep ``t`` (a 0-d tensor) from :math:`x_t`
+        ``(B, D)``: the network predicts the velocity :math:`v`, and
+        :math:`\hat x_0 = \sqrt{\bar\alpha_t}\,x_t - \sqrt{1 - \bar\alpha_t}\,v`, clipped to the
+        DDIM sampler's range (a parameterisation that stays well scaled at every :math:`t`, where
+        the noise's would divide by :math:`\sqrt{\bar\alpha_{99}} = 5 \cdot 10^{-4}`)."""
+        abar = float(self.ddim.alphas_cumprod[int(t)])
+        v = net(x, t.reshape(1).expand(x.shape[0]), scene)
+        x0 = math.sqrt(abar) * x - math.sqrt(1.0 - abar) * v
+        lim = float(self.ddim.config.clip_sample_range) if self.ddim.config.clip_sample else math.inf
+        return x0.clamp(-lim, lim)
+
+    def _sample_distilled(self, net: PathDenoiser, x: Tensor, scene: Tensor, start: int) -> Tensor:
+        r"""The student's sampler: at each of :meth:`distilled_indices`' timesteps the clean
+        estimate :math:`\hat x_0`, then (but after the last) DDIM's deterministic jump to the next
+        one, :math:`x_{t'} = \sqrt{\bar\alpha_{t'}}\,\hat x_0 + \sqrt{1 - \bar\alpha_{t'}}\,\hat
+        \epsilon` with :math:`\hat\epsilon = (x_t - \sqrt{\bar\alpha_t}\,\hat x_0) / \sqrt{1 -
+        \bar\alpha_t}`. Returns :math:`\hat x_0` of the last call."""
+        steps = self.ddim.timesteps
+        idx = self.distilled_indices(start)
+        x0 = x
+        for j, i in enumerate(idx):
+            t = steps[i]
+            x0 = self.predict_clean(net, x, t, scene)
+            if j + 1 < len(idx):
+                a, a_next = (float(self.ddim.alphas_cumprod[int(steps[k])]) for k in (i, idx[j + 1]))
+                eps = (x - math.sqrt(a) * x0) / math.sqrt(1.0 - a)
+                x = math.sqrt(a_next) * x0 + math.sqrt(1.0 - a_next) * eps
+        return x0
 
     def residual_paths(self, x: Tensor, q_start: Tensor, q_goal: Tensor) -> Tensor:
         r"""The differentiable twin of :meth:`sample_paths`' last step: normalised residuals ``x``
@@ -285,6 +329,8 @@ class PathDiffusionPolicy:
         ``(B, (M-2)*7)`` and the ends ``q_start``, ``q_goal`` ``(B, 7)`` -> the normalised clean
         residuals ``(B, (M-2)*7)``. The network runs without gradients, the cost with them;
         ``start`` as in :meth:`sample_residuals`."""
+        if self.config.distilled_steps:
+            raise ValueError("sampling guidance steers DDIM's noise predictions: a distilled student has none")
         net = self.sampler if use_ema else self.net
         was = net.training
         if was:  # toggling walks every submodule (about 0.4 ms): the sampler is normally in eval mode
