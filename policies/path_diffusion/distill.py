@@ -33,8 +33,10 @@ for the same arguments.
 **Resuming.** The run saves a full checkpoint (:func:`~policies.path_diffusion.checkpoint.save_checkpoint`:
 the student as a policy whose config has ``distilled_steps``) every ``--save-every`` minutes, at
 ``--max-minutes`` and at the end; the same command continues from it, each step's batch drawn
-from a generator seeded by ``(seed, step)``. The training record (``training["distill"]``) names
-the teacher, the data and the command.
+from a generator seeded by ``(seed, step)``. Without a checkpoint in ``--out``, ``--init-from``
+starts from a kept student (its EMA weights and step count, the optimiser's moments afresh), so
+that a run goes on from the weights in the repository on a fresh machine. The training record
+(``training["distill"]``) names the teacher, the data and the command.
 """
 
 from __future__ import annotations
@@ -317,6 +319,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--teacher", default="cadp", help="a kept path diffusion policy or a checkpoint directory")
     ap.add_argument("--out", type=Path, required=True, help="the run's folder (checkpoint, cached data)")
     ap.add_argument("--distilled-steps", type=int, default=2, help="the student's network calls a sample")
+    ap.add_argument(
+        "--init-from",
+        type=Path,
+        default=None,
+        help="without a checkpoint in --out: start from this (kept, inference-only) student",
+    )
     ap.add_argument("--scenarios", nargs="+", default=list(TRAINING_SCENARIOS))
     ap.add_argument("--seed-from", type=int, default=20000, help="the first layout seed of the conditions")
     ap.add_argument("--layouts", type=int, default=1500, help="layouts a scenario")
@@ -349,9 +357,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         states, final, cond = teacher_trajectories(teacher, conditions, args.noises, seed=args.seed, progress=progress)
         np.savez(tpath, states=states, final=final, cond=cond)
     state: dict[str, Any] | None = None
+    init_from: dict[str, Any] | None = None
     if (out / "policy.json").is_file():
         student, state, opt = load_checkpoint(out, with_optimizer=True)
         state = {**state, "optimizer_state": opt}
+        init_from = state.get("init_from")
+    elif args.init_from is not None:  # a kept student: its EMA weights and step, fresh optimiser moments
+        student, record, _ = load_checkpoint(args.init_from)
+        if not student.config.distilled_steps:
+            raise SystemExit(f"--init-from {args.init_from} is not a distilled student")
+        state = {"step": record.get("step", 0), "losses": record.get("losses", [])}
+        init_from = {"weights": str(args.init_from), "step": state["step"], "command": record.get("command")}
     else:
         student = make_student(teacher, args.distilled_steps)
     trainer = Distiller(student, conditions, states, final, cond, args.steps, args.batch_size, args.lr,
@@ -366,6 +382,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "trajectories": len(final),
         },
         "command": "python -m policies.path_diffusion.distill " + shlex.join(sys.argv[1:] if argv is None else argv),
+        "init_from": init_from,
     }
     start, last_save = time.monotonic(), time.monotonic()
     bar = tqdm(total=args.steps, initial=trainer.step, desc="distill", disable=not progress)

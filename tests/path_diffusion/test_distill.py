@@ -102,3 +102,11 @@ def test_a_resumed_distillation_equals_an_uninterrupted_one(teacher: PathDiffusi
     for (name, x), (_, y) in zip(a.ema.state_dict().items(), b.ema.state_dict().items(), strict=True):
         assert torch.equal(x, y), name
     assert ra["distill"]["scenarios"] == ["CADP-Cluttered-v0"] and "distill" in ra["command"]
+    # a kept (inference-only) student goes on from its weights and step on a fresh folder
+    save_checkpoint(tmp_path / "kept", a, ra, inference_only=True)
+    more = [*common[:-7], "--steps", "16", "--batch-size", "16", "--threads", "1", "--no-progress"]
+    assert distill_main([*more, "--out", str(tmp_path / "c"), "--init-from", str(tmp_path / "kept")]) == 0
+    c, rc, _ = load_checkpoint(tmp_path / "c")
+    assert rc["step"] == 16 and rc["init_from"]["step"] == 12 and c.config.distilled_steps == 2
+    with pytest.raises(SystemExit, match="not a distilled student"):
+        distill_main([*more, "--out", str(tmp_path / "d"), "--init-from", str(tmp_path / "teacher")])
