@@ -143,7 +143,11 @@ class WrapperConfig:
             qd_max=np.maximum(h * (base.qd_max - kick), _V_FLOOR),
             tau_max=np.maximum(self.torque_headroom * base.tau_max - self.disturbance_bound, 1e-3),
             speed_zones=tuple(
-                z.__class__(z.center, tuple(x + grow for x in z.half_extents), max(h * (z.v_max - kick), _V_FLOOR))
+                z.__class__(
+                    z.center,
+                    (z.half_extents[0] + grow, z.half_extents[1] + grow, z.half_extents[2] + grow),
+                    max(h * (z.v_max - kick), _V_FLOOR),
+                )
                 for z in base.speed_zones
             ),
         )

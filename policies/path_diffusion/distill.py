@@ -99,7 +99,7 @@ class Conditions:
     @classmethod
     def load(cls, path: Path) -> Conditions:
         with np.load(path) as z:
-            kw = {f: (z[f] if f in z.files else None) for f in (*_FIELDS, "scenario", "seed")}
+            kw: dict[str, Any] = {f: (z[f] if f in z.files else None) for f in (*_FIELDS, "scenario", "seed")}
             return cls(**kw, scenarios=tuple(str(s) for s in z["scenarios"]))
 
 
@@ -372,7 +372,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         student = make_student(teacher, args.distilled_steps)
     trainer = Distiller(student, conditions, states, final, cond, args.steps, args.batch_size, args.lr,
                         seed=args.seed, state=state)  # fmt: skip
-    extra = {
+    extra: dict[str, Any] = {
         "distill": {
             "teacher": str(args.teacher),
             "scenarios": list(conditions.scenarios),
