@@ -12,7 +12,8 @@ record with its command) plus ``card.json`` (what it is, how it was trained, its
 
     python -m policies.path_diffusion.pretrained export out/pd/cadp --name cadp \
         --root policies/path_diffusion/weights --description "..."   # default root: out/weights
-    # pin the kept policies' outputs (tests/path_diffusion/test_pretrained.py compares against them):
+    # pin the kept policies' outputs (tests/path_diffusion/test_pretrained.py compares against them;
+    # --name NAME ... for some of them only):
     python -m policies.path_diffusion.pretrained golden --out tests/path_diffusion/golden
 
 The golden outputs: for each kept policy, the paths it samples from seeded noise for the first
@@ -169,13 +170,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     e.add_argument("--evaluation", type=Path, default=None, help="a benchmarks.path_policy results.json to attach")
     gd = sub.add_parser("golden", help="write the kept policies' golden outputs")
     gd.add_argument("--out", type=Path, required=True)
+    gd.add_argument("--name", nargs="+", default=None, help="only these kept policies (default: all)")
     args = p.parse_args(argv)
     if args.cmd == "export":
         ev = None if args.evaluation is None else json.loads(args.evaluation.read_text())
         print(export(args.checkpoint, args.name, args.description, args.root, ev))
         return 0
     args.out.mkdir(parents=True, exist_ok=True)
-    for name in pretrained_names():
+    for name in args.name or pretrained_names():
         arrays = {}
         for i, r in enumerate(golden_outputs(load_pretrained(name))):
             arrays.update({f"{k}_{i}": v for k, v in r.items()})

@@ -39,7 +39,8 @@ def test_kept_policy_is_small_and_carded(name: str) -> None:
     size = sum(f.stat().st_size for f in (WEIGHTS / name).iterdir())
     assert size <= 20 * 2**20
     c = card(name)
-    assert c["training"]["command"].startswith("python -m policies.path_diffusion.train")
+    trained_by = ("python -m policies.path_diffusion.train", "python -m policies.path_diffusion.distill")
+    assert c["training"]["command"].startswith(trained_by)
     assert c["training"]["step"] > 0 and c["dataset_id"]
 
 
