@@ -1,5 +1,5 @@
-"""What the path diffusion tests share: the kept CADP policy, and Cluttered problems with the
-agent's goal configuration."""
+"""What the path diffusion tests share: the kept CADP policy, a tiny fresh policy fitted to a few
+bundled demonstrations, and Cluttered problems with the agent's goal configuration."""
 
 from __future__ import annotations
 
@@ -20,7 +20,26 @@ from cadp_gym.safety.model import RobotModel
 from cadp_gym.scene import Scene
 from cadp_gym.scene.observation import scene_from_observation
 from policies.expert.planner import goal_configuration
-from policies.path_diffusion import PathDiffusionPolicy, load_pretrained
+from policies.path_diffusion import PathDiffusionConfig, PathDiffusionPolicy, load_pretrained
+from policies.path_diffusion.data import build_samples, select_keys
+from policies.path_diffusion.policy import Normalizer
+
+TINY = {"width": 32, "depth": 1, "embed_dim": 16, "n_key_configurations": 8}
+
+
+def tiny_policy(demos, **changes) -> PathDiffusionPolicy:  # type: ignore[no-untyped-def]
+    """A fresh :data:`TINY` policy (``changes`` on top) whose key configurations and normalisers
+    come from the first 5 of ``demos``; its weights seeded."""
+    cfg = PathDiffusionConfig(**{**TINY, **changes})
+    keys = (
+        select_keys(list(demos)[:5], cfg.n_key_configurations, demos.identity) if cfg.use_key_configurations else None
+    )
+    s = build_samples(list(demos)[:5], cfg.support_points, keys, demos.identity, progress=False)
+    norms = {"residual": Normalizer.fit(s.residual), "condition": Normalizer.fit(s.condition)}
+    if keys is not None:
+        norms["key_sdf"] = Normalizer.fit(np.clip(s.key_sdf, *cfg.key_sdf_clip))
+    torch.manual_seed(0)
+    return PathDiffusionPolicy(cfg, norms, keys, demos.identity)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ import torch
 
 from policies.expert.dataset import BUNDLED_ROOT, load_demonstrations
 from policies.path_diffusion import PathDiffusionConfig, PathDiffusionPolicy, load_checkpoint, save_checkpoint
-from policies.path_diffusion.data import build_samples, select_keys
 from policies.path_diffusion.distill import (
     Distiller,
     agreement,
@@ -21,24 +20,13 @@ from policies.path_diffusion.distill import (
     teacher_trajectories,
 )
 from policies.path_diffusion.distill import main as distill_main
-from policies.path_diffusion.policy import Normalizer
 
-TINY = {"width": 32, "depth": 1, "embed_dim": 16, "n_key_configurations": 8}
+from .conftest import tiny_policy
 
 
 @pytest.fixture(scope="module")
 def teacher() -> PathDiffusionPolicy:
-    demos = load_demonstrations("cadp/cluttered-expert-small-v0", root=BUNDLED_ROOT)
-    cfg = PathDiffusionConfig(**TINY)
-    keys = select_keys(list(demos)[:5], cfg.n_key_configurations, demos.identity)
-    s = build_samples(list(demos)[:5], cfg.support_points, keys, demos.identity, progress=False)
-    norms = {
-        "residual": Normalizer.fit(s.residual),
-        "condition": Normalizer.fit(s.condition),
-        "key_sdf": Normalizer.fit(np.clip(s.key_sdf, *cfg.key_sdf_clip)),
-    }
-    torch.manual_seed(0)
-    return PathDiffusionPolicy(cfg, norms, keys, demos.identity)
+    return tiny_policy(load_demonstrations("cadp/cluttered-expert-small-v0", root=BUNDLED_ROOT))
 
 
 def test_the_student_calls_its_network_at_points_of_the_grid(teacher: PathDiffusionPolicy) -> None:

@@ -26,36 +26,21 @@ from policies.path_diffusion import (
     AgentConfig,
     PathDiffusionAgent,
     PathDiffusionConfig,
-    PathDiffusionPolicy,
     StraightLinePaths,
     load_checkpoint,
     save_checkpoint,
 )
 from policies.path_diffusion.agent import densify_paths
-from policies.path_diffusion.data import build_samples, motion_end, select_keys
-from policies.path_diffusion.policy import Normalizer
+from policies.path_diffusion.data import build_samples, motion_end
 from policies.path_diffusion.representation import from_residual, resample_path, straight_line, to_residual
 from policies.path_diffusion.train import main as train_main
 
-TINY = {"width": 32, "depth": 1, "embed_dim": 16, "n_key_configurations": 8}
+from .conftest import tiny_policy
 
 
 @pytest.fixture(scope="module")
 def demos():  # type: ignore[no-untyped-def]
     return load_demonstrations("cadp/cluttered-expert-small-v0", root=BUNDLED_ROOT)
-
-
-def _policy(demos, **changes) -> PathDiffusionPolicy:  # type: ignore[no-untyped-def]
-    cfg = PathDiffusionConfig(**{**TINY, **changes})
-    keys = (
-        select_keys(list(demos)[:5], cfg.n_key_configurations, demos.identity) if cfg.use_key_configurations else None
-    )
-    s = build_samples(list(demos)[:5], cfg.support_points, keys, demos.identity, progress=False)
-    norms = {"residual": Normalizer.fit(s.residual), "condition": Normalizer.fit(s.condition)}
-    if keys is not None:
-        norms["key_sdf"] = Normalizer.fit(np.clip(s.key_sdf, *cfg.key_sdf_clip))
-    torch.manual_seed(0)
-    return PathDiffusionPolicy(cfg, norms, keys, demos.identity)
 
 
 # ------------------------------------------------------------------ representation
@@ -130,7 +115,7 @@ def test_samples_from_demonstrations(demos) -> None:  # type: ignore[no-untyped-
 
 # ------------------------------------------------------------------ sampling
 def test_sampled_paths_start_and_end_at_the_given_configurations(demos) -> None:  # type: ignore[no-untyped-def]
-    pol = _policy(demos)
+    pol = tiny_policy(demos)
     d = demos[1]
     obs = d.observations
     kwargs = {"key_sdf": np.zeros(8), "obstacles": obs["obstacles"][0], "mask": obs["obstacle_mask"][0]}
@@ -149,7 +134,7 @@ def test_sampled_paths_start_and_end_at_the_given_configurations(demos) -> None:
 
 
 def test_a_warm_start_runs_only_the_last_steps_from_the_given_path(demos) -> None:  # type: ignore[no-untyped-def]
-    pol = _policy(demos)
+    pol = tiny_policy(demos)
     d = demos[1]
     obs = d.observations
     kwargs = {"key_sdf": np.zeros(8), "obstacles": obs["obstacles"][0], "mask": obs["obstacle_mask"][0]}
@@ -291,7 +276,7 @@ def test_training_resumes_to_the_same_state(tmp_path: Path) -> None:
 
 
 def test_checkpoint_round_trip_and_errors(tmp_path: Path, demos) -> None:  # type: ignore[no-untyped-def]
-    pol = _policy(demos)
+    pol = tiny_policy(demos)
     save_checkpoint(tmp_path / "full", pol, {"step": 1})
     save_checkpoint(tmp_path / "small", pol, {"step": 1}, inference_only=True)
     full, tr, _ = load_checkpoint(tmp_path / "full")
@@ -326,7 +311,7 @@ def test_agent_plans_from_the_observation_to_the_goal_configuration_at_rest(demo
     env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
     obs, info = env.reset(seed=3)
     obs0 = dict(obs)
-    agent = PathDiffusionAgent(_policy(demos), env, AgentConfig(n_samples=4, batches=3))
+    agent = PathDiffusionAgent(tiny_policy(demos), env, AgentConfig(n_samples=4, batches=3))
     assert isinstance(agent, Planner)
     with _NoGroundTruth():
         agent.reset(obs, info)
