@@ -44,7 +44,6 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import math
 import shlex
 import sys
 import time
@@ -62,6 +61,7 @@ from policies.diffusion.policy import make_ema
 from policies.path_diffusion.checkpoint import load_checkpoint, save_checkpoint
 from policies.path_diffusion.network import SceneInputs
 from policies.path_diffusion.policy import PathDiffusionPolicy
+from policies.path_diffusion.train import warmup_cosine
 
 __all__ = ["Conditions", "collect_conditions", "make_student", "teacher_trajectories", "Distiller", "main"]
 
@@ -258,13 +258,6 @@ class Distiller:
         self.step = int(record.get("step", 0))
         self.losses: list[list[float]] = [list(x) for x in record.get("losses", [])]
 
-    def rate(self, step: int) -> float:
-        """The learning rate at ``step``."""
-        if step < self.warmup:
-            return self.lr * (step + 1) / self.warmup
-        frac = min(1.0, (step - self.warmup) / max(1, self.steps - self.warmup))
-        return self.lr_min + 0.5 * (self.lr - self.lr_min) * (1.0 + math.cos(math.pi * frac))
-
     def train_step(self) -> float:
         """One optimiser step on a batch drawn by ``(seed, step)``; returns the loss."""
         p = self.student
@@ -281,7 +274,7 @@ class Distiller:
         x0 = abar.sqrt() * x - (1.0 - abar).sqrt() * v
         loss = torch.nn.functional.mse_loss(x0, target)
         for group in self.opt.param_groups:
-            group["lr"] = self.rate(self.step)
+            group["lr"] = warmup_cosine(self.step, self.lr, self.lr_min, self.warmup, self.steps)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(p.net.parameters(), 1.0)
@@ -299,9 +292,10 @@ class Distiller:
 
 @torch.inference_mode()
 def agreement(student: PathDiffusionPolicy, teacher_final: NDArray[np.float32], conditions: Conditions,
-              cond: NDArray[np.int64], noise_seed: int, noises: int, rows: int = 256) -> float:  # fmt: skip
-    """The student's mean squared distance to the teacher's samples from the same noise, over the
-    first ``rows`` trajectories (normalised units): the run's held-in check."""
+              cond: NDArray[np.int64], noise_seed: int, rows: int = 256) -> float:  # fmt: skip
+    """The student's mean squared distance to the teacher's samples from the same noise (the
+    generator of :func:`teacher_trajectories` seeded with ``noise_seed``), over the first ``rows``
+    trajectories (normalised units): the run's held-in check."""
     g = torch.Generator().manual_seed(int(noise_seed))
     z = torch.randn((len(cond), student.config.interior_dim), generator=g)[:rows]
     x = student.sample_residuals(_inputs(student, conditions, cond[:rows]), z)
@@ -402,7 +396,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if out_of_time:
             break
     bar.close()
-    extra["agreement"] = agreement(trainer.student, final, conditions, cond, args.seed, args.noises)
+    extra["agreement"] = agreement(trainer.student, final, conditions, cond, args.seed)
     save_checkpoint(out, trainer.student, trainer.record(extra), trainer.opt.state_dict())
     print(f"step {trainer.step}: loss {trainer.losses[-1][1] if trainer.losses else float('nan'):.4f}, "
           f"student-teacher mse {extra['agreement']:.4f} -> {out}")  # fmt: skip

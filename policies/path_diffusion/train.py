@@ -59,10 +59,19 @@ from policies.path_diffusion.network import SceneInputs
 from policies.path_diffusion.policy import Normalizer, PathDiffusionPolicy
 from policies.path_diffusion.presto import PrestoWeights, presto_loss
 
-__all__ = ["STAGE2_LOSSES", "Stage2Loss", "Trainer", "main"]
+__all__ = ["STAGE2_LOSSES", "Stage2Loss", "Trainer", "main", "warmup_cosine"]
 
 Stage2Loss = Literal["cadp", "standard", "presto"]
 STAGE2_LOSSES: tuple[str, ...] = get_args(Stage2Loss)
+
+
+def warmup_cosine(step: int, lr: float, lr_min: float, warmup: int, steps: int) -> float:
+    """The learning rate at ``step``: a linear warm-up to ``lr`` over ``warmup`` steps, then a
+    cosine decay to ``lr_min`` at ``steps``."""
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    f = min(1.0, (step - warmup) / max(1, steps - warmup))
+    return lr_min + 0.5 * (lr - lr_min) * (1.0 + math.cos(math.pi * f))
 
 
 class Trainer:
@@ -167,11 +176,8 @@ class Trainer:
         )  # fmt: skip
 
     def learning_rate(self, step: int) -> float:
-        """Linear warm-up to ``lr`` over ``warmup`` steps, then cosine to ``lr_min`` at ``steps``."""
-        if step < self.warmup:
-            return self.lr * (step + 1) / self.warmup
-        f = min(1.0, (step - self.warmup) / max(1, self.steps - self.warmup))
-        return self.lr_min + 0.5 * (self.lr - self.lr_min) * (1.0 + math.cos(math.pi * f))
+        """:func:`warmup_cosine` with the run's ``lr``, ``lr_min``, ``warmup`` and ``steps``."""
+        return warmup_cosine(step, self.lr, self.lr_min, self.warmup, self.steps)
 
     def _paths(self, x: torch.Tensor, d: dict[str, torch.Tensor], idx: torch.Tensor) -> torch.Tensor:
         """Normalised residuals ``(B, (M-2)*7)`` of the samples ``idx`` -> their paths ``(B, M, 7)`` (rad)."""

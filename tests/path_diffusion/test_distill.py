@@ -65,11 +65,11 @@ def test_distillation_brings_the_student_to_its_teachers_samples(teacher: PathDi
     assert states.shape == (len(final), 10, teacher.config.interior_dim) and np.isfinite(final).all()
     # the first state of each trajectory is its noise, the teacher's sample its end
     student = make_student(teacher, 2, ema_decay=0.9)
-    before = agreement(student, final, conditions, cond, noise_seed=1, noises=8)
+    before = agreement(student, final, conditions, cond, noise_seed=1)
     trainer = Distiller(student, conditions, states, final, cond, steps=300, batch_size=64, lr=2e-3, warmup=20)
     for _ in range(300):
         trainer.train_step()
-    after = agreement(student, final, conditions, cond, noise_seed=1, noises=8)
+    after = agreement(student, final, conditions, cond, noise_seed=1)
     # below the best prediction that ignores the noise (each condition's mean sample): the student
     # learned the teacher's map from noise to path, not only the mean path
     per_condition_mean = np.stack([final[cond == c].mean(0) for c in range(len(conditions))])[cond]
