@@ -241,11 +241,10 @@ class PathDiffusionPolicy:
     # ------------------------------------------------------------------ a distilled student
     def distilled_indices(self, start: int = 0) -> list[int]:
         r"""The indices into the timestep grid (``ddim.timesteps``, :math:`n` of them) at which a
-                distilled student (``config.distilled_steps`` :math:`= k`) calls its network, from grid
-                index ``start`` (0: from noise; a warm start's later index): :math:`s + \lfloor (n - s)\,j / k
-
-        floor`, :math:`j = 0 \dots k - 1`, without repeats (from noise with :math:`n = 10`:
-                ``[0]``, ``[0, 5]``, ``[0, 3, 6]``, i.e. :math:`t` = 99; 99, 49; 99, 69, 39)."""
+        distilled student (``config.distilled_steps`` :math:`= k`) calls its network, from grid
+        index ``start`` (0: from noise; a warm start's later index): :math:`s + \lfloor (n - s)\,j /
+        k \rfloor`, :math:`j = 0 \dots k - 1`, without repeats (from noise with :math:`n = 10`:
+        ``[0]``, ``[0, 5]``, ``[0, 3, 6]``, i.e. :math:`t` = 99; 99, 49; 99, 69, 39)."""
         n, k = len(self.ddim.timesteps), max(1, self.config.distilled_steps)
         return sorted({start + ((n - start) * j) // k for j in range(k)})
 
