@@ -221,7 +221,7 @@ def test_without_ompl_the_planned_detour_is_refused_with_the_reason(monkeypatch:
 
 
 @needs_ompl
-def test_a_search_that_found_nothing_is_not_repeated_from_the_same_place() -> None:
+def test_a_search_that_found_nothing_is_not_repeated_from_the_same_place(monkeypatch: pytest.MonkeyPatch) -> None:
     """A push into a block whose inside no configuration reaches: the first stall searches and
     finds nothing; the stalls after it, from the same place and pushing the same way, are refused
     without searching again (an agent that keeps pushing costs one search)."""
@@ -235,14 +235,8 @@ def test_a_search_that_found_nothing_is_not_repeated_from_the_same_place() -> No
         calls.append(1)
         return real(*args, **kw)  # type: ignore[arg-type]
 
-    import cadp_gym.safety.detour as detour_module
-
-    original = detour_module.search_detour
-    detour_module.search_detour = counted  # type: ignore[assignment]
-    try:
-        _, notes = _push(shield, p + np.array([0.25, 0.0, 0.0]), 60)
-    finally:
-        detour_module.search_detour = original  # type: ignore[assignment]
+    monkeypatch.setattr("cadp_gym.safety.detour.search_detour", counted)
+    _, notes = _push(shield, p + np.array([0.25, 0.0, 0.0]), 60)
     refused = [n for n in notes if n.startswith("refused")]
     assert len(refused) >= 2, notes
     assert "no clear configuration" in refused[0]
