@@ -227,9 +227,8 @@ def search_detour(
         return bool(hc[0] >= need_c and hj[0] >= need_j)
 
     if _free_line(q0, goal, valid, c.resolution * float(np.linalg.norm(hi - lo))):
-        return np.stack(
-            [q0, goal]
-        ), f"the straight motion, {np.linalg.norm(goal - q0):.2f} rad, to {share:.0%} of the intent"
+        straight = f"the straight motion, {np.linalg.norm(goal - q0):.2f} rad, to {share:.0%} of the intent"
+        return np.stack([q0, goal]), straight
 
     def stop_after(n: int, cap_s: float) -> Any:
         """OMPL's termination once ``n`` more checks are made, or ``cap_s`` s have passed."""
