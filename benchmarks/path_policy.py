@@ -227,6 +227,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--warm-steps", type=int, default=_DEFAULTS.warm_steps or 0,
         help="DDIM steps of a re-plan warm-started from the remaining plan (0: every batch from noise)",
     )  # fmt: skip
+    p.add_argument(
+        "--layer-timing", action="store_true",
+        help="time the plans to the wrapper's speed zones as well as the env's (AgentConfig.layer_timing)",
+    )  # fmt: skip
     p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
     p.add_argument(
         "--deadlock",
@@ -248,11 +252,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     # that the records made before the option (every batch from noise) match --warm-steps 0
     # the wrapper's deadlock mode too (the records made before it held the arm, and before the
     # barrier floors: they match no settings of today's)
+    # layer_timing likewise only when on (it changes nothing nominal)
     settings = json.dumps(
-        cfg | ({"warm_steps": args.warm_steps} if args.warm_steps else {}) | {"deadlock": args.deadlock},
+        cfg
+        | ({"warm_steps": args.warm_steps} if args.warm_steps else {})
+        | {"deadlock": args.deadlock}
+        | ({"layer_timing": True} if args.layer_timing else {}),
         sort_keys=True,
     )
     cfg["warm_steps"] = args.warm_steps or None
+    cfg["layer_timing"] = args.layer_timing
     store = RecordStore(args.out / "episodes.jsonl", key_fields=("policy", "env", "mode", "seed", "settings"))
     chunks = [
         (s, e, m, args.seed + k, min(args.chunk, args.episodes - k))

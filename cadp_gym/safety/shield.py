@@ -124,10 +124,12 @@ class Decision:
         plan: ``(K, 2, 7)`` the plan to execute: ``plan[0]`` the end ``(q1, v1)`` of the next
             segment, the rest committed (it ends at rest).
         intervened: the target was not executed as asked (slowed, projected, or replaced by the
-            committed plan).
+            committed plan), or an agent's own plan (``ahead``) did not verify and only its first
+            waypoint ran, shaped.
         fallback: None, or why the committed plan (or a stop) runs instead of the target.
         solver_status: ``"not needed"``, ``"slowed"``, ``"sidestep"`` (:mod:`cadp_gym.safety.detour`),
-            ``"detour"`` or the projection solver's status.
+            ``"detour"``, ``"shaped"`` (the agent's plan refused, its first waypoint shaped) or the
+            projection solver's status.
         min_barrier: the smallest barrier value of the plan (as verified).
         elapsed_ms: wall time of the decision.
         detour: None, or what the deadlock resolution did this decision: ``"taken: ..."`` (a
@@ -492,6 +494,8 @@ class Shield:
         if i0 is not None:
             chosen = cands[i0]
             min_b = float(first.min_barrier[i0].min())
+            if 0 < k == i0:  # the agent's own plan did not verify: only its first waypoint runs, shaped
+                intervened, status = True, "shaped"
         else:  # the same direction, slower: cheap, and often enough next to an obstacle
             intervened = True
             det = self._detour  # with it, the sidesteps first: the tool keeps its pace

@@ -14,7 +14,7 @@ import numpy as np
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
 from cadp_gym.safety.detour import DetourConfig
-from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.limits import SafetyLimits, SpeedLimitZone
 from cadp_gym.safety.shield import DeadlockMode
 from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick, zone_growth_bound
 from cadp_gym.safety.unified_smc import UnifiedSlidingMode
@@ -60,9 +60,11 @@ class WrapperConfig:
     (:func:`~cadp_gym.safety.smc.fr3_velocity_kick`; ``v_max -> headroom (v_max - kappa)``, the
     speed zones and ``qd_max`` alike) and the torque limits by ``d_max`` itself
     (``tau_max -> headroom tau_max - d_max``), the torque the controller needs to reject it.
-    The plans keep each speed zone's limit :meth:`zone_margin` beyond the zone (the tracking tube
-    plus how far the controller looks ahead of the measured arm), so that the controller never
-    holds an arm to a zone's speed that its verified reference does not keep.
+    The plans keep each speed zone's limit beyond the zone as far as the controller would apply it
+    to the measured arm (the tracking tube plus how far the controller looks ahead, which grows
+    with the arm's speed), so that the controller never holds an arm to a zone's speed that its
+    verified reference does not keep: a ladder of ``zone_steps`` nested zones round each zone,
+    the slower the nearer (:meth:`zone_ladder`).
 
     ``deadlock``: what the wrapper does when an agent keeps pushing at an obstacle and the arm
     makes no progress. ``"detour"``: where the asked step does not verify, it first tries the step
@@ -108,6 +110,9 @@ class WrapperConfig:
     # waypoint only, shaped and stopped along its tangent)
     agent_plans: bool = True
     detour: DetourConfig = field(default_factory=DetourConfig)
+    # the nested zones the plans keep round each speed zone (zone_ladder; 1: one zone at the zone's
+    # speed grown by the most the controller can grow it, the layer of 2026-12-24)
+    zone_steps: int = 4
 
     def __post_init__(self) -> None:
         if self.verifier not in get_args(VerifierName):
@@ -122,6 +127,8 @@ class WrapperConfig:
             raise ValueError("WrapperConfig.torque_headroom and velocity_headroom must lie in (0, 1]")
         if self.min_clearance < 0 or self.joint_margin < 0 or self.substeps < 1:
             raise ValueError("WrapperConfig: min_clearance, joint_margin >= 0 and substeps >= 1")
+        if isinstance(self.zone_steps, bool) or not isinstance(self.zone_steps, int) or self.zone_steps < 1:
+            raise ValueError(f"WrapperConfig.zone_steps must be an int >= 1, got {self.zone_steps!r}")
         if not self.disturbance_bound >= 0:
             raise ValueError(f"WrapperConfig.disturbance_bound must be >= 0, got {self.disturbance_bound!r}")
 
@@ -132,37 +139,64 @@ class WrapperConfig:
         return self.deadlock
 
     def planned_limits(self, base: SafetyLimits, dt_control: float) -> SafetyLimits:
-        """``base`` with the velocity and torque limits the plans are verified against, and its
-        speed zones grown by :meth:`zone_margin` (see the class docstring); the margins as
-        ``base``'s otherwise."""
+        """``base`` with the velocity and torque limits the plans are verified against, and each
+        speed zone replaced by its :meth:`zone_ladder`; the margins as ``base``'s otherwise."""
         kick = fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
         h = self.velocity_headroom
-        grow = self.zone_margin(base, dt_control)
         return base.replace(
             v_max=max(h * (base.v_max - kick), _V_FLOOR),
             qd_max=np.maximum(h * (base.qd_max - kick), _V_FLOOR),
             tau_max=np.maximum(self.torque_headroom * base.tau_max - self.disturbance_bound, 1e-3),
             speed_zones=tuple(
-                z.__class__(
-                    z.center,
-                    (z.half_extents[0] + grow, z.half_extents[1] + grow, z.half_extents[2] + grow),
-                    max(h * (z.v_max - kick), _V_FLOOR),
-                )
+                SpeedLimitZone(z.center, tuple(float(e) + grow for e in z.half_extents), v)  # type: ignore[arg-type]
                 for z in base.speed_zones
+                for grow, v in self.zone_ladder(base, z, dt_control)
             ),
         )
 
-    def zone_margin(self, base: SafetyLimits, dt_control: float) -> float:
-        """m: how much farther than the env's speed zones the plans keep the zones' speed:
-        the tracking tube (the collision margin, ``max(delta_safe, min_clearance)``) plus the
-        most the ``"smc"`` controller's velocity barrier grows a zone round the measured tool
-        centre point (:func:`~cadp_gym.safety.smc.zone_growth_bound`; 21 mm at 1 rad/s and
-        250 Hz). Without it a plan running at full speed just outside a zone met a controller
-        that, for the arm a few millimetres behind it and inside the grown zone, held the speed
-        to the zone's: the arm fell up to 0.12 rad behind its verified reference (the narrow
-        passage, PPO, seed 3)."""
+    def zone_ladder(self, base: SafetyLimits, zone: SpeedLimitZone, dt_control: float) -> list[tuple[float, float]]:
+        r"""The nested zones the plans keep round ``zone`` of ``base``: ``(grow, v)`` pairs, the
+        zone's box grown by ``grow`` (m) with the speed limit ``v`` (rad/s), innermost first.
+
+        The ``"smc"`` controller holds the measured arm to a zone's speed wherever its tool centre
+        point lies within :math:`2\,dt\,L\,\lVert\dot q\rVert_1` of the zone
+        (:meth:`~cadp_gym.safety.smc.SlidingModeController.speed_limit`: a zone entered during the
+        next tick already counts), and the measured arm lies within the tracking tube ``tube`` (the
+        collision margin, ``max(delta_safe, min_clearance)``) of its reference. With the planned
+        speeds :math:`v_0 < v_1 < \dots < v_K` (:math:`v_0` the zone's planned speed, :math:`v_K`
+        the planned ``v_max``, evenly spaced, :math:`K` = ``zone_steps``), zone :math:`k < K` keeps
+        :math:`v_k` out to ``tube`` + :func:`~cadp_gym.safety.smc.zone_growth_bound` at
+        :math:`v_{k+1} / h + \kappa` (the reference's speed there with the slack of the velocity
+        headroom ``h`` and the disturbance's kick :math:`\kappa`: the measured arm's speed). A
+        reference that runs faster than :math:`v_0`, at :math:`s \in (v_k, v_{k+1}]`, is outside
+        zone :math:`k`, so the measured arm is farther from the zone than the controller's growth
+        at that speed: it is never held below its reference's speed. ``zone_steps = 1`` is the single zone at
+        :math:`v_0` grown as far as the controller can grow it at ``v_max``; more steps let a
+        plan that runs beside a zone keep its speed nearer to it. Without the margin a plan running
+        at full speed just outside a zone met a controller that held the arm to the zone's speed:
+        the arm fell up to 0.12 rad behind its verified reference (the narrow passage, PPO, seed 3).
+        """
+        kick = fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
+        h = self.velocity_headroom
         tube = max(float(base.delta_safe), float(self.min_clearance))
-        return tube + zone_growth_bound(float(base.v_max), float(dt_control))
+        top = max(h * (base.v_max - kick), _V_FLOOR)
+        v0 = min(max(h * (zone.v_max - kick), _V_FLOOR), top)
+        k = self.zone_steps
+        levels = [v0 + (top - v0) * i / k for i in range(k + 1)]
+        return [
+            (tube + zone_growth_bound(min(levels[i + 1] / h + kick, float(base.v_max)), float(dt_control)), levels[i])
+            for i in range(k)
+        ]
+
+    def zone_margin(self, base: SafetyLimits, dt_control: float) -> float:
+        """m: the farthest the plans keep any part of a speed zone's ladder beyond the zone
+        (:meth:`zone_ladder`'s outermost ``grow``): the tracking tube plus the most the ``"smc"``
+        controller's velocity barrier grows a zone round the measured tool centre point at
+        ``v_max`` (:func:`~cadp_gym.safety.smc.zone_growth_bound`; 21 mm at 1 rad/s and 250 Hz)."""
+        tube = max(float(base.delta_safe), float(self.min_clearance))
+        kick = fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
+        top = max(self.velocity_headroom * (base.v_max - kick), _V_FLOOR)
+        return tube + zone_growth_bound(min(top / self.velocity_headroom + kick, float(base.v_max)), float(dt_control))
 
 
 def make_controller(config: WrapperConfig, dt: float) -> Controller:

@@ -30,6 +30,7 @@ from cadp_gym.exceptions import InvalidActionError, StartInCollisionError, Wrapp
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import Controller
 from cadp_gym.safety.keyconfig import KeyConfigurations
+from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.sequential import SequentialVerifier
 from cadp_gym.safety.shield import PROJECTION, Decision, Shield, ShieldConfig
@@ -96,6 +97,14 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
     def shield(self) -> Shield | None:
         """The shield of the current episode (None before the first reset)."""
         return self._shield
+
+    @property
+    def planned_limits(self) -> SafetyLimits | None:
+        """The limits the shield verifies every plan against in the current episode (the env's,
+        with the wrapper's margins and headroom, and each speed zone's ladder,
+        :meth:`WrapperConfig.zone_ladder`), None before the first reset. An agent that times its
+        own plans to these (rather than to the env's) has them run as planned."""
+        return None if self._shield is None else self._shield.limits
 
     @property
     def verifier(self) -> Verifier | None:
@@ -188,8 +197,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
           verified action's segment is shaped into the velocity and acceleration limits;
         * ``min_barrier``: the smallest barrier value of the executed plan (NaN after reset);
         * ``fallback``: None, or why the committed plan (or a stop) ran instead of the action;
-        * ``solver_status``: ``"not needed"``, ``"slowed"``, ``"sidestep"``, ``"detour"`` or the
-          projection solver's status;
+        * ``solver_status``: ``"not needed"``, ``"slowed"``, ``"sidestep"``, ``"detour"``,
+          ``"shaped"`` (an agent's whole plan, in the ``chunk`` mode, did not verify, and its first
+          waypoint ran as a shaped step instead) or the projection solver's status;
         * ``verification_ms``, ``control_ms``: :attr:`last_timings`' with
           ``WrapperConfig(report_timings=True)``, else None;
         * ``critical_keys``, ``critical_key_sdf``: see :meth:`set_key_configurations`;

@@ -64,7 +64,7 @@ from numpy.typing import NDArray
 from cadp_gym.safety.barriers import Barriers
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import encode_scene
-from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.limits import SafetyLimits, SpeedLimitZone
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.verify import BatchVerifier
@@ -128,6 +128,14 @@ class AgentConfig:
             3 of the 10 steps halve a re-plan's CPU time and raise the wrapped success at N = 500
             (``docs/performance.md``).
         seed: seeds the noise generator and the goal IK at every reset.
+        layer_timing: behind a safety layer that publishes the limits it verifies plans against
+            (:attr:`cadp_gym.wrappers.CADPSafetyWrapper.planned_limits`), time the plans to its
+            speed zones as well as the env's (the wrapper keeps a zone's speed a little beyond
+            the zone, :meth:`~cadp_gym.wrappers.WrapperConfig.zone_ladder`), so that the wrapper
+            runs them as planned beside a zone instead of refusing them there and shaping their
+            first waypoints. Off by default: in the narrow passage (seeds 0-489) it cut those
+            refusals from 59 to 13 an episode at the same success (461 against 463 of 490), and
+            the plans it times are no faster (``docs/results.md``).
         blind: show the network an empty scene (no obstacle rows; the key SDFs of the table
             alone), while screening and verification still see the observed one: a check of
             whether the network uses what it is shown of the scene (gate G1).
@@ -150,6 +158,7 @@ class AgentConfig:
     blind: bool = False
     long_path: float | None = 4.0
     joint_margin: float | None = 0.03
+    layer_timing: bool = False
 
     def __post_init__(self) -> None:
         if not is_int(self.n_samples) or self.n_samples < 1:
@@ -248,6 +257,7 @@ class PathDiffusionAgent:
         self._goal_q: FloatArray | None = None
         self._obs_scene: tuple[FloatArray, FloatArray] | None = None
         self._scene: Scene | None = None
+        self._layer_zones: tuple[SpeedLimitZone, ...] = ()
 
     # ------------------------------------------------------------------ env facts
     @property
@@ -261,6 +271,28 @@ class PathDiffusionAgent:
         if self.config.joint_margin is not None and self.config.joint_margin > lim.joint_margin:
             lim = lim.replace(joint_margin=self.config.joint_margin)
         return lim
+
+    def timing_limits(self, lim: SafetyLimits, pcfg: PlannerConfig) -> SafetyLimits:
+        """``lim`` with the safety layer's speed zones added (``AgentConfig.layer_timing``; read at
+        reset), their speeds divided by ``pcfg.velocity_scale`` so that TOPP-RA's scaled bound
+        is the layer's own: the limits a plan is timed to."""
+        if not self._layer_zones:
+            return lim
+        a = float(pcfg.velocity_scale)
+        layer = tuple(SpeedLimitZone(z.center, z.half_extents, z.v_max / a) for z in self._layer_zones)
+        return lim.replace(speed_zones=lim.speed_zones + layer)
+
+    def _read_layer(self) -> None:
+        """The speed zones of the safety layer the env is wrapped in, if it publishes them."""
+        self._layer_zones = ()
+        if not self.config.layer_timing:
+            return
+        try:
+            planned = self.env.get_wrapper_attr("planned_limits")
+        except AttributeError:
+            planned = getattr(self.env, "planned_limits", None)
+        if isinstance(planned, SafetyLimits):
+            self._layer_zones = planned.speed_zones
 
     @property
     def goal_configuration(self) -> FloatArray | None:
@@ -360,9 +392,10 @@ class PathDiffusionAgent:
         retimed by TOPP-RA with its end held at rest; lazily in ``order``, or, with
         ``selection="duration"``, all of them first and then the valid ones by duration."""
         cands = [j for j in order if inside[j]][: self.config.retime_tries]
+        timing = self.timing_limits(self.limits, pcfg)
 
         def timed(i: int) -> FloatArray | None:
-            p, _ = retime_path(paths[i], self.limits, pcfg, qd0=obs["qvel"])
+            p, _ = retime_path(paths[i], timing, pcfg, qd0=obs["qvel"])
             return None if p is None else np.concatenate([p, p[-1:]])  # at rest at the goal configuration
 
         if self.config.selection != "duration":
@@ -514,6 +547,7 @@ class PathDiffusionAgent:
         self.generator.manual_seed(cfg.seed)
         self.records = []
         self._decision = 0
+        self._read_layer()
         self._set_scene(obs)
         assert self._scene is not None
         q = np.asarray(obs["qpos"], dtype=np.float64).reshape(7)

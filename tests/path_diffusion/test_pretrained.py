@@ -57,3 +57,35 @@ def test_kept_cadp_plans_from_here_to_the_goal_configuration_at_rest() -> None:
     qd, _ = finite_differences(plan[None], 0.1)
     assert np.linalg.norm(qd[0], axis=-1).max() <= env.unwrapped.safety_limits.v_max + 1e-6
     env.close()
+
+
+def test_behind_the_wrapper_the_plans_are_timed_to_its_zones_and_run_as_planned() -> None:
+    """The narrow passage, seed 105: the kept policy's first plan runs beside the slot's speed
+    zone. Timed to the env's zone only, the wrapper (which keeps the zone's speed a little beyond
+    the zone) refuses it there and runs its first waypoints shaped instead; timed to the wrapper's
+    published zones (``AgentConfig.layer_timing``) it runs as planned."""
+    from cadp_gym.wrappers import CADPSafetyWrapper
+    from policies.expert.planner import PlannerConfig
+
+    bare = gym.make("CADP-NarrowPassage-v0", action_mode="chunk")
+    alone = PathDiffusionAgent(load_pretrained("cadp"), bare)
+    obs, info = bare.reset(seed=105)
+    alone.reset(obs, info)
+    lim = alone.limits
+    assert alone.timing_limits(lim, PlannerConfig()) is lim  # nothing published: the env's zones only
+    env = CADPSafetyWrapper(gym.make("CADP-NarrowPassage-v0", action_mode="chunk"))
+    refused = {}
+    for layer in (False, True):
+        agent = PathDiffusionAgent(load_pretrained("cadp"), env, AgentConfig(layer_timing=layer))
+        obs, info = env.reset(seed=105)
+        agent.reset(obs, info)
+        timing = agent.timing_limits(agent.limits, PlannerConfig())
+        assert env.planned_limits is not None
+        assert len(timing.speed_zones) == 1 + (len(env.planned_limits.speed_zones) if layer else 0)
+        refused[layer] = 0
+        for _ in range(60):
+            obs, _, term, trunc, info = env.step(agent.act(obs))
+            refused[layer] += info["cadp"]["solver_status"] == "shaped"
+            assert not (term or trunc)
+    env.close()
+    assert refused[False] > 0 and refused[True] == 0

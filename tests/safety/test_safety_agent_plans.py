@@ -81,13 +81,14 @@ def test_the_plan_lets_the_arm_escape_what_a_step_and_stop_cannot() -> None:
 
 def test_an_unsafe_plan_leaves_the_shaped_step() -> None:
     """A plan that runs into an obstacle after its first step is not taken; the shaped step
-    towards its first waypoint, which stops in time, is."""
+    towards its first waypoint, which stops in time, is, and the decision says that the plan was
+    refused."""
     wp = _lift(0.3)
     wall = Obstacle("sphere", tcp_position(Q) + np.array([0.0, 0.0, 0.45]), (0.05, 0.0, 0.0))  # above the lift
     shield = _shield(Scene([wall]))
     assert not shield.verify_plan(Q, np.zeros(7), shield.agent_plan(Q, wp[0], wp[1:]))[0]
     d = shield.decide(Q, np.zeros(7), wp[0], wp[1:])
-    assert not d.intervened and d.fallback is None
+    assert d.intervened and d.solver_status == "shaped" and d.fallback is None
     assert len(d.plan) < 10  # the step and its stop
     assert shield.verify_plans(Q, np.zeros(7), [d.plan]).safe[0]
 

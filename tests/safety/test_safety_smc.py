@@ -175,10 +175,12 @@ def test_wrapper_plans_within_limits_less_the_kick() -> None:
         WrapperConfig(disturbance_bound=-1.0)
 
 
-def test_plans_keep_a_zones_speed_beyond_where_the_controller_applies_it() -> None:
-    """The planned zones are the env's grown by the tracking tube plus the most the velocity
-    barrier grows a zone round the measured point: an arm within the tube of a plan outside the
-    planned zone is never held to the zone's speed."""
+@pytest.mark.parametrize("steps", [1, 4])
+def test_plans_keep_a_zones_speed_beyond_where_the_controller_applies_it(steps: int) -> None:
+    """The planned zones are a ladder of the env's zone grown by the tracking tube plus how far the
+    velocity barrier grows a zone round the measured point at the next rung's speed: a reference
+    the planned limits allow, with the measured arm anywhere in its tube, is never held by the
+    controller below the reference's speed."""
     from cadp_gym.robot import fr3
     from cadp_gym.robot.kinematics import tcp_position
     from cadp_gym.safety import SafetyLimits, SpeedLimitZone
@@ -187,25 +189,34 @@ def test_plans_keep_a_zones_speed_beyond_where_the_controller_applies_it() -> No
 
     zone = SpeedLimitZone(tuple(float(x) for x in tcp_position(fr3.Q_HOME)), (0.05, 0.05, 0.05), 0.3)
     base = SafetyLimits(speed_zones=(zone,))
-    cfg = WrapperConfig()
-    grow = cfg.zone_margin(base, DT)
+    cfg = WrapperConfig(zone_steps=steps)
+    tube = max(base.delta_safe, cfg.min_clearance)
     assert zone_growth_bound(1.0, 0.004) == pytest.approx(2 * 0.004 * np.sqrt(7))
-    assert grow == pytest.approx(max(base.delta_safe, cfg.min_clearance) + zone_growth_bound(base.v_max, DT))
-    planned = cfg.planned_limits(base, DT).speed_zones[0]
-    np.testing.assert_allclose(planned.half_extents, np.array(zone.half_extents) + grow)
-    # the controller's own growth at any speed within v_max stays inside the planned zone
+    assert cfg.zone_margin(base, DT) == pytest.approx(tube + zone_growth_bound(base.v_max, DT))
+    planned = cfg.planned_limits(base, DT)
+    ladder = cfg.zone_ladder(base, zone, DT)
+    assert len(planned.speed_zones) == len(ladder) == steps
+    grows, speeds = zip(*ladder, strict=True)
+    assert speeds[0] == pytest.approx(0.9 * 0.3) and list(grows) == sorted(grows) and list(speeds) == sorted(speeds)
+    outer = np.array(zone.half_extents) + cfg.zone_margin(base, DT)
+    np.testing.assert_allclose(planned.speed_zones[-1].half_extents, outer)
     smc = SlidingModeController(SMCConfig(dt=DT), limits=base)
     rng = np.random.default_rng(0)
     held = 0
-    for _ in range(400):
+    for _ in range(600):
         q = fr3.Q_HOME + rng.normal(0.0, 0.1, 7)
-        qd = rng.normal(size=7)
-        qd *= base.v_max / np.linalg.norm(qd)
-        if smc.speed_limit(q, qd) < base.v_max:  # held to the zone's speed: inside the planned zone
-            held += 1
-            gap = np.abs(tcp_position(q) - np.array(zone.center)) - np.array(planned.half_extents)
-            assert np.all(gap <= -cfg.min_clearance + 1e-12)
-    assert 0 < held < 400
+        d = rng.normal(size=7) if rng.random() < 0.5 else np.sign(rng.normal(size=7))  # the 1-norm's worst case too
+        s = rng.uniform(0.05, planned.v_max)
+        qd = s * d / np.linalg.norm(d)
+        limit = smc.speed_limit(q, qd)
+        if limit >= s:
+            continue
+        held += 1  # the controller holds this measured state below its speed: no reference the
+        # planned limits allow at that speed lies within the tube of it
+        p = tcp_position(q)
+        for u in rng.uniform(-tube, tube, (32, 3)):
+            assert planned.speed_limit(p + u) < s
+    assert held > 0
 
 
 def _faulty_rollout(env_kwargs: dict, config, steps: int = 40, seeds: tuple[int, ...] = (0, 1)) -> dict[str, float]:
