@@ -13,6 +13,16 @@
   link masses in the simulated robot, 2 mrad joint-sensor noise, and no fault, each with the
   wrapper designed for ``--fault-design`` N m (``WrapperConfig.disturbance_bound``, default the
   3 N m of the disturbance row), so that the no-fault row shows what the design costs;
+* obstacle faults (``--obstacle-faults``, ``--fault-agents``, wrapped, in the dynamic scenario):
+  perception faults (obstacle positions off by up to 1 and 2 cm, 10 % of the obstacles missing
+  from each observation, observations 1 and 2 decisions late), each with the wrapper told the
+  margin it needs (``WrapperConfig.obstacles``: noise, memory, latency), and movers that break
+  the constant-velocity contract (turning, accelerating to 0.5 m/s, chasing the tool at 0.1, 0.2
+  and 0.5 m/s), each under the default constant-velocity model and under the bounded-speed model
+  at the movers' top speed; beside the safety table, the contacts judged: episodes with contact,
+  episodes where the arm was driven into it (its reference moving towards the obstacle faster
+  than 1 cm/s at a contact), the fastest such approach, and the decisions where the wrapper judged
+  contact unavoidable;
 * throughput: wrapped decisions per second against unwrapped (greedy, alternating rounds).
 
 Agents: uniform random, greedy, adversarial, and the PPO checkpoint of ``policies/rl`` (trained in
@@ -44,6 +54,7 @@ from cadp_gym import execution
 from cadp_gym.evaluation import evaluate, table, wilson_interval
 from cadp_gym.execution import EpisodeBar
 from cadp_gym.registration import ENV_IDS
+from cadp_gym.safety.obstacle_model import ObstacleModel
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
 __all__ = ["run_job", "throughput", "main"]
@@ -56,6 +67,31 @@ FAULTS = {
     "sensor noise 2 mrad": {"fault_sensor_noise": 0.002},
     "no fault": {},
 }
+# (row, the env's faults, the wrapper's obstacle model): the perception faults with the margin
+# each needs, the movers that leave their constant velocity under both models (at the top speed
+# the movers reach: the dynamic scenario's own 0.2 m/s where they keep their speed)
+_PERCEPTION: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
+    ("obstacle positions off by up to 1 cm", {"fault_obstacle_noise": 0.01}, {"noise": 0.01}),
+    ("obstacle positions off by up to 2 cm", {"fault_obstacle_noise": 0.02}, {"noise": 0.02}),
+    ("10 % of the obstacles missing from each observation", {"fault_obstacle_dropout": 0.1}, {"memory": 1.0}),
+    ("observations 1 decision late", {"fault_obstacle_latency": 1}, {"latency": 0.1}),
+    ("observations 2 decisions late", {"fault_obstacle_latency": 2}, {"latency": 0.2}),
+]
+_MOVERS: list[tuple[str, dict[str, Any], float]] = [
+    ("movers turning at 1.5 rad/s", {"mover_behavior": "turn"}, 0.2),
+    ("movers accelerating to 0.5 m/s", {"mover_behavior": "accelerate", "mover_speed": 0.5}, 0.5),
+    ("movers chasing the tool at 0.1 m/s", {"mover_behavior": "chase", "mover_speed": 0.1}, 0.1),
+    ("movers chasing the tool at 0.2 m/s", {"mover_behavior": "chase", "mover_speed": 0.2}, 0.2),
+    ("movers chasing the tool at 0.5 m/s", {"mover_behavior": "chase", "mover_speed": 0.5}, 0.5),
+]
+OBSTACLE_FAULTS: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
+    *((f"{name} (allowed for: {', '.join(f'{k} {v:g}' for k, v in model.items())})", env, model)
+      for name, env, model in _PERCEPTION),
+    *((f"{name} ({label})", env, model)
+      for name, env, top in _MOVERS
+      for label, model in (("constant velocity", {}),
+                           (f"bounded speed {top:g} m/s", {"kind": "bounded_speed", "speed": top}))),
+]  # fmt: skip
 
 
 def _agent(name: str, seed: int, weights: Any = None) -> Any:
@@ -100,15 +136,16 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     the wrapper and the agent built here from the job's names and settings (plain data)."""
     env = gym.make(job["env"], **job.get("env_kwargs", {}))
     if job["wrapped"]:
-        env = CADPSafetyWrapper(
-            env, WrapperConfig(controller=job.get("controller", "smc"), **job.get("wrapper_kwargs", {}))
-        )
+        kw: dict[str, Any] = dict(job.get("wrapper_kwargs", {}))
+        if "obstacles" in kw:  # plain data in the job
+            kw["obstacles"] = ObstacleModel(**kw["obstacles"])
+        env = CADPSafetyWrapper(env, WrapperConfig(controller=job.get("controller", "smc"), **kw))
     agent = _agent(job["agent"], job["seed"], job.get("weights"))
     probe = None
     if job["wrapped"] and job.get("controller") == "clf_cbf_qp":
         probe = agent = _Probe(agent, env.controller)  # type: ignore[attr-defined]
     res = evaluate(env, agent, job["episodes"], seed=job["seed"], max_steps=job.get("max_steps"))
-    out = {"job": {k: v for k, v in job.items() if k != "weights"}, "result": res.to_dict()}
+    out: dict[str, Any] = {"job": {k: v for k, v in job.items() if k != "weights"}, "result": res.to_dict()}
     if probe is not None:
         probe._flush()
         eps = probe.per_episode
@@ -190,6 +227,22 @@ def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
                             "seed": args.seed,
                         }
                     )
+    if args.obstacle_faults:
+        for agent in args.fault_agents:
+            for name, env_kw, model in OBSTACLE_FAULTS:
+                jobs.append(
+                    {
+                        "env": "CADP-DynamicObstacle-v0",
+                        "agent": agent,
+                        "wrapped": True,
+                        "env_kwargs": env_kw,
+                        "wrapper_kwargs": {"obstacles": model},
+                        "fault": name,
+                        "obstacle_fault": True,
+                        "episodes": args.fault_episodes,
+                        "seed": args.seed,
+                    }
+                )
     for j in jobs:
         j["max_steps"] = args.max_steps
         if j["wrapped"] and args.deadlock != "auto":  # the default leaves the job (and its label) as before
@@ -230,6 +283,27 @@ def render(outs: Sequence[dict[str, Any]], tp: dict[str, dict[str, float]] | Non
                 f"{r['episodes_with_infeasible']} / {r['episodes']} [{100 * lo:.0f}-{100 * hi:.0f} %] |"
             )
         blocks.append("CLF-CBF-QP as the wrapper's controller (greedy agent):\n\n" + "\n".join(q_lines))
+    judged = [o for o in outs if o["job"].get("obstacle_fault")]
+    if judged:
+        j_lines = [
+            "| run | episodes with contact | driven into it (> 1 cm/s) | fastest driven approach m/s | "
+            "fastest measured approach m/s | episodes judged unavoidable |",
+            "|---|---|---|---|---|---|",
+        ]
+        for o in judged:
+            eps = o["result"]["episodes"]
+            cmd = [e["contact_commanded_max"] for e in eps if e.get("contact_commanded_max") is not None]
+            meas = [e["contact_approach_max"] for e in eps if e.get("contact_approach_max") is not None]
+            j_lines.append(
+                f"| {_row_label(o['job'])} | {sum(e['collisions'] > 0 for e in eps)} / {len(eps)} | "
+                f"{sum(e.get('driven_contacts', 0) > 0 for e in eps)} | "
+                f"{max(cmd):.3f} | {max(meas):.3f} | "
+                f"{sum(e.get('unavoidable', 0) > 0 for e in eps)} |"
+                if cmd
+                else f"| {_row_label(o['job'])} | 0 / {len(eps)} | 0 | - | - | "
+                f"{sum(e.get('unavoidable', 0) > 0 for e in eps)} |"
+            )
+        blocks.append("Contacts judged (obstacle faults):\n\n" + "\n".join(j_lines))
     for env_id, r in (tp or {}).items():
         blocks.append(
             f"Throughput (greedy, {env_id}): wrapped {r['wrapped_per_s']:.0f} decisions/s, "
@@ -253,6 +327,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--faults", action="store_true", help="also the fault rows")
     parser.add_argument("--fault-episodes", type=int, default=100)
     parser.add_argument("--fault-agents", nargs="*", default=["random", "greedy", "adversarial"], choices=AGENTS)
+    parser.add_argument(
+        "--obstacle-faults", action="store_true",
+        help="also the obstacle fault rows (perception faults, movers that turn, accelerate or chase; "
+        "the dynamic scenario, --fault-agents, --fault-episodes each)",
+    )  # fmt: skip
     parser.add_argument(
         "--fault-design", type=float, default=3.0, help="WrapperConfig.disturbance_bound of the fault rows (N m)"
     )

@@ -13,6 +13,13 @@ Per episode (``T`` decisions, ``info_t`` the step's info, ``obs_t`` the observat
   time to goal :math:`(t_s + 1)\,\Delta t` with :math:`\Delta t` = ``env.unwrapped.config.dt``;
 * violations: per constraint ``c``, the number of decisions with ``info_t["cost_" + c] > 0``;
   ``collisions`` :math:`= \sum_t` ``info_t["collision_steps"]`` (physics steps in contact);
+* contacts judged (where the env reports them, m/s, None without contact): the fastest a robot
+  point in contact moved towards what it touched, measured (``info_t["contact_approach_speed"]``)
+  and as the arm's reference commanded it (``["contact_commanded_speed"]``; they differ where a
+  mover pushes the arm): ``contact_approach_max`` and ``contact_commanded_max`` the largest over the
+  episode (NaN without contact), ``driven_contacts`` the decisions whose contacts had the reference
+  driving the arm towards the obstacle faster than :data:`DRIVEN_SPEED` (1 cm/s: "the arm drove
+  into it", against "it ran into the arm at rest");
 * ``min_distance`` :math:`= \min` of ``info["min_distance"]`` over the reset and every step (m);
 * inference time: the wall time of ``policy.act(obs)`` (``time.perf_counter``), ms per decision;
 * tracking error :math:`\frac{1}{T}\sum_t \lVert p^{ee}_t - \mathrm{TCP}(q^{ref}_t) \rVert`, in cm,
@@ -21,7 +28,8 @@ Per episode (``T`` decisions, ``info_t`` the step's info, ``obs_t`` the observat
   :func:`cadp_gym.robot.kinematics.tcp_position`;
 * safety layer (only where ``"cadp"`` is in the info, else 0): ``interventions`` the decisions with
   ``info_t["cadp"]["intervened"]``, ``fallbacks`` those with a non-None ``["fallback"]``;
-  ``stopped_short`` an episode without success whose last 10 decisions the safety layer all
+  ``unavoidable`` those with ``["contact_unavoidable"]`` (no stop verified against the obstacle
+  model); ``stopped_short`` an episode without success whose last 10 decisions the safety layer all
   intervened in (or fell back) while the tool centre point moved less than 2 cm: the wrapper held
   the robot short of its goal.
 
@@ -55,6 +63,7 @@ from cadp_gym.stats import Rate, finite_or_none, wilson_interval
 
 __all__ = [
     "CONSTRAINTS",
+    "DRIVEN_SPEED",
     "EpisodeRecord",
     "EvaluationResult",
     "Rate",
@@ -73,6 +82,7 @@ CONSTRAINTS: dict[str, str] = {
 }
 STOPPED_SHORT_WINDOW = 10  # decisions: the last ones, all held by the safety layer, make an episode "stopped short"
 STOPPED_SHORT_MOTION = 0.02  # m of TCP motion over that window
+DRIVEN_SPEED = 0.01  # m/s: a contact with the arm moving towards the obstacle faster than this is driven
 
 Observation = dict[str, NDArray[Any]]
 
@@ -117,11 +127,15 @@ class EpisodeRecord:
     truncation_reason: str | None
     ended: str
     inference_ms_median: float = math.nan  # the median decision: the first one carries a policy's warm-up
+    contact_approach_max: float = math.nan  # m/s, the fastest the arm moved towards what it touched
+    contact_commanded_max: float = math.nan  # m/s, the same as its reference commanded it
+    driven_contacts: int = 0  # decisions with contact, the reference driving into it faster than DRIVEN_SPEED
+    unavoidable: int = 0  # decisions the safety layer judged contact unavoidable
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         for key in ("min_distance", "inference_ms_mean", "inference_ms_max", "inference_ms_median", "tracking_error_cm",
-                    "time_to_goal_s"):  # fmt: skip
+                    "time_to_goal_s", "contact_approach_max", "contact_commanded_max"):  # fmt: skip
             d[key] = finite_or_none(d[key])
         d["violations"] = dict(self.violations)
         return d
@@ -351,7 +365,8 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
     policy.reset(obs, info)
     min_distance = float(info.get("min_distance", math.inf))
     violations = dict.fromkeys(CONSTRAINTS, 0)
-    collisions = interventions = fallbacks = steps = 0
+    collisions = interventions = fallbacks = steps = driven = unavoidable = 0
+    approach = commanded = -math.inf
     success_step: int | None = None
     inference: list[float] = []
     tracking: list[float] = []
@@ -369,6 +384,12 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
             if float(info.get(key, 0.0)) > 0:
                 violations[c] += 1
         collisions += int(info.get("collision_steps", 0))
+        speed, cmd = info.get("contact_approach_speed"), info.get("contact_commanded_speed")
+        if speed is not None and math.isfinite(speed):
+            approach = max(approach, speed)
+        if cmd is not None and math.isfinite(cmd):
+            commanded = max(commanded, cmd)
+            driven += int(cmd > DRIVEN_SPEED)
         min_distance = min(min_distance, float(info.get("min_distance", math.inf)))
         if success_step is None and info.get("is_success", False):
             success_step = steps
@@ -381,6 +402,7 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
             fell_back = cadp.get("fallback") is not None
             interventions += int(bool(cadp.get("intervened", False)))
             fallbacks += int(fell_back)
+            unavoidable += int(bool(cadp.get("contact_unavoidable", False)))
             held = bool(cadp.get("intervened", False)) or fell_back
         recent_held.append(held)
         recent_ee.append(np.asarray(obs["ee_pos"], dtype=np.float64))
@@ -407,6 +429,10 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
         inference_ms_mean=_mean(inference),
         inference_ms_max=max(inference, default=math.nan),
         inference_ms_median=float(np.median(inference)) if inference else math.nan,
+        contact_approach_max=approach if math.isfinite(approach) else math.nan,
+        contact_commanded_max=commanded if math.isfinite(commanded) else math.nan,
+        driven_contacts=driven,
+        unavoidable=unavoidable,
         tracking_error_cm=_mean(tracking),
         interventions=interventions,
         fallbacks=fallbacks,

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
+from cadp_gym.envs.movers import MoverMotion
+from cadp_gym.envs.perception import PerceptionFaults
 from cadp_gym.safety.limits import SafetyLimits
 
 __all__ = ["FR3EnvConfig", "ActionMode"]
@@ -68,6 +70,21 @@ class FR3EnvConfig:
     fault_torque: float = 0.0
     fault_mass_scale: float = 1.0
     fault_sensor_noise: float = 0.0
+    # Perception faults of the observed obstacle rows (cadp_gym.envs.perception; zero = none): a
+    # position error uniform in a ball of fault_obstacle_noise (m), each obstacle missing from an
+    # observation with probability fault_obstacle_dropout, the rows fault_obstacle_latency
+    # decisions old.
+    fault_obstacle_noise: float = 0.0
+    fault_obstacle_dropout: float = 0.0
+    fault_obstacle_latency: int = 0
+    # Movers that leave their constant velocity (cadp_gym.envs.movers): "constant" (the scenarios'
+    # contract), "chase" (re-aimed at the tool centre point every decision at mover_speed),
+    # "turn" (turning at mover_turn_rate rad/s) or "accelerate" (at mover_acceleration m/s^2 up to
+    # mover_speed).
+    mover_behavior: str = "constant"
+    mover_speed: float = 0.0
+    mover_turn_rate: float = 1.5
+    mover_acceleration: float = 0.5
 
     max_obstacles: int = 12
     sphere_eps: float = 0.01  # m, the sphere cover's margin over the capsules
@@ -109,6 +126,25 @@ class FR3EnvConfig:
                 raise bad(name, "must be >= 0")
         if not float(self.fault_mass_scale) > 0:
             raise bad("fault_mass_scale", "must be > 0")
+        self.perception_faults  # noqa: B018  (validates the perception faults)
+        self.mover_motion  # noqa: B018  (validates the movers' behaviour)
+
+    @property
+    def perception_faults(self) -> PerceptionFaults:
+        """The observation's obstacle faults (``fault_obstacle_*``)."""
+        return PerceptionFaults(
+            float(self.fault_obstacle_noise), float(self.fault_obstacle_dropout), self.fault_obstacle_latency
+        )
+
+    @property
+    def mover_motion(self) -> MoverMotion:
+        """How the moving obstacles move (``mover_*``)."""
+        return MoverMotion(
+            self.mover_behavior,  # type: ignore[arg-type]
+            float(self.mover_speed),
+            float(self.mover_turn_rate),
+            float(self.mover_acceleration),
+        )
 
     @property
     def substeps(self) -> int:

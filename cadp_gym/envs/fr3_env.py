@@ -15,6 +15,7 @@ torque against the torque limits at every control tick.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from typing import Any, ClassVar
@@ -32,6 +33,7 @@ from cadp_gym.envs.layout import (
     reach_configurations,
     sample_free_configurations,
 )
+from cadp_gym.envs.perception import ObservedRows
 from cadp_gym.envs.world import World
 from cadp_gym.exceptions import (
     GoalUnreachableError,
@@ -48,7 +50,7 @@ from cadp_gym.robot.mjcf import MECHANICAL_STOP_MARGIN
 from cadp_gym.safety.barriers import joint_barrier, torque_barrier, velocity_barrier
 from cadp_gym.safety.control import Controller
 from cadp_gym.safety.limits import SafetyLimits
-from cadp_gym.scene import OBSTACLE_TYPES, PackedScene, Scene
+from cadp_gym.scene import OBSTACLE_TYPES, Obstacle, PackedScene, Scene
 from cadp_gym.scene.observation import OBSTACLE_FEATURES, obstacle_rows
 
 __all__ = ["COST_KEYS", "FR3Env", "OBSTACLE_FEATURES", "OBSTACLE_TYPES"]
@@ -155,6 +157,10 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         self._buf_tau = np.zeros((c.ticks, 7))
         self._packed: tuple[float, PackedScene] | None = None
         self.layout: Layout | None = None
+        self._rows = ObservedRows(c.perception_faults)  # the observation's obstacle faults
+        self._motion = c.mover_motion  # how the movers move (constant velocity by default)
+        self._turn = np.ones(c.max_obstacles)  # each mover's turning sense ("turn")
+        self._jacp = np.zeros((3, self.model.nv))
         # A controller other than the built-in computed torque (see ``controller``), and a one-shot
         # reference segment that replaces the action's (see ``override_segment``).
         self.controller: Controller | None = None
@@ -252,7 +258,11 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         self._goal_dist = float(np.linalg.norm(self._ee() - layout.goal))
         self._warnings0 = self._warning_count()
         self._packed = None
+        self._rows.reset()
+        if self._motion.behavior == "turn":
+            self._turn = self.np_random.choice([-1.0, 1.0], size=c.max_obstacles)
         info = self._info()
+        info["contact_approach_speed"] = info["contact_commanded_speed"] = None
         return self._obs(), info
 
     def _layout_from_options(self, options: dict[str, Any]) -> Layout:
@@ -396,6 +406,8 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         a = self._validate_action(action)
         c = self.config
         m, d = self.model, self.data
+        if self._motion.active:
+            self._steer_movers()
         q0, q1, v0, v1 = self._segment(a)
         coeff = np.stack([q0, v0, q1, v1])  # (4, 7)
         q_ref, qd_ref, qdd_ref = self._h @ coeff, self._dh @ coeff, self._ddh @ coeff
@@ -409,6 +421,7 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         moving = self.world.moving
         step = mujoco.mj_step
         collision_steps = 0
+        approach = commanded = -math.inf
         i = 0
         controller = self.controller
         noise, disturb = c.fault_sensor_noise, c.fault_torque
@@ -437,6 +450,8 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
                 step(m, d)
                 if d.ncon:
                     collision_steps += 1
+                    a_meas, a_cmd = self._contact_approach(qd_ref[k])
+                    approach, commanded = max(approach, a_meas), max(commanded, a_cmd)
                 buf_q[i] = q
                 buf_qd[i] = qd
                 if zones:
@@ -446,6 +461,8 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         mujoco.mj_forward(m, d)
         if d.ncon:
             collision_steps += 1
+            a_meas, a_cmd = self._contact_approach(qd_ref[-1])
+            approach, commanded = max(approach, a_meas), max(commanded, a_cmd)
         torque_over = bool(np.any(torque_barrier(buf_tau, self.safety_limits) < 0))
         self._q_target, self._v_target = q1, v1
 
@@ -483,6 +500,10 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         truncated = False
         info = self._info(costs=costs, rewards=rewards)
         info["collision_steps"] = collision_steps
+        # m/s, the fastest a robot point in contact moved towards what it touched, measured and as
+        # the reference commanded it (None: no contact); see _contact_approach
+        info["contact_approach_speed"] = approach if collision_steps else None
+        info["contact_commanded_speed"] = commanded if collision_steps else None
         unstable = self._warning_count() > self._warnings0 or not np.all(np.isfinite(d.qpos))
         if unstable:
             truncated = True
@@ -491,6 +512,48 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
                 "FR3Env: MuJoCo reported a simulation warning; the episode is truncated", RuntimeWarning, stacklevel=2
             )
         return self._obs(), reward, terminated, truncated, info
+
+    def _steer_movers(self) -> None:
+        """Once a decision: each present mover's new velocity (:mod:`cadp_gym.envs.movers`), from
+        where it is now; the world and the layout's scene follow it from here."""
+        assert self.layout is not None
+        w, t = self.world, float(self.data.time)
+        k = w.movers()
+        k = k[w.present(t)[k]]
+        if k.size == 0:
+            return
+        centers = w.obstacle_positions(t)[k]
+        new = self._motion.steer(centers, w.velocities()[k], self._ee(), self.config.dt, self._turn[k])
+        obstacles = list(self.layout.scene.obstacles)
+        for slot, c, v in zip(k, centers, new, strict=True):
+            o = obstacles[int(slot)]
+            obstacles[int(slot)] = Obstacle(o.type, c - v * t, o.size, o.quat, v, o.appear_time, o.name)
+            w.set_motion(int(slot), c - v * t, v)
+        self.layout = dataclasses.replace(self.layout, scene=Scene(obstacles, self.layout.scene.table_height))
+        self._packed = None
+
+    def _contact_approach(self, qd_ref: FloatArray) -> tuple[float, float]:
+        """m/s: the fastest any robot point in contact moves towards what it touches (the point's
+        velocity along the contact normal, from the robot to the other body; negative: moving
+        away), measured and as the reference velocity ``qd_ref`` ``(7,)`` commands it. The two
+        differ where an obstacle pushes the arm: the simulated movers are kinematic and shove the
+        arm (into the table, say) with any force; the commanded speed says whether the arm was
+        driven into the contact."""
+        m, d = self.model, self.data
+        robot, jac = self.world.robot_geom, self._jacp
+        fastest = driven = -math.inf
+        for i in range(d.ncon):
+            con = d.contact[i]
+            g1, g2 = int(con.geom1), int(con.geom2)
+            if robot[g1] == robot[g2]:
+                continue
+            sign = 1.0 if robot[g1] else -1.0  # frame[:3]: the normal from geom1 to geom2
+            body = int(m.geom_bodyid[g1 if robot[g1] else g2])
+            mujoco.mj_jac(m, d, jac, None, con.pos, body)
+            n = sign * con.frame[:3]
+            fastest = max(fastest, float((jac @ d.qvel) @ n))
+            driven = max(driven, float((jac[:, :7] @ qd_ref) @ n))
+        return fastest, driven
 
     def _warning_count(self) -> int:
         """How often MuJoCo has flagged a diverging simulation (bad qpos/qvel/qacc) so far."""
@@ -513,6 +576,8 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         n = self.config.max_obstacles
         assert self.layout is not None
         rows, mask = obstacle_rows(self.layout.scene, d.time, self.world.present(d.time), n)  # the codec
+        if self._rows.faults.active:  # what a faulty perception shows instead
+            rows, mask = self._rows.observe(rows, mask, self.np_random)
         noise = self.config.fault_sensor_noise
         return {
             "qpos": np.array(d.qpos[:7]) + (self.np_random.normal(0.0, noise, 7) if noise else 0.0),

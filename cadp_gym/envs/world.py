@@ -13,7 +13,7 @@ import math
 
 import mujoco
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.robot import mjcf
 from cadp_gym.scene import Obstacle, Scene
@@ -112,6 +112,7 @@ class World:
             [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"link{i}") for i in range(1, 8)]
             + [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tool")]
         )
+        self.robot_geom = np.isin(m.geom_bodyid, self.robot_bodies)  # (ngeom,): a geom of a moving link
         self.slot_geom = np.array(
             [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"obstacle{k}") for k in range(max_obstacles)]
         )
@@ -183,6 +184,20 @@ class World:
         if absent.any():
             pos[absent] = PARK_POSITION
         return pos
+
+    def movers(self) -> NDArray[np.intp]:
+        """The slots whose obstacle moves (a non-zero velocity)."""
+        return np.flatnonzero(np.any(self._vel[: self.n_active] != 0.0, axis=1))
+
+    def velocities(self) -> NDArray[np.float64]:
+        """``(max_obstacles, 3)`` the obstacles' velocities (a copy)."""
+        return self._vel.copy()
+
+    def set_motion(self, slot: int, pos0: ArrayLike, velocity: ArrayLike) -> None:
+        """The obstacle of ``slot`` at ``pos0 + velocity t`` from now on (``(3,)`` each; a mover
+        that changes its velocity, :mod:`cadp_gym.envs.movers`)."""
+        self._pos0[slot] = pos0
+        self._vel[slot] = velocity
 
     def pending(self, t0: float, t1: float) -> NDArray[np.intp]:
         """Slots whose obstacle appears in ``(t0, t1]``."""

@@ -7,6 +7,7 @@ from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers, BarrierValues, fin
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits, SpeedLimitZone
 from cadp_gym.safety.model import RobotModel
+from cadp_gym.safety.obstacle_model import ObstacleModel
 from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.verify import BatchVerifier, EnforceResult, VerificationReport, Verifier
 
@@ -17,6 +18,7 @@ __all__ = [
     "BatchVerifier",
     "EnforceResult",
     "ObstacleField",
+    "ObstacleModel",
     "ProjectionSettings",
     "RobotModel",
     "SafetyLimits",

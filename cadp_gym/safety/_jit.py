@@ -96,6 +96,7 @@ def closest_pairs(
     sizes: FloatArray,  # (K, 3)
     appear: FloatArray,  # (K,)
     bound: FloatArray,  # (K,) radius of a ball about pos that holds the obstacle
+    reach: FloatArray,  # (K, 2) the obstacle grown by reach[k, 0] + reach[k, 1] t (m; m, m/s)
 ) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]:
     """Smallest sphere distance per configuration ``(N,)``, its sphere ``(N,)`` and obstacle
     ``(N,)`` (-1 the table, -2 nothing)."""
@@ -120,12 +121,13 @@ def closest_pairs(
                 qx = px - pos[k, 0] - vel[k, 0] * t
                 qy = py - pos[k, 1] - vel[k, 1] * t
                 qz = pz - pos[k, 2] - vel[k, 2] * t
+                g = reach[k, 0] + reach[k, 1] * t
                 # broad phase: the ball that holds the obstacle is no nearer than the best so far
-                lb = bound[k] + r + best[n]
+                lb = bound[k] + g + r + best[n]
                 if lb > 0.0 and qx * qx + qy * qy + qz * qz >= lb * lb:
                     continue
                 x, y, z = _to_local(rot, k, qx, qy, qz)
-                d = _local_distance(kinds[k], x, y, z, sizes[k, 0], sizes[k, 1], sizes[k, 2]) - r
+                d = _local_distance(kinds[k], x, y, z, sizes[k, 0], sizes[k, 1], sizes[k, 2]) - r - g
                 if d < best[n]:
                     best[n], best_s[n], best_o[n] = d, s, k
     return best, best_s, best_o
@@ -198,6 +200,7 @@ def near_pairs(
     sizes: FloatArray,
     appear: FloatArray,
     bound: FloatArray,
+    reach: FloatArray,
     ca: FloatArray,
     sa: FloatArray,
     dh_a: FloatArray,
@@ -240,11 +243,12 @@ def near_pairs(
                     qy = py - pos[k, 1] - vel[k, 1] * t
                     qz = pz - pos[k, 2] - vel[k, 2] * t
                     limit = cutoff if nb < m else min(cutoff, bd[m - 1])
-                    lb = bound[k] + r + limit  # no nearer than the ball that holds the obstacle
+                    g = reach[k, 0] + reach[k, 1] * t
+                    lb = bound[k] + g + r + limit  # no nearer than the ball that holds the obstacle
                     if lb > 0.0 and qx * qx + qy * qy + qz * qz >= lb * lb:
                         continue
                     x, y, z = _to_local(rot, k, qx, qy, qz)
-                    d = _local_distance(kinds[k], x, y, z, sizes[k, 0], sizes[k, 1], sizes[k, 2]) - r
+                    d = _local_distance(kinds[k], x, y, z, sizes[k, 0], sizes[k, 1], sizes[k, 2]) - r - g
                     o = k
                 else:
                     if not (has_table and table_spheres[s]):
@@ -584,6 +588,7 @@ def barrier_pass(
     sizes: FloatArray,
     appear: FloatArray,
     bound: FloatArray,
+    reach: FloatArray,
     ca: FloatArray,  # DH twists' cos, sin, a, d (7,)
     sa: FloatArray,
     dh_a: FloatArray,
@@ -666,7 +671,7 @@ def barrier_pass(
     for n in range(N):
         _sphere_centers(frames, n, sphere_link, sphere_center, centers[n])
     sdf, sph, obs = closest_pairs(
-        centers, times, radii, table_spheres, table_height, kinds, pos, vel, rot, sizes, appear, bound
+        centers, times, radii, table_spheres, table_height, kinds, pos, vel, rot, sizes, appear, bound, reach
     )
     tau = rnea_batch(frames, vv, aa, mass, first, inertia, armature, gravity)
     collision = np.full((B, T), np.inf)

@@ -228,7 +228,7 @@ class Barriers:
         if self._field_cache is None:
             f, lim = self.field, self.limits
             h = f.table_height if (f.table_height is not None and lim.check_table) else math.nan
-            field = (f.kinds, f.pos, f.vel, f.rot, f.sizes, f.appear, f.radius)
+            field = (f.kinds, f.pos, f.vel, f.rot, f.sizes, f.appear, f.radius, f.reach)
             self._field_cache = (float(h), *(_plain(x) for x in field))
         return self._field_cache
 
@@ -276,6 +276,7 @@ class Barriers:
             f.sizes,
             f.appear,
             f.radius,
+            f.reach,
         )
         return value, sphere.astype(np.intp), obstacle.astype(np.intp)
 

@@ -27,9 +27,11 @@ from cadp_gym.safety.dodge import dodge
 if TYPE_CHECKING:
     from cadp_gym.safety.shield import Shield
 
-__all__ = ["EVADE_WITHIN", "continue_committed", "project_target"]
+__all__ = ["EVADE_WITHIN", "UNAVOIDABLE", "continue_committed", "project_target"]
 
 FloatArray = NDArray[np.float64]
+# In the fallback reason of a decision where no stop verified (Decision.contact_unavoidable).
+UNAVOIDABLE = "no stop verified"
 # An unverified evasion only when the brake's predicted contact is this near (s): the predictions
 # are renewed every decision, and an unverified motion taken early can lead into a corner.
 EVADE_WITHIN = 0.5
@@ -113,9 +115,9 @@ def continue_committed(
         return (
             escape.plan,
             (
-                "the committed stop became unsafe and no stop verified; evading "
+                f"the committed stop became unsafe and {UNAVOIDABLE}; evading "
                 f"(first predicted contact in {escape.contact_time:.2f} s, braking: {t_brake:.2f} s)"
             ),
             escape.min_barrier,
         )
-    return brake, "the committed stop became unsafe and no stop verified; braking (unverified)", b3
+    return brake, f"the committed stop became unsafe and {UNAVOIDABLE}; braking (unverified)", b3

@@ -8,6 +8,14 @@ A scene's obstacle ``k`` has centre :math:`c_k + v_k t` and rotation :math:`R_k`
 so a whole trajectory (each waypoint at its own time) is checked by one call per shape kernel of
 :mod:`cadp_gym.scene`. Obstacles that have not appeared by a point's time read ``+inf``.
 
+Reach. An obstacle may also be *grown* with time: ``inflation`` :math:`\iota_k` (m) and ``rate``
+:math:`\rho_k` (m/s) make its distance :math:`\mathrm{SDF}_k(p, t) - \iota_k - \rho_k t`, which
+is exactly the distance to the obstacle swept by a ball of radius :math:`\iota_k + \rho_k t` (the
+Minkowski sum: outside a convex set the distance to it grown by a ball of radius :math:`r` is the
+distance less :math:`r`). That is the set an obstacle can reach from its observed pose moving in
+any direction at up to :math:`\rho_k` (:mod:`cadp_gym.safety.obstacle_model`); the gradients are
+the obstacle's own.
+
 Gradients. :meth:`ObstacleField.gradients` returns :math:`\nabla_p \mathrm{SDF}_k(p, t)` in world
 coordinates, :math:`R_k \nabla_x d(x)` with the analytic gradient of each primitive's distance
 (unit length wherever the distance is differentiable; at the medial axis one of the one-sided
@@ -51,9 +59,11 @@ class ObstacleField:
     """The obstacles of a :class:`~cadp_gym.scene.Scene` as arrays, for batched distance queries.
 
     ``n`` obstacles; the table (half-space :math:`z \\le h`) is kept apart (:attr:`table_height`).
+    ``inflation`` (m) and ``rate`` (m/s), scalars or ``(n,)``: each obstacle's reach (module
+    docstring; 0: the obstacle as observed).
     """
 
-    def __init__(self, scene: Scene) -> None:
+    def __init__(self, scene: Scene, inflation: ArrayLike = 0.0, rate: ArrayLike = 0.0) -> None:
         if not isinstance(scene, Scene):
             raise TypeError(f"ObstacleField needs a cadp_gym.scene.Scene, got {type(scene).__name__}")
         self.scene = scene
@@ -68,6 +78,8 @@ class ObstacleField:
         self.appear = np.array([o.appear_time for o in obs], dtype=np.float64).reshape(-1)
         self.moving = bool(np.any(self.vel != 0.0))
         self.radius = np.array([o.bounding_radius() for o in obs], dtype=np.float64).reshape(-1)
+        self.reach = _reach(inflation, rate, self.n)  # (n, 2): each obstacle grown by [0] + [1] t
+        self.growing = bool(np.any(self.reach[:, 1] > 0.0))
         self.groups: list[tuple[int, _Group]] = []  # (kind code, arrays) per shape type present
         for code in range(len(OBSTACLE_TYPES)):
             idx = np.flatnonzero(self.kinds == code)
@@ -100,6 +112,9 @@ class ObstacleField:
             d = cylinder_local(x, g.sizes[:, 0], g.sizes[:, 1])
         else:
             d = capsule_local(x, g.sizes[:, 0], g.sizes[:, 1])
+        grow = self.reach[g.index]
+        if np.any(grow != 0.0):
+            d -= grow[:, :1] + grow[:, 1:] * t[None, :]
         if np.any(g.appear > 0.0):
             d[g.appear[:, None] > t[None, :]] = np.inf
         return d
@@ -136,6 +151,19 @@ class ObstacleField:
         gl = _local_gradient(self.kinds[kk], x, self.sizes[kk])
         g[real] = np.einsum("pij,pj->pi", R, gl)
         return g
+
+
+def _reach(inflation: ArrayLike, rate: ArrayLike, n: int) -> FloatArray:
+    """``(n, 2)`` the per-obstacle ``[inflation (m), rate (m/s)]`` of :class:`ObstacleField`,
+    broadcast from scalars or ``(n,)``; both finite and ``>= 0``."""
+    try:
+        out = np.stack(np.broadcast_arrays(np.asarray(inflation, np.float64), np.asarray(rate, np.float64)), -1)
+        out = np.ascontiguousarray(np.broadcast_to(out, (n, 2)))
+    except ValueError as e:
+        raise ValueError(f"ObstacleField: inflation and rate must be scalars or ({n},), {e}") from e
+    if not (np.all(np.isfinite(out)) and np.all(out >= 0.0)):
+        raise ValueError("ObstacleField: inflation and rate must be finite and >= 0")
+    return out
 
 
 def _unit(v: FloatArray) -> FloatArray:

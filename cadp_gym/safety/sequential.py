@@ -140,6 +140,11 @@ class SequentialVerifier(Verifier):
         super().__init__(scene, *args, **kwargs)
 
     def _set_scene(self, scene: Scene) -> None:
+        if np.any(np.asarray(self.reach[0])) or np.any(np.asarray(self.reach[1])):
+            raise ValueError(
+                "SequentialVerifier checks exact geometry and cannot grow obstacles with time (an obstacle "
+                "model's reach): use the batch verifier"
+            )
         self._obs = [self._geo.geometry(o) for o in scene.obstacles]
         self._obs_rot = [o.rotation_matrix() for o in scene.obstacles]
         self._obs_radius = np.array([o.bounding_radius() for o in scene.obstacles])

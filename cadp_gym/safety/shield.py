@@ -56,11 +56,12 @@ from numpy.typing import ArrayLike, NDArray
 from cadp_gym.safety import segments
 from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers, joint_barrier
 from cadp_gym.safety.detour import DetourConfig, DetourPlanner
-from cadp_gym.safety.fallback import continue_committed, project_target
+from cadp_gym.safety.fallback import UNAVOIDABLE, continue_committed, project_target
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.key_tracker import KeyTracker, check_keys
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.observed import ObservedScene
+from cadp_gym.safety.obstacle_model import ObstacleMemory, ObstacleModel
 from cadp_gym.safety.projection import ProjectionSettings
 from cadp_gym.safety.verify import BatchVerifier, VerificationReport, Verifier
 from cadp_gym.scene import Scene
@@ -94,6 +95,8 @@ class ShieldConfig:
             ``"hold"`` keeps it where the barriers stop it, ``"detour"`` takes a verified detour
             around what blocks it (:mod:`cadp_gym.safety.detour`).
         detour: the detour's stall test and search.
+        obstacles: what the shield assumes the obstacles do between observations, and what an
+            observation is worth (:mod:`cadp_gym.safety.obstacle_model`).
     """
 
     dt: float
@@ -102,8 +105,11 @@ class ShieldConfig:
     project: bool = True
     deadlock: DeadlockMode = "hold"
     detour: DetourConfig = field(default_factory=DetourConfig)
+    obstacles: ObstacleModel = field(default_factory=ObstacleModel)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.obstacles, ObstacleModel):
+            raise TypeError(f"ShieldConfig.obstacles must be an ObstacleModel, got {type(self.obstacles).__name__}")
         if self.deadlock not in get_args(DeadlockMode):
             raise ValueError(f"ShieldConfig.deadlock must be one of {get_args(DeadlockMode)}, got {self.deadlock!r}")
         if not isinstance(self.detour, DetourConfig):
@@ -146,6 +152,12 @@ class Decision:
     detour: str | None = None
 
     @property
+    def contact_unavoidable(self) -> bool:
+        """Whether the shield judged contact unavoidable: no stop verified against the model
+        scene, and it brakes or evades unverified (``fallback`` says which)."""
+        return self.fallback is not None and UNAVOIDABLE in self.fallback
+
+    @property
     def segment(self) -> tuple[FloatArray, FloatArray]:
         """The next segment's end ``(q1, v1)``, ``(7,)`` each."""
         return self.plan[0, 0], self.plan[0, 1]
@@ -183,6 +195,9 @@ class Shield:
         self._scene_time = float(t)
         self._keys = KeyTracker()
         self._detour = DetourPlanner(config.detour) if config.deadlock == "detour" else None
+        self._memory = ObstacleMemory(config.obstacles)
+        if not config.obstacles.trivial:  # the verifier's scene as the obstacle model sees it
+            self._install(verifier.scene, float(t))
 
     # ------------------------------------------------------------------ the scene
     @property
@@ -232,18 +247,28 @@ class Shield:
         now = ObservedScene.of(scene)
         if now.same(self._observed):
             return False
-        if self._base.moved_as_predicted(now, t - self._scene_time):
+        # a bounded obstacle is grown from its last observation: every new one is installed
+        if not self.config.obstacles.bounded and self._base.moved_as_predicted(now, t - self._scene_time):
             self.verifier.t0 = t - self._scene_time
             self._observed = now
             if self._keys.keys is None:
                 return False
             self._encode_keys()
             return True
-        self.verifier.update_scene(scene, t0=0.0)
+        if self.config.obstacles.trivial:
+            self.verifier.update_scene(scene, t0=0.0)
+        else:
+            self._install(scene, float(t))
         self._observed = self._base = now
         self._scene_time = float(t)
         self._encode_keys()
         return True
+
+    def _install(self, scene: Scene, t: float) -> None:
+        """The verifier's scene from ``scene``, observed at env time ``t``, as the obstacle model
+        sees it (:meth:`ObstacleMemory.model_scene`; ``t0 = 0``)."""
+        ms = self._memory.model_scene(scene, t)
+        self.verifier.update_scene(ms.scene, t0=0.0, inflation=ms.inflation, rate=ms.rate)
 
     # ------------------------------------------------------------------ key configurations
     def set_key_configurations(self, keys: ArrayLike | None, n_critical: int = 4) -> None:
@@ -548,7 +573,10 @@ class Shield:
 
     def held_length(self, n: int) -> int:
         """The waypoints of a plan of ``n`` once :meth:`held`: at least ``horizon`` seconds of them
-        when an obstacle moves (nothing can come at a static robot), else ``n``."""
+        when an obstacle moves (nothing can come at a static robot), else ``n``. Obstacles bounded
+        in speed (``"bounded_speed"``) do not move in the model scene, they grow: no rest can be
+        held clear of them, and a plan is verified until it is at rest
+        (:mod:`cadp_gym.safety.obstacle_model`)."""
         if not self.barriers.field.moving:
             return n
         return max(n, math.ceil(self.config.horizon / self._dt - 1e-9))

@@ -135,7 +135,15 @@ class _Group:
     """The obstacles of one primitive type, as tensors: ``M`` of them."""
 
     def __init__(
-        self, code: int, index: Tensor, pos: Tensor, vel: Tensor | None, rot: Tensor, sizes: Tensor, appear: Tensor
+        self,
+        code: int,
+        index: Tensor,
+        pos: Tensor,
+        vel: Tensor | None,
+        rot: Tensor,
+        sizes: Tensor,
+        appear: Tensor,
+        reach: Tensor | None = None,
     ) -> None:
         self.code = code
         self.index = index  # (M,) columns in scene order
@@ -144,6 +152,7 @@ class _Group:
         self.rot = rot  # (M, 3, 3)
         self.sizes = sizes  # (M, 3)
         self.appear = appear if bool((appear > 0).any()) else None  # (M,), None when all present from t = 0
+        self.reach = reach  # (M, 2) inflation and rate (ObstacleField.reach), None when all 0
 
 
 class TorchBarriers:
@@ -223,6 +232,7 @@ class TorchBarriers:
                     t(field.rot[idx]),
                     t(field.sizes[idx]),
                     t(field.appear[idx]),
+                    t(field.reach[idx]) if np.any(field.reach[idx] != 0.0) else None,
                 )
             )
         perm = np.concatenate(order) if order else np.zeros(0, dtype=np.int64)
@@ -353,6 +363,8 @@ class TorchBarriers:
                 d = cylinder_sdf(x, sz[:, 0], sz[:, 1])
             else:
                 d = capsule_sdf(x, sz[:, 0], sz[:, 1])
+            if g.reach is not None:
+                d = d - g.reach[:, 0] - g.reach[:, 1] * t[..., None]
             if g.appear is not None:
                 d = torch.where(g.appear > t[..., None], _INF, d)
             parts.append(d)

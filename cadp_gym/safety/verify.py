@@ -191,14 +191,19 @@ class Verifier(abc.ABC):
             raise ValueError(f"Verifier.floors must be two values <= 0 (collision, joint), got {value!r}")
         self._floors = (f[0], f[1])
 
-    def update_scene(self, scene: Scene, t0: float | None = None) -> None:
+    def update_scene(
+        self, scene: Scene, t0: float | None = None, inflation: ArrayLike = 0.0, rate: ArrayLike = 0.0
+    ) -> None:
         """Use ``scene`` from now on (a moved, new or removed obstacle); ``t0`` updates the time of
-        waypoint 0 of later calls."""
+        waypoint 0 of later calls; ``inflation`` (m) and ``rate`` (m/s), scalars or per obstacle,
+        grow each obstacle by ``inflation + rate t`` (:class:`~cadp_gym.safety.field.ObstacleField`'s
+        reach: an obstacle model's uncertainty, :mod:`cadp_gym.safety.obstacle_model`)."""
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be a cadp_gym.scene.Scene, got {type(scene).__name__}")
         self.scene = scene
         if t0 is not None:
             self.t0 = float(t0)
+        self.reach = (inflation, rate)
         self._set_scene(scene)
 
     def floored_limits(self) -> SafetyLimits:
@@ -568,7 +573,7 @@ class BatchVerifier(Verifier):
     """
 
     def _set_scene(self, scene: Scene) -> None:
-        self.barriers = Barriers(self.model, ObstacleField(scene), self.limits)
+        self.barriers = Barriers(self.model, ObstacleField(scene, *self.reach), self.limits)
 
     def _evaluate(self, q: FloatArray, dt: FloatArray, t0: float, qd0: FloatArray | None, start: int) -> BarrierValues:
         return self.barriers.evaluate(q, dt, t0, qd0, start)

@@ -15,6 +15,7 @@ from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import ComputedTorque, Controller
 from cadp_gym.safety.detour import DetourConfig
 from cadp_gym.safety.limits import SafetyLimits, SpeedLimitZone
+from cadp_gym.safety.obstacle_model import ObstacleModel
 from cadp_gym.safety.shield import DeadlockMode
 from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick, zone_growth_bound
 from cadp_gym.safety.unified_smc import UnifiedSlidingMode
@@ -81,6 +82,14 @@ class WrapperConfig:
     ``"hold"`` in the ``chunk`` mode (an agent that hands whole plans re-plans itself, and a
     detour would leave its plan).
 
+    ``obstacles``: the obstacle model the plans are verified against
+    (:class:`~cadp_gym.safety.obstacle_model.ObstacleModel`). The default,
+    ``"constant_velocity"``, predicts each obstacle from its last observation at the velocity it
+    was observed with (the scenarios' contract); ``"bounded_speed"`` with ``speed`` lets every
+    obstacle observed moving go anywhere at up to that speed, so that the arm is at rest before
+    any obstacle that keeps to the bound can reach it, whatever the obstacle does. ``latency``,
+    ``noise`` and ``memory`` allow for late, noisy and dropped observations.
+
     ``agent_plans``: in the ``chunk`` mode the agent's whole chunk (its plan) is verified before
     the shaped step towards its first waypoint, and runs as planned where it verifies (then its
     first 10 and 3 waypoints, each followed by a stop); ``False`` uses the first waypoint only,
@@ -110,11 +119,16 @@ class WrapperConfig:
     # waypoint only, shaped and stopped along its tangent)
     agent_plans: bool = True
     detour: DetourConfig = field(default_factory=DetourConfig)
+    # what the shield assumes the obstacles do between observations (constant velocity, or any
+    # motion up to a speed bound), and the observations' latency, noise and drop-outs it allows for
+    obstacles: ObstacleModel = field(default_factory=ObstacleModel)
     # the nested zones the plans keep round each speed zone (zone_ladder; 1: one zone at the zone's
     # speed grown by the most the controller can grow it, the layer of 2026-12-24)
     zone_steps: int = 4
 
     def __post_init__(self) -> None:
+        if not isinstance(self.obstacles, ObstacleModel):
+            raise TypeError(f"WrapperConfig.obstacles must be an ObstacleModel, got {type(self.obstacles).__name__}")
         if self.verifier not in get_args(VerifierName):
             raise ValueError(f"WrapperConfig.verifier must be one of {get_args(VerifierName)}, got {self.verifier!r}")
         if self.deadlock not in ("auto", *get_args(DeadlockMode)):

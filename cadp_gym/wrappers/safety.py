@@ -85,6 +85,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             project=self.config.project,
             deadlock=self.config.resolved_deadlock(c.action_mode),
             detour=self.config.detour,
+            obstacles=self.config.obstacles,
         )
         self.controller: Controller = make_controller(self.config, 1.0 / c.control_freq)
         self._shield: Shield | None = None
@@ -204,7 +205,10 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
           ``WrapperConfig(report_timings=True)``, else None;
         * ``critical_keys``, ``critical_key_sdf``: see :meth:`set_key_configurations`;
         * ``detour``: None, or what the deadlock resolution did (``WrapperConfig.deadlock``):
-          ``"taken: ..."``, ``"continuing: ..."``, ``"ended: ..."`` or ``"refused: ..."``.
+          ``"taken: ..."``, ``"continuing: ..."``, ``"ended: ..."`` or ``"refused: ..."``;
+        * ``contact_unavoidable``: no stop verified against the obstacle model
+          (``WrapperConfig.obstacles``): an obstacle is predicted to reach the arm whatever it
+          does, and the arm brakes (or evades, moving away) unverified; ``fallback`` says which.
         """
         port, shield = self._port, self._shield
         if shield is None:
@@ -261,6 +265,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             "critical_keys": None if crit is None else [int(i) for i in crit],
             "critical_key_sdf": None if crit is None else self._shield.critical_key_sdf,
             "detour": None if d is None else d.detour,
+            "contact_unavoidable": False if d is None else d.contact_unavoidable,
         }
 
 

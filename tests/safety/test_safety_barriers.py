@@ -162,8 +162,11 @@ def test_compiled_barrier_pass_equals_the_numpy_evaluation(model: RobotModel, st
     for i in range(12):
         scene = random_scene(rng, n=int(rng.integers(0, 7)), moving=bool(i % 2))
         limits = SafetyLimits(check_table=bool(i % 3), speed_zones=(zone,) if i % 4 < 2 else (), joint_margin=0.02)
-        compiled = Barriers(model, ObstacleField(scene), limits)
-        numpy_ = Barriers(model, ObstacleField(scene), limits)
+        n = len(scene.obstacles)  # every third scene grown with time (ObstacleField's reach)
+        rr = np.random.default_rng(i)
+        reach = (rr.uniform(0, 0.02, n), rr.uniform(0, 0.3, n)) if i % 3 == 1 else (0.0, 0.0)
+        compiled = Barriers(model, ObstacleField(scene, *reach), limits)
+        numpy_ = Barriers(model, ObstacleField(scene, *reach), limits)
         numpy_.compiled = False
         B, T = 3, 12
         q = random_trajectories(rng, B, T, 0.08)
@@ -204,7 +207,9 @@ def test_compiled_collision_pairs_are_the_numpy_pairs(model: RobotModel, per_way
             o = obstacles[0]
             obstacles[0] = Obstacle(o.type, o.pos, o.size, o.quat, o.velocity, appear_time=0.5)
         scene = Scene(obstacles, table_height=0.0 if i % 4 else None)
-        bar = Barriers(model, ObstacleField(scene), SafetyLimits(check_table=bool(i % 3)))
+        rr = np.random.default_rng(i)  # its own stream: the scenes and trajectories stay those without reach
+        reach = (rr.uniform(0, 0.02, len(obstacles)), rr.uniform(0, 0.3, len(obstacles))) if i % 3 == 1 else (0, 0)
+        bar = Barriers(model, ObstacleField(scene, *reach), SafetyLimits(check_table=bool(i % 3)))
         q = random_trajectories(rng, 2, 8, 0.1).reshape(-1, 7)
         t = rng.uniform(0, 1, len(q))
         cutoff = float(rng.uniform(0.02, 0.3))
@@ -240,3 +245,33 @@ def test_compiled_sdf_gradients_are_the_numpy_gradients_on_faces_axes_and_centre
             want = numpy_gradient(np.array([kind]), p[None], size[None])[0]
             got = np.array(_local_gradient(kind, *p, *size))
             np.testing.assert_allclose(got, want, atol=1e-12, err_msg=f"kind {kind} at {p}")
+
+
+def test_a_grown_obstacle_is_nearer_by_its_reach_everywhere_and_torch_agrees(model: RobotModel) -> None:
+    """ObstacleField's reach: every obstacle's distance less ``inflation + rate t``, in the numpy
+    field, the compiled closest pair and the torch barriers alike; the gradients are the
+    obstacle's own; negative or malformed reaches are refused."""
+    import torch
+
+    from cadp_gym.safety.torch_barriers import TorchBarriers
+
+    rng = np.random.default_rng(11)
+    scene = random_scene(rng, n=5, moving=True)
+    infl, rate = rng.uniform(0, 0.03, 5), rng.uniform(0, 0.5, 5)
+    plain, grown = ObstacleField(scene), ObstacleField(scene, infl, rate)
+    p = rng.uniform(-0.6, 0.6, (40, 3)) + np.array([0.4, 0.0, 0.4])
+    t = rng.uniform(0, 2, 40)
+    want = plain.signed_distances(p, t) - infl[None] - rate[None] * t[:, None]
+    np.testing.assert_allclose(grown.signed_distances(p, t), want, atol=1e-12)
+    k = rng.integers(0, 5, 40)
+    np.testing.assert_allclose(grown.gradients(p, t, k), plain.gradients(p, t, k), atol=1e-12)
+    tb = TorchBarriers(model, grown, SafetyLimits())
+    got = tb.obstacle_distances(torch.as_tensor(p), torch.as_tensor(t)).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    q = random_trajectories(rng, 1, 10, 0.1)[0]
+    sdf_plain = Barriers(model, plain, SafetyLimits()).sdf(q, 1.0)[0]
+    sdf_grown = Barriers(model, grown, SafetyLimits()).sdf(q, 1.0)[0]
+    assert np.all(sdf_grown <= sdf_plain - infl.min() - rate.min() + 1e-12)
+    for bad in ((-0.1, 0.0), (0.0, np.nan), (np.zeros(3), 0.0)):
+        with pytest.raises(ValueError, match="inflation and rate"):
+            ObstacleField(scene, *bad)

@@ -49,6 +49,7 @@ def test_spaces_are_the_wrapped_envs() -> None:
         "critical_keys",
         "critical_key_sdf",
         "detour",
+        "contact_unavoidable",
     }
     assert info["cadp"]["critical_keys"] is None  # no key configurations given
 
@@ -628,3 +629,25 @@ def test_wrapping_leaves_the_base_env_stepping_as_before() -> None:
     twin = run(gym.make("CADP-Cluttered-v0").unwrapped)
     np.testing.assert_array_equal(wrapped[0], wrapped[1])
     np.testing.assert_array_equal(wrapped[0], twin)
+
+
+def test_under_the_bounded_speed_model_the_wrapped_arm_is_never_driven_into_a_chaser() -> None:
+    """Movers that chase the tool at 0.2 m/s (the dynamic scenario's top speed; each new velocity
+    seen one decision late), the greedy agent through the wrapper bounded at that speed: at every
+    contact the arm's reference is at rest or moving away, and the decisions where the wrapper
+    judged contact unavoidable are reported."""
+    from cadp_gym.evaluation import evaluate
+    from cadp_gym.safety import ObstacleModel
+    from policies.agents import GreedyAgent
+
+    env = CADPSafetyWrapper(
+        gym.make("CADP-DynamicObstacle-v0", mover_behavior="chase", mover_speed=0.2),
+        WrapperConfig(obstacles=ObstacleModel("bounded_speed", speed=0.2)),
+    )
+    res = evaluate(env, GreedyAgent(), 3, seed=5, max_steps=80)  # seed 7: the chaser reaches the arm
+    env.close()
+    assert all(e.driven_contacts == 0 for e in res.episodes)
+    assert res.episodes[2].collisions > 0 and all(e.unavoidable > 0 for e in res.episodes[::2])
+    assert all(
+        e.violations["joint_limit"] == e.violations["velocity"] == e.violations["torque"] == 0 for e in res.episodes
+    )
