@@ -92,16 +92,21 @@ def run_episodes(
     agent_config: dict[str, Any] | None = None,
     weights: SharedFiles | None = None,
     deadlock: str = "auto",
+    env_kwargs: dict[str, Any] | None = None,
+    obstacles: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Episodes ``seed .. seed + episodes - 1`` of the agent of ``spec`` in ``env_id``, executed
     ``mode``-ly: one record per episode (its evaluation record and its plans); ``weights``: the
     checkpoint of ``spec`` as an executor shared it; ``deadlock``: the wrapper's
-    ``WrapperConfig.deadlock``."""
+    ``WrapperConfig.deadlock``; ``env_kwargs``: the env's settings (faults, say); ``obstacles``:
+    the wrapper's obstacle model (``ObstacleModel``'s fields)."""
+    from cadp_gym.safety.obstacle_model import ObstacleModel
     from policies.path_diffusion.agent import AgentConfig, PathDiffusionAgent
 
-    env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
+    env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk", **(env_kwargs or {}))
     if mode == "wrapped":
-        env = CADPSafetyWrapper(env, WrapperConfig(deadlock=deadlock))  # type: ignore[arg-type]
+        cfg = WrapperConfig(deadlock=deadlock, obstacles=ObstacleModel(**(obstacles or {})))  # type: ignore[arg-type]
+        env = CADPSafetyWrapper(env, cfg)
     agent = PathDiffusionAgent(_load(spec, weights), env, AgentConfig(**(agent_config or {})))
     out = []
     for i in range(episodes):
@@ -113,8 +118,10 @@ def run_episodes(
 
 
 def _job(args: tuple[Any, ...]) -> tuple[tuple[str, str, str], list[dict[str, Any]]]:
-    spec, env_id, mode, seed, n, cfg, weights, deadlock = args
-    return (spec, env_id, mode), run_episodes(spec, env_id, mode, seed, n, cfg, weights, deadlock)
+    spec, env_id, mode, seed, n, cfg, weights, deadlock, env_kwargs, obstacles = args
+    return (spec, env_id, mode), run_episodes(
+        spec, env_id, mode, seed, n, cfg, weights, deadlock, env_kwargs, obstacles
+    )
 
 
 def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -> dict[str, Any]:
@@ -139,6 +146,9 @@ def _row(key: tuple[str, str, str], eps: list[dict[str, Any]], n_samples: int) -
         "safety": safe / n,
         "safety_ci": wilson_interval(safe, n),
         "collision_episodes": sum(e["collisions"] > 0 for e in eps) / n,
+        # a contact with the arm's reference moving into it (cadp_gym.evaluation.DRIVEN_SPEED)
+        "driven_contact_episodes": sum(e.get("driven_contacts", 0) > 0 for e in eps) / n,
+        "unavoidable_episodes": sum(e.get("unavoidable", 0) > 0 for e in eps) / n,
         "violations": {c: sum(e["violations"][c] > 0 for e in eps) / n for c in eps[0]["violations"]},
         "stopped_short": sum(bool(e["stopped_short"]) for e in eps) / n,
         "plans_per_episode": len(plans) / n,
@@ -167,11 +177,12 @@ def _pct(x: float | None) -> str:
 def _markdown(rows: list[dict[str, Any]]) -> str:
     out = [
         "| policy | env | execution | episodes | success % [95% CI] | safety % [95% CI] | collision % | "
+        "driven into it % | "
         "stopped short % | plans / episode | first plan has a valid candidate % | valid candidates % | "
         "plans with a valid one % | path-projected % | verified % | "
         "projected % | plan ms (median: sample / screen / retime+verify / total) | plan ms p90 | "
         "plan ms per decision |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         t = r["plan_ms_median"]
@@ -181,6 +192,7 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
             f"{r['episodes']} | {_pct(r['success'])} "
             f"[{_pct(r['success_ci'][0])}-{_pct(r['success_ci'][1])}] | {_pct(r['safety'])} "
             f"[{_pct(r['safety_ci'][0])}-{_pct(r['safety_ci'][1])}] | {_pct(r['collision_episodes'])} | "
+            f"{_pct(r.get('driven_contact_episodes'))} | "
             f"{_pct(r['stopped_short'])} | {r['plans_per_episode']:.2f} | {_pct(r['first_plan_valid'])} | "
             f"{_pct(r['valid_candidates'])} | "
             f"{_pct(r['plans_with_valid'])} | {_pct(r.get('plans_path_projected'))} | {_pct(r['plans_verified'])} | "
@@ -231,6 +243,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--layer-timing", action="store_true",
         help="time the plans to the wrapper's speed zones as well as the env's (AgentConfig.layer_timing)",
     )  # fmt: skip
+    p.add_argument(
+        "--env-kwargs", type=json.loads, default=None, metavar="JSON",
+        help='the env\'s settings, e.g. \'{"mover_behavior": "chase", "mover_speed": 0.2}\' (faults)',
+    )  # fmt: skip
+    p.add_argument(
+        "--obstacles", type=json.loads, default=None, metavar="JSON",
+        help='the wrapper\'s obstacle model (ObstacleModel), e.g. \'{"kind": "bounded_speed", "speed": 0.2}\'',
+    )  # fmt: skip
     p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
     p.add_argument(
         "--deadlock",
@@ -257,7 +277,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg
         | ({"warm_steps": args.warm_steps} if args.warm_steps else {})
         | {"deadlock": args.deadlock}
-        | ({"layer_timing": True} if args.layer_timing else {}),
+        | ({"layer_timing": True} if args.layer_timing else {})
+        | ({"env_kwargs": args.env_kwargs} if args.env_kwargs else {})
+        | ({"obstacles": args.obstacles} if args.obstacles else {}),
         sort_keys=True,
     )
     cfg["warm_steps"] = args.warm_steps or None
@@ -278,7 +300,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         with execution.from_args(args) as executor:
             weights = {s: _share(s, executor) for s in args.policies}
             with EpisodeBar(sum(c[4] for c in todo)) as bar:
-                for _, (key, eps) in executor.map(_job, [(*c, cfg, weights[c[0]], args.deadlock) for c in todo]):
+                for _, (key, eps) in executor.map(
+                    _job, [(*c, cfg, weights[c[0]], args.deadlock, args.env_kwargs, args.obstacles) for c in todo]
+                ):
                     keyed = {"policy": key[0], "env": key[1], "mode": key[2], "settings": settings}
                     store.add([{**ep, **keyed} for ep in eps])
                     bar.add(eps, note=f"{Path(key[0]).name} {key[1][5:-3]} {key[2]}")

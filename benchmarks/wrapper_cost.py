@@ -12,7 +12,9 @@ handed to the env, the detour search included) as median, 99th percentile and ma
 scenario and setting, and the ratio of each setting's median to the first one's. ``--agent
 cadp`` runs the kept CADP path policy (``chunk`` mode) instead, with
 ``WrapperConfig.agent_plans`` off (``first waypoint``) and on (``agent plans``: its whole plan
-verified first). Wall-clock time on a shared machine: compare the settings of one run only.
+verified first). ``--agent obstacles --env CADP-DynamicObstacle-v0`` runs the greedy agent under
+the constant-velocity and the bounded-speed obstacle model (``WrapperConfig.obstacles``).
+Wall-clock time on a shared machine: compare the settings of one run only.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from cadp_gym.cli import plain
 from cadp_gym.registration import ENV_IDS
 from cadp_gym.safety.detour import DetourConfig
 from cadp_gym.safety.detour_search import SearchConfig
+from cadp_gym.safety.obstacle_model import ObstacleModel
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
 __all__ = ["measure", "main"]
@@ -52,11 +55,16 @@ SETTINGS: dict[str, dict[str, WrapperConfig]] = {
         "detour": WrapperConfig(deadlock="detour"),
     },
     "cadp": {"first waypoint": WrapperConfig(agent_plans=False), "agent plans": WrapperConfig(agent_plans=True)},
+    # the greedy agent under the two obstacle models (meant for the dynamic scenario, --env)
+    "obstacles": {
+        "constant velocity": WrapperConfig(),
+        "bounded speed 0.2 m/s": WrapperConfig(obstacles=ObstacleModel("bounded_speed", speed=0.2)),
+    },
 }
 
 
 def _make_agent(name: str, env: gym.Env[Any, Any]) -> Any:
-    if name == "greedy":
+    if name in ("greedy", "obstacles"):
         from policies.agents import GreedyAgent
 
         return GreedyAgent()

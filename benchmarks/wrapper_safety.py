@@ -78,6 +78,7 @@ _PERCEPTION: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
     ("observations 2 decisions late", {"fault_obstacle_latency": 2}, {"latency": 0.2}),
 ]
 _MOVERS: list[tuple[str, dict[str, Any], float]] = [
+    ("the scenario's own movers", {}, 0.2),
     ("movers turning at 1.5 rad/s", {"mover_behavior": "turn"}, 0.2),
     ("movers accelerating to 0.5 m/s", {"mover_behavior": "accelerate", "mover_speed": 0.5}, 0.5),
     ("movers chasing the tool at 0.1 m/s", {"mover_behavior": "chase", "mover_speed": 0.1}, 0.1),
