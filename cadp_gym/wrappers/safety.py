@@ -27,8 +27,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.envs.actions import chunk_waypoints, decode_action
 from cadp_gym.exceptions import InvalidActionError, StartInCollisionError, WrapperOrderError
+from cadp_gym.safety.barriers import Barriers
 from cadp_gym.safety.clf_cbf_qp import CLFCBFQP
 from cadp_gym.safety.control import Controller
+from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import KeyConfigurations
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
@@ -163,7 +165,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         model = RobotModel.fr3(sphere_eps=float(port.config.sphere_eps))
         verifier = make(scene, limits, model=model, t0=0.0, projection=PROJECTION)
         self._shield = shield = Shield(verifier, limits, self._shield_config, t=port.time)
-        self._check_start(shield, np.asarray(obs["qpos"], dtype=np.float64))
+        self._check_start(Barriers(model, ObstacleField(scene), limits), np.asarray(obs["qpos"], dtype=np.float64))
         shield.set_key_configurations(self._keys, self._n_critical)
         self.controller.reset()
         if isinstance(self.controller, SlidingModeController):
@@ -177,11 +179,12 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         return obs, info
 
     @staticmethod
-    def _check_start(shield: Shield, q: FloatArray) -> None:
+    def _check_start(observed: Barriers, q: FloatArray) -> None:
         """A start the wrapper could never leave is refused: its sphere cover touching an obstacle
-        (the env accepts it when the true geometry does not touch). A start inside the margins but
-        clear of that is left by any motion that goes no deeper (the barrier floors)."""
-        sdf = float(shield.barriers.sdf(q[None], shield.verifier.t0)[0][0])
+        as observed (``observed``: the observed scene's barriers, not grown by an obstacle model;
+        the env accepts the start when the true geometry does not touch). A start inside the
+        margins but clear of that is left by any motion that goes no deeper (the barrier floors)."""
+        sdf = float(observed.sdf(q[None], 0.0)[0][0])
         if sdf <= 0.0:
             raise StartInCollisionError(
                 f"start configuration {q.tolist()} puts the safety layer's collision cover {-sdf:.4f} m into "
