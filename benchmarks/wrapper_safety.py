@@ -231,6 +231,8 @@ def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
     if args.obstacle_faults:
         for agent in args.fault_agents:
             for name, env_kw, model in OBSTACLE_FAULTS:
+                if args.fault_match and args.fault_match not in name:
+                    continue
                 jobs.append(
                     {
                         "env": "CADP-DynamicObstacle-v0",
@@ -336,6 +338,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--fault-design", type=float, default=3.0, help="WrapperConfig.disturbance_bound of the fault rows (N m)"
     )
+    parser.add_argument("--fault-match", default=None, help="only the obstacle fault rows whose name contains this")
     parser.add_argument("--max-steps", type=int, default=None, help="cut episodes short (for quick runs)")
     parser.add_argument(
         "--deadlock",

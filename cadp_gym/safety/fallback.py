@@ -9,7 +9,9 @@ rest (its verified stop), re-verified against the current scene. If an obstacle 
 it, the shield dodges (:mod:`cadp_gym.safety.dodge`), projects the committed waypoints, or brakes
 along its current path, each verified; if none verifies, it takes the plan whose first predicted
 contact comes latest, once the brake's contact is near (:data:`EVADE_WITHIN`), and brakes
-unverified until then. The reason comes back with the plan (``Decision.fallback``).
+unverified until then; under the bounded-speed obstacle model it only brakes (holds at rest):
+an unverified motion could drive the arm into an obstacle that may go anywhere. The reason comes
+back with the plan (``Decision.fallback``).
 """
 
 from __future__ import annotations
@@ -111,7 +113,11 @@ def continue_committed(
     # horizon. Once the brake's contact is imminent, take the plan that stays clear longest (the
     # next decision plans again from there); until then hold on.
     t_brake = float(shield.contact_scores(rep)[0])
-    if escape is not None and escape.contact_time > t_brake and t_brake < EVADE_WITHIN:
+    # Under the bounded-speed model no unverified evasion: the committed plans end at rest before
+    # a bounded obstacle can reach the arm, so nothing verifies only once the arm is at rest (or
+    # braking there), and an unverified motion could drive it into the obstacle; it holds instead.
+    evade = not shield.config.obstacles.bounded
+    if evade and escape is not None and escape.contact_time > t_brake and t_brake < EVADE_WITHIN:
         return (
             escape.plan,
             (

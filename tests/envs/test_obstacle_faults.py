@@ -92,11 +92,11 @@ def test_a_mover_that_runs_into_the_arm_at_rest_is_judged_so() -> None:
     """A fast chaser hits the arm that is held still: contact, the arm pushed (the measured speed
     of the contact point), never driven into it (the commanded speed is 0)."""
     env = gym.make(ID, mover_behavior="chase", mover_speed=0.5)
-    obs, info = env.reset(seed=0)
+    _, info = env.reset(seed=0)
     assert info["contact_approach_speed"] is None
     judged = []
     for _ in range(60):
-        obs, _, term, trunc, info = env.step(np.zeros(7, np.float32))
+        _, _, term, trunc, info = env.step(np.zeros(7, np.float32))
         if info["collision_steps"]:
             judged.append((info["contact_approach_speed"], info["contact_commanded_speed"]))
         else:
