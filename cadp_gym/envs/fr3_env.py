@@ -358,6 +358,15 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             raise InvalidActionError("override_segment needs finite q1 and v1")
         self._override = (q1.copy(), v1.copy())
 
+    def reanchor_reference(self, q: FloatArray) -> None:
+        """Put the reference at rest at ``q`` ``(7,)``: the next segment starts there. A safety
+        layer does this when the arm is no longer where its reference is (an obstacle has pushed
+        it), so that the controller stops pulling it back towards the old reference."""
+        q = np.asarray(q, dtype=np.float64).reshape(7)
+        if not np.all(np.isfinite(q)):
+            raise InvalidActionError("reanchor_reference needs a finite q")
+        self._q_target, self._v_target = np.clip(q, _Q_LO, _Q_HI), np.zeros(7)
+
     @property
     def reference_state(self) -> tuple[FloatArray, FloatArray]:
         """The reference's current position and velocity ``(q, qdot)``, ``(7,)`` each: where the

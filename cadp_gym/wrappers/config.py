@@ -122,6 +122,10 @@ class WrapperConfig:
     # what the shield assumes the obstacles do between observations (constant velocity, or any
     # motion up to a speed bound), and the observations' latency, noise and drop-outs it allows for
     obstacles: ObstacleModel = field(default_factory=ObstacleModel)
+    # rad: when the measured arm is this far from its reference (an obstacle has pushed it; the
+    # tracking error is under 2 mm without such a push, faults included), the reference is put at
+    # rest where the arm is and the committed plan restarts there (None: never)
+    reanchor_tolerance: float | None = 0.05
     # the nested zones the plans keep round each speed zone (zone_ladder; 1: one zone at the zone's
     # speed grown by the most the controller can grow it, the layer of 2026-12-24)
     zone_steps: int = 4
@@ -139,6 +143,8 @@ class WrapperConfig:
             raise ValueError(f"WrapperConfig.controller must be one of {CONTROLLERS}, got {self.controller!r}")
         if not (0 < self.torque_headroom <= 1 and 0 < self.velocity_headroom <= 1):
             raise ValueError("WrapperConfig.torque_headroom and velocity_headroom must lie in (0, 1]")
+        if self.reanchor_tolerance is not None and not self.reanchor_tolerance > 0:
+            raise ValueError(f"WrapperConfig.reanchor_tolerance must be None or > 0, got {self.reanchor_tolerance!r}")
         if self.min_clearance < 0 or self.joint_margin < 0 or self.substeps < 1:
             raise ValueError("WrapperConfig: min_clearance, joint_margin >= 0 and substeps >= 1")
         if isinstance(self.zone_steps, bool) or not isinstance(self.zone_steps, int) or self.zone_steps < 1:

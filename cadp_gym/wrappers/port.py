@@ -55,6 +55,10 @@ class SafetyPort(Protocol):
         """Make the next step follow the segment to ``(q1, v1)`` instead of the action's."""
         ...
 
+    def reanchor_reference(self, q: FloatArray) -> None:
+        """Put the reference at rest at ``q`` (the next segment starts there)."""
+        ...
+
 
 PORT_MEMBERS: tuple[str, ...] = (
     *SafetyPort.__annotations__,

@@ -176,6 +176,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._obs = obs
         self._timings = {"verification_ms": 0.0, "control_ms": 0.0}
         info["cadp"] = self._cadp_info(None, 0.0)
+        info["cadp"]["reanchored"] = False
         return obs, info
 
     @staticmethod
@@ -209,6 +210,8 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         * ``critical_keys``, ``critical_key_sdf``: see :meth:`set_key_configurations`;
         * ``detour``: None, or what the deadlock resolution did (``WrapperConfig.deadlock``):
           ``"taken: ..."``, ``"continuing: ..."``, ``"ended: ..."`` or ``"refused: ..."``;
+        * ``reanchored``: the measured arm was farther than ``WrapperConfig.reanchor_tolerance``
+          from its reference (pushed off it), and the reference was put at rest where the arm is;
         * ``contact_unavoidable``: no stop verified against the obstacle model
           (``WrapperConfig.obstacles``): an obstacle is predicted to reach the arm whatever it
           does, and the arm brakes (or evades, moving away) unverified; ``fallback`` says which.
@@ -226,6 +229,9 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         if shield.observe(scene_from_observation(self._obs, port.table_height), port.time):
             self._hand_keys()
         q0, v0 = port.reference_state
+        reanchored = self._reanchor(q0)
+        if reanchored:
+            q0, v0 = port.reference_state
         finite = bool(np.all(np.isfinite(a)))
         target = decode_action(np.clip(a, -1.0, 1.0), q0, port.config).q if finite else np.full(7, np.nan)
         ahead = None  # a chunk's waypoints after the target: the agent's own plan is a candidate
@@ -251,7 +257,22 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._obs = obs
         self._timings = {"verification_ms": float(verification_ms), "control_ms": float(timed.ms)}
         info["cadp"] = self._cadp_info(decision, correction)
+        info["cadp"]["reanchored"] = reanchored
         return obs, float(reward), terminated, truncated, info
+
+    def _reanchor(self, q_ref: FloatArray) -> bool:
+        """Where the measured arm is farther than ``WrapperConfig.reanchor_tolerance`` from its
+        reference (pushed off it: the shield's plans no longer describe the arm), the reference is
+        put at rest at the measured configuration and the committed plan restarts there; without
+        it the controller would pull the arm back into what pushed it. Whether it did."""
+        tol = self.config.reanchor_tolerance
+        q = np.asarray(self._obs["qpos"], dtype=np.float64)
+        if tol is None or not np.all(np.isfinite(q)) or float(np.max(np.abs(q - q_ref))) <= tol:
+            return False
+        assert self._shield is not None
+        self._port.reanchor_reference(q)
+        self._shield.commit(np.zeros((0, 2, 7)))
+        return True
 
     def _cadp_info(self, d: Decision | None, correction: float) -> dict[str, Any]:
         timed = self.config.report_timings

@@ -50,6 +50,7 @@ def test_spaces_are_the_wrapped_envs() -> None:
         "critical_key_sdf",
         "detour",
         "contact_unavoidable",
+        "reanchored",
     }
     assert info["cadp"]["critical_keys"] is None  # no key configurations given
 
@@ -649,3 +650,34 @@ def test_under_the_bounded_speed_model_the_wrapped_arm_is_never_driven_into_a_ch
     env.close()
     assert all(e.driven_contacts == 0 for e in res.episodes)
     assert res.episodes[2].collisions > 0 and all(e.unavoidable > 0 for e in res.episodes[::2])
+
+
+def test_an_arm_pushed_off_its_reference_is_reanchored_where_it_is() -> None:
+    """A chaser shoves the resting arm (the movers are kinematic): the wrapper puts the reference
+    at rest where the arm now is (``info["cadp"]["reanchored"]``) instead of having the controller
+    pull the arm back into the chaser, so no later contact has the arm driven into it; with
+    re-anchoring off, the reference stays behind and later plans drive the arm into contacts."""
+    from cadp_gym.safety import ObstacleModel
+
+    def run(tolerance: float | None) -> tuple[int, float]:
+        env = CADPSafetyWrapper(
+            gym.make("CADP-DynamicObstacle-v0", mover_behavior="chase", mover_speed=0.2),
+            WrapperConfig(obstacles=ObstacleModel("bounded_speed", speed=0.2), reanchor_tolerance=tolerance),
+        )
+        agent = GreedyAgent()
+        obs, info = env.reset(seed=3)
+        agent.reset(obs, info)
+        reanchored, driven = 0, 0.0
+        for _ in range(100):
+            obs, _, term, trunc, info = env.step(agent.act(obs))
+            reanchored += info["cadp"]["reanchored"]
+            if info["contact_commanded_speed"] is not None:
+                driven = max(driven, info["contact_commanded_speed"])
+            if term or trunc:
+                break
+        env.close()
+        return reanchored, driven
+
+    reanchored, driven = run(0.05)
+    assert reanchored > 0 and driven <= 0.01
+    assert run(None)[1] > 0.01

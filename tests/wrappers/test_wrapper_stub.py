@@ -48,6 +48,9 @@ class StubEnv(gym.Env[dict[str, Any], np.ndarray]):
     def override_segment(self, q1: np.ndarray, v1: np.ndarray) -> None:
         self._override = (np.array(q1), np.array(v1))
 
+    def reanchor_reference(self, q: np.ndarray) -> None:
+        self._q, self._v = np.array(q), np.zeros(7)
+
     def _obs(self) -> dict[str, Any]:
         n = self.config.max_obstacles
         rows, mask = obstacle_rows(self.scene_, self._t, np.arange(n) < len(self.scene_), n)
