@@ -161,10 +161,10 @@ class WrapperConfig:
     def planned_limits(self, base: SafetyLimits, dt_control: float) -> SafetyLimits:
         """``base`` with the velocity and torque limits the plans are verified against, and each
         speed zone replaced by its :meth:`zone_ladder`; the margins as ``base``'s otherwise."""
-        kick = fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
+        kick = self._kick(dt_control)
         h = self.velocity_headroom
         return base.replace(
-            v_max=max(h * (base.v_max - kick), _V_FLOOR),
+            v_max=self._planned_speed(base.v_max, kick),
             qd_max=np.maximum(h * (base.qd_max - kick), _V_FLOOR),
             tau_max=np.maximum(self.torque_headroom * base.tau_max - self.disturbance_bound, 1e-3),
             speed_zones=tuple(
@@ -190,33 +190,42 @@ class WrapperConfig:
         headroom ``h`` and the disturbance's kick :math:`\kappa`: the measured arm's speed). A
         reference that runs faster than :math:`v_0`, at :math:`s \in (v_k, v_{k+1}]`, is outside
         zone :math:`k`, so the measured arm is farther from the zone than the controller's growth
-        at that speed: it is never held below its reference's speed. ``zone_steps = 1`` is the single zone at
-        :math:`v_0` grown as far as the controller can grow it at ``v_max``; more steps let a
-        plan that runs beside a zone keep its speed nearer to it. Without the margin a plan running
+        at that speed: it is never held below its reference's speed. ``zone_steps = 1`` is the
+        single zone at :math:`v_0` grown as far as the controller can grow it at ``v_max``; more
+        steps let a plan that runs beside a zone keep its speed nearer to it. Without the margin a plan running
         at full speed just outside a zone met a controller that held the arm to the zone's speed:
         the arm fell up to 0.12 rad behind its verified reference (the narrow passage, PPO, seed 3).
         """
-        kick = fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
-        h = self.velocity_headroom
-        tube = max(float(base.delta_safe), float(self.min_clearance))
-        top = max(h * (base.v_max - kick), _V_FLOOR)
-        v0 = min(max(h * (zone.v_max - kick), _V_FLOOR), top)
+        kick = self._kick(dt_control)
+        top = self._planned_speed(base.v_max, kick)
+        v0 = min(self._planned_speed(zone.v_max, kick), top)
         k = self.zone_steps
         levels = [v0 + (top - v0) * i / k for i in range(k + 1)]
-        return [
-            (tube + zone_growth_bound(min(levels[i + 1] / h + kick, float(base.v_max)), float(dt_control)), levels[i])
-            for i in range(k)
-        ]
+        return [(self._rung_grow(base, levels[i + 1], kick, dt_control), levels[i]) for i in range(k)]
 
     def zone_margin(self, base: SafetyLimits, dt_control: float) -> float:
         """m: the farthest the plans keep any part of a speed zone's ladder beyond the zone
         (:meth:`zone_ladder`'s outermost ``grow``): the tracking tube plus the most the ``"smc"``
         controller's velocity barrier grows a zone round the measured tool centre point at
         ``v_max`` (:func:`~cadp_gym.safety.smc.zone_growth_bound`; 21 mm at 1 rad/s and 250 Hz)."""
+        kick = self._kick(dt_control)
+        return self._rung_grow(base, self._planned_speed(base.v_max, kick), kick, dt_control)
+
+    def _kick(self, dt_control: float) -> float:
+        """rad/s: the most the designed disturbance changes the velocity within one control tick."""
+        return fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
+
+    def _planned_speed(self, v: float, kick: float) -> float:
+        """A speed limit ``v`` (rad/s) as the plans keep it: ``headroom (v - kick)``, at least the floor."""
+        return max(self.velocity_headroom * (float(v) - kick), _V_FLOOR)
+
+    def _rung_grow(self, base: SafetyLimits, v_next: float, kick: float, dt_control: float) -> float:
+        """m: how far beyond a zone a ladder's rung reaches whose next rung runs at ``v_next``: the
+        tracking tube plus the controller's look-ahead at the measured arm's speed there
+        (:meth:`zone_ladder`)."""
         tube = max(float(base.delta_safe), float(self.min_clearance))
-        kick = fr3_velocity_kick(float(self.disturbance_bound), float(dt_control))
-        top = max(self.velocity_headroom * (base.v_max - kick), _V_FLOOR)
-        return tube + zone_growth_bound(min(top / self.velocity_headroom + kick, float(base.v_max)), float(dt_control))
+        speed = min(v_next / self.velocity_headroom + kick, float(base.v_max))
+        return tube + zone_growth_bound(speed, float(dt_control))
 
 
 def make_controller(config: WrapperConfig, dt: float) -> Controller:
