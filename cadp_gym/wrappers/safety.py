@@ -176,7 +176,6 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._obs = obs
         self._timings = {"verification_ms": 0.0, "control_ms": 0.0}
         info["cadp"] = self._cadp_info(None, 0.0)
-        info["cadp"]["reanchored"] = False
         return obs, info
 
     @staticmethod
@@ -256,8 +255,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             port.controller = before
         self._obs = obs
         self._timings = {"verification_ms": float(verification_ms), "control_ms": float(timed.ms)}
-        info["cadp"] = self._cadp_info(decision, correction)
-        info["cadp"]["reanchored"] = reanchored
+        info["cadp"] = self._cadp_info(decision, correction, reanchored)
         return obs, float(reward), terminated, truncated, info
 
     def _reanchor(self, q_ref: FloatArray) -> bool:
@@ -274,7 +272,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
         self._shield.commit(np.zeros((0, 2, 7)))
         return True
 
-    def _cadp_info(self, d: Decision | None, correction: float) -> dict[str, Any]:
+    def _cadp_info(self, d: Decision | None, correction: float, reanchored: bool = False) -> dict[str, Any]:
         timed = self.config.report_timings
         assert self._shield is not None
         crit = self._shield.critical_keys
@@ -290,6 +288,7 @@ class CADPSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstru
             "critical_key_sdf": None if crit is None else self._shield.critical_key_sdf,
             "detour": None if d is None else d.detour,
             "contact_unavoidable": False if d is None else d.contact_unavoidable,
+            "reanchored": bool(reanchored),
         }
 
 
