@@ -24,10 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cadp_gym.scene.observation import ROW_POSITION
+
 __all__ = ["ObservedRows", "PerceptionFaults"]
 
 FloatArray = NDArray[np.float64]
-_POS = slice(4, 7)  # a row's position, after its one-hot type (cadp_gym.scene.observation's layout)
 
 
 @dataclass(frozen=True)
@@ -77,7 +78,7 @@ class ObservedRows:
             d = rng.normal(size=(present.size, 3))
             d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
             d *= f.noise * rng.uniform(size=(present.size, 1)) ** (1.0 / 3.0)  # uniform in the ball
-            r[present, _POS] += d
+            r[present, ROW_POSITION] += d
         if f.dropout and present.size:
             gone = present[rng.uniform(size=present.size) < f.dropout]
             r[gone] = 0.0

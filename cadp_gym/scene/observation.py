@@ -28,10 +28,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.scene.primitives import OBSTACLE_TYPES, Obstacle, Scene
 
-__all__ = ["OBSTACLE_FEATURES", "obstacle_rows", "scene_from_observation", "scene_from_rows"]
+__all__ = ["OBSTACLE_FEATURES", "ROW_POSITION", "obstacle_rows", "scene_from_observation", "scene_from_rows"]
 
 OBSTACLE_FEATURES: Final[int] = 17
 _TYPE, _POS, _QUAT, _SIZE, _VEL = slice(0, 4), slice(4, 7), slice(7, 11), slice(11, 14), slice(14, 17)
+ROW_POSITION: Final[slice] = _POS  # a row's position (m), for code that perturbs the rows it does not decode
 
 
 def obstacle_rows(scene: Scene, t: float, present: ArrayLike, n: int) -> tuple[NDArray[np.float64], NDArray[np.int8]]:
