@@ -110,8 +110,11 @@ def reach_configurations(
     Batched damped least squares from ``seeds`` random seeds; returns ``(k, 7)``, best first.
     """
     q0 = rng.uniform(SAMPLE_Q_LO, SAMPLE_Q_HI, size=(seeds, 7))
-    # Solutions stay 0.05 rad inside the joint limits, so that a start is not on a limit.
-    q, err = solve_ik(target, q0, axis=axis, iterations=iterations, q_min=fr3.Q_MIN + 0.05, q_max=fr3.Q_MAX - 0.05)
+    # Solutions stay 0.05 rad inside the joint limits, so that a start is not on a limit. In numpy,
+    # not the compiled kernel: its last bits differ and flip a near-tie in some layouts, and a
+    # seed's layout must stay the one every recorded table and dataset used.
+    lo, hi = fr3.Q_MIN + 0.05, fr3.Q_MAX - 0.05
+    q, err = solve_ik(target, q0, axis=axis, iterations=iterations, q_min=lo, q_max=hi, compiled=False)
     ok = err <= tolerance
     q, err = q[ok], err[ok]
     if len(q):

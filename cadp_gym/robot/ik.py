@@ -16,11 +16,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.robot import fr3
+from cadp_gym.robot._jit import DH, TCP_OFFSET, dls_batch
 from cadp_gym.robot.kinematics import cross, link_frames
 
 __all__ = ["solve_ik"]
 
 FloatArray = NDArray[np.float64]
+_AXIS_LEVER = 0.2  # m: the weight of the tool-axis rows
+_STEP_CAP = 0.5  # rad: the longest step of an iteration
 
 
 def _tcp_and_jac(q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -42,6 +45,7 @@ def solve_ik(
     damping: float = 0.05,
     q_min: ArrayLike = fr3.Q_MIN,
     q_max: ArrayLike = fr3.Q_MAX,
+    compiled: bool = True,
 ) -> tuple[FloatArray, FloatArray]:
     """Move each seed so that the TCP reaches ``target`` (and its z axis points along ``axis``).
 
@@ -52,6 +56,8 @@ def solve_ik(
         iterations: fixed number of DLS iterations.
         damping: ``lambda`` of the damped pseudo-inverse.
         q_min, q_max: ``(7,)`` box the solutions stay in.
+        compiled: iterate in the numba kernel (:func:`cadp_gym.robot._jit.dls_batch`, the same
+            steps, several times faster), else in numpy.
 
     Returns:
         ``(q, err)``: ``(B, 7)`` solutions and ``(B,)`` residuals (position error in m, plus the
@@ -65,6 +71,15 @@ def solve_ik(
     z_star = None if axis is None else np.asarray(axis, dtype=np.float64).reshape(3)
     if z_star is not None:
         z_star = z_star / np.linalg.norm(z_star)
+    if compiled:
+        lo7, hi7 = (np.ascontiguousarray(np.broadcast_to(x, (7,))) for x in (lo, hi))
+        use = z_star is not None
+        zs = z_star if z_star is not None else np.zeros(3)
+        q, p, z = dls_batch(
+            q, tgt, zs, use, _AXIS_LEVER, float(damping), lo7, hi7, int(iterations), _STEP_CAP, False, *DH, TCP_OFFSET
+        )
+        err = np.linalg.norm(tgt - p, axis=1)
+        return q, (err + np.linalg.norm(z - zs, axis=1)) if use else err
     m = 3 if z_star is None else 6
     eye = (damping**2) * np.eye(m)
     for _ in range(iterations):
@@ -73,12 +88,12 @@ def solve_ik(
             e, J = tgt - p, jp
         else:
             # Alignment residual r = z - z*, with dr/dq = dz/dq; weight it by 0.2 m (a lever arm).
-            e = np.concatenate([tgt - p, 0.2 * (z_star - z)], axis=1)
-            J = np.concatenate([jp, 0.2 * jz], axis=1)
+            e = np.concatenate([tgt - p, _AXIS_LEVER * (z_star - z)], axis=1)
+            J = np.concatenate([jp, _AXIS_LEVER * jz], axis=1)
         JJt = J @ np.swapaxes(J, 1, 2) + eye
         dq = np.einsum("bji,bj->bi", J, np.linalg.solve(JJt, e[..., None])[..., 0])
         step = np.linalg.norm(dq, axis=1, keepdims=True)
-        dq *= np.minimum(1.0, 0.5 / np.maximum(step, 1e-12))  # at most 0.5 rad per iteration
+        dq *= np.minimum(1.0, _STEP_CAP / np.maximum(step, 1e-12))
         q = np.clip(q + dq, lo, hi)
     p, z, _, _ = _tcp_and_jac(q)
     err = np.linalg.norm(tgt - p, axis=1)

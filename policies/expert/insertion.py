@@ -52,6 +52,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cadp_gym.robot import fr3
+from cadp_gym.robot._jit import DH, TCP_OFFSET, dls_batch
 from cadp_gym.robot.kinematics import cross, link_frames
 from cadp_gym.scene import Scene
 
@@ -211,9 +212,12 @@ def track_point(
     iterations: int = 20,
     axis_weight: float = 0.02,
     damping: float = 0.05,
+    compiled: bool = True,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Move every row of ``q`` ``(B, 7)`` so that the TCP reaches ``target`` ``(3,)``, the tool
     axis close to ``axis`` ``(3,)`` (the weighted, limit-aware DLS of the module docstring).
+    ``compiled``: by the numba kernel (:func:`cadp_gym.robot._jit.dls_batch`, the same
+    iteration; about 8x faster on the goal IK's few rows), else in numpy.
 
     Returns ``(q, position error (B,) m, axis angle (B,) rad)``."""
     q = np.array(q, dtype=np.float64, copy=True)
@@ -224,6 +228,13 @@ def track_point(
     if not np.linalg.norm(zs) > 0:
         raise ValueError("track_point: axis must be non-zero")
     zs = zs / np.linalg.norm(zs)
+    lo, hi = np.broadcast_to(np.asarray(q_min, np.float64), (7,)), np.broadcast_to(np.asarray(q_max, np.float64), (7,))
+    if compiled:
+        q, p, z = dls_batch(
+            q, target, zs, True, float(axis_weight), float(damping), np.ascontiguousarray(lo), np.ascontiguousarray(hi),
+            int(iterations), math.inf, True, *DH, TCP_OFFSET,
+        )  # fmt: skip
+        return q, np.linalg.norm(target - p, axis=1), np.arccos(np.clip(z @ zs, -1.0, 1.0))
     eye = damping**2 * np.eye(6)
     for _ in range(iterations):
         p, z, jp, jz = _tcp_axis_jacobians(q)
@@ -231,11 +242,11 @@ def track_point(
         J = np.concatenate([jp, axis_weight * jz], axis=1)  # (B, 6, 7)
         for _ in range(2):  # a second pass without the joints that the limits block
             dq = np.einsum("bji,bj->bi", J, np.linalg.solve(J @ np.swapaxes(J, 1, 2) + eye, e[..., None])[..., 0])
-            blocked = ((q <= q_min + 1e-9) & (dq < 0)) | ((q >= q_max - 1e-9) & (dq > 0))
+            blocked = ((q <= lo + 1e-9) & (dq < 0)) | ((q >= hi - 1e-9) & (dq > 0))
             if not blocked.any():
                 break
             J = J * ~blocked[:, None, :]
-        q = np.clip(q + dq, q_min, q_max)
+        q = np.clip(q + dq, lo, hi)
     p, z, _, _ = _tcp_axis_jacobians(q)
     return q, np.linalg.norm(target - p, axis=1), np.arccos(np.clip(z @ zs, -1.0, 1.0))
 

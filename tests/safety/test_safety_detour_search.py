@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -103,11 +104,17 @@ _GENEROUS = dict(fractions=(1.0,), time_budget_s=10.0, simplify_s=10.0)
 
 
 def _clear_path(shield: Shield, path: np.ndarray, goal: np.ndarray) -> None:
+    """The search's promise: every state on the path, at OMPL's motion-check step (the
+    resolution times the joint box's extent), clears the search's clearance and the joint margin
+    (between those states the shield's verification of the timed detour decides)."""
     np.testing.assert_allclose(path[0], Q)
     assert np.linalg.norm(tcp_position(path[-1]) - goal) <= 0.01
-    dense = np.concatenate([np.linspace(a, b, 20) for a, b in itertools.pairwise(path)])
+    lim, c = shield.limits, SearchConfig()
+    step = c.resolution * float(np.linalg.norm((lim.q_max - lim.q_min) - 2 * lim.joint_margin))
+    n = [max(1, math.ceil(float(np.linalg.norm(b - a)) / step)) for a, b in itertools.pairwise(path)]
+    dense = np.concatenate([np.linspace(a, b, k + 1) for (a, b), k in zip(itertools.pairwise(path), n, strict=True)])
     hc, hj = shield.configuration_barriers(dense)
-    assert hc.min() >= 0.0 and hj.min() >= 0.0
+    assert hc.min() >= min(c.clearance, hc[0], hc[-1]) - 1e-6 and hj.min() >= 0.0
 
 
 def _length(path: np.ndarray) -> float:
