@@ -115,6 +115,7 @@ __all__ = [
     "failure_kind",
     "goal_configuration",
     "plan_problem",
+    "preload",
     "executed_speed_ratio",
     "retime_path",
 ]
@@ -410,6 +411,16 @@ def _acceleration_constraint(a_max: float) -> Any:
     no state of a path, and building it formats its bounds into a description (about 0.5 ms)."""
     _, _, constraint = _toppra()
     return constraint.JointAccelerationConstraint(np.full(7, a_max))
+
+
+def preload(ompl: bool = True) -> None:
+    """Import toppra (and OMPL's bindings with ``ompl``) now. Their first import costs a process
+    0.5-0.9 s on the project's 2-core machine (toppra pulls in scipy's and matplotlib's modules),
+    which would otherwise fall on its first retiming; the planners call this before their clocks
+    start, and :class:`~policies.path_diffusion.PathDiffusionAgent` at construction."""
+    _toppra()
+    if ompl:
+        _ompl()
 
 
 def _ompl() -> tuple[Any, Any, Any]:
@@ -853,7 +864,7 @@ def plan_problem(
     and verified as they move). Never raises for an unsolvable problem: ``success`` is False and
     ``reason`` says why (per strategy tried); malformed inputs raise ``ValueError``/``TypeError``.
     """
-    _ompl(), _toppra()  # imported once per process (slow): not counted as planning time
+    preload()  # imported once per process (slow): not counted as planning time
     tic = time.perf_counter()
     cfg = PlannerConfig() if config is None else config
     if not isinstance(cfg, PlannerConfig):

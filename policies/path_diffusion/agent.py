@@ -71,7 +71,7 @@ from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
 from cadp_gym.scene.observation import scene_from_observation
 from policies.base import Observation, plan_action
-from policies.expert.planner import PlannerConfig, goal_configuration, retime_path
+from policies.expert.planner import PlannerConfig, goal_configuration, preload, retime_path
 from policies.path_diffusion.checks import is_int, is_number
 from policies.path_diffusion.policy import PathSampler
 from policies.path_diffusion.representation import smooth_paths
@@ -258,6 +258,17 @@ class PathDiffusionAgent:
         self._obs_scene: tuple[FloatArray, FloatArray] | None = None
         self._scene: Scene | None = None
         self._layer_zones: tuple[SpeedLimitZone, ...] = ()
+        preload(ompl=False)  # TOPP-RA's import: not a cost of the first plan
+
+    def warm_up(self, obs: Observation, info: dict[str, Any] | None = None) -> float:
+        """Make one plan from ``obs`` (an observation of the env, e.g. its first reset's) and
+        discard it: the one-off costs of a process (the numba kernels loaded from their disk
+        cache, torch's and TOPP-RA's first calls) are paid here, not by the first timed plan.
+        Leaves the agent as constructed (call :meth:`reset` next); returns the wall time (ms)."""
+        tic = time.perf_counter()
+        self.reset(obs, info)
+        self.records, self._plan, self._goal_q = [], None, None
+        return 1e3 * (time.perf_counter() - tic)
 
     # ------------------------------------------------------------------ env facts
     @property
@@ -369,6 +380,23 @@ class PathDiffusionAgent:
         inside = np.all(_in_joint_box(dense, lim), axis=(1, 2))
         return sdf[:, 1:].min(axis=1) - clearance, inside
 
+    def _project_path(
+        self, path: FloatArray, verifier: BatchVerifier, barriers: Barriers
+    ) -> tuple[FloatArray, float, bool, bool] | None:
+        """Step 2's fallback on one candidate ``(M, 7)``: densified to ``densify`` rad and projected
+        as a path (:meth:`~cadp_gym.safety.BatchVerifier.project_paths`, both ends held), then
+        screened again as densely as the samples (the projection holds the barriers at its
+        points, and it may have lengthened a segment between them). Returns the projected path
+        ``(M', 7)`` (denser than the candidate), its margin (m) and ``True, True`` (moved, inside
+        the joint box), or ``None`` where it does not pass."""
+        dense = densify_paths(path[None], self.config.densify)
+        res = verifier.project_paths(dense, settings=_PATH_PROJECTION)
+        if res.ok[0]:
+            m, ok = self._screen(res.q[:1], barriers)
+            if m[0] >= 0 and ok[0]:
+                return res.q[0], float(m[0]), True, True
+        return None
+
     def _path_time(self, path: FloatArray, lim: SafetyLimits | None) -> float:
         """``(M, 7)`` -> its time at the velocity-norm limits (s), each segment at the smaller
         limit of its two ends' TCPs (speed zones); ``lim=None``: its joint-space length (rad)."""
@@ -391,7 +419,11 @@ class PathDiffusionAgent:
         first ``retime_tries`` of ``order`` inside the joint limits (never one outside), each
         retimed by TOPP-RA with its end held at rest; lazily in ``order``, or, with
         ``selection="duration"``, all of them first and then the valid ones by duration."""
-        cands = [j for j in order if inside[j]][: self.config.retime_tries]
+        # A candidate that fails the screening fails the verification too (the same clearance,
+        # checked along the plan): where valid ones exist only they are retimed, and where none
+        # exists only the best one, for the projection of step 4.
+        ok = [j for j in order if inside[j] and valid[j]]
+        cands = ok[: self.config.retime_tries] if ok else [j for j in order if inside[j]][:1]
         timing = self.timing_limits(self.limits, pcfg)
 
         def timed(i: int) -> FloatArray | None:
@@ -456,36 +488,35 @@ class PathDiffusionAgent:
         screened = int(valid.sum())
         verifier = BatchVerifier(self._scene, limits=lim, model=self.model, t0=0.0, projection=_PROJECTION)
         moved = np.zeros(n, bool)
-        if cfg.path_projection and not valid.any():
-            tic = time.perf_counter()
-            top = np.argsort(-margin, kind="stable")[: cfg.path_projection]
-            res = verifier.project_paths(densify_paths(sampled[top], cfg.densify), settings=_PATH_PROJECTION)
-            for j, i in enumerate(top):
-                if not res.ok[j]:
-                    continue
-                # screened again as densely as the samples: the projection holds the barriers at
-                # its points, and it may have lengthened a segment between them
-                m, ok = self._screen(res.q[j : j + 1], barriers)
-                if m[0] >= 0 and ok[0]:
-                    paths[i], margin[i], moved[i], inside[i] = res.q[j], float(m[0]), True, True
-            valid = valid | moved
-            tm["project_paths"] = 1e3 * (time.perf_counter() - tic)
-        if cfg.selection == "margin":
-            key = -margin
-        else:  # "duration" retimes the shortest ones and takes the fastest of them
-            key = np.array([self._path_time(p, lim if cfg.selection == "time" else None) for p in paths])
-        order = sorted(range(n), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
-        tic = time.perf_counter()
         pcfg = PlannerConfig(dt=dt)
-        chosen, plan, verified, projected = order[0], None, False, False
-        first: FloatArray | None = None
-        for i, p in self._timed(paths, order, inside, valid, obs, pcfg):
-            if first is None:
-                first, chosen = p, i
-            if bool(verifier.verify(p, dt, qd0=obs["qvel"]).safe[0]):
-                chosen, plan, verified = i, p, True
-                break
-        tm["retime_verify"] = 1e3 * (time.perf_counter() - tic)
+        order = self._order(paths, margin, valid, lim)
+        chosen, plan, first = order[0], None, None
+        tm["retime_verify"] = 0.0
+        if cfg.path_projection and not valid.any():
+            # step 2's fallback, lazily: the best candidates by margin projected one at a time,
+            # each retimed and verified before the next one is projected
+            tm["project_paths"] = 0.0
+            for i in order[: cfg.path_projection]:
+                tic = time.perf_counter()
+                fixed = self._project_path(sampled[i], verifier, barriers)
+                tm["project_paths"] += 1e3 * (time.perf_counter() - tic)
+                if fixed is None:
+                    continue
+                paths[i], margin[i], moved[i], inside[i] = fixed
+                valid[i] = True
+                tic = time.perf_counter()
+                c, p, f = self._verify_first(paths, [i], inside, valid, obs, pcfg, verifier)
+                tm["retime_verify"] += 1e3 * (time.perf_counter() - tic)
+                if first is None and f is not None:
+                    first, chosen = f, c
+                if p is not None:
+                    chosen, plan = c, p
+                    break
+        if first is None:  # valid candidates, or no projection passed: the ranked candidates
+            tic = time.perf_counter()
+            chosen, plan, first = self._verify_first(paths, order, inside, valid, obs, pcfg, verifier)
+            tm["retime_verify"] += 1e3 * (time.perf_counter() - tic)
+        verified, projected = plan is not None, False
         if plan is None and first is not None and cfg.project:
             tic = time.perf_counter()
             out = verifier.enforce(first, dt, qd0=obs["qvel"], fallback=False)
@@ -502,6 +533,40 @@ class PathDiffusionAgent:
                        lim.joint_margin < self.limits.joint_margin, init is not None,
                        1e3 * (time.process_time() - cpu))
         )  # fmt: skip
+
+    def _order(
+        self, paths: list[FloatArray], margin: FloatArray, valid: NDArray[np.bool_], lim: SafetyLimits
+    ) -> list[int]:
+        """The candidates' indices in the order step 3 tries them: the valid ones by
+        ``selection`` (shortest, fastest or largest margin first), then the others by margin."""
+        sel = self.config.selection
+        if sel == "margin":
+            key = -margin
+        else:  # "duration" retimes the shortest ones and takes the fastest of them
+            key = np.array([self._path_time(p, lim if sel == "time" else None) for p in paths])
+        return sorted(range(len(paths)), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
+
+    def _verify_first(
+        self,
+        paths: list[FloatArray],
+        order: list[int],
+        inside: NDArray[np.bool_],
+        valid: NDArray[np.bool_],
+        obs: Observation,
+        pcfg: PlannerConfig,
+        verifier: BatchVerifier,
+    ) -> tuple[int, FloatArray | None, FloatArray | None]:
+        """Step 3 over ``order``: the retimed candidates (:meth:`_timed`) verified in turn until
+        one passes. Returns ``(chosen, plan, first)``: the index of the verified candidate (else
+        of the first one retimed, else ``order[0]``), its plan ``(T, 7)`` or ``None``, and the
+        first retimed plan (step 4 projects it where none verifies) or ``None``."""
+        chosen, first = order[0], None
+        for i, p in self._timed(paths, order, inside, valid, obs, pcfg):
+            if first is None:
+                first, chosen = p, i
+            if bool(verifier.verify(p, pcfg.dt, qd0=obs["qvel"]).safe[0]):
+                return i, p, first
+        return chosen, None, first
 
     def _goal_blocked(self, barriers: Barriers) -> bool:
         """Whether the kept goal configuration is no longer clear of the observed scene (an
