@@ -7,7 +7,7 @@ layouts of each scenario and times the plan each reset makes: the agent's own st
 where none passes, retiming and verifying), the whole ``reset`` (with the goal IK), and the
 process CPU time of the reset. On one torch thread the CPU time is what the plan costs a core
 whatever else the machine runs; the wall time is that only on an otherwise idle core. Prints a
-Markdown table of the medians and the 90th percentiles; ``--json`` writes the per-plan rows too.
+Markdown table of the medians and the 90th and 99th percentiles; ``--json`` writes the per-plan rows too.
 
 A re-plan costs the same stages without the goal IK (:attr:`PlanRecord.timings_ms`): the
 ``stages`` column is the paper's "sampling + verification + selection" (its 48 ms total,
@@ -37,6 +37,7 @@ from cadp_gym.cli import plain
 __all__ = ["main", "measure"]
 
 SEEDS_FROM = 1000  # layouts no other benchmark's table uses first
+WARM_UP_SEED = SEEDS_FROM - 1  # the layout of the discarded warm-up plan
 
 
 def _row(seed: int, r: Any, **extra: Any) -> dict[str, Any]:
@@ -52,11 +53,16 @@ def measure(
     progress: bool = False,
     replans: bool = False,
     warm_steps: int | None = None,
+    cold: bool = False,
 ) -> list[dict[str, Any]]:
     """One row per seed: the reset plan's stage times (ms), ``stages`` (their sum), ``reset`` (the
     wall time of ``agent.reset``), ``cpu`` (its process CPU time), and the candidates sampled and
     valid. ``replans``: one row per re-plan of each seed's wrapped episode instead (``cpu`` the
-    plan's CPU time, no ``reset``); ``warm_steps``: :attr:`AgentConfig.warm_steps`."""
+    plan's CPU time, no ``reset``); ``warm_steps``: :attr:`AgentConfig.warm_steps`. Unless
+    ``cold``, the agent first makes one plan on seed :data:`WARM_UP_SEED`'s layout and discards
+    it (:meth:`~policies.path_diffusion.PathDiffusionAgent.warm_up`): the process's one-off costs
+    (kernels loaded from their caches, first calls) are not a plan's; ``cold`` leaves them on the
+    first seed's row."""
     import gymnasium as gym
     import torch
 
@@ -69,6 +75,8 @@ def measure(
     env: gym.Env[Any, Any] = gym.make(env_id, action_mode="chunk")
     run = CADPSafetyWrapper(env) if replans else env
     agent = PathDiffusionAgent(load_policy(policy), env.unwrapped, AgentConfig(warm_steps=warm_steps))
+    if not cold:
+        agent.warm_up(*run.reset(seed=WARM_UP_SEED))
     rows = []
     for s in tqdm(seeds, desc=env_id[5:-3], disable=not progress, leave=False):
         obs, info = run.reset(seed=int(s))
@@ -89,11 +97,11 @@ def measure(
 
 def _cell(rows: list[dict[str, Any]], key: str) -> str:
     v = np.array([r.get(key, 0.0) for r in rows], dtype=float)
-    return f"{np.median(v):.0f} / {np.percentile(v, 90):.0f}"
+    return " / ".join(f"{x:.0f}" for x in np.percentile(v, [50, 90, 99]))
 
 
 def table(results: dict[str, list[dict[str, Any]]], replans: bool = False) -> str:
-    """The Markdown table of :func:`measure`'s rows per scenario: median / 90th percentile (ms)."""
+    """The Markdown table of :func:`measure`'s rows per scenario: median / 90th / 99th percentile (ms)."""
     cols = ["sample", "screen", "project_paths", "retime_verify", "project", "stages"]
     cols += ["cpu"] if replans else ["reset", "cpu"]
     head = "| scenario | plans | " + " | ".join(cols) + " | valid of sampled |"
@@ -117,6 +125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="time the re-plans of each seed's wrapped episode instead of the reset plan")  # fmt: skip
     p.add_argument("--warm-steps", type=int, default=None,
                    help="warm-start the re-plans with this many DDIM steps (default: the agent's; 0: off)")  # fmt: skip
+    p.add_argument("--cold", action="store_true",
+                   help="no discarded warm-up plan: the process's one-off costs fall on the first seed")  # fmt: skip
     p.add_argument("--json", type=Path, help="write the rows and the table here")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -129,12 +139,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     warm = AgentConfig().warm_steps if args.warm_steps is None else (args.warm_steps or None)
     seeds = range(SEEDS_FROM, SEEDS_FROM + args.seeds)
     results = {
-        e: measure(args.policy, e, seeds, progress=not args.no_progress, replans=args.replans, warm_steps=warm)
+        e: measure(
+            args.policy, e, seeds, progress=not args.no_progress, replans=args.replans, warm_steps=warm, cold=args.cold
+        )
         for e in args.scenarios
     }
     text = table(results, replans=args.replans)
     what = f"re-plans (warm_steps={warm})" if args.replans else "reset plans"
-    print(f"Plan cost of `{args.policy}`, {what} (ms, median / 90th percentile; one torch thread)\n\n{text}")
+    print(f"Plan cost of `{args.policy}`, {what} (ms, median / 90th / 99th percentile; one torch thread)\n\n{text}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(
