@@ -391,6 +391,70 @@ def test_a_projected_path_that_cuts_an_obstacle_between_its_points_is_not_taken(
     env.close()
 
 
+def test_the_path_projection_stops_at_the_first_candidate_whose_plan_verifies(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The candidates are projected one at a time, best margin first: on Cluttered seed 1 the
+    first projected line verifies, so no second projection runs; on seed 0 no projected line
+    passes the dense re-screen, so every one of the ``path_projection`` best is tried."""
+    from cadp_gym.safety import BatchVerifier
+
+    calls: list[int] = []
+    project = BatchVerifier.project_paths
+
+    def counted(self, paths, *args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(len(paths))
+        return project(self, paths, *args, **kwargs)
+
+    monkeypatch.setattr(BatchVerifier, "project_paths", counted)
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    for seed, expected in ((1, [1]), (0, [1, 1, 1])):
+        obs, info = env.reset(seed=seed)
+        agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=4, path_projection=3))
+        calls.clear()
+        agent.reset(obs, info)
+        assert calls == expected, seed
+        rec = agent.records[0]
+        assert rec.valid == 0 and rec.path_projected == (1 if seed == 1 else 0)
+        assert rec.verified == (seed == 1) or rec.projected  # seed 0: step 4 projects the best line's plan
+    env.close()
+
+
+def test_only_screened_candidates_are_retimed_where_there_are_any() -> None:
+    """Step 3 retimes the valid candidates (up to ``retime_tries``) and never an invalid one
+    beside them; where none is valid, only the best one (for step 4's projection)."""
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=3)
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1, retime_tries=3))
+    agent.reset(obs, info)
+    qg = agent.goal_configuration
+    assert qg is not None
+    line = np.linspace(obs["qpos"], qg, 50)
+    paths = [line, line.copy(), line.copy(), line.copy()]
+    inside = np.ones(4, bool)
+    pcfg = PlannerConfig(dt=float(env.unwrapped.config.dt))
+    some = np.array([False, True, False, True])
+    assert [i for i, _ in agent._timed(paths, [0, 1, 2, 3], inside, some, obs, pcfg)] == [1, 3]
+    none = np.zeros(4, bool)
+    assert [i for i, _ in agent._timed(paths, [2, 0, 1, 3], inside, none, obs, pcfg)] == [2]
+    env.close()
+
+
+def test_a_warm_up_plan_leaves_the_agent_as_constructed() -> None:
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=2)
+    fresh = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2))
+    fresh.reset(obs, info)
+    warmed = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2))
+    other, _ = env.reset(seed=5)
+    assert warmed.warm_up(other) > 0
+    assert warmed.records == [] and warmed.goal_configuration is None
+    with pytest.raises(RuntimeError, match="reset"):
+        warmed.act(other)
+    warmed.reset(obs, info)
+    np.testing.assert_array_equal(warmed.plan(obs), fresh.plan(obs))
+    assert len(warmed.records) == 1 and warmed.records[0].chosen == fresh.records[0].chosen
+    env.close()
+
+
 def test_time_selection_ranks_a_path_through_a_speed_zone_behind() -> None:
     """``selection="time"``: a path's time at the velocity-norm limits counts its segments in a
     speed zone at the zone's limit; without a zone it is the joint-space length over ``v_max``."""
