@@ -10,7 +10,7 @@ temporary array per operation over all ``N S K`` pairs, which is memory traffic 
 make.
 
 The other kernels follow the same pattern, each tested against the numpy code it stands for: the
-barrier pass, the DH chain and the inverse dynamics, the projection's near pairs with their
+barrier pass, the DH chain, the sphere centres and the inverse dynamics, the projection's near pairs with their
 gradients (:func:`near_pairs`) and its QP matrices (:func:`projection_rows`), the SMC tick and the
 Hermite samples. (The segment shaping and stops live with their numpy twins in
 :mod:`cadp_gym.safety.segments`.)
@@ -35,6 +35,7 @@ __all__ = [
     "report_reductions",
     "rnea_batch",
     "smc_tick",
+    "sphere_centers_batch",
     "zone_speed_limit",
 ]
 
@@ -80,6 +81,17 @@ def _sphere_centers(frames: FloatArray, n: int, link: NDArray[np.int64], local: 
             out[s, i] = (
                 frames[n, lk, i, 0] * c0 + frames[n, lk, i, 1] * c1 + frames[n, lk, i, 2] * c2 + frames[n, lk, i, 3]
             )
+
+
+@numba.njit(cache=True)
+def sphere_centers_batch(frames: FloatArray, link: NDArray[np.int64], local: FloatArray) -> FloatArray:
+    """The sphere centres ``(N, S, 3)`` in the world of frames ``(N, 8, 4, 4)``:
+    ``T_{link[s]} (local[s], 1)`` (as :meth:`cadp_gym.safety.model.RobotModel.sphere_centers`'s
+    matrix product, without its transposed copy of the frames)."""
+    out = np.empty((frames.shape[0], link.shape[0], 3))
+    for n in range(frames.shape[0]):
+        _sphere_centers(frames, n, link, local, out[n])
+    return out
 
 
 @numba.njit(cache=True, fastmath=False)

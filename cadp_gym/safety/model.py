@@ -47,7 +47,7 @@ from cadp_gym.robot import fr3
 from cadp_gym.robot.collision import BASE_LINKS, SphereCover, sphere_cover
 from cadp_gym.robot.dynamics import pinocchio_model
 from cadp_gym.robot.kinematics import cross, link_frames
-from cadp_gym.safety._jit import link_frames_batch, rnea_batch
+from cadp_gym.safety._jit import link_frames_batch, rnea_batch, sphere_centers_batch
 
 __all__ = ["RobotModel", "GRAVITY"]
 
@@ -100,7 +100,6 @@ class RobotModel:
     _first: FloatArray
     _inertia: FloatArray
     _chain: NDArray[np.bool_]  # (S, 7): joint j moves sphere s
-    _blocks: FloatArray  # (32, S): homogeneous sphere centres, in the rows of their link
 
     @classmethod
     def fr3(cls, sphere_eps: float = 0.01, cover: SphereCover | None = None) -> RobotModel:
@@ -108,10 +107,6 @@ class RobotModel:
         cov = sphere_cover(sphere_eps) if cover is None else cover
         mass, first, inertia = _lumped_inertials()
         chain = np.arange(1, 8)[None, :] <= cov.link[:, None]
-        blocks = np.zeros((32, len(cov)))
-        for s, (k, c) in enumerate(zip(cov.link, cov.centers, strict=True)):
-            blocks[4 * k : 4 * k + 3, s] = c
-            blocks[4 * k + 3, s] = 1.0
         return cls(
             cover=cov,
             table_spheres=~np.isin(cov.link, BASE_LINKS),
@@ -122,7 +117,6 @@ class RobotModel:
             _first=first,
             _inertia=inertia,
             _chain=chain,
-            _blocks=blocks,
         )
 
     @property
@@ -149,12 +143,13 @@ class RobotModel:
         return link_frames_batch(flat, _CA, _SA, fr3.DH_A, fr3.DH_D).reshape(*qa.shape[:-1], 8, 4, 4)
 
     def sphere_centers(self, frames: FloatArray) -> FloatArray:
-        """Sphere centres in the base from :meth:`frames`: ``(..., 8, 4, 4)`` -> ``(..., S, 3)``.
-
-        One matrix product: the rows ``[R_k | o_k]`` of all frames side by side, ``(..., 3, 32)``,
-        times the block matrix of homogeneous centres, ``(32, S)``."""
-        top = np.swapaxes(frames[..., :3, :], -3, -2).reshape(*frames.shape[:-3], 3, 32)  # (..., 3, 32)
-        return np.swapaxes(top @ self._blocks, -1, -2)
+        """Sphere centres in the base from :meth:`frames`: ``(..., 8, 4, 4)`` -> ``(..., S, 3)``,
+        :math:`c_s = T_{k(s)} (\bar c_s, 1)` (the compiled loop of
+        :func:`cadp_gym.safety._jit.sphere_centers_batch`)."""
+        f = np.ascontiguousarray(frames, dtype=np.float64)
+        cov = self.cover
+        out = sphere_centers_batch(f.reshape(-1, 8, 4, 4), cov.link, cov.centers)
+        return out.reshape(*f.shape[:-3], len(cov), 3)
 
     @staticmethod
     def tcp(frames: FloatArray) -> FloatArray:
