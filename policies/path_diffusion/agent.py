@@ -28,9 +28,12 @@ again. A plan is made in four steps:
    limit at the segment's TCP, so a path that lingers in a speed zone ranks behind; the same
    order as ``"length"`` where there is no zone) or the largest margin :math:`m^{(n)}`
    (``"margin"``) among the valid candidates; the invalid ones after, by margin.
-   Where no candidate passes step 2, the best ``path_projection`` of them (by margin) are first
-   projected as paths (:meth:`cadp_gym.safety.BatchVerifier.project_paths`, Algorithm 1's stage 3
-   before timing, both ends held) and screened again; those that pass are valid candidates.
+   Only candidates that pass step 2 are retimed (up to ``retime_tries`` of them): one that fails
+   the screening fails the verification's same clearance. Where none passes, the best
+   ``path_projection`` of them (by margin) are projected as paths one at a time
+   (:meth:`cadp_gym.safety.BatchVerifier.project_paths`, Algorithm 1's stage 3 before timing,
+   both ends held), each screened again, retimed and verified before the next one is projected;
+   the first that verifies is the plan.
 4. If no candidate verifies, **project** the best one (``BatchVerifier.enforce``, Algorithm 1's
    stages 3-4) and execute the result if it verifies; otherwise the best candidate's plan as it
    is (behind :class:`~cadp_gym.wrappers.CADPSafetyWrapper` the wrapper's own verification
@@ -106,11 +109,14 @@ class AgentConfig:
             ``retime_tries`` retimed, the fastest of them verified first).
         densify: rad between the screened configurations along a path.
         clearance: the screening's SDF threshold (m); ``None`` = the limits' ``delta_safe``.
-        retime_tries: candidates retimed and verified before projecting.
-        path_projection: when no candidate passes the screening, this many of the best (by
-            margin) are projected as geometric paths (:meth:`~cadp_gym.safety.BatchVerifier.project_paths`,
-            Algorithm 1's stage 3 before timing, both ends held) in one QP; those that then pass
-            join the valid ones (0: off).
+        retime_tries: valid candidates retimed and verified before projecting (where none is
+            valid, the best one alone is retimed, for ``project``).
+        path_projection: when no candidate passes the screening, at most this many of the best
+            (by margin) are projected as geometric paths, one at a time
+            (:meth:`~cadp_gym.safety.BatchVerifier.project_paths`, Algorithm 1's stage 3 before
+            timing, both ends held), each re-screened, retimed and verified before the next; the
+            first that verifies is taken (0: off). One at a time, not all in one QP: the first
+            one verifies in most plans, and a QP of four paths costs about five times one's.
         project: project the best candidate's retimed plan (Algorithm 1) when none verifies.
         tracking_tolerance: rad between the observed configuration and the plan's reference
             that triggers a re-plan.
