@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,7 +29,7 @@ from cadp_gym.safety.dodge import dodge
 if TYPE_CHECKING:
     from cadp_gym.safety.shield import Shield
 
-__all__ = ["EVADE_WITHIN", "UNAVOIDABLE", "continue_committed", "project_target"]
+__all__ = ["EVADE_WITHIN", "UNAVOIDABLE", "Fallback", "continue_committed", "project_target"]
 
 FloatArray = NDArray[np.float64]
 # In the fallback reason of a decision where no stop verified (Decision.contact_unavoidable).
@@ -79,22 +79,31 @@ def project_target(
     )
 
 
-def continue_committed(
-    shield: Shield, q0: FloatArray, v0: FloatArray, plan: FloatArray
-) -> tuple[FloatArray, str | None, float]:
+class Fallback(NamedTuple):
+    """What :func:`continue_committed` runs: the plan ``(K, 2, 7)``, why (``None``: the committed
+    plan as it was), its smallest barrier, and whether no stop verified against the model scene
+    (``unavoidable``: the plan brakes or evades unverified, ``reason`` says which)."""
+
+    plan: FloatArray
+    reason: str | None
+    min_barrier: float
+    unavoidable: bool = False
+
+
+def continue_committed(shield: Shield, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> Fallback:
     """The committed plan's rest (its verified stop), re-verified now; an evasive or a bare
     stop if the scene has changed under it."""
     if len(plan) == 0:
         plan = np.stack([q0, np.zeros(7)])[None]  # at rest: hold
     committed = shield.verify_plans(q0, v0, [plan])
     if committed.safe[0]:
-        return plan, None, float(committed.min_barrier.min())
+        return Fallback(plan, None, float(committed.min_barrier.min()))
     brake = shield.stop(q0, v0) if np.any(v0) else np.stack([q0, np.zeros(7)])[None]
     escape = None
     try:
         escape = dodge(shield, q0, v0, plan, committed.barriers["collision"][0])
         if escape is not None and escape.contact_time == math.inf:
-            return escape.plan, "the committed stop became unsafe; dodge", escape.min_barrier
+            return Fallback(escape.plan, "the committed stop became unsafe; dodge", escape.min_barrier)
         if shield.config.project:
             coarse = np.concatenate([q0[None], shield.held(plan)[:, 0]], axis=0)
             res = shield.verifier.enforce(coarse, shield.config.dt, qd0=v0, fallback=False)
@@ -102,13 +111,13 @@ def continue_committed(
                 alt = segments.plan_from_waypoints(res.q[0], float(res.dt[0]), shield.config.dt)
                 ok2, b2 = shield.verify_plan(q0, v0, alt)
                 if ok2:
-                    return alt, "the committed stop became unsafe; evasive stop", b2
+                    return Fallback(alt, "the committed stop became unsafe; evasive stop", b2)
     except Exception as e:  # a solver failure must not reach the robot
         warnings.warn(f"Shield: evasive planning failed ({e}); braking", RuntimeWarning, stacklevel=3)
     rep = shield.verify_plans(q0, v0, [brake])
     b3 = float(rep.min_barrier.min())
     if rep.safe[0]:
-        return brake, "the committed stop became unsafe; braking from here", b3
+        return Fallback(brake, "the committed stop became unsafe; braking from here", b3)
     # Nothing verifies: an obstacle is predicted to reach the robot whatever it does within the
     # horizon. Once the brake's contact is imminent, take the plan that stays clear longest (the
     # next decision plans again from there); until then hold on.
@@ -118,12 +127,9 @@ def continue_committed(
     # braking there), and an unverified motion could drive it into the obstacle; it holds instead.
     evade = not shield.config.obstacles.bounded
     if evade and escape is not None and escape.contact_time > t_brake and t_brake < EVADE_WITHIN:
-        return (
-            escape.plan,
-            (
-                f"the committed stop became unsafe and {UNAVOIDABLE}; evading "
-                f"(first predicted contact in {escape.contact_time:.2f} s, braking: {t_brake:.2f} s)"
-            ),
-            escape.min_barrier,
+        why = (
+            f"the committed stop became unsafe and {UNAVOIDABLE}; evading "
+            f"(first predicted contact in {escape.contact_time:.2f} s, braking: {t_brake:.2f} s)"
         )
-    return brake, f"the committed stop became unsafe and {UNAVOIDABLE}; braking (unverified)", b3
+        return Fallback(escape.plan, why, escape.min_barrier, True)
+    return Fallback(brake, f"the committed stop became unsafe and {UNAVOIDABLE}; braking (unverified)", b3, True)

@@ -56,7 +56,7 @@ from numpy.typing import ArrayLike, NDArray
 from cadp_gym.safety import segments
 from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers, joint_barrier
 from cadp_gym.safety.detour import DetourConfig, DetourPlanner
-from cadp_gym.safety.fallback import UNAVOIDABLE, continue_committed, project_target
+from cadp_gym.safety.fallback import continue_committed, project_target
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.key_tracker import KeyTracker, check_keys
 from cadp_gym.safety.limits import SafetyLimits
@@ -141,6 +141,8 @@ class Decision:
         detour: None, or what the deadlock resolution did this decision: ``"taken: ..."`` (a
             detour began), ``"continuing: ..."``, ``"ended: ..."`` (the scene changed under it)
             or ``"refused: ..."`` (a stall, and no detour verified or opened the way).
+        contact_unavoidable: the shield judged contact unavoidable: no stop verified against the
+            model scene, and it brakes or evades unverified (``fallback`` says which).
     """
 
     plan: FloatArray
@@ -150,12 +152,7 @@ class Decision:
     min_barrier: float
     elapsed_ms: float
     detour: str | None = None
-
-    @property
-    def contact_unavoidable(self) -> bool:
-        """Whether the shield judged contact unavoidable: no stop verified against the model
-        scene, and it brakes or evades unverified (``fallback`` says which)."""
-        return self.fallback is not None and UNAVOIDABLE in self.fallback
+    contact_unavoidable: bool = False
 
     @property
     def segment(self) -> tuple[FloatArray, FloatArray]:
@@ -332,7 +329,7 @@ class Shield:
         fallback: str | None = None
         status = "not needed"
         min_b = float("nan")
-        intervened = False
+        intervened, unavoidable = False, False
         chosen: FloatArray | None = None
         if not np.all(np.isfinite(target)):
             fallback = "non-finite target"
@@ -345,7 +342,7 @@ class Shield:
         if chosen is None:
             intervened = True
             try:
-                chosen, why, min_b = continue_committed(self, q0, v0, self._plan)
+                chosen, why, min_b, unavoidable = continue_committed(self, q0, v0, self._plan)
             except Exception as e:  # the verifier itself fails: the committed plan, verified when committed
                 chosen = self._plan if len(self._plan) else np.stack([q0, np.zeros(7)])[None]
                 why, min_b = (
@@ -363,8 +360,9 @@ class Shield:
             intervened = intervened or (note is not None and note.startswith("taken"))
         self._plan = chosen[1:]
         return Decision(
-            chosen, bool(intervened), fallback, status, float(min_b), 1e3 * (time.perf_counter() - tic), note
-        )
+            chosen, bool(intervened), fallback, status, float(min_b), 1e3 * (time.perf_counter() - tic), note,
+            unavoidable,
+        )  # fmt: skip
 
     # ------------------------------------------------------------------ deadlocks
     @property
@@ -403,14 +401,15 @@ class Shield:
         """A decision inside a detour: its committed plan, re-verified (the agent's target waits)."""
         det = self._detour
         assert det is not None
-        chosen, why, min_b = continue_committed(self, q0, v0, self._plan)
+        chosen, why, min_b, unavoidable = continue_committed(self, q0, v0, self._plan)
         if why:
             det.remaining, note = 0, f"ended: {why}"
         else:
             det.remaining -= 1
             note = f"continuing: {det.remaining} decision(s) left"
         self._plan = chosen[1:]
-        return Decision(chosen, True, why, "detour", float(min_b), 1e3 * (time.perf_counter() - tic), note)
+        ms = 1e3 * (time.perf_counter() - tic)
+        return Decision(chosen, True, why, "detour", float(min_b), ms, note, unavoidable)
 
     def configuration_barriers(self, q: FloatArray, dt: float = 0.0) -> tuple[FloatArray, FloatArray]:
         """The collision and joint barriers ``(N,)`` each of configurations ``(N, 7)``, the ``k``-th
