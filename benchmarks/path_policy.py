@@ -22,6 +22,14 @@ scenario, execution, seed and the agent's settings: the same command run again a
 interruption runs only the chunks not recorded, and the table counts each episode once. The key
 names a policy as given (a kept name or a directory), not its weights: after retraining a
 checkpoint in place, use a fresh ``--out``.
+
+``--obstacle-faults`` runs, instead of ``--env`` and ``--modes``, every row of
+:data:`benchmarks.wrapper_safety.OBSTACLE_FAULTS` (``--fault-match`` keeps the rows whose name
+contains it) wrapped in ``CADP-DynamicObstacle-v0``: a perception fault or a mover outside the
+constant-velocity contract, with the wrapper's obstacle model for it; the table then has a row
+per fault and a table of the contacts (how many, how many with the arm driven into the obstacle,
+how fast, how many judged unavoidable), as ``benchmarks.wrapper_safety`` gives the stepping
+agents.
 """
 
 from __future__ import annotations
@@ -188,7 +196,8 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
         t = r["plan_ms_median"]
         ms = " / ".join("-" if t[k] is None else f"{t[k]:.0f}" for k in ("sample", "screen", "retime_verify", "total"))
         out.append(
-            f"| {Path(r['policy']).name}{' (blind)' if r.get('blind') else ''} | {r['env']} | {r['mode']} | "
+            f"| {Path(r['policy']).name}{' (blind)' if r.get('blind') else ''} | {r['env']}"
+            f"{', ' + r['fault'] if r.get('fault') else ''} | {r['mode']} | "
             f"{r['episodes']} | {_pct(r['success'])} "
             f"[{_pct(r['success_ci'][0])}-{_pct(r['success_ci'][1])}] | {_pct(r['safety'])} "
             f"[{_pct(r['safety_ci'][0])}-{_pct(r['safety_ci'][1])}] | {_pct(r['collision_episodes'])} | "
@@ -199,6 +208,27 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
             f"{_pct(r['plans_projected'])} | {ms} | "
             f"{'-' if r.get('plan_ms_p90') is None else format(r['plan_ms_p90'], '.0f')} | "
             f"{r['plan_ms_per_decision']:.1f} |"
+        )
+    return "\n".join(out) + "\n"
+
+
+def _contacts_markdown(rows: list[dict[str, Any]], eps_by_row: list[list[dict[str, Any]]]) -> str:
+    """The contacts of the fault rows (``--obstacle-faults``): episodes with a contact, those with
+    the arm driven into it (its reference faster than 1 cm/s towards it), the fastest such
+    approach as commanded and as measured (m/s), and the episodes judged unavoidable."""
+    out = [
+        "| policy | fault | episodes with contact | driven into it (> 1 cm/s) | fastest driven approach m/s | "
+        "fastest measured approach m/s | episodes judged unavoidable |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r, eps in zip(rows, eps_by_row, strict=True):
+        cmd = [e["contact_commanded_max"] for e in eps if e.get("contact_commanded_max") is not None]
+        meas = [e["contact_approach_max"] for e in eps if e.get("contact_approach_max") is not None]
+        fast = f"{max(cmd):.3f} | {max(meas):.3f}" if cmd else "- | -"
+        out.append(
+            f"| {Path(r['policy']).name} | {r['fault']} | {sum(e['collisions'] > 0 for e in eps)} / {len(eps)} | "
+            f"{sum(e.get('driven_contacts', 0) > 0 for e in eps)} | {fast} | "
+            f"{sum(e.get('unavoidable', 0) > 0 for e in eps)} |"
         )
     return "\n".join(out) + "\n"
 
@@ -251,6 +281,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--obstacles", type=json.loads, default=None, metavar="JSON",
         help='the wrapper\'s obstacle model (ObstacleModel), e.g. \'{"kind": "bounded_speed", "speed": 0.2}\'',
     )  # fmt: skip
+    p.add_argument(
+        "--obstacle-faults", action="store_true",
+        help="every perception-fault and mover row of benchmarks.wrapper_safety, wrapped, in the dynamic scenario",
+    )  # fmt: skip
+    p.add_argument("--fault-match", default=None, help="with --obstacle-faults: only the rows whose name contains this")
     p.add_argument("--chunk", type=int, default=10, help="episodes per worker task")
     p.add_argument(
         "--deadlock",
@@ -273,47 +308,71 @@ def main(argv: Sequence[str] | None = None) -> int:
     # the wrapper's deadlock mode too (the records made before it held the arm, and before the
     # barrier floors: they match no settings of today's)
     # layer_timing likewise only when on (it changes nothing nominal)
-    settings = json.dumps(
+    base = (
         cfg
         | ({"warm_steps": args.warm_steps} if args.warm_steps else {})
         | {"deadlock": args.deadlock}
         | ({"layer_timing": True} if args.layer_timing else {})
-        | ({"env_kwargs": args.env_kwargs} if args.env_kwargs else {})
-        | ({"obstacles": args.obstacles} if args.obstacles else {}),
-        sort_keys=True,
     )
+    # the runs: (fault label or None, the env's settings, the wrapper's obstacle model)
+    runs: list[tuple[str | None, dict[str, Any] | None, dict[str, Any] | None]]
+    envs, modes = list(args.env), list(args.modes)
+    if args.obstacle_faults:
+        if args.env_kwargs or args.obstacles:
+            p.error("--obstacle-faults sets the env's settings and the obstacle model of each row itself")
+        from benchmarks.wrapper_safety import OBSTACLE_FAULTS
+
+        runs = [(name, env_kw or None, model or None) for name, env_kw, model in OBSTACLE_FAULTS
+                if args.fault_match is None or args.fault_match in name]  # fmt: skip
+        if not runs:
+            p.error(f"no obstacle fault row matches {args.fault_match!r}")
+        envs, modes = ["CADP-DynamicObstacle-v0"], ["wrapped"]
+    else:
+        runs = [(None, args.env_kwargs, args.obstacles)]
+
+    def settings_of(env_kw: dict[str, Any] | None, model: dict[str, Any] | None) -> str:
+        extra = ({"env_kwargs": env_kw} if env_kw else {}) | ({"obstacles": model} if model else {})
+        return json.dumps(base | extra, sort_keys=True)
+
     cfg["warm_steps"] = args.warm_steps or None
     cfg["layer_timing"] = args.layer_timing
     store = RecordStore(args.out / "episodes.jsonl", key_fields=("policy", "env", "mode", "seed", "settings"))
     chunks = [
-        (s, e, m, args.seed + k, min(args.chunk, args.episodes - k))
+        (s, e, m, args.seed + k, min(args.chunk, args.episodes - k), r)
+        for r in range(len(runs))
         for s in args.policies
-        for e in args.env
-        for m in args.modes
+        for e in envs
+        for m in modes
         for k in range(0, args.episodes, args.chunk)
     ]
-    todo = [c for c in chunks if any((c[0], c[1], c[2], c[3] + i, settings) not in store for i in range(c[4]))]
+    keyed_settings = [settings_of(env_kw, model) for _, env_kw, model in runs]
+    todo = [
+        c for c in chunks if any((c[0], c[1], c[2], c[3] + i, keyed_settings[c[5]]) not in store for i in range(c[4]))
+    ]
     if len(todo) < len(chunks):
         print(f"{len(chunks) - len(todo)} of {len(chunks)} chunks recorded in {store.path}", file=sys.stderr)
     # every worker runs one torch thread (cadp_gym.execution.single_thread): the timings compare across --workers
     if todo:
         with execution.from_args(args) as executor:
             weights = {s: _share(s, executor) for s in args.policies}
+            jobs = [(*c[:5], cfg, weights[c[0]], args.deadlock, runs[c[5]][1], runs[c[5]][2]) for c in todo]
             with EpisodeBar(sum(c[4] for c in todo)) as bar:
-                for _, (key, eps) in executor.map(
-                    _job, [(*c, cfg, weights[c[0]], args.deadlock, args.env_kwargs, args.obstacles) for c in todo]
-                ):
-                    keyed = {"policy": key[0], "env": key[1], "mode": key[2], "settings": settings}
+                for i, (key, eps) in executor.map(_job, jobs):  # as the tasks finish
+                    keyed = {"policy": key[0], "env": key[1], "mode": key[2], "settings": keyed_settings[todo[i][5]]}
                     store.add([{**ep, **keyed} for ep in eps])
                     bar.add(eps, note=f"{Path(key[0]).name} {key[1][5:-3]} {key[2]}")
-    rows = []
-    for s in args.policies:
-        for e in args.env:
-            for m in args.modes:
-                seeds = range(args.seed, args.seed + args.episodes)
-                eps = [store.get((s, e, m, k, settings)) for k in seeds]
-                rows.append(_row((s, e, m), eps, args.n_samples) | {"blind": args.blind})
+    rows, eps_by_row = [], []
+    for r, (label, _, _) in enumerate(runs):
+        for s in args.policies:
+            for e in envs:
+                for m in modes:
+                    seeds = range(args.seed, args.seed + args.episodes)
+                    eps = [store.get((s, e, m, k, keyed_settings[r])) for k in seeds]
+                    rows.append(_row((s, e, m), eps, args.n_samples) | {"blind": args.blind, "fault": label})
+                    eps_by_row.append(eps)
     md = _markdown(rows)
+    if args.obstacle_faults:
+        md += "\nContacts judged (obstacle faults):\n\n" + _contacts_markdown(rows, eps_by_row)
     write_report(args.out, {"rows": rows, "agent": cfg}, md, argv)
     print(md)
     return 0

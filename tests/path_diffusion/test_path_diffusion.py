@@ -704,3 +704,27 @@ def test_benchmark_runs_the_floor(tmp_path: Path) -> None:
     assert json.loads((tmp_path / "results.json").read_text())["rows"][0]["episodes"] == 2
     assert bench([*args, "--n-samples", "3"]) == 0  # other settings: their own episodes
     assert len(log.read_text().splitlines()) == 8
+
+
+def test_benchmark_runs_the_obstacle_fault_rows(tmp_path: Path) -> None:
+    """``--obstacle-faults``: one wrapped row per matching fault of ``benchmarks.wrapper_safety``
+    in the dynamic scenario, each keyed by its env settings and obstacle model, and the contacts
+    table; it sets those itself, so ``--env-kwargs`` beside it is refused."""
+    from benchmarks.path_policy import main as bench
+
+    out = str(tmp_path)
+    args = ["straight", "--obstacle-faults", "--fault-match", "decisions late", "--episodes", "1", "--out", out]
+    assert bench(args) == 0
+    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    assert [(r["env"], r["mode"], r["fault"]) for r in rows] == [
+        ("CADP-DynamicObstacle-v0", "wrapped", "observations 2 decisions late (allowed for: latency 0.2)")
+    ]
+    records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    settings = json.loads(records[0]["settings"])
+    assert settings["env_kwargs"] == {"fault_obstacle_latency": 2} and settings["obstacles"] == {"latency": 0.2}
+    md = (tmp_path / "results.md").read_text()
+    assert "Contacts judged (obstacle faults)" in md and "| straight | observations 2 decisions late" in md
+    with pytest.raises(SystemExit):
+        bench([*args, "--env-kwargs", '{"mover_behavior": "turn"}'])
+    with pytest.raises(SystemExit):
+        bench(["straight", "--obstacle-faults", "--fault-match", "no such fault", "--out", str(tmp_path)])
