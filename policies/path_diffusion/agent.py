@@ -30,10 +30,11 @@ again. A plan is made in four steps:
    (``"margin"``) among the valid candidates; the invalid ones after, by margin.
    Only candidates that pass step 2 are retimed (up to ``retime_tries`` of them): one that fails
    the screening fails the verification's same clearance. Where none passes, the best
-   ``path_projection`` of them (by margin) are projected as paths one at a time
-   (:meth:`cadp_gym.safety.BatchVerifier.project_paths`, Algorithm 1's stage 3 before timing,
-   both ends held), each screened again, retimed and verified before the next one is projected;
-   the first that verifies is the plan.
+   ``path_projection`` of them (by margin) are projected as paths, one QP each, the first by
+   ``selection`` first (:meth:`cadp_gym.safety.BatchVerifier.project_paths`, Algorithm 1's stage
+   3 before timing, both ends held), and screened again; those that pass are valid candidates.
+   One that ranks behind a projected path that passed is not projected (a projection does not
+   make a path shorter).
 4. If no candidate verifies, **project** the best one (``BatchVerifier.enforce``, Algorithm 1's
    stages 3-4) and execute the result if it verifies; otherwise the best candidate's plan as it
    is (behind :class:`~cadp_gym.wrappers.CADPSafetyWrapper` the wrapper's own verification
@@ -111,12 +112,12 @@ class AgentConfig:
         clearance: the screening's SDF threshold (m); ``None`` = the limits' ``delta_safe``.
         retime_tries: valid candidates retimed and verified before projecting (where none is
             valid, the best one alone is retimed, for ``project``).
-        path_projection: when no candidate passes the screening, at most this many of the best
-            (by margin) are projected as geometric paths, one at a time
-            (:meth:`~cadp_gym.safety.BatchVerifier.project_paths`, Algorithm 1's stage 3 before
-            timing, both ends held), each re-screened, retimed and verified before the next; the
-            first that verifies is taken (0: off). One at a time, not all in one QP: the first
-            one verifies in most plans, and a QP of four paths costs about five times one's.
+        path_projection: when no candidate passes the screening, this many of the best (by
+            margin) are projected as geometric paths (:meth:`~cadp_gym.safety.BatchVerifier.project_paths`,
+            Algorithm 1's stage 3 before timing, both ends held), one QP each, the first by
+            ``selection`` first, and a candidate that ranks behind a projected one that passed
+            not at all; those that pass the screening again join the valid ones (0: off). One
+            QP a path, not one for all: the QP of four costs about five times one path's.
         project: project the best candidate's retimed plan (Algorithm 1) when none verifies.
         tracking_tolerance: rad between the observed configuration and the plan's reference
             that triggers a re-plan.
@@ -495,33 +496,29 @@ class PathDiffusionAgent:
         verifier = BatchVerifier(self._scene, limits=lim, model=self.model, t0=0.0, projection=_PROJECTION)
         moved = np.zeros(n, bool)
         pcfg = PlannerConfig(dt=dt)
-        order = self._order(paths, margin, valid, lim)
-        chosen, plan, first = order[0], None, None
-        tm["retime_verify"] = 0.0
+        key = self._keys(paths, margin, lim)
+        order = self._order(key, margin, valid)
         if cfg.path_projection and not valid.any():
-            # step 2's fallback, lazily: the best candidates by margin projected one at a time,
-            # each retimed and verified before the next one is projected
-            tm["project_paths"] = 0.0
-            for i in order[: cfg.path_projection]:
-                tic = time.perf_counter()
-                fixed = self._project_path(sampled[i], verifier, barriers)
-                tm["project_paths"] += 1e3 * (time.perf_counter() - tic)
-                if fixed is None:
-                    continue
-                paths[i], margin[i], moved[i], inside[i] = fixed
-                valid[i] = True
-                tic = time.perf_counter()
-                c, p, f = self._verify_first(paths, [i], inside, valid, obs, pcfg, verifier)
-                tm["retime_verify"] += 1e3 * (time.perf_counter() - tic)
-                if first is None and f is not None:
-                    first, chosen = f, c
-                if p is not None:
-                    chosen, plan = c, p
-                    break
-        if first is None:  # valid candidates, or no projection passed: the ranked candidates
+            # step 2's fallback: the best candidates by margin projected as paths, one QP each (a
+            # QP of several costs more than their sum: its re-linearisations run until the last
+            # one passes), the first-ranked first; those that pass the screening again join the
+            # valid ones. One that ranks behind a projected path that passed is not projected: a
+            # projection does not make a path shorter (or faster) than it was.
             tic = time.perf_counter()
-            chosen, plan, first = self._verify_first(paths, order, inside, valid, obs, pcfg, verifier)
-            tm["retime_verify"] += 1e3 * (time.perf_counter() - tic)
+            best = math.inf
+            for i in sorted(order[: cfg.path_projection], key=lambda j: float(key[j])):
+                if cfg.selection != "margin" and key[i] >= best:
+                    continue
+                if (fixed := self._project_path(sampled[i], verifier, barriers)) is not None:
+                    paths[i], margin[i], moved[i], inside[i] = fixed
+                    key[i] = self._keys([paths[i]], margin[i : i + 1], lim)[0]
+                    best = min(best, float(key[i]))
+            valid = valid | moved
+            tm["project_paths"] = 1e3 * (time.perf_counter() - tic)
+            order = self._order(key, margin, valid)
+        tic = time.perf_counter()
+        chosen, plan, first = self._verify_first(paths, order, inside, valid, obs, pcfg, verifier)
+        tm["retime_verify"] = 1e3 * (time.perf_counter() - tic)
         verified, projected = plan is not None, False
         if plan is None and first is not None and cfg.project:
             tic = time.perf_counter()
@@ -540,17 +537,19 @@ class PathDiffusionAgent:
                        1e3 * (time.process_time() - cpu))
         )  # fmt: skip
 
-    def _order(
-        self, paths: list[FloatArray], margin: FloatArray, valid: NDArray[np.bool_], lim: SafetyLimits
-    ) -> list[int]:
-        """The candidates' indices in the order step 3 tries them: the valid ones by
-        ``selection`` (shortest, fastest or largest margin first), then the others by margin."""
+    def _keys(self, paths: list[FloatArray], margin: FloatArray, lim: SafetyLimits) -> FloatArray:
+        """Each candidate's rank under ``selection`` ``(n,)``, lower first: the negated margin, or the
+        path's joint-space length (``"length"``, ``"duration"``) or time at the speed limits (``"time"``)."""
         sel = self.config.selection
         if sel == "margin":
-            key = -margin
-        else:  # "duration" retimes the shortest ones and takes the fastest of them
-            key = np.array([self._path_time(p, lim if sel == "time" else None) for p in paths])
-        return sorted(range(len(paths)), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
+            return -margin
+        return np.array([self._path_time(p, lim if sel == "time" else None) for p in paths])
+
+    @staticmethod
+    def _order(key: FloatArray, margin: FloatArray, valid: NDArray[np.bool_]) -> list[int]:
+        """The candidates' indices in the order step 3 tries them: the valid ones by their ``key``
+        (:meth:`_keys`), then the others by margin."""
+        return sorted(range(len(key)), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
 
     def _verify_first(
         self,

@@ -391,30 +391,49 @@ def test_a_projected_path_that_cuts_an_obstacle_between_its_points_is_not_taken(
     env.close()
 
 
-def test_the_path_projection_stops_at_the_first_candidate_whose_plan_verifies(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    """The candidates are projected one at a time, best margin first: on Cluttered seed 1 the
-    first projected line verifies, so no second projection runs; on seed 0 no projected line
-    passes the dense re-screen, so every one of the ``path_projection`` best is tried."""
-    from cadp_gym.safety import BatchVerifier
+class _Bulged:
+    """A sampler of the straight joint line bulged by ``amplitudes`` (rad, joint 1): one candidate
+    each, in that order, each longer the larger its bulge."""
 
-    calls: list[int] = []
-    project = BatchVerifier.project_paths
+    keys = None
 
-    def counted(self, paths, *args, **kwargs):  # type: ignore[no-untyped-def]
-        calls.append(len(paths))
-        return project(self, paths, *args, **kwargs)
+    def __init__(self, amplitudes: list[float]) -> None:
+        self.amplitudes = amplitudes
 
-    monkeypatch.setattr(BatchVerifier, "project_paths", counted)
+    def sample_paths(self, q_start, q_goal, goal, n, *args, **kwargs):  # type: ignore[no-untyped-def]
+        line = np.linspace(np.asarray(q_start, np.float64), np.asarray(q_goal, np.float64), 50)
+        bump = np.sin(np.linspace(0.0, np.pi, 50))
+        out = np.repeat(line[None], len(self.amplitudes), axis=0)
+        out[:, :, 1] += np.asarray(self.amplitudes)[:, None] * bump[None]
+        return out
+
+
+def test_the_path_projection_skips_candidates_longer_than_a_projected_one_that_passed(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Where no candidate passes the screening, the best by margin are projected one QP each,
+    the shortest first; one at least as long as a projected path that passed is not projected (a
+    projection does not shorten a path). Cluttered seed 1: the line and its bulges all hit an
+    obstacle; the projection is replaced by one that passes every path as it is, or refuses the
+    line."""
     env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
-    for seed, expected in ((1, [1]), (0, [1, 1, 1])):
-        obs, info = env.reset(seed=seed)
-        agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=4, path_projection=3))
-        calls.clear()
+    obs, info = env.reset(seed=1)
+    amplitudes = [0.1, 0.0, 0.05]
+    for refused, expected in ((False, [0.0]), (True, [0.0, 0.05])):
+        config = AgentConfig(n_samples=3, batches=1, path_projection=3)
+        agent = PathDiffusionAgent(_Bulged(amplitudes), env, config)  # type: ignore[arg-type]
+        calls: list[float] = []
+
+        def fake(path, verifier, barriers, _calls=calls, _refused=refused):  # type: ignore[no-untyped-def]
+            amp = float(np.max(np.abs(path[:, 1] - np.linspace(path[0, 1], path[-1, 1], len(path)))))
+            _calls.append(round(amp, 3))
+            return None if (_refused and amp < 1e-9) else (path, 0.01, True, True)
+
+        monkeypatch.setattr(agent, "_project_path", fake)
         agent.reset(obs, info)
-        assert calls == expected, seed
         rec = agent.records[0]
-        assert rec.valid == 0 and rec.path_projected == (1 if seed == 1 else 0)
-        assert rec.verified == (seed == 1) or rec.projected  # seed 0: step 4 projects the best line's plan
+        assert rec.valid == 0, "the premise: no bulge clears the obstacle"
+        assert calls == expected, refused
+        assert rec.path_projected == 1 and rec.chosen_path_projected
+        assert amplitudes[rec.chosen] == expected[-1]
     env.close()
 
 
