@@ -116,9 +116,11 @@ def table(results: dict[str, list[dict[str, Any]]], replans: bool = False) -> st
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry point (``--help``)."""
     from cadp_gym.registration import ENV_IDS
+    from policies.catalog import AGENTS
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.plan_cost", description=plain(__doc__.split("\n\n")[0]))
-    p.add_argument("--policy", default="cadp", help="a kept path diffusion policy or a checkpoint directory")
+    p.add_argument("--policy", default=AGENTS["path_diffusion"].weights,
+                   help="a kept path diffusion policy or a checkpoint directory (default: %(default)s)")  # fmt: skip
     p.add_argument("--scenarios", nargs="+", default=list(ENV_IDS), choices=list(ENV_IDS))
     p.add_argument("--seeds", type=int, default=20, help="layouts a scenario (seeds from 1000)")
     p.add_argument("--replans", action="store_true",

@@ -68,10 +68,11 @@ def _make_agent(name: str, env: gym.Env[Any, Any]) -> Any:
         from policies.agents import GreedyAgent
 
         return GreedyAgent()
+    from policies.catalog import AGENTS
     from policies.path_diffusion.agent import PathDiffusionAgent
     from policies.path_diffusion.pretrained import load_policy
 
-    return PathDiffusionAgent(load_policy("cadp"), env)
+    return PathDiffusionAgent(load_policy(str(AGENTS["path_diffusion"].weights)), env)  # the shipped agent's
 
 
 def measure(

@@ -42,7 +42,9 @@ AGENTS: dict[str, AgentEntry] = {
     "adversarial": AgentEntry("joint_delta", None, "at the nearest obstacle and a joint limit (policies.agents)"),
     "ppo": AgentEntry("joint_delta", "ppo_cluttered", "the PPO agent trained in Cluttered (policies.rl)"),
     "expert": AgentEntry("chunk", None, "the OMPL + TOPP-RA planner of the demonstrations (policies.expert)"),
-    "path_diffusion": AgentEntry("chunk", "cadp", "the CADP path diffusion policy (policies.path_diffusion)"),
+    "path_diffusion": AgentEntry(
+        "chunk", "cadp_distilled", "the CADP path diffusion policy, its 2-call student (policies.path_diffusion)"
+    ),
     "diffusion": AgentEntry("chunk", "cadp", "the U-Net diffusion policies, cadp or vanilla (policies.diffusion)"),
 }
 WEIGHTS_HELP = {
