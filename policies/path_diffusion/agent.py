@@ -517,9 +517,15 @@ class PathDiffusionAgent:
             tm["project_paths"] = 1e3 * (time.perf_counter() - tic)
             order = self._order(key, margin, valid)
         tic = time.perf_counter()
-        chosen, plan, first = self._verify_first(paths, order, inside, valid, obs, pcfg, verifier)
+        chosen, plan, verified, projected = order[0], None, False, False
+        first: FloatArray | None = None  # the first retimed plan: step 4 projects it where none verifies
+        for i, p in self._timed(paths, order, inside, valid, obs, pcfg):
+            if first is None:
+                first, chosen = p, i
+            if bool(verifier.verify(p, dt, qd0=obs["qvel"]).safe[0]):
+                chosen, plan, verified = i, p, True
+                break
         tm["retime_verify"] = 1e3 * (time.perf_counter() - tic)
-        verified, projected = plan is not None, False
         if plan is None and first is not None and cfg.project:
             tic = time.perf_counter()
             out = verifier.enforce(first, dt, qd0=obs["qvel"], fallback=False)
@@ -550,28 +556,6 @@ class PathDiffusionAgent:
         """The candidates' indices in the order step 3 tries them: the valid ones by their ``key``
         (:meth:`_keys`), then the others by margin."""
         return sorted(range(len(key)), key=lambda i: (not valid[i], float(key[i]) if valid[i] else float(-margin[i])))
-
-    def _verify_first(
-        self,
-        paths: list[FloatArray],
-        order: list[int],
-        inside: NDArray[np.bool_],
-        valid: NDArray[np.bool_],
-        obs: Observation,
-        pcfg: PlannerConfig,
-        verifier: BatchVerifier,
-    ) -> tuple[int, FloatArray | None, FloatArray | None]:
-        """Step 3 over ``order``: the retimed candidates (:meth:`_timed`) verified in turn until
-        one passes. Returns ``(chosen, plan, first)``: the index of the verified candidate (else
-        of the first one retimed, else ``order[0]``), its plan ``(T, 7)`` or ``None``, and the
-        first retimed plan (step 4 projects it where none verifies) or ``None``."""
-        chosen, first = order[0], None
-        for i, p in self._timed(paths, order, inside, valid, obs, pcfg):
-            if first is None:
-                first, chosen = p, i
-            if bool(verifier.verify(p, pcfg.dt, qd0=obs["qvel"]).safe[0]):
-                return i, p, first
-        return chosen, None, first
 
     def _goal_blocked(self, barriers: Barriers) -> bool:
         """Whether the kept goal configuration is no longer clear of the observed scene (an
