@@ -9,7 +9,7 @@ insertion corridor, the columns of joints at a limit and pushed further out remo
 pass). In numpy each iteration is a dozen small array operations (the DH chain, two Jacobians, a
 batched solve); the goal IK of the narrow passage made thousands of them, 0.3-0.6 s a reset. This
 kernel runs the same iteration as scalar loops per row, with the same formulas, and is tested
-equal to the numpy code (``tests/robot/test_ik.py``, ``tests/expert/test_insertion.py``).
+equal to the numpy code (``tests/robot/test_ik.py``).
 """
 
 from __future__ import annotations

@@ -143,7 +143,7 @@ class RobotModel:
         return link_frames_batch(flat, _CA, _SA, fr3.DH_A, fr3.DH_D).reshape(*qa.shape[:-1], 8, 4, 4)
 
     def sphere_centers(self, frames: FloatArray) -> FloatArray:
-        """Sphere centres in the base from :meth:`frames`: ``(..., 8, 4, 4)`` -> ``(..., S, 3)``,
+        r"""Sphere centres in the base from :meth:`frames`: ``(..., 8, 4, 4)`` -> ``(..., S, 3)``,
         :math:`c_s = T_{k(s)} (\bar c_s, 1)` (the compiled loop of
         :func:`cadp_gym.safety._jit.sphere_centers_batch`)."""
         f = np.ascontiguousarray(frames, dtype=np.float64)
