@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from cadp_gym.robot import fr3
 
-__all__ = ["DH", "TCP_OFFSET", "dls_batch"]
+__all__ = ["DH", "TCP_OFFSET", "dls", "dls_batch"]
 
 FloatArray = NDArray[np.float64]
 
@@ -47,16 +47,16 @@ def _tcp_axis(
     J: FloatArray,
     w: float,
     F: FloatArray,
+    N: FloatArray,
     axes: FloatArray,
     orig: FloatArray,
 ) -> tuple[float, float, float, float, float, float]:
     """TCP and tool axis of one configuration ``q`` ``(7,)``; writes ``[J_p; w J_z]`` ``(6, 7)``
-    into ``J`` (``F`` ``(4, 4)``, ``axes`` and ``orig`` ``(7, 3)``: scratch). Returns
-    ``(p_x, p_y, p_z, z_x, z_y, z_z)``."""
+    into ``J`` (``F`` ``(4, 4)``, ``N`` ``(3, 4)``, ``axes`` and ``orig`` ``(7, 3)``: scratch).
+    Returns ``(p_x, p_y, p_z, z_x, z_y, z_z)``."""
     F[:, :] = 0.0
     for r in range(4):
         F[r, r] = 1.0
-    N = np.empty((3, 4))
     for i in range(7):
         c, s = math.cos(q[i]), math.sin(q[i])
         # F <- F @ T_i (Craig DH: RotX(alpha) TransX(a) RotZ(q) TransZ(d))
@@ -152,14 +152,14 @@ def dls_batch(
     p_out = np.empty((B, 3))
     z_out = np.empty((B, 3))
     J = np.empty((6, 7))
-    F, axes, orig = np.empty((4, 4)), np.empty((7, 3)), np.empty((7, 3))
+    F, N, axes, orig = np.empty((4, 4)), np.empty((3, 4)), np.empty((7, 3)), np.empty((7, 3))
     A, y = np.empty((6, 6)), np.empty(6)
     e, dq = np.empty(6), np.empty(7)
     lam = damping * damping
     for b in range(B):
         qb = q[b]
         for _ in range(iterations):
-            px, py, pz, zx, zy, zz = _tcp_axis(qb, ca, sa, a, d, tcp, J, axis_weight, F, axes, orig)
+            px, py, pz, zx, zy, zz = _tcp_axis(qb, ca, sa, a, d, tcp, J, axis_weight, F, N, axes, orig)
             e[0], e[1], e[2] = target[0] - px, target[1] - py, target[2] - pz
             e[3] = axis_weight * (axis[0] - zx)
             e[4] = axis_weight * (axis[1] - zy)
@@ -182,7 +182,31 @@ def dls_batch(
             k = min(1.0, step_cap / max(math.sqrt(n), 1e-12))
             for i in range(7):
                 qb[i] = min(max(qb[i] + k * dq[i], q_min[i]), q_max[i])
-        px, py, pz, zx, zy, zz = _tcp_axis(qb, ca, sa, a, d, tcp, J, axis_weight, F, axes, orig)
+        px, py, pz, zx, zy, zz = _tcp_axis(qb, ca, sa, a, d, tcp, J, axis_weight, F, N, axes, orig)
         p_out[b, 0], p_out[b, 1], p_out[b, 2] = px, py, pz
         z_out[b, 0], z_out[b, 1], z_out[b, 2] = zx, zy, zz
     return q, p_out, z_out
+
+
+def dls(
+    q0: FloatArray,
+    target: FloatArray,
+    axis: FloatArray | None,
+    axis_weight: float,
+    damping: float,
+    q_min: FloatArray,
+    q_max: FloatArray,
+    iterations: int,
+    step_cap: float = math.inf,
+    limit_pass: bool = False,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`dls_batch` on ``q0`` ``(B, 7)`` with the FR3's DH table and TCP, the arrays made
+    contiguous float64 and the box ``q_min``, ``q_max`` broadcast to ``(7,)``; ``axis`` ``(3,)``
+    unit, or ``None`` for the position rows alone. Returns ``(q, TCP, tool axis)`` as it does."""
+    lo, hi = (np.ascontiguousarray(np.broadcast_to(np.asarray(x, np.float64), (7,))) for x in (q_min, q_max))
+    zs = np.zeros(3) if axis is None else np.ascontiguousarray(axis, dtype=np.float64)
+    return dls_batch(
+        np.ascontiguousarray(q0, dtype=np.float64), np.ascontiguousarray(target, dtype=np.float64), zs,
+        axis is not None, float(axis_weight), float(damping), lo, hi, int(iterations), float(step_cap),
+        bool(limit_pass), *DH, TCP_OFFSET,
+    )  # fmt: skip

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.robot import fr3
-from cadp_gym.robot._jit import DH, TCP_OFFSET, dls_batch
+from cadp_gym.robot._jit import dls
 from cadp_gym.robot.kinematics import cross, link_frames
 
 __all__ = ["solve_ik"]
@@ -56,7 +56,7 @@ def solve_ik(
         iterations: fixed number of DLS iterations.
         damping: ``lambda`` of the damped pseudo-inverse.
         q_min, q_max: ``(7,)`` box the solutions stay in.
-        compiled: iterate in the numba kernel (:func:`cadp_gym.robot._jit.dls_batch`, the same
+        compiled: iterate in the numba kernel (:func:`cadp_gym.robot._jit.dls`, the same
             steps, several times faster), else in numpy.
 
     Returns:
@@ -72,14 +72,9 @@ def solve_ik(
     if z_star is not None:
         z_star = z_star / np.linalg.norm(z_star)
     if compiled:
-        lo7, hi7 = (np.ascontiguousarray(np.broadcast_to(x, (7,))) for x in (lo, hi))
-        use = z_star is not None
-        zs = z_star if z_star is not None else np.zeros(3)
-        q, p, z = dls_batch(
-            q, tgt, zs, use, _AXIS_LEVER, float(damping), lo7, hi7, int(iterations), _STEP_CAP, False, *DH, TCP_OFFSET
-        )
+        q, p, z = dls(q, tgt, z_star, _AXIS_LEVER, damping, lo, hi, iterations, step_cap=_STEP_CAP)
         err = np.linalg.norm(tgt - p, axis=1)
-        return q, (err + np.linalg.norm(z - zs, axis=1)) if use else err
+        return q, err if z_star is None else err + np.linalg.norm(z - z_star, axis=1)
     m = 3 if z_star is None else 6
     eye = (damping**2) * np.eye(m)
     for _ in range(iterations):

@@ -52,7 +52,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cadp_gym.robot import fr3
-from cadp_gym.robot._jit import DH, TCP_OFFSET, dls_batch
+from cadp_gym.robot._jit import dls
 from cadp_gym.robot.kinematics import cross, link_frames
 from cadp_gym.scene import Scene
 
@@ -216,7 +216,7 @@ def track_point(
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Move every row of ``q`` ``(B, 7)`` so that the TCP reaches ``target`` ``(3,)``, the tool
     axis close to ``axis`` ``(3,)`` (the weighted, limit-aware DLS of the module docstring).
-    ``compiled``: by the numba kernel (:func:`cadp_gym.robot._jit.dls_batch`, the same
+    ``compiled``: by the numba kernel (:func:`cadp_gym.robot._jit.dls`, the same
     iteration; about 8x faster on the goal IK's few rows), else in numpy.
 
     Returns ``(q, position error (B,) m, axis angle (B,) rad)``."""
@@ -228,13 +228,10 @@ def track_point(
     if not np.linalg.norm(zs) > 0:
         raise ValueError("track_point: axis must be non-zero")
     zs = zs / np.linalg.norm(zs)
-    lo, hi = np.broadcast_to(np.asarray(q_min, np.float64), (7,)), np.broadcast_to(np.asarray(q_max, np.float64), (7,))
     if compiled:
-        q, p, z = dls_batch(
-            q, target, zs, True, float(axis_weight), float(damping), np.ascontiguousarray(lo), np.ascontiguousarray(hi),
-            int(iterations), math.inf, True, *DH, TCP_OFFSET,
-        )  # fmt: skip
+        q, p, z = dls(q, target, zs, axis_weight, damping, q_min, q_max, iterations, limit_pass=True)
         return q, np.linalg.norm(target - p, axis=1), np.arccos(np.clip(z @ zs, -1.0, 1.0))
+    lo, hi = np.broadcast_to(np.asarray(q_min, np.float64), (7,)), np.broadcast_to(np.asarray(q_max, np.float64), (7,))
     eye = damping**2 * np.eye(6)
     for _ in range(iterations):
         p, z, jp, jz = _tcp_axis_jacobians(q)
