@@ -389,19 +389,19 @@ class PathDiffusionAgent:
 
     def _project_path(
         self, path: FloatArray, verifier: BatchVerifier, barriers: Barriers
-    ) -> tuple[FloatArray, float, bool, bool] | None:
+    ) -> tuple[FloatArray, float] | None:
         """Step 2's fallback on one candidate ``(M, 7)``: densified to ``densify`` rad and projected
         as a path (:meth:`~cadp_gym.safety.BatchVerifier.project_paths`, both ends held), then
         screened again as densely as the samples (the projection holds the barriers at its
         points, and it may have lengthened a segment between them). Returns the projected path
-        ``(M', 7)`` (denser than the candidate), its margin (m) and ``True, True`` (moved, inside
-        the joint box), or ``None`` where it does not pass."""
+        ``(M', 7)`` (denser than the candidate) and its margin (m), or ``None`` where it does not
+        pass (one that passes is inside the joint box: the screening's own test)."""
         dense = densify_paths(path[None], self.config.densify)
         res = verifier.project_paths(dense, settings=_PATH_PROJECTION)
         if res.ok[0]:
             m, ok = self._screen(res.q[:1], barriers)
             if m[0] >= 0 and ok[0]:
-                return res.q[0], float(m[0]), True, True
+                return res.q[0], float(m[0])
         return None
 
     def _path_time(self, path: FloatArray, lim: SafetyLimits | None) -> float:
@@ -510,7 +510,7 @@ class PathDiffusionAgent:
                 if cfg.selection != "margin" and key[i] >= best:
                     continue
                 if (fixed := self._project_path(sampled[i], verifier, barriers)) is not None:
-                    paths[i], margin[i], moved[i], inside[i] = fixed
+                    (paths[i], margin[i]), moved[i], inside[i] = fixed, True, True
                     key[i] = self._keys([paths[i]], margin[i : i + 1], lim)[0]
                     best = min(best, float(key[i]))
             valid = valid | moved

@@ -425,7 +425,7 @@ def test_the_path_projection_skips_candidates_longer_than_a_projected_one_that_p
         def fake(path, verifier, barriers, _calls=calls, _refused=refused):  # type: ignore[no-untyped-def]
             amp = float(np.max(np.abs(path[:, 1] - np.linspace(path[0, 1], path[-1, 1], len(path)))))
             _calls.append(round(amp, 3))
-            return None if (_refused and amp < 1e-9) else (path, 0.01, True, True)
+            return None if (_refused and amp < 1e-9) else (path, 0.01)
 
         monkeypatch.setattr(agent, "_project_path", fake)
         agent.reset(obs, info)
