@@ -213,23 +213,17 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
 
 
 def _contacts_markdown(rows: list[dict[str, Any]], eps_by_row: list[list[dict[str, Any]]]) -> str:
-    """The contacts of the fault rows (``--obstacle-faults``): episodes with a contact, those with
-    the arm driven into it (its reference faster than 1 cm/s towards it), the fastest such
-    approach as commanded and as measured (m/s), and the episodes judged unavoidable."""
+    """The contacts of the fault rows (``--obstacle-faults``), as ``benchmarks.wrapper_safety``
+    tabulates them (:func:`~benchmarks.wrapper_safety.contact_cells`)."""
     out = [
         "| policy | fault | episodes with contact | driven into it (> 1 cm/s) | fastest driven approach m/s | "
         "fastest measured approach m/s | episodes judged unavoidable |",
         "|---|---|---|---|---|---|---|",
     ]
+    from benchmarks.wrapper_safety import contact_cells
+
     for r, eps in zip(rows, eps_by_row, strict=True):
-        cmd = [e["contact_commanded_max"] for e in eps if e.get("contact_commanded_max") is not None]
-        meas = [e["contact_approach_max"] for e in eps if e.get("contact_approach_max") is not None]
-        fast = f"{max(cmd):.3f} | {max(meas):.3f}" if cmd else "- | -"
-        out.append(
-            f"| {Path(r['policy']).name} | {r['fault']} | {sum(e['collisions'] > 0 for e in eps)} / {len(eps)} | "
-            f"{sum(e.get('driven_contacts', 0) > 0 for e in eps)} | {fast} | "
-            f"{sum(e.get('unavoidable', 0) > 0 for e in eps)} |"
-        )
+        out.append(f"| {Path(r['policy']).name} | {r['fault']} | {contact_cells(eps)} |")
     return "\n".join(out) + "\n"
 
 

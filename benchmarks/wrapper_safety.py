@@ -57,7 +57,7 @@ from cadp_gym.registration import ENV_IDS
 from cadp_gym.safety.obstacle_model import ObstacleModel
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
-__all__ = ["run_job", "throughput", "main"]
+__all__ = ["contact_cells", "main", "run_job", "throughput"]
 
 AGENTS = ("random", "greedy", "adversarial", "ppo")
 FAULTS = {
@@ -93,6 +93,20 @@ OBSTACLE_FAULTS: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
       for label, model in (("constant velocity", {}),
                            (f"bounded speed {top:g} m/s", {"kind": "bounded_speed", "speed": top}))),
 ]  # fmt: skip
+
+
+def contact_cells(eps: list[dict[str, Any]]) -> str:
+    """The contact cells of an obstacle-fault row's episode records: ``contacts / episodes |
+    driven | fastest driven approach | fastest measured approach | judged unavoidable`` (m/s, ``-``
+    without a contact; "driven": the arm's reference faster than
+    :data:`cadp_gym.evaluation.DRIVEN_SPEED` towards what it touched)."""
+    cmd = [e["contact_commanded_max"] for e in eps if e.get("contact_commanded_max") is not None]
+    meas = [e["contact_approach_max"] for e in eps if e.get("contact_approach_max") is not None]
+    fast = f"{max(cmd):.3f} | {max(meas):.3f}" if cmd else "- | -"
+    return (
+        f"{sum(e['collisions'] > 0 for e in eps)} / {len(eps)} | {sum(e.get('driven_contacts', 0) > 0 for e in eps)} | "
+        f"{fast} | {sum(e.get('unavoidable', 0) > 0 for e in eps)}"
+    )
 
 
 def _agent(name: str, seed: int, weights: Any = None) -> Any:
@@ -294,18 +308,7 @@ def render(outs: Sequence[dict[str, Any]], tp: dict[str, dict[str, float]] | Non
             "|---|---|---|---|---|---|",
         ]
         for o in judged:
-            eps = o["result"]["episodes"]
-            cmd = [e["contact_commanded_max"] for e in eps if e.get("contact_commanded_max") is not None]
-            meas = [e["contact_approach_max"] for e in eps if e.get("contact_approach_max") is not None]
-            j_lines.append(
-                f"| {_row_label(o['job'])} | {sum(e['collisions'] > 0 for e in eps)} / {len(eps)} | "
-                f"{sum(e.get('driven_contacts', 0) > 0 for e in eps)} | "
-                f"{max(cmd):.3f} | {max(meas):.3f} | "
-                f"{sum(e.get('unavoidable', 0) > 0 for e in eps)} |"
-                if cmd
-                else f"| {_row_label(o['job'])} | 0 / {len(eps)} | 0 | - | - | "
-                f"{sum(e.get('unavoidable', 0) > 0 for e in eps)} |"
-            )
+            j_lines.append(f"| {_row_label(o['job'])} | {contact_cells(o['result']['episodes'])} |")
         blocks.append("Contacts judged (obstacle faults):\n\n" + "\n".join(j_lines))
     for env_id, r in (tp or {}).items():
         blocks.append(
