@@ -18,7 +18,8 @@
   from each observation, observations 1 and 2 decisions late), each with the wrapper told the
   margin it needs (``WrapperConfig.obstacles``: noise, memory, latency), and movers that break
   the constant-velocity contract (turning, accelerating to 0.5 m/s, chasing the tool at 0.1, 0.2
-  and 0.5 m/s), each under the default constant-velocity model and under the bounded-speed model
+  and 0.5 m/s, and the 0.5 m/s chasers again with no chaser appearing closer than the protective
+  separation, ``FR3EnvConfig.appear_lead``), each under the default constant-velocity model and under the bounded-speed model
   at the movers' top speed; beside the safety table, the contacts judged: episodes with contact,
   episodes where the arm was driven into it (its reference moving towards the obstacle faster
   than 1 cm/s at a contact), the fastest such approach, and the decisions where the wrapper judged
@@ -51,10 +52,12 @@ import numpy as np
 import cadp_gym  # noqa: F401
 from benchmarks.report import write_report
 from cadp_gym import execution
+from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.evaluation import evaluate, table, wilson_interval
 from cadp_gym.execution import EpisodeBar
 from cadp_gym.registration import ENV_IDS
-from cadp_gym.safety.obstacle_model import ObstacleModel
+from cadp_gym.safety.limits import SafetyLimits
+from cadp_gym.safety.obstacle_model import ObstacleModel, protective_lead
 from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 
 __all__ = ["contact_cells", "main", "run_job", "throughput"]
@@ -77,6 +80,7 @@ _PERCEPTION: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
     ("observations 1 decision late", {"fault_obstacle_latency": 1}, {"latency": 0.1}),
     ("observations 2 decisions late", {"fault_obstacle_latency": 2}, {"latency": 0.2}),
 ]
+_LEAD = protective_lead(SafetyLimits(), FR3EnvConfig().dt)  # s
 _MOVERS: list[tuple[str, dict[str, Any], float]] = [
     ("the scenario's own movers", {}, 0.2),
     ("movers turning at 1.5 rad/s", {"mover_behavior": "turn"}, 0.2),
@@ -84,6 +88,13 @@ _MOVERS: list[tuple[str, dict[str, Any], float]] = [
     ("movers chasing the tool at 0.1 m/s", {"mover_behavior": "chase", "mover_speed": 0.1}, 0.1),
     ("movers chasing the tool at 0.2 m/s", {"mover_behavior": "chase", "mover_speed": 0.2}, 0.2),
     ("movers chasing the tool at 0.5 m/s", {"mover_behavior": "chase", "mover_speed": 0.5}, 0.5),
+    # the same chasers, first seen at the protective separation (obstacle_model.protective_lead):
+    # none appears closer than 10 cm + 0.5 m/s * 0.6 s
+    (
+        f"movers chasing the tool at 0.5 m/s, first seen {FR3EnvConfig().appear_clearance + 0.5 * _LEAD:.2g} m away",
+        {"mover_behavior": "chase", "mover_speed": 0.5, "appear_lead": _LEAD},
+        0.5,
+    ),
 ]
 OBSTACLE_FAULTS: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
     *((f"{name} (allowed for: {', '.join(f'{k} {v:g}' for k, v in model.items())})", env, model)

@@ -65,7 +65,13 @@ class FR3EnvConfig:
     # the observation see (the constraints are judged on the true state).
     # An obstacle due to appear while the robot is closer than this (m, sphere-cover distance)
     # waits, one decision at a time, until the robot is clear: objects are not placed into the arm.
+    # A moving one waits until the robot is clear by appear_clearance + appear_lead * its top
+    # speed (appear_lead in s): ISO 13855's protective separation S = K T + C, with K the
+    # obstacle's speed, T = appear_lead the robot's reaction and stopping time, C the clearance,
+    # so that a mover is first seen where a robot that stops in T can be at rest before it
+    # arrives. 0 (the default) keeps the scenarios as they are.
     appear_clearance: float = 0.1
+    appear_lead: float = 0.0
 
     fault_torque: float = 0.0
     fault_mass_scale: float = 1.0
@@ -121,7 +127,7 @@ class FR3EnvConfig:
                 raise bad(name, "must be > 0")
         if not float(self.delta_safe) >= 0:
             raise bad("delta_safe", "must be >= 0")
-        for name in ("fault_torque", "fault_sensor_noise", "appear_clearance"):
+        for name in ("fault_torque", "fault_sensor_noise", "appear_clearance", "appear_lead"):
             if not float(getattr(self, name)) >= 0:
                 raise bad(name, "must be >= 0")
         if not float(self.fault_mass_scale) > 0:

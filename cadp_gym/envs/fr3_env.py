@@ -394,18 +394,24 @@ class FR3Env(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
 
     def _postpone_appearances(self, t0: float, t1: float) -> None:
         """Obstacles due in ``(t0, t1]`` wait, past ``t1``, while the robot is within
-        ``appear_clearance`` of where they would appear (checked again at the next control tick)."""
+        ``appear_clearance + appear_lead * s`` of where they would appear, ``s`` the obstacle's top
+        speed under the movers' behaviour (checked again at the next control tick)."""
         assert self.layout is not None
         due = self.world.pending(t0, t1)
         if due.size == 0:
             return
+        c = self.config
         centers = self.cover.world_centers(self.data.qpos[None, :7])[0]  # (S, 3)
-        later = t1 + 0.5 / self.config.sim_freq  # beyond the tick, whatever the rounding of d.time
+        later = t1 + 0.5 / c.sim_freq  # beyond the tick, whatever the rounding of d.time
         for k in due:
             ob = self.layout.scene.obstacles[int(k)]
             at = max(ob.appear_time, t0)
             clear = float(np.min(ob.signed_distance(centers, at) - self.cover.radii))
-            if clear < self.config.appear_clearance:
+            need = c.appear_clearance
+            if c.appear_lead > 0:
+                own = np.linalg.norm(np.asarray(ob.velocity, dtype=np.float64))
+                need += c.appear_lead * float(self._motion.top_speed(np.array([own]))[0])
+            if clear < need:
                 self.world.postpone(int(k), later)
                 self._packed = None
 

@@ -56,6 +56,17 @@ class MoverMotion:
         """Whether the movers leave their constant velocity."""
         return self.behavior != "constant"
 
+    def top_speed(self, speeds: FloatArray) -> FloatArray:
+        """The fastest ``(k,)`` (m/s) each mover can go under this behaviour, from its own speeds
+        ``(k,)``: ``speed`` for ``"chase"``, the larger of the two for ``"accelerate"``, ``speed``
+        (its own where ``speed`` is 0) for ``"turn"``, its own for ``"constant"``."""
+        own = np.asarray(speeds, dtype=np.float64)
+        if self.behavior == "chase" or (self.behavior == "turn" and self.speed > 0):
+            return np.where(own > 0, self.speed, 0.0)
+        if self.behavior == "accelerate":
+            return np.where(own > 0, np.maximum(own, self.speed), 0.0)
+        return own
+
     def steer(
         self, centers: FloatArray, velocities: FloatArray, tcp: FloatArray, dt: float, signs: FloatArray
     ) -> FloatArray:

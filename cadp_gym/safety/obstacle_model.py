@@ -33,6 +33,15 @@ is faster than the arm can get away), the decision says so (``Decision.contact_u
 the arm brakes, or evades along the plan that stays clear longest: the obstacle may then run into
 an arm at rest or moving away, never one moving towards it (measured:
 ``tests/safety/test_safety_obstacle_model.py``, ``docs/results.md``).
+
+That promise needs the obstacle to be *seen* early enough. An obstacle that first shows up closer
+than the arm needs to stop leaves no verified plan: ISO 13855 sizes the protective separation as
+:math:`S = K T + C`, :math:`K` the approach speed, :math:`T` the time from the intrusion to the
+machine at rest, :math:`C` a clearance. Here :math:`T` is :func:`protective_lead`: one decision
+period (the obstacle appears between two observations) plus the longest stop at ``a_max`` from
+the fastest joint speed the limits allow, :math:`\lVert\dot q\rVert_\infty \le
+\lVert\dot q\rVert_2 \le v_{max}`. The env's ``appear_lead`` applies it to obstacles that appear
+mid-episode (:class:`~cadp_gym.envs.config.EnvConfig`).
 """
 
 from __future__ import annotations
@@ -44,9 +53,10 @@ from typing import Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
+from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.scene import Obstacle, Scene
 
-__all__ = ["ModelScene", "ObstacleMemory", "ObstacleModel", "ObstacleModelKind"]
+__all__ = ["ModelScene", "ObstacleMemory", "ObstacleModel", "ObstacleModelKind", "protective_lead"]
 
 FloatArray = NDArray[np.float64]
 ObstacleModelKind = Literal["constant_velocity", "bounded_speed"]
@@ -151,6 +161,17 @@ class ObstacleMemory:
                 rate.append(0.0)
         scene = Scene(obstacles, observed.table_height)
         return ModelScene(scene, np.array(infl, dtype=np.float64), np.array(rate, dtype=np.float64))
+
+
+def protective_lead(limits: SafetyLimits, dt: float) -> float:
+    r"""The time :math:`T` (s) of the protective separation :math:`S = K T + C` (module docstring):
+    ``dt`` (the decision period: an obstacle that appears is observed at most that late) plus
+    :math:`v_{max} / a_{max}`, the longest stop of :func:`~cadp_gym.safety.segments.stop_segments`
+    (each joint decelerated in proportion, the fastest at ``a_max``) from a joint speed inside
+    ``limits``. 0.6 s with the paper's limits (1 rad/s, 2 rad/s^2) at 10 Hz."""
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"protective_lead: dt must be a finite number > 0, got {dt!r}")
+    return float(dt + limits.v_max / limits.a_max)
 
 
 def _posed(o: Obstacle, pos: object, velocity: object) -> Obstacle:

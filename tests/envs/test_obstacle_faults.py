@@ -105,3 +105,14 @@ def test_a_mover_that_runs_into_the_arm_at_rest_is_judged_so() -> None:
             break
     assert judged
     assert max(c for _, c in judged) <= 1e-9
+
+
+def test_movers_top_speed_under_each_behaviour() -> None:
+    from cadp_gym.envs.movers import MoverMotion
+
+    own = np.array([0.0, 0.1, 0.3])  # a static obstacle, a slow and a fast mover
+    np.testing.assert_allclose(MoverMotion().top_speed(own), own)
+    np.testing.assert_allclose(MoverMotion("chase", 0.2).top_speed(own), [0.0, 0.2, 0.2])
+    np.testing.assert_allclose(MoverMotion("accelerate", 0.2).top_speed(own), [0.0, 0.2, 0.3])
+    np.testing.assert_allclose(MoverMotion("turn").top_speed(own), own)
+    np.testing.assert_allclose(MoverMotion("turn", 0.5).top_speed(own), [0.0, 0.5, 0.5])

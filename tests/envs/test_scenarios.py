@@ -165,3 +165,31 @@ def test_simulated_obstacles_have_the_scenes_poses() -> None:
             np.testing.assert_allclose(d.geom_xmat[g].reshape(3, 3), ob.rotation_matrix(), atol=1e-9)
             np.testing.assert_allclose(d.geom_xpos[g], ob.pos, atol=1e-9)
     env.close()
+
+
+def test_a_mover_appears_no_closer_than_its_protective_separation() -> None:
+    """With ``appear_lead`` T, a mover of top speed K waits until the arm is clear by C + K T
+    (ISO 13855's S = K T + C); a chaser's top speed is its chase speed, not its own."""
+    from cadp_gym.robot.kinematics import tcp_position
+    from cadp_gym.scene import Obstacle, Scene
+
+    def first_seen(gap: float, **kw: float | str) -> bool:
+        env = gym.make("CADP-Cluttered-v0", **kw).unwrapped
+        q = env.sample_start(np.random.default_rng(0), Scene([]))
+        tcp = tcp_position(q)
+        # a slow mover above the tool, its sphere-cover clearance about `gap` when it is due
+        probe = Obstacle("sphere", tcp + np.array([0.0, 0.0, 1.0]), (0.03, 0, 0))
+        lift = float(np.min(probe.signed_distance(env.cover.world_centers(q[None])[0], 0.0) - env.cover.radii))
+        pos = tcp + np.array([0.0, 0.0, 1.0 - (lift - gap)])
+        late = Obstacle("sphere", pos, (0.03, 0, 0), velocity=(0.01, 0.0, 0.0), appear_time=0.05)
+        env.reset(options={"scene": Scene([late]), "qpos": q, "goal": tcp + np.array([0.3, 0.0, 0.0])})
+        obs, *_ = env.step(np.zeros(7, np.float32))
+        env.close()
+        return bool(obs["obstacle_mask"][0])
+
+    assert first_seen(0.15)  # 15 cm clear of the arm: beyond the 10 cm clearance
+    assert first_seen(0.15, appear_lead=0.6)  # its 0.01 m/s adds 6 mm: still beyond
+    assert first_seen(0.15, appear_lead=0.6, mover_behavior="chase", mover_speed=0.05)  # 0.13 m
+    assert not first_seen(0.15, appear_lead=0.6, mover_behavior="chase", mover_speed=0.5)  # 0.4 m
+    with pytest.raises(ValueError, match="appear_lead"):
+        gym.make("CADP-Cluttered-v0", appear_lead=-1.0)

@@ -11,7 +11,7 @@ from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.safety import segments
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
-from cadp_gym.safety.obstacle_model import ObstacleMemory, ObstacleModel
+from cadp_gym.safety.obstacle_model import ObstacleMemory, ObstacleModel, protective_lead
 from cadp_gym.safety.sequential import SequentialVerifier
 from cadp_gym.safety.shield import Shield, ShieldConfig
 from cadp_gym.safety.verify import BatchVerifier
@@ -140,3 +140,27 @@ def test_an_obstacle_that_chases_the_arm_finds_it_at_rest_under_the_bounded_mode
 def test_a_chaser_the_arm_can_outrun_never_touches_it() -> None:
     """At 0.3 m/s, bounded at that speed, the shield keeps the arm clear throughout."""
     assert _chase(ObstacleModel("bounded_speed", speed=0.3), 0.3)["contacts"] == 0
+
+
+def test_the_protective_lead_covers_every_stop_inside_the_limits() -> None:
+    """A stop at ``a_max`` from any joint speed inside ``v_max`` is at rest within
+    ``protective_lead - dt`` (to the period's grid), the joint along the speed vector included."""
+    lim, dt = SafetyLimits(), 0.1
+    lead = protective_lead(lim, dt)
+    assert lead == pytest.approx(0.6)
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(64, 7))
+    v[0] = np.eye(7)[0]  # all the speed in one joint: the longest stop
+    v *= lim.v_max / np.linalg.norm(v, axis=1, keepdims=True)
+    q = np.zeros((64, 7))
+    stops, n = segments.stop_segments(q, v, lim.a_max, dt, fr3.Q_MIN - 10, fr3.Q_MAX + 10)
+    rest = [_at_rest(stops[b], n[b], dt) for b in range(64)]
+    assert max(rest) <= lead - dt + 1e-9
+    assert rest[0] == pytest.approx(lead - dt)
+    with pytest.raises(ValueError, match="dt"):
+        protective_lead(lim, 0.0)
+
+
+def _at_rest(stop: np.ndarray, n: int, dt: float) -> float:
+    """The time (s) at which the stop's waypoints ``(n, 2, 7)`` are first at rest."""
+    return dt * (1 + int(np.argmax(np.all(stop[:n, 1] == 0.0, axis=1))))
