@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
-
 __all__ = ["ENV_IDS", "register_envs"]
 
 # id -> (entry point, time limit in decisions: the config's max_episode_steps, checked by a test)
@@ -18,6 +16,8 @@ ENV_IDS: tuple[str, ...] = tuple(_SPECS)
 
 def register_envs() -> None:
     """Register every id once (idempotent). The time limits equal each config's ``max_episode_steps``."""
+    import gymnasium as gym
+
     for env_id, (entry_point, steps) in _SPECS.items():
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=entry_point, max_episode_steps=steps)
