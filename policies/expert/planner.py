@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import itertools
 import logging
 import math
 import re
@@ -574,12 +573,34 @@ def _search(
 
 
 def _densify(path: FloatArray, step: float) -> FloatArray:
-    """Polyline ``(K, 7)`` -> ``(M, 7)``, every segment cut into pieces of at most ``step`` rad."""
-    out = [path[:1]]
-    for a, b in itertools.pairwise(path):
-        n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step))
-        out.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
-    return np.concatenate(out)
+    """Polyline ``(K, 7)`` -> ``(M, 7)``, every segment cut into pieces of at most ``step`` rad
+    (segment ``a -> b`` in ``n`` pieces: ``a + (b - a) (j / n)``, ``j = 1..n``)."""
+    a, b = path[:-1], path[1:]
+    n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step)).astype(np.int64)  # (K - 1,)
+    seg = np.repeat(np.arange(len(n)), n)
+    j = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n) + 1  # 1..n within each segment
+    frac = j / n[seg]
+    return np.concatenate([path[:1], a[seg] + (b[seg] - a[seg]) * frac[:, None]])
+
+
+def _evaluate(traj: Any, ts: FloatArray, order: int = 0) -> FloatArray:
+    r"""``traj(ts, order)`` (order 0 or 1) of TOPP-RA's ``ParametrizeConstAccel``, its per-sample
+    Python loop over ``ts`` ``(N,)`` in numpy with the same arithmetic: constant path
+    acceleration :math:`u_i` on each grid interval from :math:`(t_i, s_i, \dot s_i)`,
+    :math:`s = s_i + \delta \dot s_i + \delta^2 u_i / 2`, :math:`\dot s = \dot s_i + \delta u_i`
+    (:math:`\delta = t - t_i`); the path's positions ``(N, 7)`` there, or with ``order=1`` their
+    time derivatives :math:`q'(s)\,\dot s`. Equal to ``traj(ts, order)`` bit for bit (tested)."""
+    t_grid, us, vel, ss = traj._ts, traj._us, traj._velocities, traj._ss
+    ts = np.asarray(ts, dtype=np.float64)
+    idx = np.searchsorted(t_grid, ts, side="right") - 1
+    idx[idx == len(us)] -= 1
+    d = ts - t_grid[idx]
+    u = us[idx]
+    s = ss[idx] + d * vel[idx] + 0.5 * d**2 * u
+    if order == 0:
+        out: FloatArray = traj._path(s)
+        return out
+    return np.multiply(traj._path(s, 1), (vel[idx] + d * u)[:, np.newaxis])
 
 
 def _arc(path: FloatArray, step: float) -> tuple[FloatArray, FloatArray]:
@@ -685,7 +706,7 @@ class _Timed:
             sel = (times >= start) & (times < end)
             if sel.any():
                 tt = np.clip((times[sel] - start) / k, 0.0, d)
-                q[sel] = np.asarray(traj(tt), dtype=np.float64).reshape(-1, 7)
+                q[sel] = np.asarray(_evaluate(traj, tt), dtype=np.float64).reshape(-1, 7)
             start = float(end)
         return q
 
@@ -706,8 +727,9 @@ def _time_segments(
             return None, why
         # The norm bound holds at TOPP-RA's grid points; check it densely and slow down if needed.
         td = np.linspace(0.0, duration, max(200, math.ceil(duration / 0.005)) + 1)
-        qd = np.asarray(traj(td, 1)).reshape(len(td), 7)
-        v_lim = cfg.velocity_scale * limits.speed_limit(tcp_position(np.asarray(traj(td)).reshape(len(td), 7)))
+        qd = np.asarray(_evaluate(traj, td, 1)).reshape(len(td), 7)
+        q = np.asarray(_evaluate(traj, td)).reshape(len(td), 7)
+        v_lim = cfg.velocity_scale * limits.speed_limit(tcp_position(q))
         k = max(1.0, float(np.max(np.linalg.norm(qd, axis=1) / v_lim)))
         segments.append((traj, duration, k))
     return _Timed(segments, paths[-1][-1]), "ok"
