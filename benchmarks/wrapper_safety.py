@@ -19,11 +19,11 @@
   margin it needs (``WrapperConfig.obstacles``: noise, memory, latency), and movers that break
   the constant-velocity contract (turning, accelerating to 0.5 m/s, chasing the tool at 0.1, 0.2
   and 0.5 m/s, and the 0.5 m/s chasers again with no chaser appearing closer than the protective
-  separation, ``FR3EnvConfig.appear_lead``), each under the default constant-velocity model and under the bounded-speed model
-  at the movers' top speed; beside the safety table, the contacts judged: episodes with contact,
-  episodes where the arm was driven into it (its reference moving towards the obstacle faster
-  than 1 cm/s at a contact), the fastest such approach, and the decisions where the wrapper judged
-  contact unavoidable;
+  separation, ``FR3EnvConfig.appear_lead``), each under the default constant-velocity model and
+  under the bounded-speed model at the movers' top speed; beside the safety table, the contacts
+  judged: episodes with contact, episodes where the arm was driven into it (its reference moving
+  towards the obstacle faster than 1 cm/s at a contact), the fastest such approach, and the
+  decisions where the wrapper judged contact unavoidable;
 * throughput: wrapped decisions per second against unwrapped (greedy, alternating rounds).
 
 Agents: uniform random, greedy, adversarial, and the PPO checkpoint of ``policies/rl`` (trained in
@@ -278,6 +278,11 @@ def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
     return jobs
 
 
+def _order(names: Sequence[str], name: str) -> int:
+    """``name``'s place in ``names`` (after them all where it is not one)."""
+    return names.index(name) if name in names else len(names)
+
+
 def _row_label(job: dict[str, Any]) -> str:
     parts = [job["env"], job["agent"], "wrapped" if job["wrapped"] else "unwrapped"]
     if job.get("controller"):
@@ -370,6 +375,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.merge:
         outs = [o for path in args.merge for o in json.loads(path.read_text())["runs"]]
+        # one table: the runs by scenario, then agent, as one run lists them (stable otherwise)
+        outs.sort(key=lambda o: (_order(ENV_IDS, o["job"]["env"]), _order(AGENTS, o["job"]["agent"])))
         text = render(outs, None)
         print(text)
         if args.out:
