@@ -341,13 +341,14 @@ class PathDiffusionAgent:
         """Steps 1-2: the sampled paths ``(n, M, 7)``, their screening margins ``(n,)`` (m) and
         whether each stays inside the joint limits ``(n,)``; ``n_samples`` per batch, another batch
         while none is valid, up to ``batches``; the first one warm-started from ``init``
-        ``(K, 7)`` if given (``warm_steps``). Adds the times to ``tm`` (ms)."""
+        ``(K, 7)`` if given (``warm_steps``). The margins of failing paths are bounds except
+        where steps 2-3 use them (:meth:`_screen`, :meth:`_refine`). Adds the times to ``tm`` (ms)."""
         cfg, lim = self.config, barriers.limits
         assert self._scene is not None and self._goal_q is not None
         shown = Barriers(self.model, ObstacleField(Scene([], self._scene.table_height)), lim) if cfg.blind else barriers
         key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, shown, 0.0).sdf
         mask = np.zeros_like(obs["obstacle_mask"]) if cfg.blind else obs["obstacle_mask"]
-        out: list[tuple[FloatArray, FloatArray, NDArray[np.bool_]]] = []
+        out: list[tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.bool_]]] = []
         for b in range(cfg.batches):
             tic = time.perf_counter()
             warm = init is not None and b == 0  # init is None unless warm_steps is set (_warm_path)
@@ -359,33 +360,92 @@ class PathDiffusionAgent:
                 paths = smooth_paths(paths, cfg.smoothing)
             tm["sample"] += 1e3 * (time.perf_counter() - tic)
             tic = time.perf_counter()
-            out.append((paths, *self._screen(paths, barriers)))
+            out.append((paths, *self._screen(paths, barriers, lazy=True)))
             tm["screen"] += 1e3 * (time.perf_counter() - tic)
-            ok = np.concatenate([(m >= 0) & i for _, m, i in out])
-            if ok.any() and (cfg.long_path is None or self._shortest(out, ok) <= cfg.long_path):
+            cands = np.concatenate([b[0] for b in out])
+            ok = np.concatenate([(b[1] >= 0) & b[2] for b in out])
+            if ok.any() and (cfg.long_path is None or self._shortest(cands[ok]) <= cfg.long_path):
                 break
-        return (
-            np.concatenate([b[0] for b in out]),
-            np.concatenate([b[1] for b in out]),
-            np.concatenate([b[2] for b in out]),
-        )
+        margin: FloatArray = np.concatenate([b[1] for b in out])
+        inside: NDArray[np.bool_] = np.concatenate([b[2] for b in out])
+        exact: NDArray[np.bool_] = np.concatenate([b[3] for b in out])
+        if not ok.any():
+            tic = time.perf_counter()
+            self._refine(cands, margin, inside, exact, barriers)
+            tm["screen"] += 1e3 * (time.perf_counter() - tic)
+        return cands, margin, inside
 
     @staticmethod
-    def _shortest(batches: list[tuple[FloatArray, FloatArray, NDArray[np.bool_]]], ok: NDArray[np.bool_]) -> float:
-        """The joint-space length (rad) of the shortest path with ``ok`` among the batches' paths."""
-        paths = np.concatenate([b[0] for b in batches])[ok]
+    def _shortest(paths: FloatArray) -> float:
+        """The joint-space length (rad) of the shortest of ``paths`` ``(n, M, 7)``."""
         return float(np.linalg.norm(np.diff(paths, axis=1), axis=-1).sum(axis=1).min())
 
-    def _screen(self, paths: FloatArray, barriers: Barriers) -> tuple[FloatArray, NDArray[np.bool_]]:
+    def _screen(
+        self, paths: FloatArray, barriers: Barriers, lazy: bool = False
+    ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_]]:
         r"""Step 2 on paths ``(n, M, 7)``: densified to ``densify`` rad, their margins ``(n,)``
-        :math:`\min_s \mathrm{SDF} - c` (m; the start is where the arm is: not a choice) and
-        whether each stays inside the joint limits of ``barriers.limits`` ``(n,)``."""
+        :math:`\min_s \mathrm{SDF} - c` (m; the start is where the arm is: not a choice),
+        whether each stays inside the joint limits of ``barriers.limits`` ``(n,)``, and which
+        margins are exact ``(n,)``.
+
+        With ``lazy`` the dense SDF is taken only for the paths that can pass: the waypoints'
+        least clearance :math:`\bar m \ge m` comes first (the dense points include them), then
+        the dense margin of every path with :math:`\bar m \ge 0`. The others keep the bound
+        :math:`\bar m` (they fail either way); :meth:`_refine` makes the best of them exact
+        where the plan needs them (no path passes)."""
         cfg, lim = self.config, barriers.limits  # the plan's limits (:meth:`_plan_limits`)
-        clearance = lim.delta_safe if cfg.clearance is None else cfg.clearance
         dense = densify_paths(paths, cfg.densify)
-        sdf = barriers.sdf(dense.reshape(-1, 7), 0.0)[0].reshape(dense.shape[:2])
         inside = np.all(_in_joint_box(dense, lim), axis=(1, 2))
-        return sdf[:, 1:].min(axis=1) - clearance, inside
+        n = len(paths)
+        if not lazy or paths.shape[1] < 2:
+            return self._dense_margins(dense, np.arange(n), barriers), inside, np.ones(n, bool)
+        f = (dense.shape[1] - 1) // (paths.shape[1] - 1)  # dense[:, ::f] are the waypoints
+        wp = dense[:, f::f]
+        margin = barriers.sdf(wp.reshape(-1, 7), 0.0)[0].reshape(wp.shape[:2]).min(axis=1) - self._clearance(lim)
+        known = margin < 0  # a failing bound: the path fails, its margin is below the bound
+        can = np.flatnonzero(~known)
+        margin[can] = self._dense_margins(dense, can, barriers)
+        exact = np.zeros(n, bool)
+        exact[can] = True
+        return margin, inside, exact
+
+    def _clearance(self, lim: SafetyLimits) -> float:
+        return lim.delta_safe if self.config.clearance is None else float(self.config.clearance)
+
+    def _dense_margins(self, dense: FloatArray, idx: NDArray[np.intp], barriers: Barriers) -> FloatArray:
+        """The margins (m) of the densified paths ``dense[idx]`` ``(len(idx), D, 7)``."""
+        if not len(idx):
+            return np.empty(0)
+        sdf = barriers.sdf(dense[idx].reshape(-1, 7), 0.0)[0].reshape(len(idx), -1)
+        out: FloatArray = sdf[:, 1:].min(axis=1) - self._clearance(barriers.limits)
+        return out
+
+    def _refine(
+        self,
+        paths: FloatArray,
+        margin: FloatArray,
+        inside: NDArray[np.bool_],
+        exact: NDArray[np.bool_],
+        barriers: Barriers,
+    ) -> None:
+        """Where no path passed the lazy screening (:meth:`_screen`): the dense margins, in place,
+        of the best failing paths by their bound until the ``path_projection`` best (at least 1)
+        and the best inside the joint limits are exact; every other bound lies below those. The
+        order steps 2-3 take (the paths projected, the one retimed) and the chosen margin are then
+        the same as with every margin dense, for a fraction of the SDF calls."""
+        k = max(1, self.config.path_projection)
+        dense = densify_paths(paths, self.config.densify)
+        while True:
+            done, rest = np.flatnonzero(exact), np.flatnonzero(~exact)
+            top = np.sort(margin[done])[::-1]
+            kth = top[k - 1] if len(top) >= k else -np.inf
+            best_in = margin[done[inside[done]]].max(initial=-np.inf)
+            # a bound that could still rank among the k best, or be the best inside
+            could = rest[(margin[rest] >= kth) | (inside[rest] & (margin[rest] >= best_in))]
+            if not could.size:
+                return
+            todo = could[np.argsort(-margin[could], kind="stable")][:k]
+            margin[todo], exact[todo] = self._dense_margins(dense, todo, barriers), True
 
     def _project_path(
         self, path: FloatArray, verifier: BatchVerifier, barriers: Barriers
@@ -399,7 +459,7 @@ class PathDiffusionAgent:
         dense = densify_paths(path[None], self.config.densify)
         res = verifier.project_paths(dense, settings=_PATH_PROJECTION)
         if res.ok[0]:
-            m, ok = self._screen(res.q[:1], barriers)
+            m, ok, _ = self._screen(res.q[:1], barriers)
             if m[0] >= 0 and ok[0]:
                 return res.q[0], float(m[0])
         return None

@@ -300,7 +300,7 @@ class BaselinePathAgent(PathDiffusionAgent):
             tic = time.perf_counter()
             paths = optimiser.optimise(paths)
             tm["optimise"] = 1e3 * (time.perf_counter() - tic)
-        margin, inside = self._screen(paths, barriers)  # recorded, not used
+        margin, inside, _ = self._screen(paths, barriers)  # recorded, not used
         tic = time.perf_counter()
         timed, _ = retime_path(paths[0], lim, PlannerConfig(dt=dt), qd0=obs["qvel"])
         tm["retime"] = 1e3 * (time.perf_counter() - tic)

@@ -537,7 +537,7 @@ def test_the_joint_margin_keeps_the_goal_configuration_and_the_plans_off_the_lim
     assert np.all(qg >= lim.q_min + 0.03) and np.all(qg <= lim.q_max - 0.03)
     near = np.linspace(obs["qpos"], qg, 50)
     near[20, 0] = lim.q_max[0] - 0.02  # 2 cm of joint 1 from its limit: inside the env's margin, not the agent's
-    _, inside = agent._screen(near[None], Barriers(agent.model, ObstacleField(agent._scene), lim))
+    _, inside, _ = agent._screen(near[None], Barriers(agent.model, ObstacleField(agent._scene), lim))
     assert not inside[0]
     env.close()
 
@@ -747,3 +747,38 @@ def test_benchmark_runs_the_obstacle_fault_rows(tmp_path: Path) -> None:
         bench([*args, "--env-kwargs", '{"mover_behavior": "turn"}'])
     with pytest.raises(SystemExit):
         bench(["straight", "--obstacle-faults", "--fault-match", "no such fault", "--out", str(tmp_path)])
+
+
+def test_the_lazy_screening_decides_as_the_dense_one() -> None:
+    """Step 2 with the dense SDF only where it can matter: every margin an upper bound of the
+    dense one, exact for the paths that pass (the same valid set), and after the refinement the
+    best ``path_projection`` failing paths and the best one inside the joint limits exact, in the
+    dense order (what steps 2-3 project and retime)."""
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=3)
+    agent = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1))
+    agent.reset(obs, info)
+    bar = Barriers(agent.model, ObstacleField(agent._scene), agent.limits)
+    rng = np.random.default_rng(0)
+    qg = agent.goal_configuration
+    base = np.linspace(obs["qpos"], qg, 30)
+    bump = np.sin(np.linspace(0.0, np.pi, 30))[None, :, None]
+    paths = base[None] + bump * rng.normal(scale=0.2, size=(40, 1, 7))  # some clear, most not
+    paths[0] = base
+    paths[1, 12, 0] = agent.limits.q_max[0]  # one outside the joint box
+    m0, in0, _ = agent._screen(paths, bar)
+    m1, in1, exact = agent._screen(paths, bar, lazy=True)
+    ok0, ok1 = (m0 >= 0) & in0, (m1 >= 0) & in1
+    assert np.array_equal(in0, in1) and np.array_equal(ok0, ok1) and np.all(m1 >= m0)
+    np.testing.assert_array_equal(m1[exact], m0[exact])
+    m1[ok1] = -1.0  # as where no path passes: refine over all
+    m0[ok0] = -1.0
+    exact[ok1] = True
+    agent._refine(paths, m1, in1, exact, bar)
+    o0 = agent._order(-m0, m0, np.zeros(40, bool))
+    o1 = agent._order(-m1, m1, np.zeros(40, bool))
+    k = agent.config.path_projection
+    assert o1[:k] == o0[:k] and np.array_equal(m1[o1[:k]], m0[o0[:k]])
+    assert next(j for j in o1 if in1[j]) == next(j for j in o0 if in0[j])
+    assert 0 < ok0.sum() < 40 and exact.sum() < 40, (ok0.sum(), exact.sum())  # some pass; some bounds enough
+    env.close()
