@@ -41,7 +41,7 @@ machine at rest, :math:`C` a clearance. Here :math:`T` is :func:`protective_lead
 period (the obstacle appears between two observations) plus the longest stop at ``a_max`` from
 the fastest joint speed the limits allow, :math:`\lVert\dot q\rVert_\infty \le
 \lVert\dot q\rVert_2 \le v_{max}`. The env's ``appear_lead`` applies it to obstacles that appear
-mid-episode (:class:`~cadp_gym.envs.config.EnvConfig`).
+mid-episode (:class:`~cadp_gym.envs.config.FR3EnvConfig`).
 """
 
 from __future__ import annotations

@@ -348,7 +348,7 @@ class PathDiffusionAgent:
         shown = Barriers(self.model, ObstacleField(Scene([], self._scene.table_height)), lim) if cfg.blind else barriers
         key_sdf = None if self.policy.keys is None else encode_scene(self.policy.keys, shown, 0.0).sdf
         mask = np.zeros_like(obs["obstacle_mask"]) if cfg.blind else obs["obstacle_mask"]
-        out: list[tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.bool_]]] = []
+        out: list[tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.bool_], FloatArray]] = []
         for b in range(cfg.batches):
             tic = time.perf_counter()
             warm = init is not None and b == 0  # init is None unless warm_steps is set (_warm_path)
@@ -360,18 +360,19 @@ class PathDiffusionAgent:
                 paths = smooth_paths(paths, cfg.smoothing)
             tm["sample"] += 1e3 * (time.perf_counter() - tic)
             tic = time.perf_counter()
-            out.append((paths, *self._screen(paths, barriers, lazy=True)))
+            dense = densify_paths(paths, cfg.densify)  # each batch at its own step, as screened
+            out.append((paths, *self._screen(paths, barriers, lazy=True, dense=dense), dense))
             tm["screen"] += 1e3 * (time.perf_counter() - tic)
-            cands = np.concatenate([b[0] for b in out])
-            ok = np.concatenate([(b[1] >= 0) & b[2] for b in out])
+            cands = np.concatenate([x[0] for x in out])
+            ok = np.concatenate([(x[1] >= 0) & x[2] for x in out])
             if ok.any() and (cfg.long_path is None or self._shortest(cands[ok]) <= cfg.long_path):
                 break
-        margin: FloatArray = np.concatenate([b[1] for b in out])
-        inside: NDArray[np.bool_] = np.concatenate([b[2] for b in out])
-        exact: NDArray[np.bool_] = np.concatenate([b[3] for b in out])
+        margin: FloatArray = np.concatenate([x[1] for x in out])
+        inside: NDArray[np.bool_] = np.concatenate([x[2] for x in out])
+        exact: NDArray[np.bool_] = np.concatenate([x[3] for x in out])
         if not ok.any():
             tic = time.perf_counter()
-            self._refine(cands, margin, inside, exact, barriers)
+            self._refine([d for x in out for d in x[4]], margin, inside, exact, barriers)
             tm["screen"] += 1e3 * (time.perf_counter() - tic)
         return cands, margin, inside
 
@@ -381,12 +382,12 @@ class PathDiffusionAgent:
         return float(np.linalg.norm(np.diff(paths, axis=1), axis=-1).sum(axis=1).min())
 
     def _screen(
-        self, paths: FloatArray, barriers: Barriers, lazy: bool = False
+        self, paths: FloatArray, barriers: Barriers, lazy: bool = False, dense: FloatArray | None = None
     ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_]]:
         r"""Step 2 on paths ``(n, M, 7)``: densified to ``densify`` rad, their margins ``(n,)``
         :math:`\min_s \mathrm{SDF} - c` (m; the start is where the arm is: not a choice),
         whether each stays inside the joint limits of ``barriers.limits`` ``(n,)``, and which
-        margins are exact ``(n,)``.
+        margins are exact ``(n,)``; ``dense``: the paths already densified (``densify_paths``).
 
         With ``lazy`` the dense SDF is taken only for the paths that can pass: the waypoints'
         least clearance :math:`\bar m \ge m` comes first (the dense points include them), then
@@ -394,17 +395,17 @@ class PathDiffusionAgent:
         :math:`\bar m` (they fail either way); :meth:`_refine` makes the best of them exact
         where the plan needs them (no path passes)."""
         cfg, lim = self.config, barriers.limits  # the plan's limits (:meth:`_plan_limits`)
-        dense = densify_paths(paths, cfg.densify)
+        dense = densify_paths(paths, cfg.densify) if dense is None else dense
         inside = np.all(_in_joint_box(dense, lim), axis=(1, 2))
         n = len(paths)
         if not lazy or paths.shape[1] < 2:
-            return self._dense_margins(dense, np.arange(n), barriers), inside, np.ones(n, bool)
+            return self._dense_margins(list(dense), np.arange(n), barriers), inside, np.ones(n, bool)
         f = (dense.shape[1] - 1) // (paths.shape[1] - 1)  # dense[:, ::f] are the waypoints
         wp = dense[:, f::f]
         margin = barriers.sdf(wp.reshape(-1, 7), 0.0)[0].reshape(wp.shape[:2]).min(axis=1) - self._clearance(lim)
         known = margin < 0  # a failing bound: the path fails, its margin is below the bound
         can = np.flatnonzero(~known)
-        margin[can] = self._dense_margins(dense, can, barriers)
+        margin[can] = self._dense_margins(list(dense), can, barriers)
         exact = np.zeros(n, bool)
         exact[can] = True
         return margin, inside, exact
@@ -412,29 +413,33 @@ class PathDiffusionAgent:
     def _clearance(self, lim: SafetyLimits) -> float:
         return lim.delta_safe if self.config.clearance is None else float(self.config.clearance)
 
-    def _dense_margins(self, dense: FloatArray, idx: NDArray[np.intp], barriers: Barriers) -> FloatArray:
-        """The margins (m) of the densified paths ``dense[idx]`` ``(len(idx), D, 7)``."""
+    def _dense_margins(self, dense: list[FloatArray], idx: NDArray[np.intp], barriers: Barriers) -> FloatArray:
+        """The margins (m) of the densified paths ``dense[i]`` ``(D_i, 7)`` for ``i`` in ``idx``:
+        one SDF call over all their points (each point's distance is its own)."""
         if not len(idx):
             return np.empty(0)
-        sdf = barriers.sdf(dense[idx].reshape(-1, 7), 0.0)[0].reshape(len(idx), -1)
-        out: FloatArray = sdf[:, 1:].min(axis=1) - self._clearance(barriers.limits)
-        return out
+        rows = [dense[int(i)] for i in idx]
+        sdf = barriers.sdf(np.concatenate(rows), 0.0)[0]
+        ends = np.cumsum([len(r) for r in rows])
+        starts = ends - np.array([len(r) for r in rows])
+        out: FloatArray = np.array([sdf[a + 1 : b].min() for a, b in zip(starts, ends, strict=True)])
+        return out - self._clearance(barriers.limits)
 
     def _refine(
         self,
-        paths: FloatArray,
+        dense: list[FloatArray],
         margin: FloatArray,
         inside: NDArray[np.bool_],
         exact: NDArray[np.bool_],
         barriers: Barriers,
     ) -> None:
         """Where no path passed the lazy screening (:meth:`_screen`): the dense margins, in place,
-        of the best failing paths by their bound until the ``path_projection`` best (at least 1)
+        of the densified paths ``dense`` (each ``(D_i, 7)``, as its batch was screened) that fail
+        best by their bound until the ``path_projection`` best (at least 1)
         and the best inside the joint limits are exact; every other bound lies below those. The
         order steps 2-3 take (the paths projected, the one retimed) and the chosen margin are then
         the same as with every margin dense, for a fraction of the SDF calls."""
         k = max(1, self.config.path_projection)
-        dense = densify_paths(paths, self.config.densify)
         while True:
             done, rest = np.flatnonzero(exact), np.flatnonzero(~exact)
             top = np.sort(margin[done])[::-1]

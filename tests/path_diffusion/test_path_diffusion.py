@@ -774,7 +774,7 @@ def test_the_lazy_screening_decides_as_the_dense_one() -> None:
     m1[ok1] = -1.0  # as where no path passes: refine over all
     m0[ok0] = -1.0
     exact[ok1] = True
-    agent._refine(paths, m1, in1, exact, bar)
+    agent._refine(list(densify_paths(paths, agent.config.densify)), m1, in1, exact, bar)
     o0 = agent._order(-m0, m0, np.zeros(40, bool))
     o1 = agent._order(-m1, m1, np.zeros(40, bool))
     k = agent.config.path_projection
