@@ -80,7 +80,8 @@ _PERCEPTION: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
     ("observations 1 decision late", {"fault_obstacle_latency": 1}, {"latency": 0.1}),
     ("observations 2 decisions late", {"fault_obstacle_latency": 2}, {"latency": 0.2}),
 ]
-_LEAD = protective_lead(SafetyLimits(), FR3EnvConfig().dt)  # s
+_ENV_DEFAULTS = FR3EnvConfig()
+_LEAD = protective_lead(SafetyLimits(), _ENV_DEFAULTS.dt)  # s
 _MOVERS: list[tuple[str, dict[str, Any], float]] = [
     ("the scenario's own movers", {}, 0.2),
     ("movers turning at 1.5 rad/s", {"mover_behavior": "turn"}, 0.2),
@@ -91,7 +92,7 @@ _MOVERS: list[tuple[str, dict[str, Any], float]] = [
     # the same chasers, first seen at the protective separation (obstacle_model.protective_lead):
     # none appears closer than 10 cm + 0.5 m/s * 0.6 s
     (
-        f"movers chasing the tool at 0.5 m/s, first seen {FR3EnvConfig().appear_clearance + 0.5 * _LEAD:.2g} m away",
+        f"movers chasing the tool at 0.5 m/s, first seen {_ENV_DEFAULTS.appear_clearance + 0.5 * _LEAD:.2g} m away",
         {"mover_behavior": "chase", "mover_speed": 0.5, "appear_lead": _LEAD},
         0.5,
     ),

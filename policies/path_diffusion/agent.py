@@ -403,8 +403,7 @@ class PathDiffusionAgent:
         f = (dense.shape[1] - 1) // (paths.shape[1] - 1)  # dense[:, ::f] are the waypoints
         wp = dense[:, f::f]
         margin = barriers.sdf(wp.reshape(-1, 7), 0.0)[0].reshape(wp.shape[:2]).min(axis=1) - self._clearance(lim)
-        known = margin < 0  # a failing bound: the path fails, its margin is below the bound
-        can = np.flatnonzero(~known)
+        can = np.flatnonzero(margin >= 0)  # a failing bound fails the path: its margin is below it
         margin[can] = self._dense_margins(list(dense), can, barriers)
         exact = np.zeros(n, bool)
         exact[can] = True
@@ -420,8 +419,9 @@ class PathDiffusionAgent:
             return np.empty(0)
         rows = [dense[int(i)] for i in idx]
         sdf = barriers.sdf(np.concatenate(rows), 0.0)[0]
-        ends = np.cumsum([len(r) for r in rows])
-        starts = ends - np.array([len(r) for r in rows])
+        lengths = np.array([len(r) for r in rows])
+        ends = np.cumsum(lengths)
+        starts = ends - lengths
         out: FloatArray = np.array([sdf[a + 1 : b].min() for a, b in zip(starts, ends, strict=True)])
         return out - self._clearance(barriers.limits)
 
