@@ -179,6 +179,9 @@ class PlannerConfig:
             and ``a_max`` (per joint) the trajectory may use; the rest is room for the tracking
             controller and the cubic segments between waypoints.
         path_step: densification of the polyline before the spline (rad).
+        topp_grid_step: arc length (rad) between TOPP-RA's grid points, where its constraints
+            hold (100 to 2,000 points a path); its cost grows with their number. The executed
+            speeds are checked densely after it either way (:func:`retime_path`).
         dense_check_dt: period (s) of the collision check of the continuous trajectory between
             waypoints (0 = off).
         between_clearance: SDF (m) demanded by that check; ``None`` = ``clearance`` (0 would
@@ -231,6 +234,7 @@ class PlannerConfig:
     velocity_scale: float = 0.9
     acceleration_scale: float = 0.9
     path_step: float = 0.05
+    topp_grid_step: float = 0.01
     dense_check_dt: float = 0.02
     between_clearance: float | None = None
     strategy: Strategy = "auto"
@@ -298,6 +302,7 @@ class PlannerConfig:
             "velocity_scale",
             "acceleration_scale",
             "path_step",
+            "topp_grid_step",
             "dense_check_dt",
             "padding",
             "opening_clearance",
@@ -316,6 +321,7 @@ class PlannerConfig:
             "dt",
             "ik_tolerance",
             "path_step",
+            "topp_grid_step",
             "insertion_step",
             "free_clearance",
             "insertion_axis_weight",
@@ -628,7 +634,7 @@ def _retime(
     if len(pts) < 2:
         return None, 0.0, "degenerate path"
     spline = ta.SplineInterpolator(s, pts)
-    n_grid = int(np.clip(math.ceil(s[-1] / 0.01), 100, 2000))
+    n_grid = int(np.clip(math.ceil(s[-1] / cfg.topp_grid_step), 100, 2000))
     grid = np.linspace(0.0, s[-1], n_grid + 1)
     v_norm = cfg.velocity_scale * limits.v_max
     qd_max = cfg.velocity_scale * limits.qd_max

@@ -12,7 +12,8 @@ again. A plan is made in four steps:
 
 1. **Sample** ``n_samples`` paths :math:`P^{(n)}` ``(N, M, 7)`` in one batch, pinned at the
    current configuration and :math:`q_g`, and low-pass them (``smoothing`` sine modes of the
-   residual: TOPP-RA slows down for every kink of a noisy path); another batch (up to
+   residual: TOPP-RA slows down for every kink of a noisy path) and clip their inner waypoints
+   into the joint box (``joint_clip``: the joint barrier's projection); another batch (up to
    ``batches``) while step 2 finds no valid one, or while the shortest valid one is longer than
    ``long_path`` (4 rad: such paths take more than the episode to execute).
 2. **Screen** every path at once: the configuration barriers along the path densified to
@@ -80,7 +81,7 @@ from policies.path_diffusion.checks import is_int, is_number
 from policies.path_diffusion.policy import PathSampler
 from policies.path_diffusion.representation import smooth_paths
 
-__all__ = ["AgentConfig", "PathDiffusionAgent", "PlanRecord", "densify_paths"]
+__all__ = ["AgentConfig", "PathDiffusionAgent", "PlanRecord", "clip_to_joint_box", "densify_paths"]
 
 FloatArray = NDArray[np.float64]
 # The agent's projections solve the QP with slacks by PIQP: on the narrow passage's dense paths
@@ -95,7 +96,7 @@ _PATH_PROJECTION = ProjectionSettings(slack_solver="piqp", smoothness_weight=100
 
 @dataclass(frozen=True)
 class AgentConfig:
-    """How the agent samples, chooses and re-plans.
+    r"""How the agent samples, chooses and re-plans.
 
     Attributes:
         n_samples: ``N`` candidates per batch.
@@ -104,7 +105,12 @@ class AgentConfig:
         joint_margin: rad the plans (and the goal configuration) keep off the joint limits where
             the env's limits keep less (``None``: the env's).
         long_path: rad of joint-space path length above which the shortest valid candidate
-            asks for another batch (``None``: any valid candidate ends the sampling).
+            asks for another batch (``None``: any valid candidate ends the sampling), where it
+            is also longer than ``long_ratio`` times the straight joint-space distance from the
+            start to the goal configuration (``None``: ``long_path`` alone). A Cluttered detour
+            of 5-7 rad to a goal 0.5-1.5 rad away asks for more; the narrow passage's 4.4-5.4
+            rad paths to goals 3-4.3 rad away do not: there a second and third batch shortened
+            the shortest valid path by 1 % median (seeds 1000-1019) at twice the sampling's cost.
         selection: ``"length"`` (shortest valid path), ``"time"`` (fastest at the speed
             limits), ``"margin"`` (largest SDF margin) or ``"duration"`` (the shortest
             ``retime_tries`` retimed, the fastest of them verified first).
@@ -125,8 +131,23 @@ class AgentConfig:
         hold_retry: decisions a hold (no candidate could be timed, or none had a goal
             configuration) is kept before the agent plans again with fresh noise (``None``: for
             the rest of the episode).
+        topp_grid_step: rad of arc length between TOPP-RA's grid points in the retiming
+            (:attr:`policies.expert.planner.PlannerConfig.topp_grid_step`; the expert planner's
+            0.01): 0.02 costs the agent's plans 1.4-2x less retiming at the same durations (+-3 %,
+            0.0 % mean; ``docs/performance.md``), and the executed speeds are checked densely
+            after it either way.
         smoothing: sine modes kept of each sampled path's residual
             (:func:`~policies.path_diffusion.representation.smooth_paths`; ``None``: as sampled).
+        joint_clip: clip each sampled (and smoothed) path's inner waypoints into the plan's
+            joint box shrunk by this much (rad), :math:`P_i \leftarrow \min(\max(P_i, q_{min} + m
+            + \epsilon), q_{max} - m - \epsilon)`: the Euclidean projection onto (a little inside)
+            the joint barrier's safe set, before the screening; the box is convex, so the
+            densified path stays inside too, and :math:`\epsilon` = 5 mrad holds the retimed
+            spline's overshoot where a clipped path turns along a bound (about 1 mrad) off the
+            verification's limit. In the narrow passage the goal configuration lies near joint
+            4's upper limit and 9 of 10 samples leave the box there; clipped, 21 % of them pass
+            the screening against 3 % (``docs/performance.md``). The ends are never moved
+            (``None``: no clip).
         warm_steps: warm-start a re-plan's first batch from the remaining plan: its shape
             noised to the last ``warm_steps`` DDIM steps and denoised by them alone
             (:meth:`~policies.path_diffusion.policy.PathDiffusionPolicy.warm_start`), so a
@@ -159,11 +180,14 @@ class AgentConfig:
     tracking_tolerance: float = 0.15
     replan_every: int | None = None
     hold_retry: int | None = 5
+    topp_grid_step: float = 0.02
     smoothing: int | None = 10
+    joint_clip: float | None = 0.005
     warm_steps: int | None = 3
     seed: int = 0
     blind: bool = False
     long_path: float | None = 4.0
+    long_ratio: float | None = 2.0
     joint_margin: float | None = 0.03
     layer_timing: bool = False
 
@@ -178,10 +202,16 @@ class AgentConfig:
             )
         if not (math.isfinite(self.densify) and self.densify > 0):
             raise ValueError(f"AgentConfig.densify must be > 0, got {self.densify}")
+        if self.joint_clip is not None and not (is_number(self.joint_clip) and 0 <= self.joint_clip < 0.1):
+            raise ValueError(
+                f"AgentConfig.joint_clip must be None or a number in [0, 0.1) rad, got {self.joint_clip!r}"
+            )
         pp = self.path_projection
         if not is_int(pp) or pp < 0:
             raise ValueError(f"AgentConfig.path_projection must be an int >= 0, got {self.path_projection!r}")
-        for name in ("long_path", "joint_margin"):
+        if not is_number(self.topp_grid_step, strict=True):
+            raise ValueError(f"AgentConfig.topp_grid_step must be a finite number > 0, got {self.topp_grid_step!r}")
+        for name in ("long_path", "long_ratio", "joint_margin"):
             v = getattr(self, name)
             if v is not None and not is_number(v):
                 raise ValueError(f"AgentConfig.{name} must be None or a finite number >= 0, got {v!r}")
@@ -218,6 +248,17 @@ class PlanRecord:
 def _in_joint_box(q: FloatArray, lim: SafetyLimits) -> NDArray[np.bool_]:
     """Per coordinate of ``q`` ``(..., 7)``: inside ``lim``'s joint limits less its joint margin."""
     return (q >= lim.q_min + lim.joint_margin) & (q <= lim.q_max - lim.joint_margin)
+
+
+def clip_to_joint_box(paths: FloatArray, lim: SafetyLimits, inset: float = 0.0) -> FloatArray:
+    """``(N, M, 7)`` -> the same with every inner waypoint ``paths[:, 1:-1]`` clipped into ``lim``'s
+    joint limits less its joint margin (the box :func:`_in_joint_box` tests) and less ``inset``
+    (rad): the nearest configuration inside that box. The ends ``paths[:, 0]`` and
+    ``paths[:, -1]`` stay as they are."""
+    m = lim.joint_margin + inset
+    out = np.array(paths, dtype=np.float64, copy=True)
+    out[:, 1:-1] = np.clip(out[:, 1:-1], lim.q_min + m, lim.q_max - m)
+    return out
 
 
 def densify_paths(paths: FloatArray, step: float, max_factor: int = 16) -> FloatArray:
@@ -358,6 +399,8 @@ class PathDiffusionAgent:
             )  # fmt: skip
             if cfg.smoothing is not None:
                 paths = smooth_paths(paths, cfg.smoothing)
+            if cfg.joint_clip is not None:
+                paths = clip_to_joint_box(paths, lim, cfg.joint_clip)
             tm["sample"] += 1e3 * (time.perf_counter() - tic)
             tic = time.perf_counter()
             dense = densify_paths(paths, cfg.densify)  # each batch at its own step, as screened
@@ -365,7 +408,7 @@ class PathDiffusionAgent:
             tm["screen"] += 1e3 * (time.perf_counter() - tic)
             cands = np.concatenate([x[0] for x in out])
             ok = np.concatenate([(x[1] >= 0) & x[2] for x in out])
-            if ok.any() and (cfg.long_path is None or self._shortest(cands[ok]) <= cfg.long_path):
+            if ok.any() and not self._long(cands[ok], q):
                 break
         margin: FloatArray = np.concatenate([x[1] for x in out])
         inside: NDArray[np.bool_] = np.concatenate([x[2] for x in out])
@@ -380,6 +423,22 @@ class PathDiffusionAgent:
     def _shortest(paths: FloatArray) -> float:
         """The joint-space length (rad) of the shortest of ``paths`` ``(n, M, 7)``."""
         return float(np.linalg.norm(np.diff(paths, axis=1), axis=-1).sum(axis=1).min())
+
+    def _long(self, paths: FloatArray, q: FloatArray) -> bool:
+        """Whether the shortest of the valid ``paths`` ``(n, M, 7)`` from ``q`` ``(7,)`` is a detour
+        worth another batch: longer than ``long_path`` rad and than ``long_ratio`` times the
+        straight distance to the goal configuration."""
+        cfg = self.config
+        if cfg.long_path is None:
+            return False
+        limit = cfg.long_path
+        if cfg.long_ratio is not None and self._goal_q is not None:
+            limit = max(limit, cfg.long_ratio * float(np.linalg.norm(self._goal_q - q)))
+        return self._shortest(paths) > limit
+
+    def planner_config(self, dt: float) -> PlannerConfig:
+        """The retiming's settings of a plan at the decision period ``dt`` (s)."""
+        return PlannerConfig(dt=dt, topp_grid_step=self.config.topp_grid_step)
 
     def _screen(
         self, paths: FloatArray, barriers: Barriers, lazy: bool = False, dense: FloatArray | None = None
@@ -560,7 +619,7 @@ class PathDiffusionAgent:
         screened = int(valid.sum())
         verifier = BatchVerifier(self._scene, limits=lim, model=self.model, t0=0.0, projection=_PROJECTION)
         moved = np.zeros(n, bool)
-        pcfg = PlannerConfig(dt=dt)
+        pcfg = self.planner_config(dt)
         key = self._keys(paths, margin, lim)
         order = self._order(key, margin, valid)
         if cfg.path_projection and not valid.any():

@@ -53,7 +53,7 @@ from cadp_gym.safety.timing import resample
 from cadp_gym.safety.torch_barriers import TorchBarriers
 from cadp_gym.scene import Scene
 from policies.base import Observation
-from policies.expert.planner import PlannerConfig, retime_path
+from policies.expert.planner import retime_path
 from policies.path_diffusion.agent import AgentConfig, PathDiffusionAgent, PlanRecord
 from policies.path_diffusion.checks import is_int, is_number
 from policies.path_diffusion.policy import PathSampler
@@ -302,7 +302,7 @@ class BaselinePathAgent(PathDiffusionAgent):
             tm["optimise"] = 1e3 * (time.perf_counter() - tic)
         margin, inside, _ = self._screen(paths, barriers)  # recorded, not used
         tic = time.perf_counter()
-        timed, _ = retime_path(paths[0], lim, PlannerConfig(dt=dt), qd0=obs["qvel"])
+        timed, _ = retime_path(paths[0], lim, self.planner_config(dt), qd0=obs["qvel"])
         tm["retime"] = 1e3 * (time.perf_counter() - tic)
         verified = projected = False
         plan: FloatArray

@@ -142,6 +142,8 @@ def test_config_is_frozen_and_validated() -> None:
         {"insertion_corridors": 0},
         {"long_motion": 0.0},
         {"long_motion": 1.5},
+        {"topp_grid_step": 0.0},
+        {"topp_grid_step": float("inf")},
     ):
         with pytest.raises(ValueError, match="PlannerConfig"):
             PlannerConfig(**bad)  # type: ignore[arg-type]

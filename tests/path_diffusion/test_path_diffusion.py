@@ -5,6 +5,7 @@ the obstacles from the observation only."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -30,7 +31,7 @@ from policies.path_diffusion import (
     load_checkpoint,
     save_checkpoint,
 )
-from policies.path_diffusion.agent import densify_paths
+from policies.path_diffusion.agent import _in_joint_box, clip_to_joint_box, densify_paths
 from policies.path_diffusion.data import build_samples, motion_end
 from policies.path_diffusion.representation import from_residual, resample_path, straight_line, to_residual
 from policies.path_diffusion.train import main as train_main
@@ -209,8 +210,9 @@ def test_retimed_plans_respect_the_limits_and_end_at_rest(demos) -> None:  # typ
         retime_path(np.full((3, 7), np.nan), lim)
 
 
+@pytest.mark.parametrize("grid", [0.01, 0.02])  # the expert's TOPP-RA grid and the path agent's
 @pytest.mark.parametrize("zone", [False, True])
-def test_retimed_plans_are_within_their_speeds_as_the_env_executes_them(demos, zone: bool) -> None:  # type: ignore[no-untyped-def]
+def test_retimed_plans_are_within_their_speeds_as_the_env_executes_them(demos, zone: bool, grid: float) -> None:  # type: ignore[no-untyped-def]
     """TOPP-RA's trajectory sampled every period breaks its own speed bound by a few per cent in
     the env's cubic segments (central-difference velocities); the retimed plan does not, and
     costs little time for it (with a slow zone around the middle of the path as well)."""
@@ -221,7 +223,7 @@ def test_retimed_plans_are_within_their_speeds_as_the_env_executes_them(demos, z
     d = demos[2]
     path = resample_path(np.concatenate([d.plan, d.goal_q[None]]), 50)
     zones = (SpeedLimitZone(tuple(tcp_position(path[25])), (0.08, 0.08, 0.08), 0.3),) if zone else ()
-    lim, cfg = SafetyLimits(speed_zones=zones), PlannerConfig()
+    lim, cfg = SafetyLimits(speed_zones=zones), PlannerConfig(topp_grid_step=grid)
     raw, _ = planner._time_segments([path], lim, cfg)
     assert raw is not None
     before = planner.executed_speed_ratio(planner._sample(raw, path, cfg.dt), lim, cfg)
@@ -494,16 +496,19 @@ def test_time_selection_ranks_a_path_through_a_speed_zone_behind() -> None:
 
 
 def test_a_long_shortest_path_asks_for_another_batch() -> None:
-    """``long_path``: while the shortest valid candidate is longer than it, another batch (up to
-    ``batches``); by default any valid candidate ends the sampling."""
+    """``long_path``: while the shortest valid candidate is longer than it, and than ``long_ratio``
+    times the straight distance to the goal configuration, another batch (up to ``batches``)."""
     env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
     obs, info = env.reset(seed=3)
     short = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2, batches=3))
     short.reset(obs, info)
     assert short.records[0].valid > 0 and short.records[0].sampled == 2  # the premise: the line is valid
-    eager = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=2, batches=3, long_path=0.0))
-    eager.reset(obs, info)
-    assert eager.records[0].sampled == 6
+    for ratio, sampled in ((None, 6), (0.5, 6), (1.5, 2)):  # the line is as long as the distance (ratio 1)
+        eager = PathDiffusionAgent(
+            StraightLinePaths(), env, AgentConfig(n_samples=2, batches=3, long_path=0.0, long_ratio=ratio)
+        )
+        eager.reset(obs, info)
+        assert eager.records[0].sampled == sampled, ratio
     env.close()
 
 
@@ -539,6 +544,69 @@ def test_the_joint_margin_keeps_the_goal_configuration_and_the_plans_off_the_lim
     near[20, 0] = lim.q_max[0] - 0.02  # 2 cm of joint 1 from its limit: inside the env's margin, not the agent's
     _, inside, _ = agent._screen(near[None], Barriers(agent.model, ObstacleField(agent._scene), lim))
     assert not inside[0]
+    env.close()
+
+
+def test_clipping_to_the_joint_box_moves_only_the_inner_waypoints_outside_it() -> None:
+    lim = SafetyLimits()
+    rng = np.random.default_rng(1)
+    mid = 0.5 * (lim.q_min + lim.q_max)
+    paths = mid + rng.normal(scale=0.6, size=(20, 30, 7)) * (lim.q_max - lim.q_min)
+    paths[:, [0, -1]] = mid  # the ends inside, as the start and the goal configuration are
+    paths[0, -1, 3] = lim.q_max[3] + 0.1  # an end outside stays where it is
+    out = clip_to_joint_box(paths, lim)
+    assert np.all(
+        _in_joint_box(
+            clip_to_joint_box(paths, lim, 0.01)[:, 1:-1], dataclasses.replace(lim, joint_margin=lim.joint_margin + 0.01)
+        )
+    )
+    assert np.all(_in_joint_box(out[:, 1:-1], lim))  # every inner waypoint inside
+    np.testing.assert_array_equal(out[:, [0, -1]], paths[:, [0, -1]])
+    was_in = _in_joint_box(paths, lim)
+    np.testing.assert_array_equal(out[was_in], paths[was_in])  # a coordinate inside is not moved
+    assert np.all(_in_joint_box(densify_paths(out[1:], 0.02), lim))  # the box is convex: so are the segments
+    # the nearest point of the box: no configuration inside it is closer
+    near = np.clip(paths[:, 1:-1], lim.q_min + lim.joint_margin, lim.q_max - lim.joint_margin)
+    np.testing.assert_array_equal(out[:, 1:-1], near)
+    assert not np.shares_memory(out, paths)
+
+
+class _OverJointFour(StraightLinePaths):
+    """The straight line with a bump that takes joint 4 ``over`` rad past its upper limit less
+    the 0.03 rad margin, mid-path."""
+
+    def __init__(self, over: float) -> None:
+        super().__init__()
+        self.over = over
+
+    def sample_paths(self, q_start, q_goal, goal, n, *args, **kwargs):  # type: ignore[no-untyped-def]
+        paths = super().sample_paths(q_start, q_goal, goal, n)
+        top = SafetyLimits().q_max[3] - 0.03 + self.over
+        bump = np.sin(np.linspace(0.0, np.pi, paths.shape[1]))
+        paths[:, :, 3] = np.maximum(paths[:, :, 3], top * bump + paths[:, :, 3] * (1.0 - bump))
+        return paths
+
+
+@pytest.mark.parametrize("clip", [0.005, None])
+def test_a_sample_over_a_joint_limit_is_clipped_into_the_box_before_the_screening(clip: float | None) -> None:
+    """The narrow passage's samples leave joint 4's box near its goal configuration; the agent
+    clips them into it (``joint_clip``), so the screening judges them on their clearance."""
+    env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
+    obs, info = env.reset(seed=0)
+    agent = PathDiffusionAgent(_OverJointFour(0.05), env, AgentConfig(n_samples=2, batches=1, joint_clip=clip))
+    agent.reset(obs, info)
+    assert StraightLinePaths().sample_paths(obs["qpos"], agent.goal_configuration, obs["goal"], 1)[0, :, 3].max() < (
+        agent.limits.q_max[3] - 0.1
+    )  # the premise: the line itself is well inside joint 4's box
+    rec = agent.records[-1]
+    plan = agent.plan(obs)
+    if clip is not None:
+        assert rec.valid == 2 and rec.verified and not rec.projected  # the retimed plan verified as it is
+        assert np.all(_in_joint_box(plan, agent.limits))
+        bound = agent.limits.q_max[3] - agent.limits.joint_margin
+        assert bound - clip - 2e-3 < plan[:, 3].max() < bound  # it runs along the bound, inside
+    else:
+        assert rec.valid == 0  # it fails the screening on the joint limit alone
     env.close()
 
 
@@ -664,6 +732,13 @@ def test_config_validation() -> None:
         AgentConfig(long_path=float("nan"))
     with pytest.raises(ValueError, match="joint_margin"):
         AgentConfig(joint_margin=-0.1)
+    with pytest.raises(ValueError, match="long_ratio"):
+        AgentConfig(long_ratio=-1.0)
+    with pytest.raises(ValueError, match="topp_grid_step"):
+        AgentConfig(topp_grid_step=0.0)
+    for bad in (-0.001, float("nan"), True, 0.2):
+        with pytest.raises(ValueError, match="joint_clip"):
+            AgentConfig(joint_clip=bad)
     c = PathDiffusionConfig(width=64)
     assert PathDiffusionConfig.from_dict(c.to_dict()) == c
 
