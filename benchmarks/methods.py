@@ -114,6 +114,10 @@ METHODS: dict[str, Method] = {
                note="the vanilla plans tracked by the CLF-CBF-QP as the controller, unverified"),
         Method("cadp", "CADP", "path", "cadp", executor="wrapped",
                paper={"II": "CADP (Ours)", "III": "Full CADP", "IV": "CADP", "V": "CADP", "VII": "CADP (Batch)"}),
+        Method("cadp_distilled", "CADP, 2-call student", "path", "cadp_distilled", executor="wrapped",
+               paper={"VII": "CADP (Batch)"},
+               note="beyond the paper: the agent the project ships, cadp's student distilled to 2 network calls "
+                    "a sample (policies.path_diffusion.distill); the same agent and wrapper as cadp"),
         Method("cadp_no_keys", "w/o Key Config", "path", "cadp_no_keys", executor="wrapped",
                paper={"III": "w/o Key Config"}, note="its own weights: the obstacle encoder without the key SDFs"),
         Method("cadp_no_cbf_loss", "w/o CBF Loss", "path", "cadp_no_cbf", executor="wrapped",
