@@ -50,12 +50,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
 
     import cadp_gym  # noqa: F401  (registers the ids)
+    from cadp_gym.planning import RetimeConfig, goal_configuration, retime_path
     from cadp_gym.safety.barriers import Barriers
     from cadp_gym.safety.field import ObstacleField
     from cadp_gym.safety.keyconfig import encode_scene
     from cadp_gym.safety.model import RobotModel
     from cadp_gym.scene.observation import scene_from_observation
-    from policies.expert.planner import PlannerConfig, goal_configuration, retime_path
     from policies.path_diffusion.agent import AgentConfig, densify_paths
     from policies.path_diffusion.presto import OptimiserConfig, PrestoOptimiser
     from policies.path_diffusion.pretrained import load_policy
@@ -89,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return np.asarray(sdf[:, 1:-1].min(axis=1) - delta)
 
     def duration(path: np.ndarray, lim: Any, qd0: np.ndarray) -> float:
-        timed, _ = retime_path(path, lim, PlannerConfig(dt=float(u.config.dt)), qd0=qd0)
+        timed, _ = retime_path(path, lim, RetimeConfig(dt=float(u.config.dt)), qd0=qd0)
         return float("nan") if timed is None else len(timed) * float(u.config.dt)
 
     rows = []

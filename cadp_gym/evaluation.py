@@ -508,8 +508,6 @@ def evaluate(
     )
 
 
-if __name__ == "__main__":  # the command line moved to the application (benchmarks/evaluate.py)
-    print("cadp_gym.evaluation: the command line is python -m benchmarks.evaluate now", file=sys.stderr)
-    from benchmarks.evaluate import main  # only when run as a script: the library imports no application
-
-    sys.exit(main())
+if __name__ == "__main__":  # the command line is the application's (benchmarks/evaluate.py): no import back
+    print("cadp_gym.evaluation is a library; its command line is python -m benchmarks.evaluate", file=sys.stderr)
+    sys.exit(2)

@@ -386,12 +386,14 @@ def test_evaluation_imports_no_policy_package() -> None:
 def test_the_library_command_points_at_the_application() -> None:
     import subprocess
     import sys
+    from pathlib import Path
 
-    done = subprocess.run(
-        [sys.executable, "-m", "cadp_gym.evaluation", "--help"], capture_output=True, text=True, check=True
-    )
-    assert "python -m benchmarks.evaluate" in done.stderr
-    assert done.stdout.startswith("usage: python -m benchmarks.evaluate")
+    done = subprocess.run([sys.executable, "-m", "cadp_gym.evaluation", "--help"], capture_output=True, text=True)
+    assert done.returncode == 2 and "python -m benchmarks.evaluate" in done.stderr  # a pointer, not a forward
+    assert done.stdout == ""
     import cadp_gym.evaluation
 
+    src = Path(cadp_gym.evaluation.__file__).read_text().splitlines()
+    imports = [line for line in src if line.lstrip().startswith(("import ", "from "))]
+    assert not [line for line in imports if "benchmarks" in line]  # no import of the application, even as a script
     assert not hasattr(cadp_gym.evaluation, "main")

@@ -4,7 +4,7 @@ Two callers iterate :math:`\Delta q = J_w^\top (J_w J_w^\top + \lambda^2 I)^{-1}
 :math:`J_w = [J_p;\ w J_z]`, :math:`e_w = [p^* - p(q);\ w (z^* - z(q))]` (the position rows alone
 without a tool axis) and :math:`q` clipped to a box: :func:`cadp_gym.robot.ik.solve_ik` (hundreds
 of seeds, 100 iterations, each step capped in norm) and
-:func:`policies.expert.insertion.track_point` (a few rows, 20 iterations per step along an
+:func:`cadp_gym.planning.insertion.track_point` (a few rows, 20 iterations per step along an
 insertion corridor, the columns of joints at a limit and pushed further out removed in a second
 pass). In numpy each iteration is a dozen small array operations (the DH chain, two Jacobians, a
 batched solve); the goal IK of the narrow passage made thousands of them, 0.3-0.6 s a reset. This

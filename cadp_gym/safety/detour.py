@@ -56,7 +56,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -64,9 +64,7 @@ from numpy.typing import NDArray
 from cadp_gym.robot.kinematics import damped_least_squares, tcp_jacobian
 from cadp_gym.safety.detour_search import SearchConfig, search_available, search_detour, time_polyline
 from cadp_gym.safety.model import RobotModel
-
-if TYPE_CHECKING:
-    from cadp_gym.safety.shield import Shield
+from cadp_gym.safety.shield_ops import ShieldOps
 
 __all__ = ["DetourConfig", "DetourPlanner", "DetourPlan"]
 
@@ -218,7 +216,7 @@ class DetourPlanner:
         return p0 + min(c.reach, c.horizon * n / dt) * mean / n
 
     # ------------------------------------------------------------------ the sidestep
-    def sidesteps(self, shield: Shield, q0: FloatArray, target: FloatArray) -> list[FloatArray]:
+    def sidesteps(self, shield: ShieldOps, q0: FloatArray, target: FloatArray) -> list[FloatArray]:
         r"""Targets ``(7,)`` that keep the asked tool motion and move the arm away from the
         nearest obstacle: ``target`` plus the collision gradient's part in the null space of the
         TCP Jacobian at ``q0``, :math:`\nu = (I - J^+ J)\,\nabla h`, scaled to ``sidestep`` rad
@@ -264,7 +262,7 @@ class DetourPlanner:
         norm = np.linalg.norm(dirs, axis=1, keepdims=True)
         return dirs[norm[:, 0] > 1e-9] / norm[norm[:, 0] > 1e-9]
 
-    def cost(self, shield: Shield, q: FloatArray, p_intent: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def cost(self, shield: ShieldOps, q: FloatArray, p_intent: FloatArray) -> tuple[FloatArray, FloatArray]:
         r"""The cost ``(N,)`` of ending at configurations ``q`` ``(N, 7)`` (module docstring),
         :math:`(1 - f + w)\,\lVert p_I - \mathrm{tcp}(q)\rVert`, and the end of each free
         stretch of the continuation ``(N, 7)`` (``q`` itself where none is free)."""
@@ -285,7 +283,7 @@ class DetourPlanner:
         reach = q + (n_free / _SAMPLES)[:, None] * steps
         return (1.0 - n_free / _SAMPLES) * dist + c.approach * dist, reach
 
-    def plan(self, shield: Shield, q0: FloatArray, v0: FloatArray) -> tuple[DetourPlan | None, str]:
+    def plan(self, shield: ShieldOps, q0: FloatArray, v0: FloatArray) -> tuple[DetourPlan | None, str]:
         """The detour from the reference state ``(q0, v0)`` ``(7,)`` each, or None, with a
         sentence on what was found: the planned one (:meth:`searched`), and where none is taken
         the best verified local one (:meth:`local`); without ``search_first`` in the other order.
@@ -307,7 +305,9 @@ class DetourPlanner:
         self.refused += 1
         return None, "refused: " + "; ".join(whys)
 
-    def local(self, shield: Shield, q0: FloatArray, v0: FloatArray, p_i: FloatArray) -> tuple[DetourPlan | None, str]:
+    def local(
+        self, shield: ShieldOps, q0: FloatArray, v0: FloatArray, p_i: FloatArray
+    ) -> tuple[DetourPlan | None, str]:
         """The cheapest verified local detour towards the intent ``p_i`` ``(3,)`` (module
         docstring), or None and why.
 
@@ -354,7 +354,7 @@ class DetourPlanner:
         return DetourPlan(plans[i], float(rep.min_barrier.min(axis=1)[i]), why), why
 
     def searched(
-        self, shield: Shield, q0: FloatArray, v0: FloatArray, p_i: FloatArray
+        self, shield: ShieldOps, q0: FloatArray, v0: FloatArray, p_i: FloatArray
     ) -> tuple[DetourPlan | None, str]:
         """The planned detour towards the intent ``p_i`` ``(3,)``
         (:func:`~cadp_gym.safety.detour_search.search_detour`) as shaped steps along its path,
@@ -386,7 +386,7 @@ class DetourPlanner:
         return DetourPlan(plans[i], float(rep.min_barrier.min(axis=1)[i]), why), why
 
     def _planned_plans(
-        self, shield: Shield, q0: FloatArray, p_i: FloatArray, path: FloatArray
+        self, shield: ShieldOps, q0: FloatArray, p_i: FloatArray, path: FloatArray
     ) -> tuple[list[FloatArray], list[int]]:
         """The plans ``(K, 2, 7)`` of a searched ``path`` ``(P, 7)`` and their decisions of motion:
         the path timed (:func:`~cadp_gym.safety.detour_search.time_polyline`, ``search_decisions``
@@ -418,7 +418,7 @@ class DetourPlanner:
 
     @staticmethod
     def _towards(
-        shield: Shield,
+        shield: ShieldOps,
         q0: FloatArray,
         v0: FloatArray,
         legs: list[FloatArray],

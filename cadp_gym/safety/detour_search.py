@@ -51,7 +51,7 @@ import functools
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,9 +59,7 @@ from numpy.typing import NDArray
 from cadp_gym.robot.ik import solve_ik
 from cadp_gym.robot.ompl_space import joint_space_setup, solution_path
 from cadp_gym.safety.model import RobotModel
-
-if TYPE_CHECKING:
-    from cadp_gym.safety.shield import Shield
+from cadp_gym.safety.shield_ops import ShieldOps
 
 __all__ = ["SearchConfig", "time_polyline", "search_available", "search_detour"]
 
@@ -154,7 +152,7 @@ def _tcp(q: FloatArray) -> FloatArray:
 
 
 def goal_configuration(
-    shield: Shield,
+    shield: ShieldOps,
     q0: FloatArray,
     point: FloatArray,
     config: SearchConfig,
@@ -184,7 +182,7 @@ def goal_configuration(
 
 
 def search_detour(
-    shield: Shield, q0: FloatArray, intent: FloatArray, config: SearchConfig | None = None
+    shield: ShieldOps, q0: FloatArray, intent: FloatArray, config: SearchConfig | None = None
 ) -> tuple[FloatArray | None, str]:
     """A path ``(K, 7)`` from ``q0`` ``(7,)`` (its first row) towards the intent point ``intent``
     ``(3,)``, or None, with a sentence on what was found (module docstring).

@@ -15,17 +15,15 @@ among those that keep every other barrier.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from cadp_gym.robot.kinematics import damped_least_squares, tcp_jacobian
 from cadp_gym.safety import segments
+from cadp_gym.safety.shield_ops import ShieldOps
 from cadp_gym.safety.timing import hermite_path
-
-if TYPE_CHECKING:
-    from cadp_gym.safety.shield import Shield
 
 __all__ = ["CRUISES", "JOINT_DIRECTIONS", "TOOL_DIRECTIONS", "Dodge", "dodge", "dodge_directions"]
 
@@ -73,7 +71,7 @@ def dodge_directions(q0: FloatArray, gradient: FloatArray | None) -> FloatArray:
     return np.stack(dirs)
 
 
-def dodge(shield: Shield, q0: FloatArray, v0: FloatArray, plan: FloatArray, collision: FloatArray) -> Dodge | None:
+def dodge(shield: ShieldOps, q0: FloatArray, v0: FloatArray, plan: FloatArray, collision: FloatArray) -> Dodge | None:
     """The dodge (module docstring) from the reference state ``(q0, v0)`` ``(7,)`` out of the
     collision that ``plan`` ``(K, 2, 7)`` runs into.
 

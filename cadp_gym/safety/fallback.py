@@ -18,16 +18,14 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from cadp_gym.safety import segments
 from cadp_gym.safety.dodge import dodge
-
-if TYPE_CHECKING:
-    from cadp_gym.safety.shield import Shield
+from cadp_gym.safety.shield_ops import ShieldOps
 
 __all__ = ["EVADE_WITHIN", "UNAVOIDABLE", "Fallback", "continue_committed", "project_target"]
 
@@ -40,7 +38,7 @@ EVADE_WITHIN = 0.5
 
 
 def project_target(
-    shield: Shield,
+    shield: ShieldOps,
     q0: FloatArray,
     v0: FloatArray,
     q1: FloatArray,
@@ -90,7 +88,7 @@ class Fallback(NamedTuple):
     unavoidable: bool = False
 
 
-def continue_committed(shield: Shield, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> Fallback:
+def continue_committed(shield: ShieldOps, q0: FloatArray, v0: FloatArray, plan: FloatArray) -> Fallback:
     """The committed plan's rest (its verified stop), re-verified now; an evasive or a bare
     stop if the scene has changed under it."""
     if len(plan) == 0:

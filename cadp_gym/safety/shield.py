@@ -47,29 +47,29 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
-from typing import ClassVar, Literal, get_args
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cadp_gym.safety import segments
 from cadp_gym.safety.barriers import BARRIER_NAMES, Barriers, joint_barrier
-from cadp_gym.safety.detour import DetourConfig, DetourPlanner
+from cadp_gym.safety.detour import DetourPlanner
 from cadp_gym.safety.fallback import continue_committed, project_target
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.key_tracker import KeyTracker, check_keys
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.observed import ObservedScene
-from cadp_gym.safety.obstacle_model import ObstacleMemory, ObstacleModel
+from cadp_gym.safety.obstacle_model import ObstacleMemory
 from cadp_gym.safety.projection import ProjectionSettings
+from cadp_gym.safety.shield_config import DeadlockMode, ShieldConfig
 from cadp_gym.safety.verify import BatchVerifier, VerificationReport, Verifier
 from cadp_gym.scene import Scene
 
 __all__ = ["PROJECTION", "DeadlockMode", "Decision", "Shield", "ShieldConfig"]
 
 FloatArray = NDArray[np.float64]
-DeadlockMode = Literal["hold", "detour"]
 # The projection QPs of a shield's verifier (pass them to it): velocity and acceleration rows
 # (dynamics=True) keep the timing that moving obstacles were checked at; a looser OSQP tolerance,
 # a stiffer initial rho and fewer scaling iterations, without polishing, since every projected
@@ -78,48 +78,6 @@ DeadlockMode = Literal["hold", "detour"]
 PROJECTION = ProjectionSettings(
     dynamics=True, osqp_eps=1e-4, osqp_rho=1.0, osqp_scaling=3, osqp_polishing=False, slack_solver="piqp"
 )
-
-
-@dataclass(frozen=True)
-class ShieldConfig:
-    """The shield's resolution.
-
-    Attributes:
-        dt: the decision period (s), the env's.
-        substeps: dense samples of each segment the verifier checks.
-        horizon: s; with moving obstacles a plan is verified with its final rest held at least
-            this long (obstacles coming at the stopped robot are seen early enough to dodge).
-        project: whether unsafe targets are projected (Algorithm 1's stages 3-4) before the
-            committed plan is kept instead.
-        deadlock: what the shield does when an agent keeps pushing and the arm makes no progress:
-            ``"hold"`` keeps it where the barriers stop it, ``"detour"`` takes a verified detour
-            around what blocks it (:mod:`cadp_gym.safety.detour`).
-        detour: the detour's stall test and search.
-        obstacles: what the shield assumes the obstacles do between observations, and what an
-            observation is worth (:mod:`cadp_gym.safety.obstacle_model`).
-    """
-
-    dt: float
-    substeps: int = 5
-    horizon: float = 1.5
-    project: bool = True
-    deadlock: DeadlockMode = "hold"
-    detour: DetourConfig = field(default_factory=DetourConfig)
-    obstacles: ObstacleModel = field(default_factory=ObstacleModel)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.obstacles, ObstacleModel):
-            raise TypeError(f"ShieldConfig.obstacles must be an ObstacleModel, got {type(self.obstacles).__name__}")
-        if self.deadlock not in get_args(DeadlockMode):
-            raise ValueError(f"ShieldConfig.deadlock must be one of {get_args(DeadlockMode)}, got {self.deadlock!r}")
-        if not isinstance(self.detour, DetourConfig):
-            raise TypeError(f"ShieldConfig.detour must be a DetourConfig, got {type(self.detour).__name__}")
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"ShieldConfig.dt must be a finite period > 0 (s), got {self.dt!r}")
-        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
-            raise ValueError(f"ShieldConfig.substeps must be an int >= 1, got {self.substeps!r}")
-        if not self.horizon >= 0:
-            raise ValueError(f"ShieldConfig.horizon must be >= 0 (s), got {self.horizon!r}")
 
 
 @dataclass(frozen=True)

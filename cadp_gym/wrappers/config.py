@@ -16,7 +16,7 @@ from cadp_gym.safety.control import ComputedTorque, Controller
 from cadp_gym.safety.detour import DetourConfig
 from cadp_gym.safety.limits import SafetyLimits, SpeedLimitZone
 from cadp_gym.safety.obstacle_model import ObstacleModel
-from cadp_gym.safety.shield import DeadlockMode
+from cadp_gym.safety.shield_config import DeadlockMode
 from cadp_gym.safety.smc import SlidingModeController, SMCConfig, fr3_velocity_kick, zone_growth_bound
 from cadp_gym.safety.unified_smc import UnifiedSlidingMode
 

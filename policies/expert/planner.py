@@ -5,20 +5,16 @@ Two strategies share steps 2-6 (``strategy``; ``"auto"``: ``insertion`` first wh
 point clearance is below ``opening_clearance``, i.e. it lies in an opening, then ``direct``):
 
 * ``direct``: a goal configuration (step 1), one joint-space search to it (steps 2-3).
-* ``insertion`` (:mod:`policies.expert.insertion`): the corridor out of the opening around the
+* ``insertion`` (:mod:`cadp_gym.planning.insertion`): the corridor out of the opening around the
   goal (ray scoring on the scene's point distances), goal configurations with the tool along it,
   an IK continuation along the straight line from the goal out to the pre-insertion point, and a
   joint-space search from the start to the continuation's first configuration; the search's path
   and the insertion are retimed one after the other (each rest to rest). Corridors tilted by
   ``insertion_tilts`` degrees from the best one are tried in turn.
 
-1. **Goal configuration.** Batched damped-least-squares IK (:func:`cadp_gym.robot.ik.solve_ik`)
-   for the goal TCP position :math:`p^*` from ``max_ik_seeds`` seeds (the start, perturbations of
-   it, uniform draws in the joint box). A solution :math:`q_g` is kept if
-   :math:`\lVert p(q_g) - p^* \rVert \le` ``ik_tolerance`` and it is valid (step 2); the kept one
-   nearest the start, :math:`\arg\min \lVert q_g - q_s \rVert_2`, is the goal. Free tool
-   orientation first, then the tool axis horizontal and radial, along the approach, straight down;
-   then all of them again from four times the seeds.
+1. **Goal configuration**: :func:`cadp_gym.planning.goal_configuration` (batched IK from
+   ``max_ik_seeds`` seeds, the valid solution nearest the start; the insertion's goal
+   configuration in an opening), the same rule the CADP path agent solves.
 2. **Joint-space problem.** The state space is the box
    :math:`[q^{min} + m, q^{max} - m] \subset \mathbb{R}^7` (``m`` = ``joint_margin`` plus the
    limits' own margin; widened to contain the start). A state is valid iff it satisfies the
@@ -37,23 +33,9 @@ point clearance is below ``opening_clearance``, i.e. it lies in an opening, then
 3. **Search** (``planner``, RRT-Connect by default) within ``time_budget_s``, ``attempts`` times
    (each with its own seed), each followed by OMPL's path simplification (vertex reduction,
    shortcutting, B-spline smoothing; every change re-checked); the shortest path is kept.
-4. **Time parameterisation.** The simplified polyline is densified to ``path_step`` rad, made a
-   cubic spline :math:`q(s)` over its chord length, and retimed by TOPP-RA, rest to rest, under
-
-   .. math::
-       \lVert q'(s)\,\dot s \rVert_2 \le \alpha_v\, v_{max}(q(s)), \qquad
-       |q'_j(s)\,\dot s| \le \alpha_v\, \dot q^{max}_j, \qquad
-       |q'_j(s)\,\ddot s + q''_j(s)\,\dot s^2| \le \alpha_a\, a_{max},
-
-   (:math:`\alpha_v, \alpha_a` = ``velocity_scale``, ``acceleration_scale``; :math:`v_{max}(q(s))`
-   the lowest speed-zone limit at the TCP of :math:`q(\sigma)` for
-   :math:`|\sigma - s| \le 1.5\, dt\, \alpha_v v_{max}`: the zone's speed holds one waypoint
-   period before the TCP enters and after it leaves, since the waypoints' finite differences and
-   the env's cubic segments blend neighbouring speeds). The norm bound is exact: it enters
-   TOPP-RA as the per-joint bounds :math:`\alpha_v v_{max} |q'_j| / \lVert q' \rVert`, which all
-   give :math:`\dot s \le \alpha_v v_{max} / \lVert q' \rVert`. If the dense samples still exceed
-   the norm bound, the whole trajectory is slowed uniformly (:math:`t \mapsto t / k`, which scales
-   velocities by :math:`1/k` and accelerations by :math:`1/k^2`).
+4. **Time parameterisation**: :func:`cadp_gym.planning.retime.time_segments`, TOPP-RA under
+   the velocity-norm (speed zones included), per-joint velocity and acceleration limits, scaled
+   by ``velocity_scale`` and ``acceleration_scale``, each path rest to rest.
 5. **Sampling.** :math:`q_k = q(k\,dt)`, ``dt`` = 0.1 s, for the :math:`n` waypoints the motion
    needs (:math:`n = \lceil D / dt \rceil + 1`, :math:`D` its duration); then the goal is held up
    to ``horizon`` waypoints: ``T = max(n, horizon)``. A motion with :math:`n >` ``max_waypoints``
@@ -74,8 +56,6 @@ point clearance is below ``opening_clearance``, i.e. it lies in an opening, then
 from __future__ import annotations
 
 import dataclasses
-import functools
-import logging
 import math
 import re
 import time
@@ -85,15 +65,22 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.ndimage import minimum_filter1d
 
 from cadp_gym.envs.config import FR3EnvConfig
+from cadp_gym.planning.goal import (
+    STRATEGIES,
+    JointProblem,
+    Strategy,
+    corridor_label,
+    ik_seeds,
+    insertion_lines,
+    nearest_valid_ik,
+)
+from cadp_gym.planning.insertion import Corridor, approach_corridor, point_clearance
+from cadp_gym.planning.retime import TimedSegments, preload_toppra, time_segments
 from cadp_gym.robot import fr3
-from cadp_gym.robot.ik import solve_ik
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.robot.ompl_space import joint_space_setup, solution_path
-from cadp_gym.safety.barriers import Barriers, finite_differences
-from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.timing import hermite_path
@@ -101,7 +88,6 @@ from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
 from cadp_gym.scene.observation import scene_from_observation
 from policies.base import plan_action
-from policies.expert.insertion import Corridor, approach_corridor, insertion_paths, point_clearance
 
 __all__ = [
     "MAX_WAYPOINTS_WITHOUT_ENV",
@@ -112,17 +98,12 @@ __all__ = [
     "PlanResult",
     "PlannerConfig",
     "failure_kind",
-    "goal_configuration",
     "plan_problem",
     "preload",
-    "executed_speed_ratio",
-    "retime_path",
 ]
 
 FloatArray = NDArray[np.float64]
 Observation = dict[str, NDArray[Any]]
-Strategy = Literal["auto", "direct", "insertion"]
-STRATEGIES: tuple[str, ...] = ("auto", "direct", "insertion")
 # A plan from plan_problem without an env may need at most this many waypoints (100 s at 10 Hz).
 MAX_WAYPOINTS_WITHOUT_ENV = 1000
 # Decisions an episode keeps after the motion for the arm to settle at the goal (ExpertPlanner's
@@ -188,7 +169,7 @@ class PlannerConfig:
             only demand no contact of the sphere model).
         strategy: ``"direct"``: search from the start to a goal configuration; ``"insertion"``:
             search to a pre-insertion configuration in front of the opening around the goal, then a
-            straight Cartesian insertion (:mod:`policies.expert.insertion`); ``"auto"``: insertion
+            straight Cartesian insertion (:mod:`cadp_gym.planning.insertion`); ``"auto"``: insertion
             first when the goal lies in an opening (its point clearance below
             ``opening_clearance``), then direct; otherwise direct only.
         opening_clearance: point clearance (m) of the goal TCP below which ``"auto"`` treats the
@@ -201,10 +182,10 @@ class PlannerConfig:
         insertion_ik_seeds: IK seeds for those goal configurations (the tool axis constraint
             leaves few valid solutions in a tight opening).
         insertion_axis_weight: weight (m) of the tool-axis error against the TCP error in the
-            continuation (:func:`policies.expert.insertion.track_point`); small: the position
+            continuation (:func:`cadp_gym.planning.insertion.track_point`); small: the position
             has priority and the tool tilts where a joint limit forces it.
         insertion_tilts: angles (degrees) by which further corridors are tilted from the best
-            one (:func:`policies.expert.insertion.approach_corridor`), tried in turn when the
+            one (:func:`cadp_gym.planning.insertion.approach_corridor`), tried in turn when the
             best fails.
         insertion_corridors: the most corridors tried (the best one included).
         long_motion: a verified motion longer than this fraction of ``max_waypoints`` does not
@@ -399,31 +380,12 @@ def _frozen(a: FloatArray | None) -> FloatArray | None:
     return a
 
 
-def _toppra() -> tuple[Any, Any, Any]:
-    try:
-        import toppra as ta
-        import toppra.algorithm as algo
-        import toppra.constraint as constraint
-    except ImportError as e:  # pragma: no cover - the environment ships it
-        raise ImportError("ExpertPlanner needs toppra: pip install toppra") from e
-    logging.getLogger("toppra").setLevel(logging.ERROR)
-    return ta, algo, constraint
-
-
-@functools.lru_cache(maxsize=8)
-def _acceleration_constraint(a_max: float) -> Any:
-    """TOPP-RA's joint acceleration constraint ``|qdd_j| <= a_max``, built once per bound: it holds
-    no state of a path, and building it formats its bounds into a description (about 0.5 ms)."""
-    _, _, constraint = _toppra()
-    return constraint.JointAccelerationConstraint(np.full(7, a_max))
-
-
 def preload(ompl: bool = True) -> None:
     """Import toppra (and OMPL's bindings with ``ompl``) now. Their first import costs a process
     0.5-0.9 s on the project's 2-core machine (toppra pulls in scipy's and matplotlib's modules),
     which would otherwise fall on its first retiming; the planners call this before their clocks
     start, and :class:`~policies.path_diffusion.PathDiffusionAgent` at construction."""
-    _toppra()
+    preload_toppra()
     if ompl:
         _ompl()
 
@@ -438,93 +400,8 @@ def _ompl() -> tuple[Any, Any, Any]:
     return ob, og, ou
 
 
-class _Problem:
-    """The joint-space problem of one call: bounds, validity, the batched SDF."""
-
-    def __init__(self, scene: Scene, limits: SafetyLimits, model: RobotModel, cfg: PlannerConfig, t0: float) -> None:
-        self.limits = limits
-        self.barriers = Barriers(model, ObstacleField(scene), limits)
-        self.clearance = limits.delta_safe if cfg.clearance is None else cfg.clearance
-        self.padding = cfg.padding
-        self.t0 = t0
-        m = limits.joint_margin + cfg.joint_margin
-        self.lo = limits.q_min + m
-        self.hi = limits.q_max - m
-
-    def valid(self, q: FloatArray, padding: float = 0.0) -> NDArray[np.bool_]:
-        """``(N, 7)`` -> ``(N,)``: ``SDF(q, t0) >= clearance + padding`` and inside the joint limits
-        (``B_joint >= 0``)."""
-        q = np.asarray(q, dtype=np.float64).reshape(-1, 7)
-        m = self.limits.joint_margin
-        inside = np.all((q >= self.limits.q_min + m) & (q <= self.limits.q_max - m), axis=1)
-        return inside & (self.barriers.sdf(q, self.t0)[0] >= self.clearance + padding)
-
-    def sdf(self, q: FloatArray, times: FloatArray | float) -> FloatArray:
-        return self.barriers.sdf(q, times)[0]
-
-
-def _ik_seeds(prob: _Problem, n: int, q_start: FloatArray, rng: np.random.Generator) -> FloatArray:
-    """``(n, 7)`` IK seeds: the start, half of the rest Gaussian around it (0.5 rad), the others
-    uniform in the joint box."""
-    n_near = (n - 1) // 2
-    near = q_start + rng.normal(0.0, 0.5, (n_near, 7))
-    far = rng.uniform(prob.lo, prob.hi, (n - 1 - n_near, 7))
-    return np.clip(np.concatenate([q_start[None], near, far]), prob.lo, prob.hi)
-
-
-def _goal_configuration(
-    prob: _Problem, cfg: PlannerConfig, q_start: FloatArray, goal: FloatArray, rng: np.random.Generator
-) -> tuple[FloatArray | None, str]:
-    """The valid IK solution nearest ``q_start`` (or ``None`` and why).
-
-    Free tool orientation first; if no solution is valid, the tool's axis pointed horizontally
-    away from the base, then along the approach from the start TCP (a goal inside an opening, such
-    as the narrow passage's slot, is reachable only with the tool along the opening), then
-    straight down (a goal just above the table); if none of these gives one, all of them once more
-    from four times as many seeds."""
-    radial = np.array([goal[0], goal[1], 0.0])
-    approach = goal - tcp_position(q_start)
-    axes: list[FloatArray | None] = [None]
-    for v in (radial, approach, np.array([0.0, 0.0, -1.0])):
-        if np.linalg.norm(v) > 1e-6:
-            axes.append(v / np.linalg.norm(v))
-    why = "no IK solution"
-    for n in (cfg.max_ik_seeds, 4 * cfg.max_ik_seeds):
-        seeds = _ik_seeds(prob, n, q_start, rng)
-        for axis in axes:
-            q_goal, why = _ik_valid(prob, cfg, q_start, goal, seeds, axis)
-            if q_goal is not None:
-                return q_goal, why
-    return None, why
-
-
-def _ik_valid(
-    prob: _Problem,
-    cfg: PlannerConfig,
-    q_start: FloatArray,
-    goal: FloatArray,
-    seeds: FloatArray,
-    axis: FloatArray | None,
-) -> tuple[FloatArray | None, str]:
-    """IK from ``seeds`` (tool axis ``axis`` if given); the valid solution nearest the start."""
-    q, err = solve_ik(goal, seeds, axis=axis, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
-    reach = err <= cfg.ik_tolerance
-    if not reach.any():
-        return None, f"goal {np.round(goal, 4).tolist()} out of reach: best IK residual {float(err.min()):.3f} m"
-    q = q[reach]
-    ok = prob.valid(q)
-    if not ok.any():
-        best = float(prob.sdf(q, prob.t0).max())
-        return None, (
-            f"goal {np.round(goal, 4).tolist()}: all {len(q)} IK solutions violate the clearance "
-            f"{prob.clearance:.3f} m (best SDF {best:.3f} m)"
-        )
-    q = q[ok]
-    return q[int(np.argmin(np.linalg.norm(q - q_start, axis=1)))], "ok"
-
-
 def _search_once(
-    prob: _Problem, cfg: PlannerConfig, q_start: FloatArray, q_goal: FloatArray, ompl_seed: int
+    prob: JointProblem, cfg: PlannerConfig, q_start: FloatArray, q_goal: FloatArray, ompl_seed: int
 ) -> tuple[FloatArray | None, str, float, float]:
     """One OMPL search (and simplification): ``(K, 7)`` path or ``None``, a reason, the search and
     simplification times."""
@@ -555,7 +432,7 @@ def _search_once(
 
 
 def _search(
-    prob: _Problem, cfg: PlannerConfig, q_start: FloatArray, q_goal: FloatArray, rng: np.random.Generator
+    prob: JointProblem, cfg: PlannerConfig, q_start: FloatArray, q_goal: FloatArray, rng: np.random.Generator
 ) -> tuple[FloatArray | None, str, float, float]:
     r"""``attempts`` searches with seeds from ``rng``; the shortest path (joint-space length
     :math:`\sum_k \lVert q_{k+1} - q_k \rVert_2`, which bounds the duration at the norm limit)."""
@@ -578,169 +455,6 @@ def _search(
     return best, "ok", t_search, t_simp
 
 
-def _densify(path: FloatArray, step: float) -> FloatArray:
-    """Polyline ``(K, 7)`` -> ``(M, 7)``, every segment cut into pieces of at most ``step`` rad
-    (segment ``a -> b`` in ``n`` pieces: ``a + (b - a) (j / n)``, ``j = 1..n``)."""
-    a, b = path[:-1], path[1:]
-    n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step)).astype(np.int64)  # (K - 1,)
-    seg = np.repeat(np.arange(len(n)), n)
-    j = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n) + 1  # 1..n within each segment
-    frac = j / n[seg]
-    return np.concatenate([path[:1], a[seg] + (b[seg] - a[seg]) * frac[:, None]])
-
-
-def _evaluate(traj: Any, ts: FloatArray, order: int = 0) -> FloatArray:
-    r"""``traj(ts, order)`` (order 0 or 1) of TOPP-RA's ``ParametrizeConstAccel``, its per-sample
-    Python loop over ``ts`` ``(N,)`` in numpy with the same arithmetic: constant path
-    acceleration :math:`u_i` on each grid interval from :math:`(t_i, s_i, \dot s_i)`,
-    :math:`s = s_i + \delta \dot s_i + \delta^2 u_i / 2`, :math:`\dot s = \dot s_i + \delta u_i`
-    (:math:`\delta = t - t_i`); the path's positions ``(N, 7)`` there, or with ``order=1`` their
-    time derivatives :math:`q'(s)\,\dot s`. Equal to ``traj(ts, order)`` bit for bit (tested)."""
-    t_grid, us, vel, ss = traj._ts, traj._us, traj._velocities, traj._ss
-    ts = np.asarray(ts, dtype=np.float64)
-    idx = np.searchsorted(t_grid, ts, side="right") - 1
-    idx[idx == len(us)] -= 1
-    d = ts - t_grid[idx]
-    u = us[idx]
-    s = ss[idx] + d * vel[idx] + 0.5 * d**2 * u
-    if order == 0:
-        out: FloatArray = traj._path(s)
-        return out
-    return np.multiply(traj._path(s, 1), (vel[idx] + d * u)[:, np.newaxis])
-
-
-def _arc(path: FloatArray, step: float) -> tuple[FloatArray, FloatArray]:
-    """The densified path TOPP-RA times, ``(M, 7)`` without repeated points, and its arc length
-    (rad) at each point ``(M,)``."""
-    pts = _densify(path, step)
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    pts = pts[np.concatenate([[True], seg > 1e-9])]
-    return pts, np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-
-
-def _retime(
-    path: FloatArray,
-    limits: SafetyLimits,
-    cfg: PlannerConfig,
-    qd0: FloatArray | None = None,
-    slow: tuple[FloatArray, FloatArray] | None = None,
-) -> tuple[Any, float, str]:
-    """TOPP-RA, rest to rest: a trajectory ``traj(t, order)`` and its duration, or ``None``.
-    ``qd0`` (rad/s): start with the path speed of its component along the path's initial tangent
-    (rest if that is not reachable), to the goal at rest. ``slow``: arc lengths ``(P,)`` and
-    factors ``(P,)`` in ``(0, 1]`` that scale the velocity bounds there (interpolated)."""
-    ta, algo, constraint = _toppra()
-    pts, s = _arc(path, cfg.path_step)
-    if len(pts) < 2:
-        return None, 0.0, "degenerate path"
-    spline = ta.SplineInterpolator(s, pts)
-    n_grid = int(np.clip(math.ceil(s[-1] / cfg.topp_grid_step), 100, 2000))
-    grid = np.linspace(0.0, s[-1], n_grid + 1)
-    v_norm = cfg.velocity_scale * limits.v_max
-    qd_max = cfg.velocity_scale * limits.qd_max
-    zone_v: FloatArray | None = None
-    if limits.speed_zones:
-        # The zone limit at s is the lowest one within +-w of s, w = the path length covered in
-        # 1.5 waypoint periods at full speed: the waypoints' finite-difference velocities and the
-        # env's cubic segments between them blend the speeds of neighbouring waypoints, so the
-        # trajectory is at the zone's speed one period before it enters and until it has left.
-        fine = np.linspace(0.0, s[-1], max(2, math.ceil(s[-1] / 0.002)) + 1)
-        v_fine = limits.speed_limit(tcp_position(np.asarray(spline(fine)).reshape(len(fine), 7)))
-        half = math.ceil(1.5 * cfg.dt * v_norm / (fine[1] - fine[0]))
-        zone_v = cfg.velocity_scale * minimum_filter1d(v_fine, size=2 * half + 1, mode="nearest")
-        zone_s = fine
-
-    # The per-joint velocity bound at each grid point, all at once: TOPP-RA asks for it point by
-    # point (a Python call each), and one spline evaluation over the grid is ~20x cheaper.
-    d = np.asarray(spline(grid, 1), dtype=np.float64).reshape(len(grid), 7)
-    v = np.full(len(grid), v_norm)
-    if zone_v is not None:
-        j = np.clip(np.searchsorted(zone_s, grid), 0, len(zone_s) - 1)
-        lo, hi = np.maximum(0, j - 1), np.minimum(len(zone_s) - 1, j + 1)
-        v = np.minimum(np.minimum(zone_v[lo], zone_v[j]), zone_v[hi])
-    qd_grid = np.broadcast_to(qd_max, (len(grid), 7))
-    if slow is not None:
-        f = np.interp(grid, slow[0], slow[1])
-        v, qd_grid = v * f, qd_grid * f[:, None]
-    n = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
-    lim_grid = np.maximum(np.minimum(qd_grid, v[:, None] * np.abs(d) / n[:, None]), 1e-9)  # (n_grid + 1, 7)
-    bounds = np.stack([-lim_grid, lim_grid], axis=2)  # (n_grid + 1, 7, 2)
-    at = {float(g): i for i, g in enumerate(grid)}  # TOPP-RA asks at exactly the grid points
-
-    def vlim(si: float) -> FloatArray:
-        i = at.get(float(si))
-        if i is None:  # elsewhere (it does not): the nearest grid point's
-            i = min(int(np.searchsorted(grid, si)), len(grid) - 1)
-            i -= int(i > 0 and abs(grid[i - 1] - si) < abs(grid[i] - si))
-        out: FloatArray = bounds[i]
-        return out
-
-    cons = [
-        constraint.JointVelocityConstraintVarying(vlim),
-        _acceleration_constraint(float(cfg.acceleration_scale * limits.a_max)),
-    ]
-    inst = algo.TOPPRA(cons, spline, gridpoints=grid, parametrizer="ParametrizeConstAccel")
-    sd_start = 0.0
-    if qd0 is not None:
-        d0 = np.asarray(spline(0.0, 1), dtype=np.float64).reshape(7)
-        sd_start = (max(0.0, float(np.dot(qd0, d0))) / max(float(d0 @ d0), 1e-12)) ** 2
-    traj = inst.compute_trajectory(sd_start, 0.0)
-    if traj is None and sd_start > 0:
-        traj = inst.compute_trajectory(0.0, 0.0)
-    if traj is None:
-        return None, 0.0, "TOPP-RA could not parameterise the path"
-    return traj, float(traj.duration), "ok"
-
-
-class _Timed:
-    r"""Rest-to-rest segments played one after the other: segment ``i`` is TOPP-RA's trajectory
-    ``traj_i`` of duration ``D_i``, slowed by ``k_i`` (:math:`t \mapsto t / k_i`), so it lasts
-    :math:`k_i D_i`; after the last one the final configuration is held."""
-
-    def __init__(self, segments: list[tuple[Any, float, float]], q_end: FloatArray) -> None:
-        self.segments = segments
-        self.q_end = q_end
-        self.ends = np.cumsum([k * d for _, d, k in segments])  # (S,) end time of each segment
-        self.duration = float(self.ends[-1]) if segments else 0.0
-
-    def __call__(self, times: NDArray[np.floating[Any]]) -> FloatArray:
-        """Positions ``(N, 7)`` at ``times`` ``(N,)`` (s from the start)."""
-        times = np.asarray(times, dtype=np.float64)
-        q = np.repeat(self.q_end[None], len(times), axis=0)
-        start = 0.0
-        for (traj, d, k), end in zip(self.segments, self.ends, strict=True):
-            sel = (times >= start) & (times < end)
-            if sel.any():
-                tt = np.clip((times[sel] - start) / k, 0.0, d)
-                q[sel] = np.asarray(_evaluate(traj, tt), dtype=np.float64).reshape(-1, 7)
-            start = float(end)
-        return q
-
-
-def _time_segments(
-    paths: list[FloatArray],
-    limits: SafetyLimits,
-    cfg: PlannerConfig,
-    qd0: FloatArray | None = None,
-    slow: tuple[FloatArray, FloatArray] | None = None,
-) -> tuple[_Timed | None, str]:
-    """Retime every path rest to rest (TOPP-RA, then the dense norm check and uniform slow-down);
-    the first one from ``qd0`` and with ``slow`` if given (see :func:`_retime`)."""
-    segments = []
-    for i, path in enumerate(paths):
-        traj, duration, why = _retime(path, limits, cfg, qd0 if i == 0 else None, slow if i == 0 else None)
-        if traj is None:
-            return None, why
-        # The norm bound holds at TOPP-RA's grid points; check it densely and slow down if needed.
-        td = np.linspace(0.0, duration, max(200, math.ceil(duration / 0.005)) + 1)
-        qd = np.asarray(_evaluate(traj, td, 1)).reshape(len(td), 7)
-        q = np.asarray(_evaluate(traj, td)).reshape(len(td), 7)
-        v_lim = cfg.velocity_scale * limits.speed_limit(tcp_position(q))
-        k = max(1.0, float(np.max(np.linalg.norm(qd, axis=1) / v_lim)))
-        segments.append((traj, duration, k))
-    return _Timed(segments, paths[-1][-1]), "ok"
-
-
 @dataclass
 class _Candidate:
     """What a strategy hands to the common back end: geometric paths (retimed one by one, each
@@ -757,17 +471,17 @@ class _Candidate:
         return np.concatenate([self.paths[0], *(p[1:] for p in self.paths[1:])])
 
 
-def _padding(prob: _Problem, cfg: PlannerConfig, ends: FloatArray) -> float:
+def _padding(prob: JointProblem, cfg: PlannerConfig, ends: FloatArray) -> float:
     """The search's padding, lowered to what the path's ends ``(2, 7)`` themselves have."""
     sd = prob.sdf(ends, prob.t0)
     return float(np.clip(min(cfg.padding, *(sd - prob.clearance)), 0.0, None))
 
 
 def _direct(
-    prob: _Problem, cfg: PlannerConfig, qs: FloatArray, goal: FloatArray, gen: np.random.Generator
+    prob: JointProblem, cfg: PlannerConfig, qs: FloatArray, goal: FloatArray, gen: np.random.Generator
 ) -> Iterator[_Candidate]:
     """Strategy ``direct``: a goal configuration, then a joint-space search to it (one candidate)."""
-    q_goal, why = _goal_configuration(prob, cfg, qs, goal, gen)  # (7,) or None
+    q_goal, why = nearest_valid_ik(prob, cfg, qs, goal, gen)  # (7,) or None
     if q_goal is None:
         yield _Candidate(None, why)
         return
@@ -780,14 +494,14 @@ def _direct(
 
 
 def _insertion(
-    prob: _Problem,
+    prob: JointProblem,
     cfg: PlannerConfig,
     scene: Scene,
     qs: FloatArray,
     goal: FloatArray,
     gen: np.random.Generator,
 ) -> Iterator[_Candidate]:
-    """Strategy ``insertion`` (:mod:`policies.expert.insertion`): for each corridor out of the
+    """Strategy ``insertion`` (:mod:`cadp_gym.planning.insertion`): for each corridor out of the
     opening (the best, then the tilted ones), goal configurations with the tool along it, IK
     continuation out to the pre-insertion configuration, and a joint-space search from the start
     to it. Yields one candidate per corridor tried (the caller stops at the first that verifies)."""
@@ -801,55 +515,13 @@ def _insertion(
     if corridors[0].length < cfg.insertion_step:
         yield _Candidate(None, f"the goal is in no opening (point clearance >= free_clearance {cfg.free_clearance} m)")
         return
-    seeds = _ik_seeds(prob, cfg.insertion_ik_seeds, qs, gen)
+    seeds = ik_seeds(prob, cfg.insertion_ik_seeds, qs, gen)
     for corridor in corridors[: cfg.insertion_corridors]:
         yield _insertion_along(prob, cfg, qs, goal, seeds, corridor, gen)
 
 
-def _corridor_label(corridor: Corridor) -> str:
-    return f"corridor {np.round(corridor.direction, 3).tolist()}"
-
-
-def _insertion_lines(
-    prob: _Problem,
-    cfg: PlannerConfig,
-    qs: FloatArray,
-    goal: FloatArray,
-    seeds: FloatArray,
-    corridor: Corridor,
-) -> tuple[FloatArray | None, str, FloatArray | None]:
-    """The insertions along one corridor, the fastest first: ``(lines (K', n, 7) or None, why,
-    the clearest goal configuration (7,) or None)``; ``lines[k, 0]`` is a pre-insertion and
-    ``lines[k, -1]`` a goal configuration (the tool along the corridor)."""
-    where = _corridor_label(corridor)
-    q, err = solve_ik(goal, seeds, axis=-corridor.direction, iterations=cfg.ik_iterations, q_min=prob.lo, q_max=prob.hi)
-    q = q[err <= cfg.ik_tolerance]
-    if len(q):
-        sd = prob.sdf(q, prob.t0)
-        keep = prob.valid(q)
-        q, sd = q[keep], sd[keep]
-        q = q[np.argsort(-sd)][: cfg.insertion_goals]
-    if not len(q):
-        return None, f"{where}: no valid goal configuration with the tool along it", None
-    lines = insertion_paths(
-        goal, corridor, q, prob.valid, prob.lo, prob.hi, step=cfg.insertion_step, tolerance=cfg.ik_tolerance,
-        axis_weight=cfg.insertion_axis_weight,
-    )  # fmt: skip
-    if not len(lines):
-        why = f"{where}: the straight insertion ({corridor.length:.3f} m) fails from all {len(q)} goal configurations"
-        return None, why, q[0]
-    # The fastest candidates first, by the duration at the speed limits: the straight joint-space
-    # distance from the start to the pre-insertion configuration, then the insertion, whose steps
-    # inside a speed zone count at the zone's limit (deep in an opening the arm may need much joint
-    # motion per centimetre, and that part is slow).
-    steps = np.linalg.norm(np.diff(lines, axis=1), axis=2)  # (K', n)
-    v = prob.limits.speed_limit(tcp_position(lines[:, 1:]))  # (K', n)
-    estimate = np.linalg.norm(lines[:, 0] - qs, axis=1) / prob.limits.v_max + (steps / v).sum(axis=1)
-    return lines[np.argsort(estimate)], "ok", None
-
-
 def _insertion_along(
-    prob: _Problem,
+    prob: JointProblem,
     cfg: PlannerConfig,
     qs: FloatArray,
     goal: FloatArray,
@@ -859,7 +531,7 @@ def _insertion_along(
 ) -> _Candidate:
     """The insertion along one corridor (see :func:`_insertion`): a search from the start to the
     pre-insertion configuration of the fastest insertions, the first two tried."""
-    lines, why, q0 = _insertion_lines(prob, cfg, qs, goal, seeds, corridor)
+    lines, why, q0 = insertion_lines(prob, cfg, qs, goal, seeds, corridor)
     if lines is None:
         return _Candidate(None, why, q0)
     for line in lines[:2]:
@@ -868,7 +540,7 @@ def _insertion_along(
         path, why, _, _ = _search(prob, cfg, qs, pre, gen)
         if path is not None:
             return _Candidate([path, line], "ok", line[-1])
-    return _Candidate(None, f"{_corridor_label(corridor)}: to the pre-insertion configuration: {why}", lines[0, -1])
+    return _Candidate(None, f"{corridor_label(corridor)}: to the pre-insertion configuration: {why}", lines[0, -1])
 
 
 def plan_problem(
@@ -909,7 +581,7 @@ def plan_problem(
         raise ValueError(f"goal_tcp must be a finite (3,) position, got {goal_tcp!r}")
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(cfg.seed if rng is None else rng)
     model = RobotModel.fr3() if model is None else model
-    prob = _Problem(scene, limits, model, cfg, float(t0))
+    prob = JointProblem(scene, limits, model, cfg, float(t0), cfg.padding)
     timings: dict[str, float] = {}
     max_wp = MAX_WAYPOINTS_WITHOUT_ENV if cfg.max_waypoints is None else cfg.max_waypoints
 
@@ -968,7 +640,7 @@ def plan_problem(
 
 
 def _finish(
-    prob: _Problem,
+    prob: JointProblem,
     cfg: PlannerConfig,
     scene: Scene,
     limits: SafetyLimits,
@@ -979,12 +651,12 @@ def _finish(
 ) -> tuple[FloatArray | None, str, float]:
     """Retime, sample and verify a strategy's paths: ``(plan (T, 7) or None, reason, duration)``."""
     assert cand.paths is not None and cand.goal_q is not None
-    timed: _Timed | None = None
+    timed: TimedSegments | None = None
     if not cand.paths:  # already at the goal: hold
         plan = np.repeat(qs[None], cfg.horizon, axis=0)
         duration = 0.0
     else:
-        timed, why = _time_segments(cand.paths, limits, cfg)
+        timed, why = time_segments(cand.paths, limits, cfg)
         if timed is None:
             return None, why, math.nan
         duration = timed.duration
@@ -1028,168 +700,6 @@ def failure_kind(reason: str) -> str:
     """A failure reason without its numbers (``"needs 65 waypoints (6.3 s)"`` ->
     ``"needs # waypoints (# s)"``), so that equal causes count together."""
     return re.sub(r"-?\d+(\.\d+)?(e-?\d+)?", "#", reason)
-
-
-def goal_configuration(
-    scene: Scene,
-    limits: SafetyLimits,
-    q_start: ArrayLike,
-    goal_tcp: ArrayLike,
-    rng: np.random.Generator | int | None = None,
-    config: PlannerConfig | None = None,
-    model: RobotModel | None = None,
-    t0: float = 0.0,
-) -> FloatArray | None:
-    """The goal configuration ``(7,)`` that :func:`plan_problem` would plan to, on its own (no
-    search), or ``None`` where there is none: the rule that labelled the datasets' ``cadp_goal_q``.
-
-    With ``config.strategy`` ``"auto"`` (the default) and the goal TCP ``goal_tcp`` ``(3,)`` in an
-    opening (point clearance below ``opening_clearance``), or with ``"insertion"``: the goal
-    configuration of the fastest straight insertion along the first corridor that has one (the
-    tool along the corridor; the expert then searches to its pre-insertion configuration). Else,
-    and where no corridor has an insertion (``"auto"`` only): step 1, the valid IK solution
-    nearest ``q_start`` (SDF at ``t0`` >= the clearance, inside the joint limits). ``rng``
-    (default ``config.seed``) draws the IK seeds."""
-    cfg = PlannerConfig() if config is None else config
-    qs = np.asarray(q_start, dtype=np.float64).reshape(7)
-    goal = np.asarray(goal_tcp, dtype=np.float64).reshape(3)
-    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(cfg.seed if rng is None else rng)
-    prob = _Problem(scene, limits, RobotModel.fr3() if model is None else model, cfg, float(t0))
-    insertion = cfg.strategy == "insertion" or (
-        cfg.strategy == "auto" and float(point_clearance(scene, goal, prob.t0)) < cfg.opening_clearance
-    )
-    if insertion:
-        corridors = approach_corridor(
-            scene, goal, tcp_position(qs), prob.t0, free_clearance=cfg.free_clearance, tool_radius=fr3.EE_RADIUS,
-            tilts=cfg.insertion_tilts,
-        )  # fmt: skip
-        if corridors and corridors[0].length >= cfg.insertion_step:
-            seeds = _ik_seeds(prob, cfg.insertion_ik_seeds, qs, gen)
-            for corridor in corridors[: cfg.insertion_corridors]:
-                lines, _, _ = _insertion_lines(prob, cfg, qs, goal, seeds, corridor)
-                if lines is not None:
-                    return lines[0, -1].copy()
-        if cfg.strategy == "insertion":
-            return None
-    q_goal, _ = _goal_configuration(prob, cfg, qs, goal, gen)
-    return q_goal
-
-
-def retime_path(
-    path: ArrayLike, limits: SafetyLimits, config: PlannerConfig | None = None, qd0: ArrayLike | None = None
-) -> tuple[FloatArray | None, float]:
-    r"""Steps 4-5 of :func:`plan_problem` on their own: a geometric path ``(K, 7)`` (``path[0]``
-    the start) retimed by TOPP-RA (rest to rest; see ``qd0``) under ``limits`` (velocity norm and per joint,
-    speed zones, acceleration) and sampled every ``config.dt``: the waypoints ``(n, 7)``,
-    :math:`n = \lceil D / dt \rceil + 1`, the last one ``path[-1]`` at rest, and the duration
-    ``D`` (s); ``(None, nan)`` where TOPP-RA finds no parameterisation. ``n`` is not capped.
-    ``qd0`` ``(7,)``: the current joint velocity; the timing then starts at the path speed of its
-    component along the path's initial tangent (a re-plan of a moving arm), at rest where that
-    is not reachable within the limits.
-
-    The waypoints are checked as the env executes them (cubic segments through central-difference
-    velocities, :func:`executed_speed_ratio`), which overshoot the timed speed by up to ~8 % where
-    the trajectory accelerates or turns (most inside a speed zone); where they do, the velocity
-    bounds are lowered around those samples by the excess and the path is timed once more, and a
-    remaining excess is removed by a uniform slow-down (:math:`t \mapsto t / k`). A plan timed
-    at the wrapper's limits then passes its dense check."""
-    cfg = PlannerConfig() if config is None else config
-    p = np.asarray(path, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 7 or len(p) < 1 or not np.all(np.isfinite(p)):
-        raise ValueError(f"path must be a finite (K, 7) array, got shape {p.shape}")
-    if len(p) == 1 or float(np.abs(p - p[0]).max()) < 1e-9:
-        return p[:1].copy(), 0.0
-    v0 = None if qd0 is None else np.asarray(qd0, dtype=np.float64).reshape(7)
-    pts, arc = _arc(p, cfg.path_step)
-    factors = np.ones(len(arc))  # the velocity bounds' local scale along the path (see below)
-    for rnd in range(_SLOW_ROUNDS):
-        timed, _ = _time_segments([p], limits, cfg, v0, slow=(arc, factors) if rnd else None)
-        if timed is None:
-            return None, math.nan
-        plan = _sample(timed, p, cfg.dt)
-        dense, ratio, speed = _executed_speeds(plan, limits, cfg, v0)
-        if ratio[1:].max() <= 1.0:
-            return plan, timed.duration
-        if rnd == _SLOW_ROUNDS - 1:
-            break
-        # slow the path down where the executed reference is too fast, 1.5 periods around each
-        # such sample (the neighbouring waypoints' velocities shape its cubic)
-        over = np.flatnonzero(ratio > 1.0)
-        over = over[over > 0]  # the first sample moves at qd0, the arm's own velocity: no timing changes it
-        near = np.argmin(((dense[over, None, :] - pts[None, :, :]) ** 2).sum(axis=-1), axis=1)  # nearest path points
-        for i, j in zip(over, near, strict=True):
-            w = 1.5 * cfg.dt * max(float(speed[i]), 1e-3)
-            sel = np.abs(arc - arc[j]) <= w
-            factors[sel] = np.maximum(
-                np.minimum(factors[sel], factors[sel] / (ratio[i] * (1.0 + _SLOW_MARGIN))), _SLOW_FLOOR
-            )
-    # still over after the local rounds: the last timing slowed down uniformly (resampled only)
-    assert timed is not None
-    k, best = 1.0, (plan, timed.duration)
-    for _ in range(3):
-        k *= float(ratio[1:].max()) * (1.0 + 1e-3)
-        if k > _SLOW_UNIFORM:  # more than a few per cent: the timing is not what is wrong
-            break
-        plan = _sample(timed, p, cfg.dt, k)
-        ratio = _executed_speeds(plan, limits, cfg, v0)[1]
-        best = (plan, k * timed.duration)
-        if ratio[1:].max() <= 1.0:
-            break
-    return best
-
-
-_SLOW_ROUNDS = 2  # TOPP-RA's timing, then one with the bounds lowered where the executed reference broke them
-_SLOW_MARGIN = 5e-3  # each lowering takes this much more than the excess it removes (fewer rounds)
-_SLOW_FLOOR = 0.75  # the bounds are never lowered below this share (the overshoot is at most ~8 %)
-_SLOW_UNIFORM = 1.1  # nor the timing slowed uniformly by more: beyond, the plan is left as timed
-
-
-def _sample(timed: _Timed, path: FloatArray, dt: float, k: float = 1.0) -> FloatArray:
-    """Waypoints ``(n, 7)`` of ``timed`` slowed by ``k`` every ``dt``, from ``path[0]`` to ``path[-1]``."""
-    n_wp = math.ceil(k * timed.duration / dt - 1e-9) + 1
-    plan = timed(np.minimum(np.arange(n_wp) * dt / k, timed.duration))
-    plan[0], plan[-1] = path[0], path[-1]
-    return plan
-
-
-def executed_speed_ratio(
-    plan: FloatArray, limits: SafetyLimits, config: PlannerConfig, qd0: FloatArray | None = None, substeps: int = 5
-) -> float:
-    r"""How far the reference an FR3 env executes through the waypoints ``plan`` ``(n, 7)``
-    (``config.dt`` apart, from velocity ``qd0`` (rest if None) to rest) exceeds the speeds the
-    plan was timed for: the largest of :math:`\lVert \dot q \rVert / (\alpha_v v_{max}(tcp))` and
-    :math:`|\dot q_j| / (\alpha_v \dot q^{max}_j)` over ``substeps`` samples a period (the
-    verifier's finite differences), :math:`\alpha_v` = ``velocity_scale``, after the first sample
-    (whose velocity is ``qd0``, the arm's own, which no timing changes).
-
-    The env's cubic segments through central-difference velocities overshoot the timed
-    trajectory's speed by a few per cent where it accelerates: a plan timed at the wrapper's
-    limits then fails the wrapper's dense check. A ratio above 1 is the slow-down that removes it
-    (to first order)."""
-    q = np.asarray(plan, dtype=np.float64)
-    if len(q) < 2:
-        return 0.0
-    return float(_executed_speeds(q, limits, config, qd0, substeps)[1][1:].max())
-
-
-def _executed_speeds(
-    q: FloatArray, limits: SafetyLimits, config: PlannerConfig, qd0: FloatArray | None = None, substeps: int = 5
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The dense executed reference ``(N, 7)`` of :func:`executed_speed_ratio`, its ratio at each
-    sample ``(N,)`` and its speed there (norm, rad/s) ``(N,)``."""
-    dt = config.dt
-    v = np.zeros_like(q)
-    v[1:-1] = (q[2:] - q[:-2]) / (2 * dt)
-    if qd0 is not None:
-        v[0] = qd0
-    dense = hermite_path(q, v, dt, substeps)
-    qd, _ = finite_differences(dense[None], dt / substeps, None if qd0 is None else np.asarray(qd0)[None])
-    qd = qd[0]
-    v_lim = limits.speed_limit(tcp_position(dense)) if limits.speed_zones else limits.v_max
-    a = config.velocity_scale
-    speed = np.linalg.norm(qd, axis=1)
-    joint = np.max(np.abs(qd) / (a * limits.qd_max), axis=1)
-    return dense, np.maximum(speed / (a * np.asarray(v_lim)), joint), speed
 
 
 class ExpertPlanner:

@@ -3,7 +3,7 @@ r"""The CADP agent of a path diffusion policy: goal IK once, N candidates, Algor
 At reset the agent builds the scene from the observation
 (:func:`cadp_gym.scene.observation.scene_from_observation`: the obstacle rows and their mask, nothing of the
 env's internals but its table height and its limits) and solves inverse kinematics for the goal
-once (:func:`policies.expert.planner.goal_configuration`, the rule that labelled the training
+once (:func:`cadp_gym.planning.goal_configuration`, the rule that labelled the training
 data's goal configurations), with the plans' joint margin (``joint_margin``, 0.03 rad: the
 wrapper keeps 0.02 rad off the limits, and a goal configuration inside that margin is one it
 never lets the arm reach); :math:`q_g` is then kept for the episode, so a re-plan cannot switch
@@ -19,7 +19,7 @@ again. A plan is made in four steps:
 2. **Screen** every path at once: the configuration barriers along the path densified to
    ``densify`` rad, :math:`m^{(n)} = \min_s \mathrm{SDF}(P^{(n)}(s)) - c` and the joint limits
    (Algorithm 1, stage 1, on the geometry: one batched SDF call).
-3. **Retime** the best one (TOPP-RA, :func:`policies.expert.planner.retime_path`: velocity norm,
+3. **Retime** the best one (TOPP-RA, :func:`cadp_gym.planning.retime_path`: velocity norm,
    per joint, speed zones, acceleration; from the observed velocity's component along the path,
    to rest) and **verify** its waypoints with
    :class:`cadp_gym.safety.BatchVerifier` (all four barriers); the next candidate if it fails.
@@ -66,6 +66,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from cadp_gym.planning import RetimeConfig, goal_configuration, preload_toppra, retime_path
 from cadp_gym.safety.barriers import Barriers
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import encode_scene
@@ -76,7 +77,6 @@ from cadp_gym.safety.verify import BatchVerifier
 from cadp_gym.scene import Scene
 from cadp_gym.scene.observation import scene_from_observation
 from policies.base import Observation, plan_action
-from policies.expert.planner import PlannerConfig, goal_configuration, preload, retime_path
 from policies.path_diffusion.checks import is_int, is_number
 from policies.path_diffusion.policy import PathSampler
 from policies.path_diffusion.representation import smooth_paths
@@ -132,7 +132,7 @@ class AgentConfig:
             configuration) is kept before the agent plans again with fresh noise (``None``: for
             the rest of the episode).
         topp_grid_step: rad of arc length between TOPP-RA's grid points in the retiming
-            (:attr:`policies.expert.planner.PlannerConfig.topp_grid_step`; the expert planner's
+            (:attr:`cadp_gym.planning.RetimeConfig.topp_grid_step`; the expert planner's
             0.01): 0.02 costs the agent's plans 1.4-2x less retiming at the same durations (+-3 %,
             0.0 % mean; ``docs/performance.md``), and the executed speeds are checked densely
             after it either way.
@@ -306,7 +306,7 @@ class PathDiffusionAgent:
         self._obs_scene: tuple[FloatArray, FloatArray] | None = None
         self._scene: Scene | None = None
         self._layer_zones: tuple[SpeedLimitZone, ...] = ()
-        preload(ompl=False)  # TOPP-RA's import: not a cost of the first plan
+        preload_toppra()  # TOPP-RA's import: not a cost of the first plan
 
     def warm_up(self, obs: Observation, info: dict[str, Any] | None = None) -> float:
         """Make one plan from ``obs`` (an observation of the env, e.g. its first reset's) and
@@ -331,7 +331,7 @@ class PathDiffusionAgent:
             lim = lim.replace(joint_margin=self.config.joint_margin)
         return lim
 
-    def timing_limits(self, lim: SafetyLimits, pcfg: PlannerConfig) -> SafetyLimits:
+    def timing_limits(self, lim: SafetyLimits, pcfg: RetimeConfig) -> SafetyLimits:
         """``lim`` with the safety layer's speed zones added (``AgentConfig.layer_timing``; read at
         reset), their speeds divided by ``pcfg.velocity_scale`` so that TOPP-RA's scaled bound
         is the layer's own: the limits a plan is timed to."""
@@ -436,9 +436,9 @@ class PathDiffusionAgent:
             limit = max(limit, cfg.long_ratio * float(np.linalg.norm(self._goal_q - q)))
         return self._shortest(paths) > limit
 
-    def planner_config(self, dt: float) -> PlannerConfig:
+    def planner_config(self, dt: float) -> RetimeConfig:
         """The retiming's settings of a plan at the decision period ``dt`` (s)."""
-        return PlannerConfig(dt=dt, topp_grid_step=self.config.topp_grid_step)
+        return RetimeConfig(dt=dt, topp_grid_step=self.config.topp_grid_step)
 
     def _screen(
         self, paths: FloatArray, barriers: Barriers, lazy: bool = False, dense: FloatArray | None = None
@@ -544,7 +544,7 @@ class PathDiffusionAgent:
         inside: NDArray[np.bool_],
         valid: NDArray[np.bool_],
         obs: Observation,
-        pcfg: PlannerConfig,
+        pcfg: RetimeConfig,
     ) -> Iterator[tuple[int, FloatArray]]:
         """Step 3's retimed candidates ``(i, plan (T, 7))`` in the order they are verified: the
         first ``retime_tries`` of ``order`` inside the joint limits (never one outside), each

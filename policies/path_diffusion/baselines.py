@@ -43,6 +43,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from cadp_gym.planning import retime_path
 from cadp_gym.safety.barriers import Barriers
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.keyconfig import encode_scene
@@ -53,7 +54,6 @@ from cadp_gym.safety.timing import resample
 from cadp_gym.safety.torch_barriers import TorchBarriers
 from cadp_gym.scene import Scene
 from policies.base import Observation
-from policies.expert.planner import retime_path
 from policies.path_diffusion.agent import AgentConfig, PathDiffusionAgent, PlanRecord
 from policies.path_diffusion.checks import is_int, is_number
 from policies.path_diffusion.policy import PathSampler

@@ -3,7 +3,7 @@ r"""The path representation: a time-normalised joint path pinned at both ends, a
 A motion from the start configuration :math:`q_s` to the goal configuration :math:`q_g` is its
 geometry alone, :math:`M` support points equally spaced in joint-space arc length
 (:func:`resample_path`); its timing is computed afterwards (TOPP-RA,
-:func:`policies.expert.planner.retime_path`). The network models the deviation from the straight
+:func:`cadp_gym.planning.retime_path`). The network models the deviation from the straight
 joint line,
 
 .. math::

@@ -240,26 +240,3 @@ def test_adapter_replans_when_the_obstacles_change(env: gym.Env) -> None:
     q = fr3.Q_MIN + (a.astype(np.float64) + 1.0) * 0.5 * (fr3.Q_MAX - fr3.Q_MIN)
     np.testing.assert_allclose(q[0], planner.plan(moved)[0], atol=1e-5)
     assert first.shape == q[:50].shape
-
-
-def test_the_vectorised_trajectory_evaluation_equals_toppras_own() -> None:
-    """``_evaluate`` reads TOPP-RA's constant-acceleration parametrisation with numpy: the same
-    positions and velocities, bit for bit, at the grid's own times, between them, at the end
-    and past it (a TOPP-RA release that changes its internals fails here, not in a table);
-    ``_densify`` cuts each segment as the per-segment loop did."""
-    from policies.expert import planner
-
-    rng = np.random.default_rng(3)
-    lim = SafetyLimits()
-    for _ in range(5):
-        path = np.cumsum(rng.normal(scale=0.2, size=(6, 7)), axis=0)
-        traj, duration, why = planner._retime(path, lim, PlannerConfig())
-        assert why == "ok"
-        ts = np.concatenate([traj._ts, rng.uniform(0.0, duration, 300), [duration, duration + 0.1]])
-        for order in (0, 1):
-            np.testing.assert_array_equal(planner._evaluate(traj, ts, order), traj(ts, order))
-        dense = planner._densify(path, 0.05)
-        step = np.linalg.norm(np.diff(dense, axis=0), axis=1)
-        assert step.max() <= 0.05 + 1e-12 and np.all(step > 0)
-        np.testing.assert_array_equal(dense[0], path[0])
-        np.testing.assert_allclose(dense[-1], path[-1], atol=1e-12)

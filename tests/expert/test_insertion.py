@@ -9,6 +9,8 @@ import pytest
 
 import cadp_gym  # noqa: F401  (registers the ids)
 from cadp_gym.envs.narrow_passage import wall_with_slot
+from cadp_gym.planning import goal_configuration
+from cadp_gym.planning.insertion import approach_corridor, fibonacci_sphere, point_clearance, track_point
 from cadp_gym.robot import fr3
 from cadp_gym.robot.kinematics import link_frames, tcp_position
 from cadp_gym.safety import BatchVerifier
@@ -16,8 +18,6 @@ from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.scene import Scene
 from policies.base import chunk_action
 from policies.expert import ExpertPlanner, PlannerConfig, plan_problem
-from policies.expert.insertion import approach_corridor, fibonacci_sphere, point_clearance, track_point
-from policies.expert.planner import goal_configuration
 
 # A slot 15 cm wide and 20 cm high through a 12 cm wall whose front face is at x = 0.32.
 SLOT = Scene(wall_with_slot(0.32, 0.12, 0.9, 0.75, 0.02, 0.44, 0.15, 0.20))

@@ -13,13 +13,13 @@ import pytest
 import torch
 
 import cadp_gym  # noqa: F401  (registers the ids)
+from cadp_gym.planning import goal_configuration
 from cadp_gym.safety.barriers import Barriers
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.scene import Scene
 from cadp_gym.scene.observation import scene_from_observation
-from policies.expert.planner import goal_configuration
 from policies.path_diffusion import PathDiffusionConfig, PathDiffusionPolicy, load_pretrained
 from policies.path_diffusion.data import build_samples, select_keys
 from policies.path_diffusion.policy import Normalizer

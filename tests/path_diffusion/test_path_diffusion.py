@@ -16,13 +16,13 @@ import torch
 
 import cadp_gym  # noqa: F401  (registers the ids)
 from cadp_gym.envs.fr3_env import FR3Env
+from cadp_gym.planning import RetimeConfig, retime_path
 from cadp_gym.safety.barriers import Barriers, finite_differences
 from cadp_gym.safety.field import ObstacleField
 from cadp_gym.safety.limits import SafetyLimits
 from policies.base import Planner
 from policies.diffusion.errors import CheckpointCorruptError, CheckpointError
 from policies.expert.dataset import BUNDLED_ROOT, load_demonstrations
-from policies.expert.planner import PlannerConfig, retime_path
 from policies.path_diffusion import (
     AgentConfig,
     PathDiffusionAgent,
@@ -188,7 +188,7 @@ def test_retimed_plans_respect_the_limits_and_end_at_rest(demos) -> None:  # typ
     lim = SafetyLimits()
     d = demos[2]
     path = resample_path(np.concatenate([d.plan, d.goal_q[None]]), 50)
-    plan, duration = retime_path(path, lim, PlannerConfig())
+    plan, duration = retime_path(path, lim, RetimeConfig())
     assert plan is not None and duration > 0
     np.testing.assert_array_equal(plan[0], path[0])
     np.testing.assert_array_equal(plan[-1], d.goal_q)
@@ -199,7 +199,7 @@ def test_retimed_plans_respect_the_limits_and_end_at_rest(demos) -> None:  # typ
     assert np.abs(qdd[0]).max() <= lim.a_max * 1.05  # the 10 Hz samples of a continuous bound
     # from a moving start: the first period moves at the velocity's component along the path
     u = (path[1] - path[0]) / np.linalg.norm(path[1] - path[0])
-    moving, _ = retime_path(path, lim, PlannerConfig(), qd0=0.4 * u + 0.1 * np.roll(u, 1))
+    moving, _ = retime_path(path, lim, RetimeConfig(), qd0=0.4 * u + 0.1 * np.roll(u, 1))
     assert moving is not None
     v_first = np.linalg.norm(moving[1] - moving[0]) / 0.1
     assert v_first > 2 * np.linalg.norm(plan[1] - plan[0]) / 0.1 and v_first < lim.v_max
@@ -216,17 +216,17 @@ def test_retimed_plans_are_within_their_speeds_as_the_env_executes_them(demos, z
     """TOPP-RA's trajectory sampled every period breaks its own speed bound by a few per cent in
     the env's cubic segments (central-difference velocities); the retimed plan does not, and
     costs little time for it (with a slow zone around the middle of the path as well)."""
+    from cadp_gym.planning import retime as planner
     from cadp_gym.robot.kinematics import tcp_position
     from cadp_gym.safety.limits import SpeedLimitZone
-    from policies.expert import planner
 
     d = demos[2]
     path = resample_path(np.concatenate([d.plan, d.goal_q[None]]), 50)
     zones = (SpeedLimitZone(tuple(tcp_position(path[25])), (0.08, 0.08, 0.08), 0.3),) if zone else ()
-    lim, cfg = SafetyLimits(speed_zones=zones), PlannerConfig(topp_grid_step=grid)
-    raw, _ = planner._time_segments([path], lim, cfg)
+    lim, cfg = SafetyLimits(speed_zones=zones), RetimeConfig(topp_grid_step=grid)
+    raw, _ = planner.time_segments([path], lim, cfg)
     assert raw is not None
-    before = planner.executed_speed_ratio(planner._sample(raw, path, cfg.dt), lim, cfg)
+    before = planner.executed_speed_ratio(planner.sample_timed(raw, path, cfg.dt), lim, cfg)
     plan, duration = retime_path(path, lim, cfg)
     assert plan is not None
     assert before > 1.0  # what the check is for
@@ -451,7 +451,7 @@ def test_only_screened_candidates_are_retimed_where_there_are_any() -> None:
     line = np.linspace(obs["qpos"], qg, 50)
     paths = [line, line.copy(), line.copy(), line.copy()]
     inside = np.ones(4, bool)
-    pcfg = PlannerConfig(dt=float(env.unwrapped.config.dt))
+    pcfg = RetimeConfig(dt=float(env.unwrapped.config.dt))
     some = np.array([False, True, False, True])
     assert [i for i, _ in agent._timed(paths, [0, 1, 2, 3], inside, some, obs, pcfg)] == [1, 3]
     none = np.zeros(4, bool)
@@ -523,7 +523,7 @@ def test_duration_selection_verifies_the_fastest_retimed_candidate_first() -> No
     zigzag = line + 0.05 * np.sin(np.linspace(0, 20 * np.pi, 50))[:, None]  # ends kept: sin(0) = sin(20 pi) = 0
     zigzag[-1] = qg
     ok = np.ones(2, bool)
-    pcfg = PlannerConfig(dt=float(env.unwrapped.config.dt))
+    pcfg = RetimeConfig(dt=float(env.unwrapped.config.dt))
     got = list(agent._timed([zigzag, line], [0, 1], ok, ok, obs, pcfg))
     assert [i for i, _ in got] == [1, 0] and len(got[0][1]) < len(got[1][1])
     lazy = PathDiffusionAgent(StraightLinePaths(), env, AgentConfig(n_samples=1))

@@ -64,22 +64,22 @@ def test_behind_the_wrapper_the_plans_are_timed_to_its_zones_and_run_as_planned(
     zone. Timed to the env's zone only, the wrapper (which keeps the zone's speed a little beyond
     the zone) refuses it there and runs its first waypoints shaped instead; timed to the wrapper's
     published zones (``AgentConfig.layer_timing``) it runs as planned."""
+    from cadp_gym.planning import RetimeConfig
     from cadp_gym.wrappers import CADPSafetyWrapper
-    from policies.expert.planner import PlannerConfig
 
     bare = gym.make("CADP-NarrowPassage-v0", action_mode="chunk")
     alone = PathDiffusionAgent(load_pretrained("cadp"), bare)
     obs, info = bare.reset(seed=105)
     alone.reset(obs, info)
     lim = alone.limits
-    assert alone.timing_limits(lim, PlannerConfig()) is lim  # nothing published: the env's zones only
+    assert alone.timing_limits(lim, RetimeConfig()) is lim  # nothing published: the env's zones only
     env = CADPSafetyWrapper(gym.make("CADP-NarrowPassage-v0", action_mode="chunk"))
     refused = {}
     for layer in (False, True):
         agent = PathDiffusionAgent(load_pretrained("cadp"), env, AgentConfig(layer_timing=layer))
         obs, info = env.reset(seed=105)
         agent.reset(obs, info)
-        timing = agent.timing_limits(agent.limits, PlannerConfig())
+        timing = agent.timing_limits(agent.limits, RetimeConfig())
         assert env.planned_limits is not None
         assert len(timing.speed_zones) == 1 + (len(env.planned_limits.speed_zones) if layer else 0)
         refused[layer] = 0

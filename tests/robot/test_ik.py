@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cadp_gym.planning.insertion import track_point
 from cadp_gym.robot import fr3
 from cadp_gym.robot.ik import solve_ik
 from cadp_gym.robot.kinematics import link_frames, tcp_position
-from policies.expert.insertion import track_point
 
 LO, HI = fr3.Q_MIN + 0.03, fr3.Q_MAX - 0.03
 

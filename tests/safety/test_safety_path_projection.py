@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import cadp_gym  # noqa: F401  (registers the ids)
+from cadp_gym.planning import goal_configuration
 from cadp_gym.safety import BatchVerifier
 from cadp_gym.safety.barriers import Barriers, CollisionPairs
 from cadp_gym.safety.field import ObstacleField
@@ -14,7 +15,6 @@ from cadp_gym.safety.limits import SafetyLimits
 from cadp_gym.safety.model import RobotModel
 from cadp_gym.safety.projection import ProjectionSettings, build_projection_qp
 from cadp_gym.safety.sequential import SequentialVerifier
-from policies.expert.planner import goal_configuration
 from policies.path_diffusion.agent import densify_paths
 
 
