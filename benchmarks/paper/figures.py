@@ -51,15 +51,19 @@ def figure6(stats: Mapping[str, Mapping[str, Any]], methods: Sequence[str], out:
     success = [100 * stats[m]["success"].value for m in names]
     safety = [100 * stats[m]["safety"].value for m in names]
     eff = [efficiency(stats[m]["ms"]["total"]) for m in names]
-    fig, ax = plt.subplots(1, 3, figsize=(16, 4.8))
+    fig, ax = plt.subplots(1, 3, figsize=(19, 4.8))
     x = np.arange(len(names))
     w = 0.27
     for k, (vals, lab) in enumerate(((success, "success"), (safety, "safety"), (eff, "efficiency"))):
         ax[0].bar(x + (k - 1) * w, vals, w, label=lab)
+    for i, m in enumerate(names):  # a decision past the period has no efficiency bar: say so
+        if eff[i] == 0.0:
+            ms = stats[m]["ms"]["total"]
+            ax[0].text(x[i] + w, 2, f"{ms:.0f} ms", rotation=90, ha="center", va="bottom", fontsize=7, color="C2")
     ax[0].set_xticks(x, labels, rotation=35, ha="right", fontsize=8)
     ax[0].set_ylabel("%")
-    ax[0].set_ylim(0, 105)
-    ax[0].legend(fontsize=8)
+    ax[0].set_ylim(0, 118)
+    ax[0].legend(fontsize=8, loc="upper center", ncol=3, frameon=False)
     ax[0].set_title("(a) success, safety, efficiency")
     data = [stats[m]["tracking_per_episode"] or [np.nan] for m in names]
     ax[1].boxplot(data, tick_labels=labels)
@@ -69,15 +73,18 @@ def figure6(stats: Mapping[str, Mapping[str, Any]], methods: Sequence[str], out:
     ax[1].set_ylabel("tracking error (cm, mean per episode)")
     ax[1].set_title("(b) tracking error")
     pts = list(zip(success, safety, strict=True))
-    ax[2].scatter(success, safety)
-    for (sx, sy), lab in zip(pts, labels, strict=True):
-        ax[2].annotate(lab, (sx, sy), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    # one marker and colour per method, named in a legend beside the plane: methods that share a
+    # corner (several reach 100 % safety) would overlap as annotations
+    colours = plt.get_cmap("tab20")(np.linspace(0.0, 1.0, 20))
+    shapes = "os^vDP*Xph<>"
+    for i, ((sx, sy), lab) in enumerate(zip(pts, labels, strict=True)):
+        ax[2].scatter([sx], [sy], color=colours[i % 20], marker=shapes[i % len(shapes)], s=36, label=lab, zorder=3)
     front = pareto_front(pts)
-    ax[2].plot([pts[i][0] for i in front], [pts[i][1] for i in front], "--D", color="gray", mfc="none", ms=10,
-               label="Pareto front")  # fmt: skip
+    ax[2].plot([pts[i][0] for i in front], [pts[i][1] for i in front], "--", color="gray", lw=1,
+               label="Pareto front", zorder=2)  # fmt: skip
     ax[2].set_xlabel("success %")
     ax[2].set_ylabel("safety %")
-    ax[2].legend(fontsize=8)
+    ax[2].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5), frameon=False)
     ax[2].set_title("(c) success against safety")
     fig.tight_layout()
     out.mkdir(parents=True, exist_ok=True)
