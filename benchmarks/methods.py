@@ -112,8 +112,18 @@ METHODS: dict[str, Method] = {
         Method("clf_cbf_qp", "CLF-CBF-QP", "baseline", "vanilla", executor="qp",
                paper={"II": "CLF-CBF-QP [7]", "IV": "CLF-CBF-QP", "V": "CLF-CBF-QP"},
                note="the vanilla plans tracked by the CLF-CBF-QP as the controller, unverified"),
-        Method("cadp", "CADP", "path", "cadp", executor="wrapped",
-               paper={"II": "CADP (Ours)", "III": "Full CADP", "IV": "CADP", "V": "CADP", "VII": "CADP (Batch)"}),
+        Method("cadp", "CADP (this project)", "path", "cadp", executor="wrapped",
+               paper={"II": "CADP (Ours)", "III": "Full CADP", "IV": "CADP", "V": "CADP", "VII": "CADP (Batch)"},
+               note="the project's pipeline: 16-48 candidates a plan screened, paths projected where none passes, "
+                    "warm-started re-plans, the wrapper's vector SMC"),
+        Method("cadp_paper", "CADP (the paper's pipeline)", "path", "cadp",
+               {"n_samples": 1, "batches": 1, "path_projection": 0, "joint_clip": None, "long_path": None,
+                "warm_steps": None, "retime_tries": 1},
+               executor="wrapped", wrapper={"controller": "unified_smc"}, paper={"II": "CADP (Ours)"},
+               note="as the paper describes CADP: one sample a plan (10 DDIM steps, every re-plan from noise), no "
+                    "screening among candidates, no path projection or joint clip; the plan verified and, where "
+                    "unsafe, projected by Algorithm 1 (stages 3-4), executed through the wrapper with the "
+                    "paper's scalar sliding manifold (unified_smc)"),
         Method("cadp_distilled", "CADP, 2-call student", "path", "cadp_distilled", executor="wrapped",
                paper={"VII": "CADP (Batch)"},
                note="beyond the paper: the agent the project ships, cadp's student distilled to 2 network calls "
