@@ -196,6 +196,35 @@ def test_the_rows_chunks_are_taken_in_turn_each_once() -> None:
     assert interleave([]) == []
 
 
+def test_the_docs_are_written_only_from_records_of_committed_code(tmp_path) -> None:
+    """Each table names the commits its rows' records came from; --update-docs refuses records of
+    uncommitted or unknown code unless --allow-dirty, and then the header counts them."""
+    import gzip
+
+    from benchmarks.paper.tables import commits_of, committed
+
+    recs = [_rec("ppo", s, True, False, env=e, code="abc1234") for e in ENV_IDS for s in range(2)]
+    recs[0]["code"], recs[1]["code"] = "def5678+dirty", None
+    assert commits_of(recs) == {"abc1234": 6, "def5678+dirty": 1, "unknown": 1}
+    assert committed("abc1234") and not committed("def5678+dirty") and not committed("unknown")
+    src = tmp_path / "kept.jsonl.gz"
+    src.write_bytes(gzip.compress("".join(json.dumps(r) + "\n" for r in recs).encode()))
+    doc = tmp_path / "results.md"
+    doc.write_text("# Results\n")
+    args = ["--tables", "II", "--methods", "ppo", "--episodes", "8", "--figures", "--no-run",
+            "--from-records", str(src), "--out", str(tmp_path / "o"), "--update-docs", str(doc)]  # fmt: skip
+    assert main(args) == 2 and doc.read_text() == "# Results\n"  # refused, the doc untouched
+    table = (tmp_path / "o" / "tables.md").read_text()
+    assert "Records by code commit: `ppo` abc1234 (6), def5678+dirty (1), unknown (1)." in table
+    assert main([*args, "--allow-dirty"]) == 0
+    body = doc.read_text()
+    assert "Records of uncommitted or unknown code in these rows: `ppo` def5678+dirty (1), `ppo` unknown (1)." in body
+    clean = [dict(r, code="abc1234") for r in recs]
+    src.write_bytes(gzip.compress("".join(json.dumps(r) + "\n" for r in clean).encode()))
+    assert main([*args[:-4], "--out", str(tmp_path / "c"), "--update-docs", str(doc)]) == 0
+    assert "uncommitted or unknown" not in doc.read_text()
+
+
 def test_a_generated_section_replaces_only_its_own_block(tmp_path) -> None:
     from benchmarks.report import update_section
 

@@ -44,7 +44,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from benchmarks.methods import METHODS, SharedWeights, missing_weights, share_weights
 from benchmarks.paper.records import RecordStore, rerun_label, run_episodes
-from benchmarks.paper.tables import ALL, TABLES, row_stats, rows_of, table_markdown
+from benchmarks.paper.tables import ALL, TABLES, commits_markdown, committed, row_stats, rows_of, table_markdown
 from benchmarks.report import update_section, write_report
 from cadp_gym import execution
 from cadp_gym.cli import plain
@@ -157,6 +157,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "the old; run again, the same command resumes")  # fmt: skip
     p.add_argument("--rerun-table6", action="store_true", help="measure Table VI again")
     p.add_argument("--update-docs", type=Path, help="write the tables into this Markdown file's paper section")
+    p.add_argument("--allow-dirty", action="store_true",
+                   help="let --update-docs write tables from records of uncommitted (or unknown) code; refused "
+                        "otherwise, and the header then counts them")  # fmt: skip
     args = p.parse_args(argv)
     if args.episodes is not None and args.episodes < 1:
         p.error("--episodes must be >= 1")
@@ -183,13 +186,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             weights = {m: share_weights(m, executor) for m in {j[0] for j in pending}}
             _run(store, [(m, e, seeds, args.max_steps, weights[m]) for m, e, seeds in pending], executor, args.rerun)
     sections, results = [], {}
+    uncommitted: dict[tuple[str, str], int] = {}  # (row, stamp) -> its records in the largest table
     for t in [t for t in args.tables if t != "VI"]:
         seeds = _seeds(t, episodes_of(t, args.episodes, args.quick), args.scenarios)
         rows = rows_of(t, runnable)
         stats = {m: row_stats([r for e, s in seeds.items() for r in store.select([m], [e], s)]) for m in rows}
         n = sum(len(s) for s in seeds.values())
         title = f"### Table {t}: {TABLES[t]['title']} ({n} episodes a row: seeds {_seed_text(seeds)})"
-        sections.append(f"{title}\n\n{table_markdown(t, stats, rows_of(t, args.methods), missing)}")
+        prov = commits_markdown(stats, rows)
+        sections.append(f"{title}\n\n{table_markdown(t, stats, rows_of(t, args.methods), missing)}\n{prov}\n")
+        for m in rows:
+            for c, k in stats[m].get("commits", {}).items():
+                if not committed(c):
+                    uncommitted[(m, c)] = max(uncommitted.get((m, c), 0), k)
         results[t] = {m: _jsonable(s) for m, s in stats.items()}
         if t == "II" and args.figures and any(s.get("episodes") for s in stats.values()):
             from benchmarks.paper.figures import figure6
@@ -206,11 +215,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"on {time.strftime('%Y-%m-%d')}, commit {commit}, {os.cpu_count()} CPU cores. "
         "Each cell: ours [95 % interval] (the paper's value)."
     )
+    dirty = ", ".join(f"`{m}` {c} ({k})" for (m, c), k in sorted(uncommitted.items()))
+    if dirty:
+        head += f" Records of uncommitted or unknown code in these rows: {dirty}."
     text = head + "\n\n" + "\n".join(sections)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "tables.md").write_text(text)
     write_report(args.out, {"tables": results, "missing": missing}, text, argv)
     if args.update_docs is not None:
+        if dirty and not args.allow_dirty:
+            print(f"--update-docs refused: records of uncommitted or unknown code ({dirty}); run those rows "
+                  f"again from a committed tree, or pass --allow-dirty (the header then says so). The tables "
+                  f"are in {args.out / 'tables.md'}", file=sys.stderr)  # fmt: skip
+            return 2
         update_section(args.update_docs, text, "paper-tables")
     print(text)
     print(f"records: {store.path}; tables: {args.out / 'tables.md'}; figure: {args.out / 'fig6.png'} "

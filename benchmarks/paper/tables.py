@@ -30,7 +30,19 @@ import numpy as np
 from benchmarks.methods import METHODS
 from cadp_gym.stats import Rate
 
-__all__ = ["ALL", "PAPER", "TABLES", "Rate", "rate", "row_stats", "rows_of", "table_markdown"]
+__all__ = [
+    "ALL",
+    "PAPER",
+    "TABLES",
+    "Rate",
+    "commits_markdown",
+    "commits_of",
+    "committed",
+    "rate",
+    "row_stats",
+    "rows_of",
+    "table_markdown",
+]
 
 Record = Mapping[str, Any]
 
@@ -126,7 +138,33 @@ def row_stats(records: Sequence[Record]) -> dict[str, Any]:
         },
         "plan_ms_median": float(np.median(plan_ms)) if plan_ms else None,
         "decisions": int(steps),
+        "commits": commits_of(records),
     }
+
+
+def commits_of(records: Sequence[Record]) -> dict[str, int]:
+    """How many of ``records`` each code commit made (their ``code`` stamp: a short hash,
+    ``+dirty`` for uncommitted changes; ``"unknown"`` where a record carries none), the most first."""
+    counts: dict[str, int] = {}
+    for r in records:
+        c = str(r.get("code") or "unknown")
+        counts[c] = counts.get(c, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+
+
+def committed(commit: str) -> bool:
+    """Whether a record's ``code`` stamp names a committed tree (not ``+dirty``, not unknown)."""
+    return commit != "unknown" and not commit.endswith("+dirty")
+
+
+def commits_markdown(stats: Mapping[str, Mapping[str, Any]], rows: Sequence[str]) -> str:
+    """One line naming the commits each of ``rows`` was made by (:func:`commits_of`)."""
+    parts = []
+    for m in rows:
+        c = stats.get(m, {}).get("commits")
+        if c:
+            parts.append(f"`{m}` " + ", ".join(f"{k} ({v})" for k, v in c.items()))
+    return "Records by code commit: " + "; ".join(parts) + "." if parts else ""
 
 
 def _num(x: float | None, digits: int = 1) -> str:
