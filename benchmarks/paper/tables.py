@@ -11,12 +11,16 @@ Definitions (every rate with its 95 % Wilson interval, :func:`cadp_gym.stats.wil
   the episodes;
 * **infeasible**: episodes with at least one control tick whose QP had no solution (the paper's
   "trials that encountered infeasible optimization problems"), for the rows a QP controls;
-* **ms per decision** (Table II's inference time, Table VII): the whole cost of one 0.1 s decision
+* **ms per plan** (Table II's inference time, Table VII's per-plan columns; the paper's figures
+  are per plan): the median and 90th percentile of the agent's plans (the first of an episode and
+  its re-plans alike), and Table VII's sampling and the agent's own verification (screening,
+  verification, projection or filter) per plan;
+* **ms per decision** (Table II, Table VII's per-decision columns): the whole cost of one 0.1 s decision
   amortised over the episodes, :math:`\sum (\text{agent} + \text{wrapper verification} +
   \text{control}) / \sum \text{decisions}`, the agent's time that of its ``reset`` (where a
   planner makes its first plan) and ``act`` calls; Table VII splits it into the agent's sampling, the
   verification (the agent's screening, verification, projection or filter, and the wrapper's),
-  the control, and the rest (retiming, bookkeeping), and gives the median cost of a plan;
+  the control, and the rest (retiming, bookkeeping);
 * **relative degradation** (Table III): :math:`s / s_{CADP} - 1` of the success rates.
 """
 
@@ -92,7 +96,7 @@ TABLES: dict[str, dict[str, Any]] = {
     "III": {"title": "Ablation study: removing the coupling mechanisms", "envs": ALL, "episodes": 500},
     "IV": {"title": "Cluttered environment", "envs": ("CADP-Cluttered-v0",), "episodes": 100},
     "V": {"title": "Narrow passage", "envs": ("CADP-NarrowPassage-v0",), "episodes": 100},
-    "VII": {"title": "Computational cost per decision (ms)", "envs": ALL, "episodes": 500},
+    "VII": {"title": "Computational cost per plan and per decision (ms)", "envs": ALL, "episodes": 500},
 }
 
 
@@ -137,6 +141,11 @@ def row_stats(records: Sequence[Record]) -> dict[str, Any]:
             "total": total / steps,
         },
         "plan_ms_median": float(np.median(plan_ms)) if plan_ms else None,
+        "plan_ms_p90": float(np.percentile(plan_ms, 90)) if plan_ms else None,
+        "per_plan": {
+            "sampling": sampling / len(plan_ms) if plan_ms else None,
+            "verification": float(sum(r["plan_verify_ms"] for r in records)) / len(plan_ms) if plan_ms else None,
+        },
         "decisions": int(steps),
         "commits": commits_of(records),
     }
@@ -167,6 +176,13 @@ def commits_markdown(stats: Mapping[str, Mapping[str, Any]], rows: Sequence[str]
     return "Records by code commit: " + "; ".join(parts) + "." if parts else ""
 
 
+def _plan(s: Mapping[str, Any]) -> str:
+    """A row's plan cost, "median / 90th percentile" (ms), over every plan of its episodes."""
+    if s.get("plan_ms_median") is None:
+        return "-"
+    return f"{_num(s['plan_ms_median'], 0)} / {_num(s['plan_ms_p90'], 0)}"
+
+
 def _num(x: float | None, digits: int = 1) -> str:
     return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
 
@@ -194,8 +210,8 @@ def table_markdown(
     rows = rows_of(table, methods)
     lines: list[str] = []
     if table == "II":
-        lines += ["| method | success % | safety % | ms per decision | tracking cm | infeasible % | episodes |",
-                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += ["| method | success % | safety % | ms per plan, median / p90 | ms per decision | tracking cm | "
+                  "infeasible % | episodes |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     elif table == "III":
         lines += ["| configuration | success % | safety % | relative degradation % | tracking cm | episodes |",
                   "|---|---|---|---|---|---|"]  # fmt: skip
@@ -204,8 +220,9 @@ def table_markdown(
     elif table == "V":
         lines += ["| method | success % | infeasible % | collisions % | episodes |", "|---|---|---|---|---|"]
     elif table == "VII":
-        lines += ["| method | sampling | verification | control | other | total | plan ms (median) | decisions |",
-                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += ["| method | per plan, mean: sampling | verification | per plan: total, median / p90 | "
+                  "per decision: sampling | verification | control | other | total | decisions |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     else:
         raise ValueError(f"no table {table!r}: one of {sorted(TABLES)}")
     full = stats.get("cadp", {}).get("success")
@@ -220,7 +237,7 @@ def table_markdown(
             lines.append(
                 f"| {name} | {s['success'].percent()}{_paper('II', label, 'success')} | "
                 f"{s['safety'].percent()}{_paper('II', label, 'safety')} | "
-                f"{_num(s['ms']['total'])}{_paper('II', label, 'ms', 0)} | "
+                f"{_plan(s)}{_paper('II', label, 'ms', 0)} | {_num(s['ms']['total'])} | "
                 f"{_num(s['tracking_cm'], 2)}{_paper('II', label, 'tracking')} | "
                 f"{'-' if inf is None else inf.percent()}{_paper('II', label, 'infeasible')} | {s['episodes']} |"
             )
@@ -246,13 +263,11 @@ def table_markdown(
                 f"{s['collisions'].percent()}{_paper('V', label, 'collisions', 0)} | {s['episodes']} |"
             )
         else:
-            ms = s["ms"]
-            cells = " | ".join(
-                f"{_num(ms[k])}{_paper('VII', label, k, 0)}" for k in ("sampling", "verification", "control")
-            )
+            ms, pp = s["ms"], s["per_plan"]
+            plan = " | ".join(f"{_num(pp[k])}{_paper('VII', label, k, 0)}" for k in ("sampling", "verification"))
+            each = " | ".join(_num(ms[k]) for k in ("sampling", "verification", "control", "other", "total"))
             lines.append(
-                f"| {name} | {cells} | {_num(ms['other'])} | {_num(ms['total'])}{_paper('VII', label, 'total', 0)} | "
-                f"{_num(s['plan_ms_median'], 0)} | {s['decisions']} |"
+                f"| {name} | {plan} | {_plan(s)}{_paper('VII', label, 'total', 0)} | {each} | {s['decisions']} |"
             )
     for m in rows:
         if missing and m in missing:
