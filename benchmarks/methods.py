@@ -124,6 +124,12 @@ METHODS: dict[str, Method] = {
                     "screening among candidates, no path projection or joint clip; the plan verified and, where "
                     "unsafe, projected by Algorithm 1 (stages 3-4), executed through the wrapper with the "
                     "paper's scalar sliding manifold (unified_smc)"),
+        Method("cadp_paper_smc", "CADP, the paper's planning, vector SMC", "path", "cadp",
+               {"n_samples": 1, "batches": 1, "path_projection": 0, "joint_clip": None, "long_path": None,
+                "warm_steps": None, "retime_tries": 1},
+               executor="wrapped", paper={"II": "CADP (Ours)"},
+               note="beyond the paper: cadp_paper's planning (one sample a plan, no screening) through the wrapper "
+                    "with this project's vector sliding-mode controller, so that the row isolates the planning"),
         Method("cadp_distilled", "CADP, 2-call student", "path", "cadp_distilled", executor="wrapped",
                paper={"VII": "CADP (Batch)"},
                note="beyond the paper: the agent the project ships, cadp's student distilled to 2 network calls "
