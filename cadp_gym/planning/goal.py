@@ -140,30 +140,41 @@ class GoalConfig:
     insertion_corridors: int = 9
 
     def __post_init__(self) -> None:
-        def bad(name: str, why: str) -> ValueError:
-            return ValueError(f"GoalConfig.{name}: {why}, got {getattr(self, name)!r}")
+        def bad(name: str, why: str) -> ValueError:  # named by the class: PlannerConfig extends this one
+            return ValueError(f"{type(self).__name__}.{name}: {why}, got {getattr(self, name)!r}")
 
         if self.strategy not in STRATEGIES:
             raise bad("strategy", f"must be one of {list(STRATEGIES)}")
-        for name in ("max_ik_seeds", "ik_iterations", "insertion_goals", "insertion_ik_seeds", "insertion_corridors"):
+        for name in ("seed", "max_ik_seeds", "ik_iterations", "insertion_goals", "insertion_ik_seeds",
+                     "insertion_corridors"):  # fmt: skip
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
-                raise bad(name, "must be an int >= 1")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) or self.seed < 0:
-            raise bad("seed", "must be an int >= 0")
+            if isinstance(v, bool) or not isinstance(v, int | np.integer):
+                raise bad(name, "must be an int")
+            object.__setattr__(self, name, int(v))
+            if getattr(self, name) < (0 if name == "seed" else 1):
+                raise bad(name, f"must be >= {0 if name == 'seed' else 1}")
         for name in ("joint_margin", "ik_tolerance", "opening_clearance", "free_clearance", "insertion_step",
-                     "insertion_axis_weight", "clearance"):  # fmt: skip
+                     "insertion_axis_weight"):  # fmt: skip
             v = getattr(self, name)
-            if v is None and name == "clearance":
-                continue
             if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not math.isfinite(v):
                 raise bad(name, "must be a finite number")
-            if v < 0 or (v == 0 and name not in ("joint_margin", "clearance")):
-                raise bad(name, "must be > 0" if name != "joint_margin" else "must be >= 0")
-        if not isinstance(self.insertion_tilts, tuple) or not all(
-            isinstance(a, int | float) and not isinstance(a, bool) and 0 < a < 90 for a in self.insertion_tilts
+            object.__setattr__(self, name, float(v))
+        for name in ("ik_tolerance", "free_clearance", "insertion_step", "insertion_axis_weight"):
+            if not getattr(self, name) > 0:
+                raise bad(name, "must be > 0")
+        if self.joint_margin < 0:
+            raise bad("joint_margin", "must be >= 0")
+        c = self.clearance
+        if c is not None:
+            if isinstance(c, bool) or not isinstance(c, int | float | np.integer | np.floating) or not math.isfinite(c):
+                raise bad("clearance", "must be None or a finite number")
+            object.__setattr__(self, "clearance", float(c))
+        tilts = self.insertion_tilts
+        if not isinstance(tilts, tuple) or not all(
+            isinstance(a, int | float) and not isinstance(a, bool) and 0 < a < 90 for a in tilts
         ):
             raise bad("insertion_tilts", "must be a tuple of angles in (0, 90) degrees")
+        object.__setattr__(self, "insertion_tilts", tuple(float(a) for a in tilts))
 
 
 class JointProblem:

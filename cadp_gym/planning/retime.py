@@ -96,16 +96,19 @@ class RetimeConfig:
     topp_grid_step: float = 0.01
 
     def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> ValueError:  # named by the class: PlannerConfig extends this one
+            return ValueError(f"{type(self).__name__}.{name}: {why}, got {getattr(self, name)!r}")
+
         for name in ("dt", "velocity_scale", "acceleration_scale", "path_step", "topp_grid_step"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not math.isfinite(v):
-                raise ValueError(f"RetimeConfig.{name}: must be a finite number, got {v!r}")
+                raise bad(name, "must be a finite number")
             if not v > 0:
-                raise ValueError(f"RetimeConfig.{name}: must be > 0, got {v!r}")
+                raise bad(name, "must be > 0")
             object.__setattr__(self, name, float(v))
         for name in ("velocity_scale", "acceleration_scale"):
             if getattr(self, name) > 1:
-                raise ValueError(f"RetimeConfig.{name}: must lie in (0, 1], got {getattr(self, name)!r}")
+                raise bad(name, "must lie in (0, 1]")
 
 
 def _toppra() -> tuple[Any, Any, Any]:

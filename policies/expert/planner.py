@@ -66,18 +66,16 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cadp_gym.envs.config import FR3EnvConfig
 from cadp_gym.planning.goal import (
-    STRATEGIES,
+    GoalConfig,
     JointProblem,
-    Strategy,
     corridor_label,
     ik_seeds,
     insertion_lines,
     nearest_valid_ik,
 )
 from cadp_gym.planning.insertion import Corridor, approach_corridor, point_clearance
-from cadp_gym.planning.retime import TimedSegments, preload_toppra, time_segments
+from cadp_gym.planning.retime import RetimeConfig, TimedSegments, preload_toppra, time_segments
 from cadp_gym.robot import fr3
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.robot.ompl_space import joint_space_setup, solution_path
@@ -93,7 +91,6 @@ __all__ = [
     "MAX_WAYPOINTS_WITHOUT_ENV",
     "PLANNERS",
     "SETTLE_DECISIONS",
-    "STRATEGIES",
     "ExpertPlanner",
     "PlanResult",
     "PlannerConfig",
@@ -124,10 +121,19 @@ _EXACT = "Exact solution"
 
 
 @dataclass(frozen=True)
-class PlannerConfig:
-    """Settings of :func:`plan_problem` and :class:`ExpertPlanner`, validated on construction.
+class PlannerConfig(GoalConfig, RetimeConfig):
+    """Settings of :func:`plan_problem` and :class:`ExpertPlanner`, validated on construction: the
+    goal configuration's (:class:`~cadp_gym.planning.GoalConfig`: clearance, joint margin, IK
+    seeds, iterations and tolerance, the insertion's corridor and continuation, and ``strategy``,
+    below), the retiming's (:class:`~cadp_gym.planning.RetimeConfig`: ``dt``, the velocity and
+    acceleration scales, the path and TOPP-RA grid steps) and the search's own.
 
     Attributes:
+        strategy: ``"direct"``: search from the start to a goal configuration; ``"insertion"``:
+            search to a pre-insertion configuration in front of the opening around the goal, then a
+            straight Cartesian insertion (:mod:`cadp_gym.planning.insertion`); ``"auto"``: insertion
+            first when the goal lies in an opening (its point clearance below
+            ``opening_clearance``), then direct; otherwise direct only.
         planner: OMPL geometric planner (a key of :data:`PLANNERS`). The optimising ones
             (``rrtstar``, ``bitstar``, ...) use their whole budget, so their result
             depends on the machine's speed; RRT-Connect stops at its first solution
@@ -143,51 +149,14 @@ class PlannerConfig:
             ``(max_waypoints - 1) dt``); a longer one is a failure, never cut. ``None``: the env's
             episode in :class:`ExpertPlanner` (``max_episode_steps -`` :data:`SETTLE_DECISIONS`),
             :data:`MAX_WAYPOINTS_WITHOUT_ENV` in :func:`plan_problem` without one.
-        dt: waypoint period (s); the env's decision period.
         simplify: run OMPL's path simplification (shortcutting, vertex reduction, smoothing).
         simplify_budget_s: time limit of the simplification (s; 0 = until it converges).
-        clearance: distance (m) demanded from obstacles and the table; ``None`` = the limits'
-            ``delta_safe`` (what the verifier checks).
         padding: extra distance (m) the search keeps on top of ``clearance``: room for the
             spline's deviation from the checked polyline (IK goals need only ``clearance``).
-        joint_margin: distance (rad) the planner keeps from the joint limits, on top of the
-            limits' own ``joint_margin``.
-        max_ik_seeds: IK seeds for the goal configuration (four times as many in a second round
-            when none of the first gives a valid one).
-        ik_iterations: damped-least-squares iterations per IK solve.
-        ik_tolerance: largest TCP error (m) of an accepted goal configuration.
-        velocity_scale, acceleration_scale: fractions of ``v_max`` (norm), ``qd_max`` (per joint)
-            and ``a_max`` (per joint) the trajectory may use; the rest is room for the tracking
-            controller and the cubic segments between waypoints.
-        path_step: densification of the polyline before the spline (rad).
-        topp_grid_step: arc length (rad) between TOPP-RA's grid points, where its constraints
-            hold (100 to 2,000 points a path); its cost grows with their number. The executed
-            speeds are checked densely after it either way (:func:`retime_path`).
         dense_check_dt: period (s) of the collision check of the continuous trajectory between
             waypoints (0 = off).
         between_clearance: SDF (m) demanded by that check; ``None`` = ``clearance`` (0 would
             only demand no contact of the sphere model).
-        strategy: ``"direct"``: search from the start to a goal configuration; ``"insertion"``:
-            search to a pre-insertion configuration in front of the opening around the goal, then a
-            straight Cartesian insertion (:mod:`cadp_gym.planning.insertion`); ``"auto"``: insertion
-            first when the goal lies in an opening (its point clearance below
-            ``opening_clearance``), then direct; otherwise direct only.
-        opening_clearance: point clearance (m) of the goal TCP below which ``"auto"`` treats the
-            goal as inside an opening.
-        free_clearance: point clearance (m) that ends the insertion corridor (the pre-insertion
-            TCP): the tool is out of the opening there.
-        insertion_step: TCP step (m) of the IK continuation along the insertion line.
-        insertion_goals: goal configurations (tool along the corridor, the clearest first) from
-            which the continuation starts.
-        insertion_ik_seeds: IK seeds for those goal configurations (the tool axis constraint
-            leaves few valid solutions in a tight opening).
-        insertion_axis_weight: weight (m) of the tool-axis error against the TCP error in the
-            continuation (:func:`cadp_gym.planning.insertion.track_point`); small: the position
-            has priority and the tool tilts where a joint limit forces it.
-        insertion_tilts: angles (degrees) by which further corridors are tilted from the best
-            one (:func:`cadp_gym.planning.insertion.approach_corridor`), tried in turn when the
-            best fails.
-        insertion_corridors: the most corridors tried (the best one included).
         long_motion: a verified motion longer than this fraction of ``max_waypoints`` does not
             end the strategy's search: its remaining candidates (corridors) are tried too and the
             shortest verified plan is kept, a margin against the length limit (1 = the first
@@ -199,46 +168,27 @@ class PlannerConfig:
     planner: PlannerName = "rrtconnect"
     time_budget_s: float = 1.0
     attempts: int = 4
-    seed: int = 0
     validity_resolution: float = 0.004
     horizon: int = 50
     max_waypoints: int | None = None
-    dt: float = FR3EnvConfig().dt  # the env's decision period
     simplify: bool = True
     simplify_budget_s: float = 1.0
-    clearance: float | None = None
     padding: float = 0.002
-    joint_margin: float = 0.02
-    max_ik_seeds: int = 64
-    ik_iterations: int = 100
-    ik_tolerance: float = 1e-3
-    velocity_scale: float = 0.9
-    acceleration_scale: float = 0.9
-    path_step: float = 0.05
-    topp_grid_step: float = 0.01
     dense_check_dt: float = 0.02
     between_clearance: float | None = None
-    strategy: Strategy = "auto"
-    opening_clearance: float = 0.1
-    free_clearance: float = 0.12
-    insertion_step: float = 0.005
-    insertion_goals: int = 32
-    insertion_ik_seeds: int = 256
-    insertion_axis_weight: float = 0.02
-    insertion_tilts: tuple[float, ...] = (8.0,)
-    insertion_corridors: int = 9
     long_motion: float = 0.9
     replan_on_change: bool = True
     quiet: bool = True
 
     def __post_init__(self) -> None:
+        GoalConfig.__post_init__(self)
+        RetimeConfig.__post_init__(self)
+
         def bad(name: str, why: str) -> ValueError:
             return ValueError(f"PlannerConfig.{name}: {why}, got {getattr(self, name)!r}")
 
         if self.planner not in PLANNERS:
             raise bad("planner", f"must be one of {sorted(PLANNERS)}")
-        if self.strategy not in STRATEGIES:
-            raise bad("strategy", f"must be one of {list(STRATEGIES)}")
         mw = self.max_waypoints
         if mw is not None:
             if isinstance(mw, bool) or not isinstance(mw, (int, np.integer)):
@@ -246,91 +196,36 @@ class PlannerConfig:
             object.__setattr__(self, "max_waypoints", int(mw))
             if int(mw) < 2:
                 raise bad("max_waypoints", "must be >= 2")
-        for name in (
-            "seed",
-            "horizon",
-            "attempts",
-            "max_ik_seeds",
-            "ik_iterations",
-            "insertion_goals",
-            "insertion_ik_seeds",
-        ):
+        for name in ("horizon", "attempts"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 raise bad(name, "must be an int")
             object.__setattr__(self, name, int(v))
-        if self.seed < 0:
-            raise bad("seed", "must be >= 0")
         if self.horizon < 2:
             raise bad("horizon", "must be >= 2")
-        for name in (
-            "attempts",
-            "max_ik_seeds",
-            "ik_iterations",
-            "insertion_goals",
-            "insertion_ik_seeds",
-            "insertion_corridors",
-        ):
-            if getattr(self, name) < 1:
-                raise bad(name, "must be >= 1")
-        floats = (
-            "time_budget_s",
-            "validity_resolution",
-            "dt",
-            "simplify_budget_s",
-            "joint_margin",
-            "ik_tolerance",
-            "velocity_scale",
-            "acceleration_scale",
-            "path_step",
-            "topp_grid_step",
-            "dense_check_dt",
-            "padding",
-            "opening_clearance",
-            "free_clearance",
-            "insertion_step",
-            "insertion_axis_weight",
-            "long_motion",
-        )
-        for name in floats:
+        if self.attempts < 1:
+            raise bad("attempts", "must be >= 1")
+        for name in ("time_budget_s", "validity_resolution", "simplify_budget_s", "dense_check_dt", "padding",
+                     "long_motion"):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
                 raise bad(name, "must be a finite number")
             object.__setattr__(self, name, float(v))
-        for name in (
-            "time_budget_s",
-            "dt",
-            "ik_tolerance",
-            "path_step",
-            "topp_grid_step",
-            "insertion_step",
-            "free_clearance",
-            "insertion_axis_weight",
-            "long_motion",
-        ):
+        for name in ("time_budget_s", "long_motion"):
             if not getattr(self, name) > 0:
                 raise bad(name, "must be > 0")
         if not 0 < self.validity_resolution <= 0.1:
             raise bad("validity_resolution", "must lie in (0, 0.1]")
-        for name in ("velocity_scale", "acceleration_scale", "long_motion"):
-            if not 0 < getattr(self, name) <= 1:
-                raise bad(name, "must lie in (0, 1]")
-        for name in ("simplify_budget_s", "joint_margin", "dense_check_dt", "padding"):
+        if not self.long_motion <= 1:
+            raise bad("long_motion", "must lie in (0, 1]")
+        for name in ("simplify_budget_s", "dense_check_dt", "padding"):
             if getattr(self, name) < 0:
                 raise bad(name, "must be >= 0")
-        for name in ("clearance", "between_clearance"):
-            c = getattr(self, name)
-            if c is None:
-                continue
+        c = self.between_clearance
+        if c is not None:
             if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)) or not math.isfinite(c):
-                raise bad(name, "must be None or a finite number")
-            object.__setattr__(self, name, float(c))
-        tilts = self.insertion_tilts
-        if not isinstance(tilts, tuple) or not all(
-            isinstance(a, (int, float)) and not isinstance(a, bool) and 0 < a < 90 for a in tilts
-        ):
-            raise bad("insertion_tilts", "must be a tuple of angles in (0, 90) degrees")
-        object.__setattr__(self, "insertion_tilts", tuple(float(a) for a in tilts))
+                raise bad("between_clearance", "must be None or a finite number")
+            object.__setattr__(self, "between_clearance", float(c))
         for name in ("simplify", "replan_on_change", "quiet"):
             if not isinstance(getattr(self, name), bool):
                 raise bad(name, "must be a bool")
