@@ -857,3 +857,20 @@ def test_the_lazy_screening_decides_as_the_dense_one() -> None:
     assert next(j for j in o1 if in1[j]) == next(j for j in o0 if in0[j])
     assert 0 < ok0.sum() < 40 and exact.sum() < 40, (ok0.sum(), exact.sum())  # some pass; some bounds enough
     env.close()
+
+
+def test_the_budget_benchmark_runs_each_budget_and_draws_the_figure(tmp_path: Path) -> None:
+    """``benchmarks.budget``: one path_policy run per budget N (N candidates, one batch a plan), a
+    table row per policy, execution and N, and the figure; run again, nothing is run twice."""
+    from benchmarks import budget
+
+    args = ["straight", "--budgets", "1", "2", "--episodes", "1", "--env", "CADP-Cluttered-v0", "--modes", "wrapped",
+            "--out", str(tmp_path)]  # fmt: skip
+    assert budget.main(args) == 0
+    md = (tmp_path / "budget.md").read_text()
+    assert md.count("| straight | wrapped |") == 2 and "| straight | wrapped | 1 | 1 |" in md
+    assert (tmp_path / "budget.png").stat().st_size > 0
+    rows = json.loads((tmp_path / "n2" / "results.json").read_text())["rows"]
+    assert json.loads((tmp_path / "n2" / "results.json").read_text())["agent"]["n_samples"] == 2 and len(rows) == 1
+    budget.main(args)  # resumed: the episodes are recorded
+    assert len((tmp_path / "n1" / "episodes.jsonl").read_text().splitlines()) == 1
