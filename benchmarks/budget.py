@@ -75,8 +75,10 @@ def figure(rows: list[dict[str, Any]], out: Path) -> Path:
                 rs = [r for r in rows if (r["policy"], r["mode"], r["budget"]) == (policy, mode, n)]
                 ys.append(100 * sum(r[key] * r["episodes"] for r in rs) / sum(r["episodes"] for r in rs))
             ax[k].plot(budgets, ys, "o-" if mode == "wrapped" else "s--", label=f"{Path(policy).name}, {mode}")
+    every = sorted({r["budget"] for r in rows})
     for k, key in enumerate(("success", "safety")):
         ax[k].set_xscale("log", base=2)
+        ax[k].set_xticks(every, [str(n) for n in every])
         ax[k].set_xlabel("candidates a plan, N")
         ax[k].set_ylabel(f"{key} %")
         ax[k].set_ylim(0, 103)
