@@ -5,8 +5,8 @@ writes ``OUT/<id>.png``, rolls out ``--episodes`` short episodes with a uniforml
 and prints, per scenario, how often each constraint was violated (the cost terms) and the
 smallest robot-obstacle distance seen; then, in whole episodes (``--compare-episodes`` a row),
 the greedy agent with and without the safety wrapper (success, safety, violations by constraint)
-in every scenario, the kept PPO checkpoint and the kept diffusion policies (the U-Net ones,
-vanilla and CADP, and the path diffusion ones) in Cluttered, and the expert planner in the two
+in every scenario, the kept PPO checkpoint and the kept path diffusion policies in Cluttered
+(the retired U-Net ones are ``benchmarks.diffusion_policy``'s), and the expert planner in the two
 training scenarios. ``OUT/results.json`` holds both (``random_rollouts``, ``compare``).
 """
 
@@ -119,7 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def compare(episodes: int, steps: int | None, seed: int, out: Path) -> tuple[str, list[dict[str, object]]]:
     """The greedy agent with and without ``CADPSafetyWrapper`` in every scenario, the kept PPO
-    checkpoint and diffusion policies likewise in Cluttered, and the expert planner in the two
+    checkpoint and path diffusion policies likewise in Cluttered, and the expert planner in the two
     training scenarios, ``episodes`` episodes a row (seeds ``seed ..``) of at most ``steps``
     decisions (``None``: whole episodes): a titled Markdown table (also written to
     ``OUT/compare.md``) and its rows (``EvaluationResult.to_dict``); the full benchmarks are
@@ -142,18 +142,6 @@ def compare(episodes: int, steps: int | None, seed: int, out: Path) -> tuple[str
         for wrapper in (None, CADPSafetyWrapper):
             env = gym.make(env_id, action_mode="chunk")  # the planner reads env.unwrapped only
             results.append(evaluate(env, ExpertPlanner(env), episodes, seed=seed, wrapper=wrapper, max_steps=steps))
-            env.close()
-    from benchmarks.diffusion_policy import REPLAN_EVERY
-    from policies.diffusion import DiffusionAgent, pretrained_names
-    from policies.diffusion import load_pretrained as load_diffusion
-
-    for name in tqdm(pretrained_names(), desc="kept diffusion policies, wrapped and not"):
-        policy = load_diffusion(name)
-        for wrapper in (None, CADPSafetyWrapper):
-            env = gym.make("CADP-Cluttered-v0", action_mode="chunk")
-            agent = DiffusionAgent(policy, env, replan_every=REPLAN_EVERY, seed=seed)
-            res = evaluate(env, agent, episodes, seed=seed, wrapper=wrapper, max_steps=steps)
-            results.append(dataclasses.replace(res, policy=f"diffusion:{name}"))
             env.close()
     from policies.path_diffusion import PathDiffusionAgent
     from policies.path_diffusion import load_pretrained as load_path
