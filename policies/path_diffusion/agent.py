@@ -145,9 +145,9 @@ class AgentConfig:
             densified path stays inside too, and :math:`\epsilon` = 5 mrad holds the retimed
             spline's overshoot where a clipped path turns along a bound (about 1 mrad) off the
             verification's limit. In the narrow passage the goal configuration lies near joint
-            4's upper limit and 9 of 10 samples leave the box there; clipped, 21 % of them pass
-            the screening against 3 % (``docs/performance.md``). The ends are never moved
-            (``None``: no clip).
+            4's upper limit and 9 of 10 samples leave the box there; clipped, 15 % of the
+            candidates the agent samples pass the screening against 1.7 % (seeds 1000-1019,
+            ``docs/performance.md``). The ends are never moved (``None``: no clip).
         warm_steps: warm-start a re-plan's first batch from the remaining plan: its shape
             noised to the last ``warm_steps`` DDIM steps and denoised by them alone
             (:meth:`~policies.path_diffusion.policy.PathDiffusionPolicy.warm_start`), so a
