@@ -89,11 +89,11 @@ def test_quick_benchmark_runs(tmp_path) -> None:
     assert len(saved["compare"]) >= 18 and all(r["n_episodes"] == 1 for r in saved["compare"])
     text = (tmp_path / "compare.md").read_text()
     assert text.startswith("Wrapped against unwrapped: 1 episode a row, seeds 0-0, at most 3 decisions")
-    from policies.diffusion import pretrained_names as unet_names
     from policies.path_diffusion import pretrained_names as path_names
 
-    kept = len(unet_names()) + len(path_names())  # each kept policy: a wrapped and an unwrapped row
+    kept = len(path_names())  # each kept path policy: a wrapped and an unwrapped row
     assert text.count("CADPSafetyWrapper") == 4 + 1 + 2 + kept  # greedy x 4 scenarios, PPO, expert x 2
+    assert "| diffusion:" not in text  # the retired U-Net policies are benchmarks.diffusion_policy's
     assert text.count("ExpertPlanner") == 4 and text.count("SB3Agent") == 2
     assert text.count("| diffusion:vanilla") == 2 and text.count("| diffusion:cadp") == 2
     assert text.count("| path_diffusion:cadp |") == 2 and text.count("| path_diffusion:vanilla |") == 2
