@@ -95,7 +95,6 @@ def test_quick_benchmark_runs(tmp_path) -> None:
     assert text.count("CADPSafetyWrapper") == 4 + 1 + 2 + kept  # greedy x 4 scenarios, PPO, expert x 2
     assert "| diffusion:" not in text  # the retired U-Net policies are benchmarks.diffusion_policy's
     assert text.count("ExpertPlanner") == 4 and text.count("SB3Agent") == 2
-    assert text.count("| diffusion:vanilla") == 2 and text.count("| diffusion:cadp") == 2
     assert text.count("| path_diffusion:cadp |") == 2 and text.count("| path_diffusion:vanilla |") == 2
 
 
