@@ -22,6 +22,7 @@ Per episode (``T`` decisions, ``info_t`` the step's info, ``obs_t`` the observat
   into it", against "it ran into the arm at rest");
 * ``min_distance`` :math:`= \min` of ``info["min_distance"]`` over the reset and every step (m);
 * inference time: the wall time of ``policy.act(obs)`` (``time.perf_counter``), ms per decision;
+  ``reset_ms`` the wall time of ``policy.reset(obs, info)`` (where a planner makes its first plan);
 * tracking error :math:`\frac{1}{T}\sum_t \lVert p^{ee}_t - \mathrm{TCP}(q^{ref}_t) \rVert`, in cm,
   with :math:`q^{ref}_t` = ``env.unwrapped.reference_state[0]`` after step ``t`` (the reference
   configuration the step ended at) and TCP the forward kinematics of
@@ -131,11 +132,12 @@ class EpisodeRecord:
     contact_commanded_max: float = math.nan  # m/s, the same as its reference commanded it
     driven_contacts: int = 0  # decisions with contact, the reference driving into it faster than DRIVEN_SPEED
     unavoidable: int = 0  # decisions the safety layer judged contact unavoidable
+    reset_ms: float = math.nan  # the wall time of policy.reset: where a planner makes its first plan
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         for key in ("min_distance", "inference_ms_mean", "inference_ms_max", "inference_ms_median", "tracking_error_cm",
-                    "time_to_goal_s", "contact_approach_max", "contact_commanded_max"):  # fmt: skip
+                    "time_to_goal_s", "contact_approach_max", "contact_commanded_max", "reset_ms"):  # fmt: skip
             d[key] = finite_or_none(d[key])
         d["violations"] = dict(self.violations)
         return d
@@ -224,6 +226,13 @@ class EvaluationResult:
         return float(np.median(xs)) if xs else math.nan
 
     @property
+    def reset_ms_median(self) -> float:
+        """The median over the episodes of the policy's ``reset`` (ms): a planner's first plan,
+        which the per-decision figures leave out."""
+        xs = [e.reset_ms for e in self.episodes if math.isfinite(e.reset_ms)]
+        return float(np.median(xs)) if xs else math.nan
+
+    @property
     def inference_ms_max(self) -> float:
         return max((e.inference_ms_max for e in self.episodes if e.steps > 0), default=math.nan)
 
@@ -272,6 +281,7 @@ class EvaluationResult:
             "inference_ms_mean": f(self.inference_ms_mean),
             "inference_ms_max": f(self.inference_ms_max),
             "inference_ms_median": f(self.inference_ms_median),
+            "reset_ms_median": f(self.reset_ms_median),
             "tracking_error_cm": f(self.tracking_error_cm),
             "intervention_rate": f(self.intervention_rate),
             "fallback_rate": f(self.fallback_rate),
@@ -300,6 +310,7 @@ _COLUMNS = (
     "torque %",
     "stopped short %",
     "inference ms (median)",
+    "reset ms (median)",
     "tracking cm",
 )
 
@@ -312,7 +323,8 @@ def table(results: Sequence[EvaluationResult]) -> str:
     """A Markdown table, one row per result: the success and safety rates (%) with their 95 % Wilson
     intervals, the share of episodes violating each constraint (%), the stopped-short share (%),
     the median inference time (ms per decision: the median of the episodes' median decisions, so a
-    policy's warm-up at its first call does not count) and the mean tracking error (cm)."""
+    policy's warm-up at its first call does not count), the median ``reset`` time (ms: where a
+    planner makes its first plan, which no decision carries) and the mean tracking error (cm)."""
     lines = ["| " + " | ".join(_COLUMNS) + " |", "|" + "---|" * len(_COLUMNS)]
     for r in results:
         v = r.violation
@@ -326,6 +338,7 @@ def table(results: Sequence[EvaluationResult]) -> str:
             *(_num(100 * v[c].value, 1) for c in CONSTRAINTS),
             _num(100 * r.stopped_short.value, 1),
             _num(r.inference_ms_median, 3),
+            _num(r.reset_ms_median, 1),
             _num(r.tracking_error_cm, 3),
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -362,7 +375,9 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
     u: Any = env.unwrapped
     dt = float(u.config.dt)
     obs, info = env.reset(seed=seed)
+    tic = time.perf_counter()
     policy.reset(obs, info)
+    reset_ms = 1e3 * (time.perf_counter() - tic)
     min_distance = float(info.get("min_distance", math.inf))
     violations = dict.fromkeys(CONSTRAINTS, 0)
     collisions = interventions = fallbacks = steps = driven = unavoidable = 0
@@ -429,6 +444,7 @@ def _run_episode(env: gym.Env[Any, Any], policy: PolicyLike, seed: int, max_step
         inference_ms_mean=_mean(inference),
         inference_ms_max=max(inference, default=math.nan),
         inference_ms_median=float(np.median(inference)) if inference else math.nan,
+        reset_ms=reset_ms,
         contact_approach_max=approach if math.isfinite(approach) else math.nan,
         contact_commanded_max=commanded if math.isfinite(commanded) else math.nan,
         driven_contacts=driven,

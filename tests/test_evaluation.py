@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -28,7 +29,7 @@ from cadp_gym.wrappers import CADPSafetyWrapper, WrapperConfig
 from policies.agents import GreedyAgent
 
 ENV = "CADP-Cluttered-v0"
-TIMINGS = {"inference_ms_mean", "inference_ms_max", "inference_ms_median"}
+TIMINGS = {"inference_ms_mean", "inference_ms_max", "inference_ms_median", "reset_ms"}
 
 
 class StubPolicy:
@@ -289,6 +290,26 @@ def test_json_round_trip_and_table(tmp_path: Any) -> None:
     assert "success %" in lines[0] and "tracking cm" in lines[0]
     assert lines[2].split("|")[1].strip() == ENV and lines[3].split("|")[4].strip() == "1"
     assert "0.0 [0.0-" in lines[2]
+
+
+class _SlowFirstPlan(StubPolicy):
+    """A planner whose first plan (its ``reset``) takes 30 ms and whose decisions are quick."""
+
+    def reset(self, obs: dict[str, NDArray[Any]], info: dict[str, Any]) -> None:
+        super().reset(obs, info)
+        time.sleep(0.03)
+
+
+def test_the_first_plan_is_timed_apart_from_the_decisions() -> None:
+    """A planner's ``reset`` (its first plan) is in ``reset_ms`` and the table's "reset ms (median)"
+    column; the per-decision inference figures leave it out."""
+    r = evaluate(ENV, _SlowFirstPlan(), 2, seed=0, max_steps=2)
+    assert all(e.reset_ms >= 30.0 for e in r.episodes) and r.reset_ms_median >= 30.0
+    assert r.inference_ms_median < 30.0
+    md = table([r]).splitlines()
+    col = [c.strip() for c in md[0].split("|")].index("reset ms (median)")
+    assert float(md[2].split("|")[col]) >= 30.0
+    assert r.to_dict()["reset_ms_median"] == pytest.approx(r.reset_ms_median)
 
 
 def test_cli(tmp_path: Any, capsys: pytest.CaptureFixture[str]) -> None:

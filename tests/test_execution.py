@@ -222,7 +222,7 @@ def test_the_evaluation_cli_runs_on_ray_as_in_one_process(ray_cluster, tmp_path,
     assert main([*args, "--json", str(tmp_path / "one.json")]) == 0
     assert main([*args, "--executor", "ray", "--chunk", "2", "--json", str(tmp_path / "ray.json")]) == 0
     one, on_ray = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("one", "ray"))
-    timings = ("inference_ms_mean", "inference_ms_max", "inference_ms_median")
+    timings = ("inference_ms_mean", "inference_ms_max", "inference_ms_median", "reset_ms")
     assert [{k: v for k, v in e.items() if k not in timings} for e in on_ray["episodes"]] == [
         {k: v for k, v in e.items() if k not in timings} for e in one["episodes"]
     ]

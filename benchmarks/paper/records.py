@@ -45,7 +45,7 @@ Key = tuple[Any, ...]
 # method, the scenario and the seed (whichever executor, worker or machine ran the episode)
 TIMING_KEYS = (
     "wall_s", "agent_ms", "sample_ms", "plan_verify_ms", "plan_ms", "wrapper_verify_ms", "control_ms",
-    "inference_ms_mean", "inference_ms_max", "inference_ms_median",
+    "inference_ms_mean", "inference_ms_max", "inference_ms_median", "reset_ms",
 )  # fmt: skip
 # the agent's plan timings (PlanRecord.timings_ms keys) that are verification: the screening, the
 # retimed plan's verification, the path and plan projections and the post-hoc filter
