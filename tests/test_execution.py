@@ -46,9 +46,12 @@ def fail(x: int) -> int:
 
 
 def sleep_long(item: tuple[str, int]) -> int:
-    """Writes its pid to a file, then sleeps far longer than a test runs."""
+    """Writes its pid to a file (whole: written aside, then renamed, so that a reader never sees it
+    empty), then sleeps far longer than a test runs."""
     folder, i = item
-    Path(folder, f"{i}.pid").write_text(str(os.getpid()))
+    aside = Path(folder, f"{i}.pid.part")
+    aside.write_text(str(os.getpid()))
+    aside.replace(Path(folder, f"{i}.pid"))
     time.sleep(0.05 if i == 0 else 600)
     return i
 
