@@ -5,15 +5,13 @@ The OMPL expert (:mod:`policies.expert`) and the CADP path agent (:mod:`policies
 each build on these; neither imports the other. The retiming needs ``toppra`` (the ``planning``
 extra); the goal IK needs nothing beyond the package."""
 
-from cadp_gym.planning.goal import GoalConfig, GoalSettings, JointProblem, goal_configuration
-from cadp_gym.planning.retime import RetimeConfig, RetimeSettings, executed_speed_ratio, preload_toppra, retime_path
+from cadp_gym.planning.goal import GoalConfig, JointProblem, goal_configuration
+from cadp_gym.planning.retime import RetimeConfig, executed_speed_ratio, preload_toppra, retime_path
 
 __all__ = [
     "GoalConfig",
-    "GoalSettings",
     "JointProblem",
     "RetimeConfig",
-    "RetimeSettings",
     "executed_speed_ratio",
     "goal_configuration",
     "preload_toppra",

@@ -23,13 +23,13 @@ samples paths to it. :func:`goal_configuration`:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cadp_gym.planning.checks import finite_number
 from cadp_gym.planning.insertion import Corridor, approach_corridor, insertion_paths, point_clearance
 from cadp_gym.robot import fr3
 from cadp_gym.robot.ik import solve_ik
@@ -43,7 +43,6 @@ from cadp_gym.scene import Scene
 __all__ = [
     "STRATEGIES",
     "GoalConfig",
-    "GoalSettings",
     "JointProblem",
     "Strategy",
     "corridor_label",
@@ -58,45 +57,9 @@ Strategy = Literal["auto", "direct", "insertion"]
 STRATEGIES: tuple[str, ...] = ("auto", "direct", "insertion")
 
 
-class GoalSettings(Protocol):
-    """What the goal IK reads of a config: :class:`GoalConfig`'s fields (the expert's
-    :class:`~policies.expert.PlannerConfig` has them too)."""
-
-    @property
-    def clearance(self) -> float | None: ...
-    @property
-    def joint_margin(self) -> float: ...
-    @property
-    def max_ik_seeds(self) -> int: ...
-    @property
-    def ik_iterations(self) -> int: ...
-    @property
-    def ik_tolerance(self) -> float: ...
-    @property
-    def seed(self) -> int: ...
-    @property
-    def strategy(self) -> Strategy: ...
-    @property
-    def opening_clearance(self) -> float: ...
-    @property
-    def free_clearance(self) -> float: ...
-    @property
-    def insertion_step(self) -> float: ...
-    @property
-    def insertion_goals(self) -> int: ...
-    @property
-    def insertion_ik_seeds(self) -> int: ...
-    @property
-    def insertion_axis_weight(self) -> float: ...
-    @property
-    def insertion_tilts(self) -> tuple[float, ...]: ...
-    @property
-    def insertion_corridors(self) -> int: ...
-
-
 @dataclass(frozen=True)
 class GoalConfig:
-    """The goal IK's settings.
+    """The goal IK's settings (the expert's :class:`~policies.expert.PlannerConfig` extends them).
 
     Attributes:
         clearance: distance (m) demanded from obstacles and the table; ``None`` = the limits'
@@ -156,7 +119,7 @@ class GoalConfig:
         for name in ("joint_margin", "ik_tolerance", "opening_clearance", "free_clearance", "insertion_step",
                      "insertion_axis_weight"):  # fmt: skip
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not math.isfinite(v):
+            if not finite_number(v):
                 raise bad(name, "must be a finite number")
             object.__setattr__(self, name, float(v))
         for name in ("ik_tolerance", "free_clearance", "insertion_step", "insertion_axis_weight"):
@@ -166,7 +129,7 @@ class GoalConfig:
             raise bad("joint_margin", "must be >= 0")
         c = self.clearance
         if c is not None:
-            if isinstance(c, bool) or not isinstance(c, int | float | np.integer | np.floating) or not math.isfinite(c):
+            if not finite_number(c):
                 raise bad("clearance", "must be None or a finite number")
             object.__setattr__(self, "clearance", float(c))
         tilts = self.insertion_tilts
@@ -189,7 +152,7 @@ class JointProblem:
         scene: Scene,
         limits: SafetyLimits,
         model: RobotModel,
-        cfg: GoalSettings,
+        cfg: GoalConfig,
         t0: float,
         padding: float = 0.0,
     ) -> None:
@@ -224,7 +187,7 @@ def ik_seeds(prob: JointProblem, n: int, q_start: FloatArray, rng: np.random.Gen
 
 
 def nearest_valid_ik(
-    prob: JointProblem, cfg: GoalSettings, q_start: FloatArray, goal: FloatArray, rng: np.random.Generator
+    prob: JointProblem, cfg: GoalConfig, q_start: FloatArray, goal: FloatArray, rng: np.random.Generator
 ) -> tuple[FloatArray | None, str]:
     """The valid IK solution nearest ``q_start`` (or ``None`` and why).
 
@@ -251,7 +214,7 @@ def nearest_valid_ik(
 
 def _ik_valid(
     prob: JointProblem,
-    cfg: GoalSettings,
+    cfg: GoalConfig,
     q_start: FloatArray,
     goal: FloatArray,
     seeds: FloatArray,
@@ -280,7 +243,7 @@ def corridor_label(corridor: Corridor) -> str:
 
 def insertion_lines(
     prob: JointProblem,
-    cfg: GoalSettings,
+    cfg: GoalConfig,
     qs: FloatArray,
     goal: FloatArray,
     seeds: FloatArray,
@@ -322,7 +285,7 @@ def goal_configuration(
     q_start: ArrayLike,
     goal_tcp: ArrayLike,
     rng: np.random.Generator | int | None = None,
-    config: GoalSettings | None = None,
+    config: GoalConfig | None = None,
     model: RobotModel | None = None,
     t0: float = 0.0,
 ) -> FloatArray | None:

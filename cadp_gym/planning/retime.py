@@ -34,12 +34,13 @@ import functools
 import logging
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import minimum_filter1d
 
+from cadp_gym.planning.checks import finite_number
 from cadp_gym.robot.kinematics import tcp_position
 from cadp_gym.safety.barriers import finite_differences
 from cadp_gym.safety.limits import SafetyLimits
@@ -47,7 +48,6 @@ from cadp_gym.safety.timing import hermite_path
 
 __all__ = [
     "RetimeConfig",
-    "RetimeSettings",
     "TimedSegments",
     "executed_speed_ratio",
     "preload_toppra",
@@ -59,25 +59,9 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 
-class RetimeSettings(Protocol):
-    """What the retiming reads of a config: :class:`RetimeConfig`'s fields (the expert's
-    :class:`~policies.expert.PlannerConfig` has them too)."""
-
-    @property
-    def dt(self) -> float: ...
-    @property
-    def velocity_scale(self) -> float: ...
-    @property
-    def acceleration_scale(self) -> float: ...
-    @property
-    def path_step(self) -> float: ...
-    @property
-    def topp_grid_step(self) -> float: ...
-
-
 @dataclass(frozen=True)
 class RetimeConfig:
-    """The retiming's settings.
+    """The retiming's settings (the expert's :class:`~policies.expert.PlannerConfig` extends them).
 
     Attributes:
         dt: waypoint period (s): the env's decision period (``FR3EnvConfig.dt``).
@@ -101,7 +85,7 @@ class RetimeConfig:
 
         for name in ("dt", "velocity_scale", "acceleration_scale", "path_step", "topp_grid_step"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not math.isfinite(v):
+            if not finite_number(v):
                 raise bad(name, "must be a finite number")
             if not v > 0:
                 raise bad(name, "must be > 0")
@@ -180,7 +164,7 @@ def _arc(path: FloatArray, step: float) -> tuple[FloatArray, FloatArray]:
 def _retime(
     path: FloatArray,
     limits: SafetyLimits,
-    cfg: RetimeSettings,
+    cfg: RetimeConfig,
     qd0: FloatArray | None = None,
     slow: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[Any, float, str]:
@@ -279,7 +263,7 @@ class TimedSegments:
 def time_segments(
     paths: list[FloatArray],
     limits: SafetyLimits,
-    cfg: RetimeSettings,
+    cfg: RetimeConfig,
     qd0: FloatArray | None = None,
     slow: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[TimedSegments | None, str]:
@@ -301,7 +285,7 @@ def time_segments(
 
 
 def retime_path(
-    path: ArrayLike, limits: SafetyLimits, config: RetimeSettings | None = None, qd0: ArrayLike | None = None
+    path: ArrayLike, limits: SafetyLimits, config: RetimeConfig | None = None, qd0: ArrayLike | None = None
 ) -> tuple[FloatArray | None, float]:
     r"""Steps 4-5 of :func:`plan_problem` on their own: a geometric path ``(K, 7)`` (``path[0]``
     the start) retimed by TOPP-RA (rest to rest; see ``qd0``) under ``limits`` (velocity norm and per joint,
@@ -378,7 +362,7 @@ def sample_timed(timed: TimedSegments, path: FloatArray, dt: float, k: float = 1
 
 
 def executed_speed_ratio(
-    plan: FloatArray, limits: SafetyLimits, config: RetimeSettings, qd0: FloatArray | None = None, substeps: int = 5
+    plan: FloatArray, limits: SafetyLimits, config: RetimeConfig, qd0: FloatArray | None = None, substeps: int = 5
 ) -> float:
     r"""How far the reference an FR3 env executes through the waypoints ``plan`` ``(n, 7)``
     (``config.dt`` apart, from velocity ``qd0`` (rest if None) to rest) exceeds the speeds the
@@ -398,7 +382,7 @@ def executed_speed_ratio(
 
 
 def _executed_speeds(
-    q: FloatArray, limits: SafetyLimits, config: RetimeSettings, qd0: FloatArray | None = None, substeps: int = 5
+    q: FloatArray, limits: SafetyLimits, config: RetimeConfig, qd0: FloatArray | None = None, substeps: int = 5
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The dense executed reference ``(N, 7)`` of :func:`executed_speed_ratio`, its ratio at each
     sample ``(N,)`` and its speed there (norm, rad/s) ``(N,)``."""

@@ -66,6 +66,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cadp_gym.planning.checks import finite_number
 from cadp_gym.planning.goal import (
     GoalConfig,
     JointProblem,
@@ -208,7 +209,7 @@ class PlannerConfig(GoalConfig, RetimeConfig):
         for name in ("time_budget_s", "validity_resolution", "simplify_budget_s", "dense_check_dt", "padding",
                      "long_motion"):  # fmt: skip
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+            if not finite_number(v):
                 raise bad(name, "must be a finite number")
             object.__setattr__(self, name, float(v))
         for name in ("time_budget_s", "long_motion"):
@@ -223,7 +224,7 @@ class PlannerConfig(GoalConfig, RetimeConfig):
                 raise bad(name, "must be >= 0")
         c = self.between_clearance
         if c is not None:
-            if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)) or not math.isfinite(c):
+            if not finite_number(c):
                 raise bad("between_clearance", "must be None or a finite number")
             object.__setattr__(self, "between_clearance", float(c))
         for name in ("simplify", "replan_on_change", "quiet"):

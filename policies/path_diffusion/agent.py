@@ -436,7 +436,7 @@ class PathDiffusionAgent:
             limit = max(limit, cfg.long_ratio * float(np.linalg.norm(self._goal_q - q)))
         return self._shortest(paths) > limit
 
-    def planner_config(self, dt: float) -> RetimeConfig:
+    def retime_config(self, dt: float) -> RetimeConfig:
         """The retiming's settings of a plan at the decision period ``dt`` (s)."""
         return RetimeConfig(dt=dt, topp_grid_step=self.config.topp_grid_step)
 
@@ -619,7 +619,7 @@ class PathDiffusionAgent:
         screened = int(valid.sum())
         verifier = BatchVerifier(self._scene, limits=lim, model=self.model, t0=0.0, projection=_PROJECTION)
         moved = np.zeros(n, bool)
-        pcfg = self.planner_config(dt)
+        pcfg = self.retime_config(dt)
         key = self._keys(paths, margin, lim)
         order = self._order(key, margin, valid)
         if cfg.path_projection and not valid.any():

@@ -302,7 +302,7 @@ class BaselinePathAgent(PathDiffusionAgent):
             tm["optimise"] = 1e3 * (time.perf_counter() - tic)
         margin, inside, _ = self._screen(paths, barriers)  # recorded, not used
         tic = time.perf_counter()
-        timed, _ = retime_path(paths[0], lim, self.planner_config(dt), qd0=obs["qvel"])
+        timed, _ = retime_path(paths[0], lim, self.retime_config(dt), qd0=obs["qvel"])
         tm["retime"] = 1e3 * (time.perf_counter() - tic)
         verified = projected = False
         plan: FloatArray
