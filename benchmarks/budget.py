@@ -29,8 +29,14 @@ from cadp_gym.cli import plain
 __all__ = ["figure", "main", "table"]
 
 
-def _pct(x: float, ci: Sequence[float]) -> str:
-    return f"{100 * x:.1f} [{100 * ci[0]:.1f}-{100 * ci[1]:.1f}]"
+def _pooled(rows: list[dict[str, Any]], key: str) -> tuple[int, int]:
+    """``rows``' share ``key`` (a rate per scenario row) as episodes over all of them: ``(k, n)``."""
+    n = sum(r["episodes"] for r in rows)
+    return round(sum(r[key] * r["episodes"] for r in rows)), n
+
+
+def _cell(rows: list[dict[str, Any]], policy: str, mode: str, n: int) -> list[dict[str, Any]]:
+    return [r for r in rows if (r["policy"], r["mode"], r["budget"]) == (policy, mode, n)]
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -45,10 +51,9 @@ def table(rows: list[dict[str, Any]]) -> str:
     ]
     keys = sorted({(r["policy"], r["mode"], r["budget"]) for r in rows}, key=lambda k: (k[0], k[1], k[2]))
     for policy, mode, n in keys:
-        rs = [r for r in rows if (r["policy"], r["mode"], r["budget"]) == (policy, mode, n)]
-        eps = sum(r["episodes"] for r in rs)
-        ok = Rate(round(sum(r["success"] * r["episodes"] for r in rs)), eps)
-        safe = Rate(round(sum(r["safety"] * r["episodes"] for r in rs)), eps)
+        rs = _cell(rows, policy, mode, n)
+        ok, safe = Rate(*_pooled(rs, "success")), Rate(*_pooled(rs, "safety"))
+        eps = ok.n
         valid = sum(r["plans_with_valid"] * r["episodes"] for r in rs) / eps
         ms = sum(r["plan_ms_median"]["total"] for r in rs) / len(rs)
         lines.append(
@@ -70,10 +75,7 @@ def figure(rows: list[dict[str, Any]], out: Path) -> Path:
     for policy, mode in sorted({(r["policy"], r["mode"]) for r in rows}):
         budgets = sorted({r["budget"] for r in rows if (r["policy"], r["mode"]) == (policy, mode)})
         for k, key in enumerate(("success", "safety")):
-            ys = []
-            for n in budgets:
-                rs = [r for r in rows if (r["policy"], r["mode"], r["budget"]) == (policy, mode, n)]
-                ys.append(100 * sum(r[key] * r["episodes"] for r in rs) / sum(r["episodes"] for r in rs))
+            ys = [100 * k / m for k, m in (_pooled(_cell(rows, policy, mode, n), key) for n in budgets)]
             ax[k].plot(budgets, ys, "o-" if mode == "wrapped" else "s--", label=f"{Path(policy).name}, {mode}")
     every = sorted({r["budget"] for r in rows})
     for k, key in enumerate(("success", "safety")):

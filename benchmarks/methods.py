@@ -89,6 +89,10 @@ class Method:
 
 _GUIDED: dict[str, Any] = {"guidance": {}}  # the guidance defaults of policies.path_diffusion.baselines.GuidanceConfig
 _OPTIMISED: dict[str, Any] = {"optimise": {}}  # the defaults of policies.path_diffusion.presto.OptimiserConfig
+# the paper's CADP planning (AgentConfig): one sample a plan, every re-plan from noise, no screening
+# among candidates, no path projection, joint clip or long-path batches
+_PAPER_PLANNING: dict[str, Any] = {"n_samples": 1, "batches": 1, "path_projection": 0, "joint_clip": None,
+                                   "long_path": None, "warm_steps": None, "retime_tries": 1}  # fmt: skip
 
 METHODS: dict[str, Method] = {
     m.name: m
@@ -116,17 +120,13 @@ METHODS: dict[str, Method] = {
                paper={"II": "CADP (Ours)", "III": "Full CADP", "IV": "CADP", "V": "CADP", "VII": "CADP (Batch)"},
                note="the project's pipeline: 16-48 candidates a plan screened, paths projected where none passes, "
                     "warm-started re-plans, the wrapper's vector SMC"),
-        Method("cadp_paper", "CADP (the paper's pipeline)", "path", "cadp",
-               {"n_samples": 1, "batches": 1, "path_projection": 0, "joint_clip": None, "long_path": None,
-                "warm_steps": None, "retime_tries": 1},
+        Method("cadp_paper", "CADP (the paper's pipeline)", "path", "cadp", _PAPER_PLANNING,
                executor="wrapped", wrapper={"controller": "unified_smc"}, paper={"II": "CADP (Ours)"},
                note="as the paper describes CADP: one sample a plan (10 DDIM steps, every re-plan from noise), no "
                     "screening among candidates, no path projection or joint clip; the plan verified and, where "
                     "unsafe, projected by Algorithm 1 (stages 3-4), executed through the wrapper with the "
                     "paper's scalar sliding manifold (unified_smc)"),
-        Method("cadp_paper_smc", "CADP, the paper's planning, vector SMC", "path", "cadp",
-               {"n_samples": 1, "batches": 1, "path_projection": 0, "joint_clip": None, "long_path": None,
-                "warm_steps": None, "retime_tries": 1},
+        Method("cadp_paper_smc", "CADP, the paper's planning, vector SMC", "path", "cadp", _PAPER_PLANNING,
                executor="wrapped", paper={"II": "CADP (Ours)"},
                note="beyond the paper: cadp_paper's planning (one sample a plan, no screening) through the wrapper "
                     "with this project's vector sliding-mode controller, so that the row isolates the planning"),
